@@ -1,0 +1,62 @@
+"""On-disk cache of offline results (meshes, operators), as ``.npz`` without pickles."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["atomic_write_bytes", "cache_dir", "load_npz", "save_npz"]
+
+
+def cache_dir(kind: str) -> Path:
+    """The cache folder for ``kind``: ``$BAYESART_CACHE/kind`` (default ``~/.cache/bayesart``)."""
+    root = Path(os.environ.get("BAYESART_CACHE", Path.home() / ".cache" / "bayesart"))
+    path = root / kind
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _atomic(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    _atomic(Path(path), lambda fh: fh.write(data))
+
+
+def save_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Save arrays to ``path`` atomically (a kill never leaves half a file)."""
+    _atomic(Path(path), lambda fh: np.savez(fh, **arrays))
+
+
+def load_npz(path: str | Path) -> dict[str, np.ndarray] | None:
+    """Load a cached ``.npz`` (no pickles), or ``None`` when absent or unreadable.
+
+    A corrupt file is removed with a warning so that the caller rebuilds it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        warnings.warn(f"cache file {path} is corrupt ({exc}); rebuilding it", stacklevel=2)
+        path.unlink(missing_ok=True)
+        return None

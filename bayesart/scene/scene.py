@@ -1,0 +1,218 @@
+"""Scenes: the mathematical model of one experiment (thesis ch. 2-3), in SI units."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .schema import LENGTH_UNITS, SCHEMA, validate
+
+__all__ = ["Scene", "ShearModulusField", "load_scene", "parse_override"]
+
+
+@dataclass(frozen=True)
+class ShearModulusField:
+    r"""Wall shear modulus G(x) = (G_s - G_0) exp(-alpha |x - x0|^2) + G_0 (thesis eq. 3.3).
+
+    All values SI: ``G_0``, ``G_s`` in Pa, ``alpha`` in m^-2, ``center`` in m.
+    """
+
+    G_0: float
+    G_s: float
+    alpha: float
+    center: tuple[float, float, float]
+
+    def shape(self, x: np.ndarray, alpha: float | None = None) -> np.ndarray:
+        """Stiffening profile exp(-alpha |x - x0|^2) at points ``x`` of shape (3, ...)."""
+        a = self.alpha if alpha is None else alpha
+        x0 = np.asarray(self.center).reshape((3,) + (1,) * (x.ndim - 1))
+        return np.exp(-a * np.sum((x - x0) ** 2, axis=0))
+
+    def __call__(
+        self, x: np.ndarray, G_s: float | None = None, alpha: float | None = None
+    ) -> np.ndarray:
+        """Evaluate G at points ``x`` (shape (3, ...)), optionally at other (G_s, alpha)."""
+        gs = self.G_s if G_s is None else G_s
+        return (gs - self.G_0) * self.shape(x, alpha) + self.G_0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene, all quantities in SI units.
+
+    Build one with :func:`load_scene`. ``values`` holds the validated file
+    values (in the file's ``length_unit``); the attributes hold SI values.
+    """
+
+    values: dict[str, dict[str, Any]]
+    source: str | None = None
+    unit: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "unit", LENGTH_UNITS[self.values["scene"]["length_unit"]])
+
+    # --- convenience accessors, SI -------------------------------------------------
+    @property
+    def name(self) -> str:
+        """Scene name."""
+        return self.values["scene"]["name"]
+
+    def length(self, key: str) -> float | None:
+        """A ``[geometry]`` length in metres (``None`` when absent)."""
+        v = self.values["geometry"][key]
+        return None if v is None else v * self.unit
+
+    @property
+    def radii(self) -> tuple[float, ...]:
+        """Lumen, wall outer and (if present) muscle outer radius, in metres."""
+        keys = ["lumen_radius", "wall_outer_radius"]
+        if self.has_muscle:
+            keys.append("muscle_outer_radius")
+        return tuple(self.length(k) for k in keys)
+
+    @property
+    def has_muscle(self) -> bool:
+        """Whether the scene has a muscle layer around the wall."""
+        return self.values["geometry"]["muscle_outer_radius"] is not None
+
+    @property
+    def shear_modulus(self) -> ShearModulusField:
+        """The wall shear-modulus field (SI)."""
+        g = self.values["wall.shear_modulus"]
+        return ShearModulusField(
+            G_0=g["G_0"],
+            G_s=g["G_s"],
+            alpha=g["alpha"] / self.unit**2,
+            center=tuple(c * self.unit for c in g["center"]),
+        )
+
+    def get(self, dotted: str) -> Any:
+        """Value of a dotted key, in the file's units (``"load.period"``)."""
+        section, key = _split(dotted)
+        return self.values[section][key]
+
+    def pressure(self, t: np.ndarray | float) -> np.ndarray:
+        """Lumen pressure p(t) = dp (3/2 - cos(2 pi t / T) / 2) in Pa (thesis eq. 3.1)."""
+        ld = self.values["load"]
+        t = np.asarray(t, dtype=float)
+        return ld["pressure_amplitude"] * (1.5 - 0.5 * np.cos(2 * np.pi * t / ld["period"]))
+
+    @property
+    def times(self) -> np.ndarray:
+        """Measurement times in s."""
+        return np.asarray(self.values["measurements"]["times"], dtype=float)
+
+    @property
+    def womersley_number(self) -> float:
+        """Womersley number R sqrt(omega rho / mu) of the lumen."""
+        b = self.values["blood"]
+        omega = 2 * math.pi / self.values["load"]["period"]
+        return self.length("lumen_radius") * math.sqrt(omega * b["density"] / b["viscosity"])
+
+    def digest(self, sections: tuple[str, ...] | None = None, extra: Any = None) -> str:
+        """Hash of the values of some sections (all by default), for cache keys."""
+        chosen = {k: v for k, v in self.values.items() if sections is None or k in sections}
+        if "scene" in chosen:  # the name and description change no computed result
+            chosen["scene"] = {"length_unit": chosen["scene"]["length_unit"]}
+        blob = json.dumps([chosen, extra], sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def with_values(self, overrides: dict[str, Any]) -> Scene:
+        """A new scene with dotted-key overrides applied and validated."""
+        return _build(_nested(self.values), overrides, self.source)
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The validated values as a nested mapping (absent keys dropped)."""
+        return _nested(self.values)
+
+
+def _split(dotted: str) -> tuple[str, str]:
+    section, _, key = dotted.rpartition(".")
+    if section not in SCHEMA or key not in SCHEMA[section]:
+        allowed = ", ".join(f"{s}.{k}" for s, f in SCHEMA.items() for k in f)
+        raise ValueError(f"unknown scene key `{dotted}`; allowed keys are {allowed}")
+    return section, key
+
+
+def _nested(values: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for section, table in values.items():
+        node = out
+        for part in section.split("."):
+            node = node.setdefault(part, {})
+        node.update({k: copy.deepcopy(v) for k, v in table.items() if v is not None})
+    return out
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse a command-line override ``key=value``; the value is read as TOML.
+
+    A value that is not valid TOML (``model=stokes``) is taken as a string.
+    """
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"an override must look like `section.key=value`, but got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.strip(), value
+
+
+def _build(data: dict[str, Any], overrides: dict[str, Any] | None, source: str | None) -> Scene:
+    data = copy.deepcopy(data)
+    for dotted, value in (overrides or {}).items():
+        section, key = _split(dotted)
+        node = data
+        for part in section.split("."):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"scene key `{section}` must be a table, but got {node!r}")
+        node[key] = value
+    return Scene(validate(data), source)
+
+
+def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Scene:
+    """Load and validate a scene file.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML scene file (see ``models/coronary.toml``). Loading it executes
+        nothing: it is parsed as data.
+    overrides : dict, optional
+        Dotted keys and values that replace file values, e.g.
+        ``{"wall.shear_modulus.G_s": 1.2e7}``; validated like the file.
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    ValueError
+        When the file is not valid TOML, or a key or value is not allowed. The
+        message names the key, the allowed values and the value received.
+    FileNotFoundError
+        When ``path`` does not exist.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"scene file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"scene file {path} is not valid TOML: {exc}") from None
+    scene = _build(data, overrides, str(path))
+    mesh_file = scene.values["geometry"]["mesh_file"]
+    if mesh_file is not None and not Path(mesh_file).is_absolute():
+        scene.values["geometry"]["mesh_file"] = str((path.parent / mesh_file).resolve())
+    return scene
