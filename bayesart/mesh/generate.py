@@ -224,8 +224,22 @@ def _size_fields(scene: Scene, a: float, b: float) -> None:
     for k, v in dict(Radius=b * (1 + 1e-3), VIn=wall_h, VOut=size, XAxis=0, YAxis=0,
                      ZAxis=2 * scene.length("length"), ZCenter=0).items():
         f.setNumber(cyl, k, v)
+    fields = [ball, cyl]
+    if scene.has_muscle:
+        # grade the muscle from the wall's size at the interface to `size` at the outside
+        interface = [t for d, t in gmsh.model.getPhysicalGroups(2)
+                     if gmsh.model.getPhysicalName(d, t) == "interface"]
+        surfaces = list(gmsh.model.getEntitiesForPhysicalGroup(2, interface[0])) if interface else []
+        dist = f.add("Distance")
+        f.setNumbers(dist, "SurfacesList", surfaces)
+        grade = f.add("Threshold")
+        c = scene.length("muscle_outer_radius")
+        for k, v in dict(InField=dist, SizeMin=wall_h, SizeMax=size, DistMin=0.0,
+                         DistMax=c - b).items():
+            f.setNumber(grade, k, v)
+        fields.append(grade)
     both = f.add("Min")
-    f.setNumbers(both, "FieldsList", [ball, cyl])
+    f.setNumbers(both, "FieldsList", fields)
     f.setAsBackgroundMesh(both)
 
 

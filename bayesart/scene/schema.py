@@ -67,7 +67,7 @@ LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
 
 POS = dict(low=0.0, low_open=True)
 NONNEG = dict(low=0.0)
-POISSON = dict(low=0.0, high=0.5)
+POISSON = dict(low=0.0, high=0.5, low_open=True)
 
 SCHEMA: dict[str, dict[str, Field]] = {
     "scene": {
@@ -88,11 +88,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "mesh_file": Field("str", None),
     },
     "mesh": {
-        "size": Field("float", 0.6, **POS),
+        "size": Field("float", 1.0, **POS),
         "refine_center": Field("vec3", None),
-        "refine_radius": Field("float", 1.5, **NONNEG),
-        "refine_size": Field("float", 0.3, **POS),
-        "wall_layers": Field("int", 2, low=1, high=50,
+        "refine_radius": Field("float", 1.0, **NONNEG),
+        "refine_size": Field("float", 0.35, **POS),
+        "wall_layers": Field("int", 1, low=1, high=50,
                              doc="elements across the wall thickness, at least"),
         "order": Field("int", 2, low=1, high=2, doc="geometric order of the tetrahedra"),
     },
