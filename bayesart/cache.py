@@ -54,7 +54,7 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray] | None:
     if not path.is_file():
         return None
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
         warnings.warn(f"cache file {path} is corrupt ({exc}); rebuilding it", stacklevel=2)

@@ -157,7 +157,7 @@ def _revolved_stenosis(occ, scene: Scene, L: float, a: float, b: float, c: float
     zs = np.linspace(0.0, L, 41)
     rs = a * (1.0 - s * np.exp(-(((zs - zc) / w) ** 2)))
     profile = [occ.addPoint(r, 0.0, z) for r, z in zip(rs, zs, strict=True)]
-    spline = occ.addBSpline(profile)
+    spline = occ.addSpline(profile)
     axis0, axisL = occ.addPoint(0, 0, 0), occ.addPoint(0, 0, L)
     p_in, p_out = profile[0], profile[-1]
     faces = [occ.addPlaneSurface([occ.addCurveLoop([

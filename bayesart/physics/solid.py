@@ -130,7 +130,7 @@ class SolidModel:
             r = np.broadcast_to(pe[:, None, :], (4, 4, pe.shape[1])) + nf
             c = np.broadcast_to(pe[None, :, :], (4, 4, pe.shape[1])) + nf
             self._mass_slots = csr_positions(full, r.ravel(), c.ravel()).reshape(r.shape)
-            self._phi = np.stack([np.asarray(b[0].value) for b in sp_.p.basis])  # (4, E, Q)
+            self._phi = np.stack([np.asarray(b[0]) for b in sp_.p.basis])  # (4, E, Q)
         f = asm(_pressure_load, FacetBasis(sp_.region.mesh, u.elem,
                                            facets=sp_.region.mesh.boundaries["lumen_surface"],
                                            intorder=4))

@@ -1,0 +1,129 @@
+import math
+
+import numpy as np
+import pytest
+
+from bayesart import load_scene
+from bayesart.scene import SCHEMA, parse_override
+
+
+def test_default_scene_values_in_si(models_dir):
+    s = load_scene(models_dir / "coronary.toml")
+    assert s.unit == 1e-3
+    assert s.radii == pytest.approx((1.25e-3, 1.75e-3, 4e-3))
+    f = s.shear_modulus
+    assert (f.G_0, f.G_s) == (6e6, 8e6)
+    assert f.alpha == pytest.approx(2e6)  # 2 mm^-2
+    assert f.center == pytest.approx((1.5e-3, 0.0, 6.5e-3))
+    # thesis eq. 3.1: 8 kPa at t = 0, 16 kPa at t = T/2
+    assert s.pressure(0.0) == pytest.approx(8000.0)
+    assert s.pressure(0.5) == pytest.approx(16000.0)
+    assert s.times.tolist() == [0.25, 0.5, 0.75, 1.0]
+
+
+def test_shear_modulus_field_peaks_at_center(models_dir):
+    s = load_scene(models_dir / "coronary.toml")
+    f = s.shear_modulus
+    x = np.array(f.center)[:, None] + np.array([[0.0, 1e-3], [0.0, 0.0], [0.0, 0.0]])
+    G = f(x)
+    assert G[0] == pytest.approx(8e6)
+    assert G[1] == pytest.approx(6e6 + 2e6 * math.exp(-2.0))  # alpha d^2 = 2 mm^-2 * 1 mm^2
+
+
+def test_shipped_scenes_load(models_dir):
+    for name in ("coronary", "coronary_stenosis", "homogeneous"):
+        s = load_scene(models_dir / f"{name}.toml")
+        assert s.name == name
+    assert load_scene(models_dir / "homogeneous.toml").shear_modulus.G_s == 6e6
+
+
+def test_overrides_change_values_and_are_validated(models_dir):
+    s = load_scene(models_dir / "coronary.toml", {"wall.shear_modulus.G_s": 1.2e7})
+    assert s.shear_modulus.G_s == 1.2e7
+    s2 = s.with_values({"load.ends": "clamped"})
+    assert s2.values["load"]["ends"] == "clamped" and s.values["load"]["ends"] == "sliding"
+    with pytest.raises(ValueError, match=r"wall\.shear_modulus\.G_s.*\(0, inf\].*-1"):
+        load_scene(models_dir / "coronary.toml", {"wall.shear_modulus.G_s": -1.0})
+    with pytest.raises(ValueError, match=r"unknown scene key `wall\.shear_modulus\.Gs`"):
+        load_scene(models_dir / "coronary.toml", {"wall.shear_modulus.Gs": 1.0})
+
+
+def test_parse_override():
+    assert parse_override("wall.shear_modulus.G_s=1.2e7") == ("wall.shear_modulus.G_s", 1.2e7)
+    assert parse_override("blood.model=navier-stokes") == ("blood.model", "navier-stokes")
+    assert parse_override("measurements.times=[0.5]") == ("measurements.times", [0.5])
+    with pytest.raises(ValueError, match="section.key=value"):
+        parse_override("G_s")
+
+
+BAD = [
+    ("scene.length_unit", "furlong", r"scene\.length_unit.*'m', 'cm', 'mm', 'um'.*furlong"),
+    ("geometry.length", -13.0, r"geometry\.length.*\(0, inf\].*-13"),
+    ("geometry.lumen_radius", "1.25", r"geometry\.lumen_radius.*finite number.*'1.25'"),
+    ("geometry.wall_outer_radius", 1.0, r"wall_outer_radius.*greater than.*1.25.*1\.0"),
+    ("geometry.muscle_outer_radius", 1.5, r"muscle_outer_radius.*greater than.*1.75"),
+    ("wall.poisson_ratio", 0.6, r"wall\.poisson_ratio.*\(0, 0.5\].*0\.6"),
+    ("wall.poisson_ratio", 0.0, r"wall\.poisson_ratio.*\(0, 0.5\]"),
+    ("muscle.shear_modulus", 0.0, r"muscle\.shear_modulus.*\(0, inf\]"),
+    ("wall.shear_modulus.G_0", float("nan"), r"G_0.*finite.*nan"),
+    ("wall.shear_modulus.alpha", float("inf"), r"alpha.*finite"),
+    ("wall.shear_modulus.center", [1.5, 0.0, 20.0], r"center.*inside the geometry.*20"),
+    ("wall.shear_modulus.center", [5.0, 0.0, 6.5], r"center.*inside the geometry"),
+    ("wall.shear_modulus.center", [1.0, 2.0], r"center.*list of 3"),
+    ("blood.model", "euler", r"blood\.model.*'stokes', 'navier-stokes'.*euler"),
+    ("load.ends", "glued", r"load\.ends.*'sliding', 'clamped'"),
+    ("measurements.velocity_points", 2.5, r"velocity_points.*integer.*2\.5"),
+    ("measurements.times", [], r"measurements\.times.*non-empty"),
+    ("measurements.times", [2.0], r"measurements\.times.*\[0, 1\]"),
+    ("mesh.order", 3, r"mesh\.order.*\[1, 2\]"),
+    ("geometry.kind", "mesh", r"geometry\.mesh_file.*required"),
+]
+
+
+@pytest.mark.parametrize(("key", "value", "message"), BAD)
+def test_bad_values_name_key_range_and_value(models_dir, key, value, message):
+    with pytest.raises(ValueError, match=message):
+        load_scene(models_dir / "coronary.toml", {key: value})
+
+
+def test_nothing_observed_is_an_error(models_dir):
+    with pytest.raises(ValueError, match="cannot both be 0"):
+        load_scene(models_dir / "coronary.toml",
+                   {"measurements.velocity_points": 0, "measurements.displacement_points": 0})
+
+
+def test_unknown_section_and_bad_toml(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text("[geometri]\nlength = 1.0\n")
+    with pytest.raises(ValueError, match=r"unknown scene section `\[geometri\]`"):
+        load_scene(p)
+    p.write_text("[geometry\nlength = 1.0\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_scene(p)
+    with pytest.raises(FileNotFoundError):
+        load_scene(tmp_path / "missing.toml")
+
+
+def test_absent_muscle_means_no_muscle(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text("[geometry]\nlength = 13.0\n")
+    s = load_scene(p)
+    assert not s.has_muscle and len(s.radii) == 2
+
+
+def test_every_schema_section_is_in_the_default_scene(models_dir):
+    import tomllib
+
+    data = tomllib.loads((models_dir / "coronary.toml").read_text())
+    for section in SCHEMA:
+        node = data
+        for part in section.split("."):
+            node = node[part]
+        assert isinstance(node, dict)
+
+
+def test_digest_ignores_name_but_not_values(models_dir):
+    a = load_scene(models_dir / "coronary.toml")
+    b = a.with_values({"scene.name": "other"})
+    c = a.with_values({"mesh.size": 0.9})
+    assert a.digest() == b.digest() != c.digest()
