@@ -34,6 +34,7 @@ def test_incompressibility_holds_exactly(homogeneous):
     _, result = homogeneous
     m = result.model
     from skfem import asm
+
     from bayesart.physics.solid import _divergence
 
     B = asm(_divergence, m.spaces.u, m.spaces.p)
