@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from bayesart import load_scene
+from bayesart.physics import SolidModel
+from bayesart.physics.hyperelastic import solve_finite_strain
+
+
+@pytest.fixture(scope="module")
+def tube(tmp_path_factory):
+    """The wall alone (no muscle), with the stiff spot, on a coarse mesh."""
+    path = tmp_path_factory.mktemp("tube") / "tube.toml"
+    path.write_text("[geometry]\nlength = 13.0\nlumen_radius = 1.25\nwall_outer_radius = 1.75\n"
+                    "[mesh]\nsize = 0.6\nrefine_radius = 0.0\n")
+    model = SolidModel.from_scene(load_scene(path))
+    G = model.shear_modulus()
+    u_linear, _ = model.solve(G)
+    return model, G, u_linear
+
+
+@pytest.mark.slow
+def test_gap_to_linear_model_shrinks_linearly_with_load(tube):
+    model, G, u_linear = tube
+    gaps, strains = [], []
+    for load in (16000.0, 8000.0):
+        r = solve_finite_strain(model, G, load)
+        ref = load * u_linear
+        gaps.append(np.linalg.norm(r.displacement - ref) / np.linalg.norm(ref))
+        strains.append(r.max_strain)
+        assert abs(r.min_jacobian - 1) < 1e-2  # incompressible
+    ratio = gaps[0] / gaps[1]
+    assert ratio == pytest.approx(2.0, rel=0.1), gaps
+    assert strains[0] / strains[1] == pytest.approx(2.0, rel=0.1)
+    # at the thesis loads the small-strain model is accurate to a fraction of a percent
+    assert gaps[0] < 1e-2
+
+
+def test_tiny_load_reproduces_the_linear_model(tube):
+    model, G, u_linear = tube
+    r = solve_finite_strain(model, G, 1.0)  # 1 Pa: strain ~ 1e-7
+    np.testing.assert_allclose(r.displacement, u_linear, rtol=0, atol=1e-5 * np.abs(u_linear).max())
+    assert r.newton_iterations[0] <= 3
+
+
+def test_non_convergence_is_reported(tube):
+    model, G, _ = tube
+    with pytest.raises(RuntimeError, match="did not converge: reached 0 Pa"):
+        solve_finite_strain(model, G, 5e8, max_iterations=2, max_halvings=1)
+    with pytest.raises(ValueError, match="`steps` must be >= 1"):
+        solve_finite_strain(model, G, 1.0, steps=0)
