@@ -1,0 +1,241 @@
+r"""Blood flow in the lumen: quasi-steady Stokes or Navier-Stokes, Taylor-Hood P2-P1.
+
+At each measurement time the flow is steady (the default scene's Womersley
+number is about 1.4; above 2 a warning says quasi-steady flow is a poor
+model). Weak form, for all (v, q):
+
+    int mu grad u : grad v + rho (u . grad u) . v - int p div v = - sum_ends int p_end n . v
+    - int q div u = 0
+
+No slip on the lumen surface; at the inlet and outlet the tangential velocity
+is zero and the normal traction is the end pressure. With grad u : grad v
+(not the symmetric gradient) these open ends are exact for developed flow,
+and on a no-slip wall the boundary flux mu du/dn - p n equals the traction
+sigma n, which is what :meth:`FlowModel.wall_force` hands to the solid.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from skfem import Basis, BilinearForm, ElementTetP1, ElementTetP2, ElementVector, FacetBasis, \
+    Functional, LinearForm, asm
+from skfem.helpers import ddot, div, dot, grad
+from skfem.quadrature import get_quadrature
+
+from ..linalg import solve_sparse
+from ..mesh import RegionMesh, generate_mesh, region_mesh
+from ..scene import Scene
+
+__all__ = ["FlowModel", "FlowSolution", "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
+
+WOMERSLEY_LIMIT = 2.0
+
+
+class QuasiSteadyWarning(UserWarning):
+    """The scene's Womersley number is too large for quasi-steady flow."""
+
+
+@BilinearForm
+def _viscous(u, v, w):
+    return w["mu"] * ddot(grad(u), grad(v))
+
+
+@BilinearForm
+def _divergence(u, q, w):
+    return -q * div(u)
+
+
+@BilinearForm
+def _convection_jacobian(du, v, w):
+    """rho [(du . grad) u_k + (u_k . grad) du] . v."""
+    uk = w["uk"]
+    return w["rho"] * dot(np.einsum("ij...,j...->i...", uk.grad, du)
+                          + np.einsum("ij...,j...->i...", grad(du), uk), v)
+
+
+@LinearForm
+def _convection(v, w):
+    uk = w["uk"]
+    return w["rho"] * dot(np.einsum("ij...,j...->i...", uk.grad, uk), v)
+
+
+@LinearForm
+def _end_pressure(v, w):
+    return -dot(w.n, v)
+
+
+@Functional
+def _normal_flux(w):
+    return dot(w["u"], w.n)
+
+
+@dataclass(frozen=True)
+class FlowSolution:
+    """A steady flow: velocity dofs (m/s) and pressure dofs (Pa) of a :class:`FlowModel`."""
+
+    velocity: np.ndarray
+    pressure: np.ndarray
+    inlet_pressure: float
+    outlet_pressure: float
+    iterations: int = 0
+
+
+@dataclass
+class FlowModel:
+    """The discrete lumen flow of a scene (reference configuration).
+
+    Build with :meth:`from_scene`. Velocity dof ``3 n + a`` is component ``a``
+    at P2 node ``n``.
+    """
+
+    scene: Scene
+    region: RegionMesh
+    quadrature_order: int = 4
+    u: Basis = field(init=False)
+    p: Basis = field(init=False)
+
+    @classmethod
+    def from_scene(cls, scene: Scene, region: RegionMesh | None = None) -> FlowModel:
+        """Mesh (or reuse ``region``) the lumen of ``scene`` and set up its flow."""
+        if scene.womersley_number > WOMERSLEY_LIMIT:
+            warnings.warn(
+                f"Womersley number {scene.womersley_number:.2f} > {WOMERSLEY_LIMIT}: inertia "
+                "of the pulsatile flow matters and quasi-steady flow is a poor model",
+                QuasiSteadyWarning, stacklevel=2)
+        if region is None:
+            region = region_mesh(generate_mesh(scene), ("blood",))
+        return cls(scene, region)
+
+    def __post_init__(self) -> None:
+        mesh = self.region.mesh
+        quadrature = get_quadrature(mesh.elem.refdom, self.quadrature_order)
+        self.u = Basis(mesh, ElementVector(ElementTetP2()), quadrature=quadrature)
+        self.p = Basis(mesh, ElementTetP1(), quadrature=quadrature, mapping=self.u.mapping)
+        blood = self.scene.values["blood"]
+        self.viscosity, self.density = blood["viscosity"], blood["density"]
+        nu = self.u.N
+        comp = np.empty(nu, dtype=np.int64)
+        for k in range(self.u.element_dofs.shape[0]):
+            comp[self.u.element_dofs[k]] = k % 3
+        self.component = comp
+        self.wall_dofs = self.u.get_dofs(mesh.boundaries["lumen_surface"]).flatten()
+        ends = np.concatenate([self.u.get_dofs(mesh.boundaries[n]).flatten()
+                               for n in ("inlet", "outlet")])
+        tangential = ends[comp[ends] < 2]
+        self.fixed = np.union1d(self.wall_dofs, tangential)
+        self.free = np.setdiff1d(np.arange(nu), self.fixed)
+        self.A = asm(_viscous, self.u, mu=self.viscosity).tocsr()
+        self.B = asm(_divergence, self.u, self.p).tocsr()
+        self.end_load = {
+            name: asm(_end_pressure, FacetBasis(mesh, self.u.elem, facets=mesh.boundaries[name],
+                                                 intorder=self.quadrature_order))
+            for name in ("inlet", "outlet")
+        }
+
+    @property
+    def n_unknowns(self) -> int:
+        """Velocity plus pressure dofs."""
+        return self.u.N + self.p.N
+
+    def _load(self, p_in: float, p_out: float) -> np.ndarray:
+        return p_in * self.end_load["inlet"] + p_out * self.end_load["outlet"]
+
+    def _solve_linear(self, A: sp.spmatrix, rhs_u: np.ndarray, rhs_p: np.ndarray,
+                      wall_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Solve [[A, B^T], [B, 0]] with the fixed velocity dofs set (zero or ``wall_values``)."""
+        nu, free = self.u.N, self.free
+        x_fixed = np.zeros(nu)
+        if wall_values is not None:
+            x_fixed[self.fixed] = wall_values[self.fixed]
+        K = sp.bmat([[A, self.B.T], [self.B, None]], format="csr")
+        rhs = np.concatenate([rhs_u, rhs_p]) - K @ np.concatenate([x_fixed, np.zeros(self.p.N)])
+        keep = np.concatenate([free, nu + np.arange(self.p.N)])
+        x = solve_sparse(K[keep][:, keep], rhs[keep])
+        u = x_fixed.copy()
+        u[free] = x[:len(free)]
+        return u, x[len(free):]
+
+    def solve_stokes(self, p_in: float, p_out: float) -> FlowSolution:
+        """Stokes flow driven by the end pressures p_in, p_out (Pa)."""
+        u, p = self._solve_linear(self.A, self._load(p_in, p_out), np.zeros(self.p.N))
+        return FlowSolution(u, p, p_in, p_out)
+
+    def solve_navier_stokes(self, p_in: float, p_out: float, tol: float = 1e-10,
+                            max_iterations: int = 30) -> FlowSolution:
+        """Steady Navier-Stokes by Newton's method from the Stokes flow.
+
+        Raises
+        ------
+        RuntimeError
+            When Newton does not converge in ``max_iterations``; the message
+            gives the Reynolds number and the last update.
+        """
+        sol = self.solve_stokes(p_in, p_out)
+        u, p = sol.velocity, sol.pressure
+        load = self._load(p_in, p_out)
+        update = np.inf
+        for it in range(1, max_iterations + 1):
+            uk = self.u.interpolate(u)
+            J = self.A + asm(_convection_jacobian, self.u, uk=uk, rho=self.density)
+            residual_u = self.A @ u + self.B.T @ p + asm(_convection, self.u, uk=uk,
+                                                          rho=self.density) - load
+            residual_p = self.B @ u
+            du, dp = self._solve_linear(J, -residual_u, -residual_p)
+            u, p = u + du, p + dp
+            update = np.linalg.norm(du) / max(np.linalg.norm(u), 1e-300)
+            if not np.isfinite(update):
+                break
+            if update <= tol:
+                return FlowSolution(u, p, p_in, p_out, iterations=it)
+        raise RuntimeError(
+            f"steady Navier-Stokes did not converge in {max_iterations} Newton iterations "
+            f"(Reynolds number {self.reynolds_number(sol):.0f}, last relative update "
+            f"{update:.2e}); lower `load.axial_pressure_drop` or use `blood.model = 'stokes'`")
+
+    def solve(self, p_in: float, p_out: float) -> FlowSolution:
+        """The scene's flow model (``blood.model``) at the given end pressures."""
+        if self.scene.values["blood"]["model"] == "navier-stokes":
+            return self.solve_navier_stokes(p_in, p_out)
+        return self.solve_stokes(p_in, p_out)
+
+    # --- outputs -------------------------------------------------------------------
+    def flow_rate(self, sol: FlowSolution, surface: str = "outlet") -> float:
+        """Volume flow rate through an end, m^3/s (positive out of the lumen)."""
+        mesh = self.region.mesh
+        fb = FacetBasis(mesh, self.u.elem, facets=mesh.boundaries[surface],
+                        intorder=self.quadrature_order)
+        return float(_normal_flux.assemble(fb, u=fb.interpolate(sol.velocity)))
+
+    def nodal_velocity(self, velocity: np.ndarray) -> np.ndarray:
+        """Velocity at the P2 nodes, shape (3, n_nodes)."""
+        return velocity.reshape(-1, 3).T
+
+    def node_locations(self) -> np.ndarray:
+        """Coordinates of the P2 nodes, shape (3, n_nodes)."""
+        return self.u.doflocs[:, ::3]
+
+    def reynolds_number(self, sol: FlowSolution) -> float:
+        """Re = rho U D / mu with U the mean velocity through the outlet."""
+        R = self.scene.length("lumen_radius")
+        U = abs(self.flow_rate(sol)) / (np.pi * R**2)
+        return self.density * U * 2 * R / self.viscosity
+
+    def wall_force(self, sol: FlowSolution) -> np.ndarray:
+        """Nodal force of the blood on the wall, at the lumen-surface velocity dofs (N).
+
+        The variationally consistent reaction: the residual of the flow
+        equations tested with the wall's basis functions is the force the wall
+        exerts on the blood; the blood pushes back with its negative.
+        """
+        r = self.A @ sol.velocity + self.B.T @ sol.pressure \
+            - self._load(sol.inlet_pressure, sol.outlet_pressure)
+        if self.scene.values["blood"]["model"] == "navier-stokes":
+            r = r + asm(_convection, self.u, uk=self.u.interpolate(sol.velocity),
+                        rho=self.density)
+        force = np.zeros(self.u.N)
+        force[self.wall_dofs] = -r[self.wall_dofs]
+        return force

@@ -1,0 +1,106 @@
+import numpy as np
+import pytest
+
+from bayesart import load_scene
+from bayesart.measure import observation_matrix
+from bayesart.mesh import generate_mesh, region_mesh
+from bayesart.physics import SolidModel
+from bayesart.physics.coupling import LumenInterface
+from bayesart.physics.flow import FlowModel, QuasiSteadyWarning
+
+
+@pytest.fixture(scope="module")
+def scene(models_dir):
+    return load_scene(models_dir / "homogeneous.toml")
+
+
+@pytest.fixture(scope="module")
+def flow(scene):
+    return FlowModel.from_scene(scene)
+
+
+def _poiseuille(scene):
+    R, L = scene.length("lumen_radius"), scene.length("length")
+    mu = scene.values["blood"]["viscosity"]
+    dp = scene.values["load"]["axial_pressure_drop"]
+    return dp, R, L, mu
+
+
+@pytest.mark.parametrize("solver", ["stokes", "navier-stokes"])
+def test_poiseuille_flow_rate_and_centreline(scene, flow, solver):
+    dp, R, L, mu = _poiseuille(scene)
+    p_out = 8000.0
+    sol = (flow.solve_stokes if solver == "stokes" else flow.solve_navier_stokes)(p_out + dp, p_out)
+    Q = np.pi * R**4 * dp / (8 * mu * L)
+    assert flow.flow_rate(sol, "outlet") == pytest.approx(Q, rel=1e-2)
+    assert flow.flow_rate(sol, "inlet") == pytest.approx(-Q, rel=1e-2)  # mass is conserved
+    z = np.linspace(0.1 * L, 0.9 * L, 9)
+    axis = np.vstack([0 * z, 0 * z, z])
+    v = (observation_matrix(flow.u, axis) @ sol.velocity).reshape(-1, 3)
+    assert v[:, 2] == pytest.approx(dp * R**2 / (4 * mu * L), rel=1e-2)
+    assert np.abs(v[:, :2]).max() < 1e-3 * v[:, 2].max()
+
+
+def test_velocity_profile_is_parabolic(scene, flow, rng):
+    dp, R, L, mu = _poiseuille(scene)
+    sol = flow.solve_stokes(8000.0 + dp, 8000.0)
+    n = 500
+    r = R * np.sqrt(rng.uniform(0, 0.98, n))
+    th = rng.uniform(0, 2 * np.pi, n)
+    pts = np.vstack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
+    v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)[:, 2]
+    exact = dp / (4 * mu * L) * (R**2 - r**2)
+    assert np.max(np.abs(v - exact)) < 1e-2 * exact.max()
+
+
+def test_navier_stokes_reports_reynolds_and_iterations(scene, flow):
+    dp = scene.values["load"]["axial_pressure_drop"]
+    sol = flow.solve_navier_stokes(8000.0 + dp, 8000.0)
+    assert 1 <= sol.iterations <= 6
+    assert 50 < flow.reynolds_number(sol) < 120  # ~80 for 0.15 m/s mean velocity
+
+
+def test_navier_stokes_non_convergence_is_an_error(scene, flow):
+    with pytest.raises(RuntimeError, match="did not converge in 1 Newton iterations.*Reynolds"):
+        flow.solve_navier_stokes(8000.0 + 50.0, 8000.0, max_iterations=1)
+
+
+def test_womersley_warning(scene):
+    fast = scene.with_values({"load.period": 0.1,  # alpha = 1.44 sqrt(10) = 4.6
+                              "measurements.times": [0.025, 0.05, 0.075, 0.1]})
+    assert fast.womersley_number == pytest.approx(np.sqrt(10) * scene.womersley_number)
+    assert scene.womersley_number == pytest.approx(1.44, abs=0.01)
+    with pytest.warns(QuasiSteadyWarning, match="Womersley number 4.5"):
+        FlowModel.from_scene(fast, region=region_mesh(generate_mesh(scene), ("blood",)))
+
+
+def test_resting_blood_loads_the_wall_like_a_uniform_pressure(scene, flow):
+    """The fluid reaction at uniform pressure equals the solid's pressure load vector."""
+    solid = SolidModel.from_scene(scene)
+    interface = LumenInterface(flow, solid)
+    sol = flow.solve_stokes(8000.0, 8000.0)
+    # at rest up to round-off on the velocity scale p R / mu of the pressure
+    R, mu = scene.length("lumen_radius"), scene.values["blood"]["viscosity"]
+    assert np.abs(sol.velocity).max() < 1e-12 * 8000.0 * R / mu
+    np.testing.assert_allclose(sol.pressure, 8000.0, rtol=1e-10)
+    load = interface.to_solid(flow.wall_force(sol))
+    expected = 8000.0 * solid.unit_load
+    assert np.abs(load - expected).max() < 1e-9 * np.abs(expected).max()
+
+
+def test_flowing_blood_adds_the_axial_pressure_gradient_and_shear(scene, flow):
+    solid = SolidModel.from_scene(scene)
+    interface = LumenInterface(flow, solid)
+    dp = scene.values["load"]["axial_pressure_drop"]
+    sol = flow.solve_stokes(8000.0 + dp, 8000.0)
+    force = interface.to_solid(flow.wall_force(sol)).reshape(-1, 3)
+    # wall shear stress tau = dp R / (2 L) pulls the wall downstream
+    R, L = scene.length("lumen_radius"), scene.length("length")
+    axial = force[:, 2].sum()
+    assert axial == pytest.approx(dp * R / (2 * L) * 2 * np.pi * R * L, rel=1e-2)
+
+
+def test_point_outside_is_named(flow):
+    pts = np.array([[0.0, 0.0, 1e-3], [2e-3, 0.0, 6e-3]]).T  # the second is in the wall
+    with pytest.raises(ValueError, match=r"velocity point 1 at \[0.002, 0.0, 0.006\] m lies outside"):
+        observation_matrix(flow.u, pts, what="velocity point")
