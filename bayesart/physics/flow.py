@@ -21,8 +21,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from skfem import Basis, BilinearForm, ElementTetP1, ElementTetP2, ElementVector, FacetBasis, \
-    Functional, LinearForm, asm
+from skfem import (
+    Basis,
+    BilinearForm,
+    ElementTetP1,
+    ElementTetP2,
+    ElementVector,
+    FacetBasis,
+    Functional,
+    LinearForm,
+    asm,
+)
 from skfem.helpers import ddot, div, dot, grad
 from skfem.quadrature import get_quadrature
 
@@ -51,7 +60,7 @@ def _divergence(u, q, w):
 
 @BilinearForm
 def _convection_jacobian(du, v, w):
-    """rho [(du . grad) u_k + (u_k . grad) du] . v."""
+    """Rho [(du . grad) u_k + (u_k . grad) du] . v."""
     uk = w["uk"]
     return w["rho"] * dot(np.einsum("ij...,j...->i...", uk.grad, du)
                           + np.einsum("ij...,j...->i...", grad(du), uk), v)
@@ -217,6 +226,28 @@ class FlowModel:
     def node_locations(self) -> np.ndarray:
         """Coordinates of the P2 nodes, shape (3, n_nodes)."""
         return self.u.doflocs[:, ::3]
+
+    def nodal_gradient(self, velocity: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """Velocity gradient at P2 nodes, averaged over the elements that share them.
+
+        Returns an array of shape (len(nodes), 3, 3) with entry [n, i, j] = d u_i / d x_j.
+        """
+        mesh = self.region.mesh
+        X = ElementTetP2.doflocs.T  # reference node positions, in the local dof order
+        at_nodes = Basis(mesh, self.u.elem, quadrature=(X, np.ones(X.shape[1])),
+                         mapping=self.u.mapping)
+        g = at_nodes.interpolate(velocity).grad  # (3, 3, E, 10)
+        local_nodes = self.u.element_dofs[0::3] // 3  # (10, E)
+        want = np.full(self.u.N // 3, -1)
+        want[nodes] = np.arange(len(nodes))
+        slot = want[local_nodes].T  # (E, 10)
+        keep = slot >= 0
+        total = np.zeros((len(nodes), 3, 3))
+        count = np.zeros(len(nodes))
+        vals = np.transpose(g, (2, 3, 0, 1))[keep]  # (k, 3, 3)
+        np.add.at(total, slot[keep], vals)
+        np.add.at(count, slot[keep], 1.0)
+        return total / count[:, None, None]
 
     def reynolds_number(self, sol: FlowSolution) -> float:
         """Re = rho U D / mu with U the mean velocity through the outlet."""

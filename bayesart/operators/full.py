@@ -1,0 +1,238 @@
+r"""The full-order forward operator: reduced (linearized) FSI on the reference configuration.
+
+DESIGN.md §3. For the wall-stiffness parameters theta:
+
+1. base flow (v0, p0)(t_j) on the reference lumen: independent of theta,
+   computed once at set-up;
+2. solid: A(theta) u_j = f_j, f_j the force of the base flow on the wall;
+3. flow perturbation v1_j: the linearized flow (Stokes, or Oseen about v0)
+   with the transpiration condition v1 = d(delta)/dt - (delta . grad) v0 on the
+   wall, delta = u_j there; v1 is linear in delta;
+4. predictions: u at the displacement points, v0 + v1 at the velocity points.
+
+The gap to a fully coupled solution is O(|delta|^2 / R^2). Only what the scene
+observes is built: with no velocity points no flow is solved at all, and the
+wall is loaded by the lumen pressure p(t) - drop(t)/2 (the mean of the inlet
+and outlet pressures).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..linalg import solve_sparse
+from ..measure import observation_matrix
+from ..measure.points import displacement_points, velocity_points
+from ..mesh import generate_mesh, region_mesh
+from ..physics.coupling import LumenInterface
+from ..physics.flow import FlowModel, _convection_jacobian
+from ..physics.solid import SolidModel
+from ..scene import Scene
+from .measurements import Measurements
+
+__all__ = ["FullOrderOperator", "PARAMETERS"]
+
+PARAMETERS = ("G_s", "alpha")
+
+
+def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """w(t) = 3/2 - cos(2 pi t / T) / 2 and dw/dt (thesis eq. 3.1 without the amplitude)."""
+    T = scene.values["load"]["period"]
+    return 1.5 - 0.5 * np.cos(2 * np.pi * t / T), (np.pi / T) * np.sin(2 * np.pi * t / T)
+
+
+@dataclass(frozen=True)
+class _BaseFlow:
+    """What the perturbation needs of the base flow at each time."""
+
+    velocity: list[np.ndarray]  # v0_j, flow dofs
+    wall_gradient: list[np.ndarray]  # grad v0_j at the wall nodes, (n_wall, 3, 3)
+    solvers: list  # factorized perturbation systems (one shared for Stokes)
+
+
+class FullOrderOperator:
+    """Predicted measurements for given wall-stiffness parameters, by the full-order model.
+
+    Parameters
+    ----------
+    scene : Scene
+    parameters : sequence of str
+        The free parameters, in the order of an array ``theta``: a subset of
+        ``("G_s", "alpha")``. ``G_s`` is in Pa, ``alpha`` per
+        ``length_unit``^2 (as in the scene file).
+
+    Notes
+    -----
+    Set-up (meshes, base flow, factorized flow perturbation, observation
+    matrices) happens once; each :meth:`predict` refills and factorizes the
+    solid system once and solves the flow perturbation for each time.
+    """
+
+    def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS):
+        unknown = [p for p in parameters if p not in PARAMETERS]
+        if unknown or len(set(parameters)) != len(parameters) or not parameters:
+            raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
+                             f"but got {tuple(parameters)}")
+        start = time.perf_counter()
+        self.scene = scene
+        self.parameters = tuple(parameters)
+        self.times = scene.times
+        m = scene.values["measurements"]
+        self.n_velocity, self.n_displacement = m["velocity_points"], m["displacement_points"]
+        raw = generate_mesh(scene)
+        volumes = ("wall", "muscle") if scene.has_muscle else ("wall",)
+        self.solid = SolidModel.from_scene(scene, region=region_mesh(raw, volumes))
+        self.displacement_points = displacement_points(scene)
+        self.velocity_points = velocity_points(scene) if self.n_velocity else np.zeros((3, 0))
+        self.C_u = observation_matrix(self.solid.spaces.u, self.displacement_points,
+                                      what="displacement point")
+        self.flow = None
+        w, dw = _waveform(scene, self.times)
+        ld = scene.values["load"]
+        amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+        if self.n_velocity == 0:
+            self._loads = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * w)
+            self._load_rates = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * dw)
+        else:
+            self.flow = FlowModel.from_scene(scene, region=region_mesh(raw, ("blood",)))
+            self.interface = LumenInterface(self.flow, self.solid)
+            self.C_v = observation_matrix(self.flow.u, self.velocity_points, what="velocity point")
+            self._setup_flow(w, dw, amp, drop)
+        self.setup_time_s = time.perf_counter() - start
+
+    # --- set-up --------------------------------------------------------------------
+    def _wall_force(self, p_in: float, p_out: float) -> tuple[np.ndarray, np.ndarray]:
+        sol = self.flow.solve(p_in, p_out)
+        return self.interface.to_solid(self.flow.wall_force(sol))[self.solid.free], sol.velocity
+
+    def _setup_flow(self, w, dw, amp, drop) -> None:
+        flow = self.flow
+        self.wall_nodes = np.unique(flow.wall_dofs // 3)
+        loads, rates, velocities = [], [], []
+        if self.scene.values["blood"]["model"] == "stokes":
+            # Stokes is linear in the end pressures: every time is w(t) times one flow
+            f1, v1 = self._wall_force(amp, amp - drop)
+            for wj, dwj in zip(w, dw, strict=True):
+                loads.append(wj * f1)
+                rates.append(dwj * f1)
+                velocities.append(wj * v1)
+            K = self._perturbation_matrix(None)
+            solvers = [K] * len(w)
+        else:
+            T = self.scene.values["load"]["period"]
+            h = 1e-4 * T
+            solvers = []
+            for t in self.times:
+                wj, _ = _waveform(self.scene, np.array([t, t - h, t + h]))
+                f, v = self._wall_force(amp * wj[0], (amp - drop) * wj[0])
+                fm, _ = self._wall_force(amp * wj[1], (amp - drop) * wj[1])
+                fp, _ = self._wall_force(amp * wj[2], (amp - drop) * wj[2])
+                loads.append(f)
+                rates.append((fp - fm) / (2 * h))
+                velocities.append(v)
+                solvers.append(self._perturbation_matrix(v))
+        self._loads = np.array(loads).T
+        self._load_rates = np.array(rates).T
+        grads = [flow.nodal_gradient(v, self.wall_nodes) for v in velocities]
+        self._base = _BaseFlow(velocities, grads, solvers)
+
+    def _perturbation_matrix(self, v0: np.ndarray | None):
+        """Factorized linearized flow (Stokes, or Oseen about v0) with Dirichlet wall dofs."""
+        flow = self.flow
+        A = flow.A if v0 is None else flow.A + asm_oseen(flow, v0)
+        K = sp.bmat([[A, flow.B.T], [flow.B, None]], format="csc")
+        nu = flow.u.N
+        keep = np.concatenate([flow.free, nu + np.arange(flow.p.N)])
+        lu = spla.splu(K[keep][:, keep].tocsc(), permc_spec="COLAMD")
+        lift = K[keep][:, flow.fixed].tocsr()
+        return lu, lift, keep
+
+    # --- evaluation ----------------------------------------------------------------
+    def _theta(self, theta) -> dict[str, float]:
+        if isinstance(theta, Mapping):
+            values = {k: float(theta[k]) for k in theta}
+            extra = sorted(set(values) - set(self.parameters))
+            if extra:
+                raise ValueError(f"`theta` has {extra[0]!r}, which is not a free parameter "
+                                 f"(free: {self.parameters})")
+        else:
+            arr = np.atleast_1d(np.asarray(theta, dtype=float))
+            if arr.shape != (len(self.parameters),):
+                raise ValueError(f"`theta` must hold {len(self.parameters)} values "
+                                 f"{self.parameters}, but got shape {arr.shape}")
+            values = dict(zip(self.parameters, arr.tolist(), strict=True))
+        for k, v in values.items():
+            if not np.isfinite(v) or (k == "G_s" and v <= 0) or (k == "alpha" and v < 0):
+                allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
+                raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but got {v}")
+        g = self.scene.values["wall.shear_modulus"]
+        return {"G_s": values.get("G_s", g["G_s"]), "alpha": values.get("alpha", g["alpha"])}
+
+    def shear_modulus(self, theta) -> np.ndarray:
+        """G at the solid's quadrature points for ``theta``."""
+        p = self._theta(theta)
+        return self.solid.shear_modulus(p["G_s"], p["alpha"] / self.scene.unit**2)
+
+    def solve_displacement(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Solid displacement dofs at each time and their time derivatives, (n_dofs, p) each."""
+        G = self.shear_modulus(theta)
+        A = self.solid.system(G)
+        nf, npr, nc = self.solid._n
+        rhs = np.zeros((A.shape[0], 2 * len(self.times)))
+        rhs[:nf] = np.hstack([self._loads, self._load_rates])
+        x = solve_sparse(A, rhs)
+        u = np.zeros((self.solid.spaces.n_displacement, rhs.shape[1]))
+        u[self.solid.free] = x[:nf]
+        p = len(self.times)
+        return u[:, :p], u[:, p:]
+
+    def perturbation(self, j: int, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:
+        """Flow perturbation v1 at time index j for a wall displacement (flow dofs)."""
+        flow = self.flow
+        g = np.zeros(flow.u.N)
+        nodes = self.wall_nodes
+        d = self.interface.to_flow(delta).reshape(-1, 3)[nodes]
+        dd = self.interface.to_flow(delta_rate).reshape(-1, 3)[nodes]
+        grad_v0 = self._base.wall_gradient[j]
+        g_nodes = dd - np.einsum("nij,nj->ni", grad_v0, d)
+        for a in range(3):
+            g[3 * nodes + a] = g_nodes[:, a]
+        lu, lift, keep = self._base.solvers[j]
+        x = lu.solve(-(lift @ g[flow.fixed]))
+        v1 = g.copy()
+        v1[flow.free] = x[:len(flow.free)]
+        return v1
+
+    def predict(self, theta) -> Measurements:
+        """Predicted displacement and velocity at the measurement points.
+
+        Parameters
+        ----------
+        theta : mapping or array_like
+            Values of the free parameters (``self.parameters``); the others
+            keep their scene values.
+        """
+        u, du = self.solve_displacement(theta)
+        p = len(self.times)
+        disp = (self.C_u @ u).reshape(-1, 3, p)
+        vel = np.zeros((self.n_velocity, 3, p))
+        if self.flow is not None:
+            for j in range(p):
+                v = self._base.velocity[j] + self.perturbation(j, u[:, j], du[:, j])
+                vel[:, :, j] = (self.C_v @ v).reshape(-1, 3)
+        return Measurements(times=self.times, displacement=disp, velocity=vel,
+                            displacement_points=self.displacement_points.T,
+                            velocity_points=self.velocity_points.T)
+
+
+def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
+    """The convection Jacobian rho [(du . grad) v0 + (v0 . grad) du] about a base flow."""
+    from skfem import asm
+
+    return asm(_convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()

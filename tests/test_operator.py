@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+
+from bayesart import load_scene
+from bayesart.analytic import lame_layered_displacement
+from bayesart.measure.points import displacement_points, velocity_points
+from bayesart.operators import FullOrderOperator
+from bayesart.physics.flow import FlowModel
+
+
+@pytest.fixture(scope="module")
+def homogeneous(models_dir):
+    scene = load_scene(models_dir / "homogeneous.toml",
+                       {"measurements.velocity_points": 300, "measurements.displacement_points": 100})
+    return FullOrderOperator(scene)
+
+
+def test_shapes_and_points_are_reproducible(homogeneous, models_dir):
+    op = homogeneous
+    m = op.predict({"G_s": 6e6, "alpha": 2.0})
+    assert m.displacement.shape == (100, 3, 4) and m.velocity.shape == (300, 3, 4)
+    np.testing.assert_array_equal(m.velocity_points, velocity_points(op.scene).T)
+    np.testing.assert_array_equal(m.displacement_points, displacement_points(op.scene).T)
+    # points sit in their subdomains: velocity inside the lumen, displacement in the solid
+    r_v = np.hypot(*m.velocity_points[:, :2].T)
+    r_u = np.hypot(*m.displacement_points[:, :2].T)
+    a, b, c = op.scene.radii
+    assert r_v.max() < a and r_u.min() > a and r_u.max() < c
+    # stratified: each of the 5 axial sections holds 20 displacement points
+    counts = np.histogram(m.displacement_points[:, 2], bins=5, range=(0, 13e-3))[0]
+    assert counts.tolist() == [20] * 5
+    m2 = op.predict(np.array([6e6, 2.0]))
+    np.testing.assert_array_equal(m.velocity, m2.velocity)
+
+
+def test_theta_is_validated(homogeneous):
+    with pytest.raises(ValueError, match=r"`theta\['G_s'\]` must be finite and in \(0, inf\)"):
+        homogeneous.predict({"G_s": -1.0})
+    with pytest.raises(ValueError, match="must hold 2 values"):
+        homogeneous.predict([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="'G_0', which is not a free parameter"):
+        homogeneous.predict({"G_0": 1.0})
+    with pytest.raises(ValueError, match="`parameters` must be distinct names"):
+        FullOrderOperator(homogeneous.scene, parameters=("G_s", "beta"))
+
+
+def test_compliance_matches_layered_lame(homogeneous):
+    """dA/dp of the lumen from the solid equals 2 pi a du_a/dp of the Lamé solution (1 %)."""
+    op = homogeneous
+    solid = op.solid
+    u, _ = op.solve_displacement({"G_s": 6e6, "alpha": 2.0})
+    a = op.scene.radii[0]
+    j = 1  # t = T/2: the peak pressure 16 kPa (minus half the 50 Pa axial drop at the middle)
+    load = op.scene.pressure(op.times[j])
+    dA_dp = 2 * np.pi * a * solid.mean_radial_displacement(u[:, j]) / load
+    exact = 2 * np.pi * a * lame_layered_displacement(a, op.scene.radii, [6e6, 7e5], 0.5, 1.0)
+    assert dA_dp == pytest.approx(exact, rel=1e-2)
+
+
+def test_velocity_follows_the_lumen_radius(homogeneous):
+    """First order, straight vessel, uniform wall (alpha = 0: G = G_s everywhere).
+
+    Poiseuille at fixed end pressures with the radius R + d: v_z = V_c ((R + d)^2 - r^2) / R^2,
+    so a change of the wall's radial displacement by dd changes the velocity at every point by
+    dv_z = 2 V_c dd / R (a plug), V_c = drop R^2 / (4 mu L). At t = T/2 the wall is at rest.
+    """
+    op = homogeneous
+    soft, stiff = {"G_s": 5e6, "alpha": 0.0}, {"G_s": 7e6, "alpha": 0.0}
+    j = 1
+    m0, m1 = op.predict(soft), op.predict(stiff)
+    u0, _ = op.solve_displacement(soft)
+    u1, _ = op.solve_displacement(stiff)
+    dd = op.solid.mean_radial_displacement(u1[:, j]) - op.solid.mean_radial_displacement(u0[:, j])
+    assert dd < 0  # the stiffer wall moves less
+    sc = op.scene
+    R, L = sc.length("lumen_radius"), sc.length("length")
+    drop = sc.values["load"]["axial_pressure_drop"] * 2.0  # w(T/2) = 2
+    Vc = drop * R**2 / (4 * sc.values["blood"]["viscosity"] * L)
+    dv = m1.velocity[:, 2, j] - m0.velocity[:, 2, j]
+    expected = 2 * Vc * dd / R
+    z = m0.velocity_points[:, 2]
+    inner = (z > 0.2 * L) & (z < 0.8 * L)  # away from the sliding ends
+    assert np.median(dv[inner] / expected) == pytest.approx(1.0, abs=0.05)
+    assert np.all(np.sign(dv[inner]) == -1)
+
+
+def test_no_flow_is_solved_without_velocity_points(models_dir, monkeypatch):
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the flow solver was called")
+
+    monkeypatch.setattr(FlowModel, "solve_stokes", forbidden)
+    monkeypatch.setattr(FlowModel, "solve_navier_stokes", forbidden)
+    monkeypatch.setattr(FlowModel, "from_scene", forbidden)
+    scene = load_scene(models_dir / "coronary.toml",
+                       {"measurements.velocity_points": 0, "mesh.size": 1.5,
+                        "mesh.refine_radius": 0.0})
+    op = FullOrderOperator(scene)
+    m = op.predict({"G_s": 8e6, "alpha": 2.0})
+    assert m.velocity.shape == (0, 3, 4) and m.displacement.shape == (250, 3, 4)
+    assert op.flow is None
+
+
+def test_displacement_without_observing_it(models_dir):
+    scene = load_scene(models_dir / "coronary.toml",
+                       {"measurements.displacement_points": 0, "measurements.velocity_points": 50,
+                        "mesh.size": 1.5, "mesh.refine_radius": 0.0})
+    op = FullOrderOperator(scene)
+    m = op.predict({"G_s": 8e6, "alpha": 2.0})
+    assert m.displacement.shape == (0, 3, 4)
+    # velocity still depends on the (unobserved) wall displacement
+    m2 = op.predict({"G_s": 1.5e7, "alpha": 2.0})
+    assert np.abs(m2.velocity - m.velocity).max() > 1e-6 * np.abs(m.velocity).max()
