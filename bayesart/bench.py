@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .io import write_json
-from .physics import SolidModel
+from .operators import FullOrderOperator
 from .scene import Scene
 
 __all__ = ["median_time", "run_bench"]
@@ -27,7 +27,7 @@ def median_time(fn, repeats: int) -> tuple[float, list[float]]:
 
 
 def run_bench(scene: Scene, out: str | Path, repeats: int = 5) -> dict[str, Any]:
-    """Time the solid's set-up, stiffness refill (numba, NumPy), generic assembly and solve.
+    """Time set-up, stiffness refill (numba, NumPy), generic assembly, solid solve, FSI evaluation.
 
     Writes ``out/bench.json``; returns its content with printable ``lines``.
     """
@@ -35,7 +35,8 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5) -> dict[str, Any]
         raise ValueError(f"`repeats` must be >= 1, but got {repeats}")
     out = Path(out)
     start = time.perf_counter()
-    model = SolidModel.from_scene(scene)
+    op = FullOrderOperator(scene)
+    model = op.solid
     setup = time.perf_counter() - start
     G = model.shear_modulus()
     model.stiffness_data(G, "numba")  # compile outside the timing
@@ -44,6 +45,9 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5) -> dict[str, Any]
     t_generic, _ = median_time(lambda: model.generic_stiffness(G), max(1, min(3, repeats)))
     scale = iter(1.0 + 1e-3 * np.arange(1, repeats + 1))  # a new matrix each time: no reused LU
     t_solve, _ = median_time(lambda: model.solve(G * next(scale)), max(1, min(3, repeats)))
+    g = scene.values["wall.shear_modulus"]
+    thetas = iter([{"G_s": g["G_s"] * (1 + 1e-3 * k), "alpha": g["alpha"]} for k in range(repeats)])
+    t_fsi, _ = median_time(lambda: op.predict(next(thetas)), max(1, min(3, repeats)))
     report = {
         "scene": scene.name,
         "machine": {"processor": platform.processor() or platform.machine(),
@@ -58,6 +62,9 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5) -> dict[str, Any]
         "refill_speedup_vs_generic": t_generic / t_numba,
         "refill_speedup_vs_numpy": t_numpy / t_numba,
         "full_order_solid_solve_median_s": t_solve,
+        "flow_dofs": int(op.flow.n_unknowns) if op.flow is not None else 0,
+        "full_order_setup_s": setup,
+        "full_order_median_s": t_fsi,
     }
     report["lines"] = [
         f"solid: {report['elements']} elements, {report['dofs']} unknowns, set-up {setup:.2f} s",
@@ -67,6 +74,8 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5) -> dict[str, Any]
         f"numba refill speed-up:          {t_generic / t_numba:9.1f} x vs generic, "
         f"{t_numpy / t_numba:.1f} x vs NumPy",
         f"full-order solid solve:         {t_solve:9.2f} s (refill + factorization)",
+        f"full-order FSI evaluation:      {t_fsi:9.2f} s ({report['dofs']} solid + "
+        f"{report['flow_dofs']} flow unknowns; set-up {setup:.1f} s, once)",
     ]
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report

@@ -25,7 +25,8 @@ def _forward(args) -> int:
     print(f"bayesart forward: {scene.name}: {report['dofs']} solid unknowns, "
           f"max wall displacement {report['max_wall_displacement']:.4e} m at "
           f"{report['peak_pressure']:.0f} Pa, {report['wall_time_s']:.1f} s")
-    print(f"wrote {out / 'forward.json'} and {out / 'solid.vtu'}")
+    fields = "solid.vtu" + (", flow.vtu" if report["flow_dofs"] else "")
+    print(f"wrote {out / 'forward.json'} and {fields} in {out}")
     return 0
 
 

@@ -25,6 +25,14 @@ def test_forward_writes_json_and_vtu(models_dir, tmp_path, capsys):
     # linear in the load
     ratio = per_time[3]["max_wall_displacement"] / per_time[1]["max_wall_displacement"]
     assert ratio == pytest.approx(0.5, rel=1e-12)
+    # the predicted measurements, at the scene's points
+    assert np.array(report["displacement"]).shape == (250, 3, 4)
+    assert np.array(report["velocity"]).shape == (1000, 3, 4)
+    assert np.array(report["velocity_points"]).shape == (1000, 3)
+    vz = np.array(report["velocity"])[:, 2, 1]
+    assert 0 < np.median(vz) < 1.0  # downstream, tens of cm/s
+    flow = meshio.read(tmp_path / "flow.vtu")
+    assert {"base_velocity", "perturbation", "velocity"} <= set(flow.point_data)
     mesh = meshio.read(tmp_path / "solid.vtu")
     u = mesh.point_data["displacement"]
     assert np.max(np.linalg.norm(u, axis=1)) == pytest.approx(report["max_wall_displacement"],
