@@ -4,7 +4,9 @@ DESIGN.md §3. For the wall-stiffness parameters theta:
 
 1. base flow (v0, p0)(t_j) on the reference lumen: independent of theta,
    computed once at set-up;
-2. solid: A(theta) u_j = f_j, f_j the force of the base flow on the wall;
+2. solid: (A(theta) + D_j) u_j = f_j, f_j the force of the base flow on the
+   wall and D_j its change as the wall moves (the pressure acts on the moved
+   surface: a first-order effect, |delta|/R, that a dead load would miss);
 3. flow perturbation v1_j: the linearized flow (Stokes, or Oseen about v0)
    with the transpiration condition v1 = d(delta)/dt - (delta . grad) v0 on the
    wall, delta = u_j there; v1 is linear in delta;
@@ -96,9 +98,12 @@ class FullOrderOperator:
         w, dw = _waveform(scene, self.times)
         ld = scene.values["load"]
         amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+        self._w, self._dw = w, dw
         if self.n_velocity == 0:
             self._loads = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * w)
             self._load_rates = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * dw)
+            unit = self.solid.load_stiffness(1.0)
+            self._load_stiffness = [(amp - drop / 2) * wj * unit for wj in w]
         else:
             self.flow = FlowModel.from_scene(scene, region=region_mesh(raw, ("blood",)))
             self.interface = LumenInterface(self.flow, self.solid)
@@ -107,9 +112,20 @@ class FullOrderOperator:
         self.setup_time_s = time.perf_counter() - start
 
     # --- set-up --------------------------------------------------------------------
-    def _wall_force(self, p_in: float, p_out: float) -> tuple[np.ndarray, np.ndarray]:
+    def _wall_force(self, p_in: float, p_out: float):
         sol = self.flow.solve(p_in, p_out)
-        return self.interface.to_solid(self.flow.wall_force(sol))[self.solid.free], sol.velocity
+        return self.interface.to_solid(self.flow.wall_force(sol))[self.solid.free], sol
+
+    def _wall_pressure_stiffness(self, pressure: np.ndarray):
+        """Load stiffness of the base-flow pressure field acting on the moving wall."""
+        if not hasattr(self, "_wall_probe"):
+            fb = self.solid.lumen_facet_basis()
+            x = fb.global_coordinates()
+            xq = np.asarray(x).reshape(3, -1)
+            self._wall_probe = (observation_matrix(self.flow.p, xq, what="lumen quadrature point"),
+                                fb.dx.shape)
+        probe, shape = self._wall_probe
+        return self.solid.load_stiffness((probe @ pressure).reshape(shape))
 
     def _setup_flow(self, w, dw, amp, drop) -> None:
         flow = self.flow
@@ -117,28 +133,33 @@ class FullOrderOperator:
         loads, rates, velocities = [], [], []
         if self.scene.values["blood"]["model"] == "stokes":
             # Stokes is linear in the end pressures: every time is w(t) times one flow
-            f1, v1 = self._wall_force(amp, amp - drop)
+            f1, s1 = self._wall_force(amp, amp - drop)
+            D1 = self._wall_pressure_stiffness(s1.pressure)
+            stiffness = []
             for wj, dwj in zip(w, dw, strict=True):
                 loads.append(wj * f1)
                 rates.append(dwj * f1)
-                velocities.append(wj * v1)
+                velocities.append(wj * s1.velocity)
+                stiffness.append(wj * D1)
             K = self._perturbation_matrix(None)
             solvers = [K] * len(w)
         else:
             T = self.scene.values["load"]["period"]
             h = 1e-4 * T
-            solvers = []
+            solvers, stiffness = [], []
             for t in self.times:
                 wj, _ = _waveform(self.scene, np.array([t, t - h, t + h]))
-                f, v = self._wall_force(amp * wj[0], (amp - drop) * wj[0])
+                f, sol = self._wall_force(amp * wj[0], (amp - drop) * wj[0])
                 fm, _ = self._wall_force(amp * wj[1], (amp - drop) * wj[1])
                 fp, _ = self._wall_force(amp * wj[2], (amp - drop) * wj[2])
                 loads.append(f)
                 rates.append((fp - fm) / (2 * h))
-                velocities.append(v)
-                solvers.append(self._perturbation_matrix(v))
+                velocities.append(sol.velocity)
+                stiffness.append(self._wall_pressure_stiffness(sol.pressure))
+                solvers.append(self._perturbation_matrix(sol.velocity))
         self._loads = np.array(loads).T
         self._load_rates = np.array(rates).T
+        self._load_stiffness = stiffness
         grads = [flow.nodal_gradient(v, self.wall_nodes) for v in velocities]
         self._base = _BaseFlow(velocities, grads, solvers)
 
@@ -187,9 +208,19 @@ class FullOrderOperator:
         rhs = np.zeros((A.shape[0], 2 * len(self.times)))
         rhs[:nf] = np.hstack([self._loads, self._load_rates])
         x = solve_sparse(A, rhs)
+        p = len(self.times)
+        # the blood's pressure acts on the moved wall: (K + D_j) u_j = f_j, to first order
+        # in D (|D u| / |f| ~ |delta| / R) with one more solve on the same factorization
+        ratio = np.divide(self._dw, self._w)
+        corr = np.zeros_like(rhs)
+        for j, D in enumerate(self._load_stiffness):
+            uj, duj = x[:nf, j], x[:nf, p + j]
+            Du = D @ uj
+            corr[:nf, j] = -Du
+            corr[:nf, p + j] = -(ratio[j] * Du + D @ duj)
+        x = x + solve_sparse(A, corr)
         u = np.zeros((self.solid.spaces.n_displacement, rhs.shape[1]))
         u[self.solid.free] = x[:nf]
-        p = len(self.times)
         return u[:, :p], u[:, p:]
 
     def perturbation(self, j: int, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 from skfem import BilinearForm, FacetBasis, LinearForm, asm
-from skfem.helpers import ddot, div, dot, sym_grad
+from skfem.helpers import ddot, div, dot, grad, sym_grad
 
 from ..linalg import solve_sparse
 from ..mesh import RegionMesh, generate_mesh, region_mesh
@@ -47,6 +47,14 @@ def _divergence(u, q, w):
 @BilinearForm
 def _weighted_mass(p, q, w):
     return w["c"] * p * q
+
+
+@BilinearForm
+def _follower_tangent(du, v, w):
+    G = grad(du)
+    divu = G[0, 0] + G[1, 1] + G[2, 2]
+    GTn = np.einsum("ji...,j...->i...", G, w.n)
+    return w["pl"] * dot(divu * w.n - GTn, v)
 
 
 @LinearForm
@@ -240,6 +248,27 @@ class SolidModel:
         r = np.sqrt(x[0] ** 2 + x[1] ** 2)
         ur = (uh[0] * x[0] + uh[1] * x[1]) / r
         return float(np.sum(ur * fb.dx) / np.sum(fb.dx))
+
+    def lumen_facet_basis(self) -> FacetBasis:
+        """Facet basis of the displacement on the lumen surface."""
+        mesh = self.spaces.region.mesh
+        return FacetBasis(mesh, self.spaces.u.elem, facets=mesh.boundaries["lumen_surface"],
+                          intorder=4)
+
+    def load_stiffness(self, pressure: np.ndarray | float) -> sp.csr_matrix:
+        r"""Change of the lumen pressure force as the wall moves, on the free dofs.
+
+        The force of a pressure on the moved wall, -int p J F^-T N . v dA,
+        linearized about the reference state: its derivative in the
+        direction du is -int p (div du N - grad du^T N) . v dA. The returned
+        D is the negative of that derivative, so that (K + D) u = f holds to
+        first order in the wall displacement. ``pressure`` is a number or its
+        values at the quadrature points of :meth:`lumen_facet_basis`.
+        """
+        fb = self.lumen_facet_basis()
+        pl = np.broadcast_to(np.asarray(pressure, dtype=float), fb.dx.shape)
+        D = asm(_follower_tangent, fb, pl=np.ascontiguousarray(pl)).tocsr()
+        return D[self.free][:, self.free]
 
     def nodal_displacement(self, u: np.ndarray) -> np.ndarray:
         """Displacement at the P2 nodes, shape (3, n_nodes)."""
