@@ -29,8 +29,10 @@ def test_shapes_and_points_are_reproducible(homogeneous, models_dir):
     # stratified: each of the 5 axial sections holds 20 displacement points
     counts = np.histogram(m.displacement_points[:, 2], bins=5, range=(0, 13e-3))[0]
     assert counts.tolist() == [20] * 5
-    m2 = op.predict(np.array([6e6, 2.0]))
-    np.testing.assert_array_equal(m.velocity, m2.velocity)
+    m2 = op.predict(np.array([6e6, 2.0]))  # an array theta means the same as the mapping
+    # (threaded PARDISO reproduces a solve to round-off, not bit for bit)
+    np.testing.assert_allclose(m2.velocity, m.velocity, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(m2.displacement, m.displacement, rtol=1e-9, atol=1e-18)
 
 
 def test_theta_is_validated(homogeneous):

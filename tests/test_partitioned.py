@@ -1,33 +1,56 @@
+"""Reduced FSI against the full partitioned FSI (moved lumen, Aitken fixed point)."""
+
 import numpy as np
 import pytest
 
 from bayesart import load_scene
 from bayesart.operators import FullOrderOperator
-from bayesart.physics.partitioned import partitioned_fsi
+from bayesart.operators.partitioned import partitioned_fsi
 
 THETA = {"G_s": 8e6, "alpha": 2.0}
+J = 1  # t = T/2, the peak pressure
 
 
-def _gaps(models_dir, amplitude):
+def _operator(models_dir, amplitude, **kwargs):
     scene = load_scene(models_dir / "coronary.toml",
                        {"load.pressure_amplitude": amplitude,
                         "measurements.velocity_points": 300,
                         "measurements.displacement_points": 100})
-    op = FullOrderOperator(scene)
-    reduced = op.predict(THETA)
-    j = 1  # t = T/2, the peak pressure
-    full = partitioned_fsi(op, THETA, j)
-    return op, reduced, full, j
+    return FullOrderOperator(scene, **kwargs)
+
+
+def _gap(reduced, full):
+    return (np.linalg.norm(reduced.displacement[:, :, J] - full.displacement),
+            np.linalg.norm(reduced.velocity[:, :, J] - full.velocity))
 
 
 @pytest.mark.slow
-def test_reduced_fsi_agrees_with_partitioned_fsi(models_dir):
-    op, reduced, full, j = _gaps(models_dir, 8000.0)
-    assert full.iterations <= 8 and full.residuals[-1] <= 1e-10
-    gap_u = np.linalg.norm(reduced.displacement[:, :, j] - full.displacement)
-    gap_v = np.linalg.norm(reduced.velocity[:, :, j] - full.velocity)
-    assert gap_u / np.linalg.norm(full.displacement) < 1e-3
-    assert gap_v / np.linalg.norm(full.velocity) < 1e-3
-    # the flow perturbation carries the wall's effect: the base flow alone is 10x further off
-    base = (op.C_v @ op._base.velocity[j]).reshape(-1, 3)
-    assert np.linalg.norm(base - full.velocity) > 10 * gap_v
+def test_reduced_fsi_gap_is_small_and_second_order_in_the_load(models_dir):
+    gaps, norms = [], []
+    for amplitude in (8000.0, 4000.0):  # the wall load halves, the flow stays
+        op = _operator(models_dir, amplitude)
+        full = partitioned_fsi(op, THETA, J)
+        assert full.iterations <= 8 and full.residuals[-1] <= 1e-10
+        gaps.append(_gap(op.predict(THETA), full))
+        norms.append((np.linalg.norm(full.displacement), np.linalg.norm(full.velocity)))
+        if amplitude == 8000.0:
+            # the flow perturbation carries the wall's effect: the base flow alone is far off
+            base = (op.C_v @ op._base.velocity[J]).reshape(-1, 3)
+            assert np.linalg.norm(base - full.velocity) > 10 * gaps[0][1]
+            transpiration = FullOrderOperator(op.scene, flow_perturbation="transpiration")
+            t_gap = _gap(transpiration.predict(THETA), full)
+            assert t_gap[0] / norms[0][0] < 1e-3 and t_gap[1] / norms[0][1] < 1e-3
+    (gu, gv), (gu2, gv2) = gaps
+    assert gu / norms[0][0] < 1e-3 and gv / norms[0][1] < 1e-3
+    assert gv / gv2 == pytest.approx(4.0, abs=0.6)
+    # the force of a pressure on a moved cylinder wall is linear in the wall motion, so the
+    # displacement gap is third order: at least the second order asked for
+    assert gu / gu2 > 3.4
+
+
+def test_navier_stokes_rejects_the_mesh_derivative(models_dir):
+    scene = load_scene(models_dir / "coronary.toml", {"blood.model": "navier-stokes"})
+    with pytest.raises(ValueError, match="'mesh-derivative' is built for `blood.model` = 'stokes'"):
+        FullOrderOperator(scene, flow_perturbation="mesh-derivative")
+    with pytest.raises(ValueError, match="`flow_perturbation` must be one of"):
+        FullOrderOperator(scene, flow_perturbation="exact")

@@ -41,6 +41,8 @@ from .measurements import Measurements
 __all__ = ["FullOrderOperator", "PARAMETERS"]
 
 PARAMETERS = ("G_s", "alpha")
+FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
+MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
 
 
 def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -68,6 +70,17 @@ class FullOrderOperator:
         The free parameters, in the order of an array ``theta``: a subset of
         ``("G_s", "alpha")``. ``G_s`` is in Pa, ``alpha`` per
         ``length_unit``^2 (as in the scene file).
+    flow_perturbation : {"mesh-derivative", "transpiration"}, optional
+        How the wall motion enters the flow and the wall force.
+        ``"mesh-derivative"`` (the default for Stokes flow) differentiates the
+        discrete flow on the lumen moved with the wall (central difference,
+        two flow solves per time): consistent with the partitioned FSI at the
+        discrete level, so their gap is second order in the load.
+        ``"transpiration"`` (the default for Navier-Stokes) solves the
+        linearized flow on the reference lumen with v1 = d(delta)/dt -
+        (delta . grad) v0 on the wall, and the pressure's load stiffness on
+        the wall: three times cheaper, first order in the load up to a
+        discretization mismatch of O(h^2 |delta|).
 
     Notes
     -----
@@ -76,7 +89,18 @@ class FullOrderOperator:
     solid system once and solves the flow perturbation for each time.
     """
 
-    def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS):
+    def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS,
+                 flow_perturbation: str | None = None):
+        stokes = scene.values["blood"]["model"] == "stokes"
+        if flow_perturbation is None:
+            flow_perturbation = "mesh-derivative" if stokes else "transpiration"
+        if flow_perturbation not in FLOW_PERTURBATIONS:
+            raise ValueError(f"`flow_perturbation` must be one of {FLOW_PERTURBATIONS}, "
+                             f"but got {flow_perturbation!r}")
+        if flow_perturbation == "mesh-derivative" and not stokes:
+            raise ValueError("`flow_perturbation` = 'mesh-derivative' is built for "
+                             "`blood.model` = 'stokes'; use 'transpiration' for Navier-Stokes")
+        self.flow_perturbation = flow_perturbation
         unknown = [p for p in parameters if p not in PARAMETERS]
         if unknown or len(set(parameters)) != len(parameters) or not parameters:
             raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
@@ -200,15 +224,24 @@ class FullOrderOperator:
         p = self._theta(theta)
         return self.solid.shear_modulus(p["G_s"], p["alpha"] / self.scene.unit**2)
 
-    def solve_displacement(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """Solid displacement dofs at each time and their time derivatives, (n_dofs, p) each."""
-        G = self.shear_modulus(theta)
-        A = self.solid.system(G)
-        nf, npr, nc = self.solid._n
+    def _solid_solves(self, theta):
+        """The solid matrix and its solution for the reference loads and their rates."""
+        A = self.solid.system(self.shear_modulus(theta))
+        nf = self.solid._n[0]
         rhs = np.zeros((A.shape[0], 2 * len(self.times)))
         rhs[:nf] = np.hstack([self._loads, self._load_rates])
-        x = solve_sparse(A, rhs)
-        p = len(self.times)
+        return A, rhs, solve_sparse(A, rhs)
+
+    def _dofs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        nf, p = self.solid._n[0], len(self.times)
+        u = np.zeros((self.solid.spaces.n_displacement, x.shape[1]))
+        u[self.solid.free] = x[:nf]
+        return u[:, :p], u[:, p:]
+
+    def solve_displacement(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Solid displacement dofs at each time and their time derivatives, (n_dofs, p) each."""
+        A, rhs, x = self._solid_solves(theta)
+        nf, p = self.solid._n[0], len(self.times)
         # the blood's pressure acts on the moved wall: (K + D_j) u_j = f_j, to first order
         # in D (|D u| / |f| ~ |delta| / R) with one more solve on the same factorization
         ratio = np.divide(self._dw, self._w)
@@ -218,10 +251,7 @@ class FullOrderOperator:
             Du = D @ uj
             corr[:nf, j] = -Du
             corr[:nf, p + j] = -(ratio[j] * Du + D @ duj)
-        x = x + solve_sparse(A, corr)
-        u = np.zeros((self.solid.spaces.n_displacement, rhs.shape[1]))
-        u[self.solid.free] = x[:nf]
-        return u[:, :p], u[:, p:]
+        return self._dofs(x + solve_sparse(A, corr))
 
     def perturbation(self, j: int, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:
         """Flow perturbation v1 at time index j for a wall displacement (flow dofs)."""
@@ -240,6 +270,53 @@ class FullOrderOperator:
         v1[flow.free] = x[:len(flow.free)]
         return v1
 
+    def moving_lumen(self):
+        """The lumen that follows the wall (built on first use)."""
+        from ..physics.moving import MovingLumen
+
+        if getattr(self, "_moving", None) is None:
+            self._moving = MovingLumen(self.flow)
+        return self._moving
+
+    def _predict_mesh_derivative(self, theta) -> Measurements:
+        """Prediction with the discrete moved-lumen derivative for both flow and wall force."""
+        A, rhs, x = self._solid_solves(theta)
+        u0, du0 = self._dofs(x)
+        lumen = self.moving_lumen()
+        nf, p = self.solid._n[0], len(self.times)
+        ld = self.scene.values["load"]
+        corr = np.zeros_like(rhs)
+        vel = np.zeros((self.n_velocity, 3, p))
+        for j in range(p):
+            d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
+            dd = lumen.wall_only(self.interface.to_flow(du0[:, j]))
+            w = self._w[j]
+            p_in = ld["pressure_amplitude"] * w
+            p_out = (ld["pressure_amplitude"] - ld["axial_pressure_drop"]) * w
+            samples, forces = [], []
+            for h in (MESH_STEP, -MESH_STEP):
+                fm, sol = lumen.solve(h * d, h * dd, p_in, p_out)
+                C = observation_matrix(fm.u, self.velocity_points, what="velocity point")
+                samples.append((C @ sol.velocity).reshape(-1, 3))
+                forces.append(self.interface.to_solid(fm.wall_force(sol))[self.solid.free])
+            df = (forces[0] - forces[1]) / (2 * MESH_STEP)  # the force's change, wall moved by u0
+            corr[:nf, j] = df
+            corr[:nf, p + j] = (self._dw[j] / w) * df
+            vel[:, :, j] = ((self.C_v @ self._base.velocity[j]).reshape(-1, 3)
+                            + (samples[0] - samples[1]) / (2 * MESH_STEP))
+        dx = solve_sparse(A, corr)
+        u, _ = self._dofs(x + dx)
+        # the velocity's derivative was taken about u0; the small rest u - u0 (|delta| / R of
+        # u0) enters through the transpiration perturbation
+        rest, rest_rate = self._dofs(dx)
+        for j in range(p):
+            vel[:, :, j] += (self.C_v @ self.perturbation(j, rest[:, j], rest_rate[:, j])
+                             ).reshape(-1, 3)
+        disp = (self.C_u @ u).reshape(-1, 3, p)
+        return Measurements(times=self.times, displacement=disp, velocity=vel,
+                            displacement_points=self.displacement_points.T,
+                            velocity_points=self.velocity_points.T)
+
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points.
 
@@ -249,6 +326,8 @@ class FullOrderOperator:
             Values of the free parameters (``self.parameters``); the others
             keep their scene values.
         """
+        if self.flow is not None and self.flow_perturbation == "mesh-derivative":
+            return self._predict_mesh_derivative(theta)
         u, du = self.solve_displacement(theta)
         p = len(self.times)
         disp = (self.C_u @ u).reshape(-1, 3, p)

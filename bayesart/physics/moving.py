@@ -1,0 +1,71 @@
+"""The lumen moved with the wall: harmonic mesh motion and flow on the moved mesh."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.sparse.linalg as spla
+from skfem import BilinearForm, asm
+from skfem.helpers import ddot, grad
+
+from ..mesh import RegionMesh
+from .flow import FlowModel, FlowSolution
+
+__all__ = ["MovingLumen"]
+
+
+@BilinearForm
+def _vector_laplace(u, v, w):
+    return ddot(grad(u), grad(v))
+
+
+class MovingLumen:
+    """Flow in the lumen after the wall has moved by a displacement d.
+
+    The lumen mesh follows the wall by the harmonic (vector Laplace)
+    extension of d; the inlet and outlet stay in their planes. The flow is
+    solved on the moved mesh with no slip on the moving wall (velocity
+    ``rate * d``).
+    """
+
+    def __init__(self, flow: FlowModel):
+        self.flow = flow
+        mesh, ub = flow.region.mesh, flow.u
+        K = asm(_vector_laplace, ub).tocsr()
+        ends = np.concatenate([ub.get_dofs(mesh.boundaries[n]).flatten()
+                               for n in ("inlet", "outlet")])
+        self.fixed = np.union1d(flow.wall_dofs, ends[flow.component[ends] == 2])
+        self.free = np.setdiff1d(np.arange(ub.N), self.fixed)
+        self._lu = spla.splu(K[self.free][:, self.free].tocsc(), permc_spec="COLAMD")
+        self._lift = K[self.free][:, self.fixed]
+
+    def wall_only(self, vector: np.ndarray) -> np.ndarray:
+        """Keep the wall dofs of a flow-dof vector, zero the rest."""
+        out = np.zeros_like(vector)
+        out[self.flow.wall_dofs] = vector[self.flow.wall_dofs]
+        return out
+
+    def extend(self, d: np.ndarray) -> np.ndarray:
+        """Mesh displacement (flow dofs) that equals ``d`` on the wall."""
+        x = self.wall_only(d)
+        x[self.free] = self._lu.solve(-(self._lift @ x[self.fixed]))
+        return x
+
+    def moved_model(self, d: np.ndarray) -> FlowModel:
+        """The flow model on the mesh moved with wall displacement ``d``."""
+        flow = self.flow
+        nodes = flow.node_locations() + flow.nodal_velocity(self.extend(d))
+        moved = dataclasses.replace(flow.region.mesh, doflocs=np.ascontiguousarray(nodes))
+        return FlowModel(flow.scene, RegionMesh(moved, flow.region.volumes, flow.region.quality))
+
+    def solve(self, d: np.ndarray, rate: np.ndarray | None, p_in: float, p_out: float
+              ) -> tuple[FlowModel, FlowSolution]:
+        """Stokes flow on the moved lumen; the wall moves with velocity ``rate`` (flow dofs)."""
+        fm = self.moved_model(d)
+        if fm.scene.values["blood"]["model"] != "stokes":
+            raise ValueError("flow on a moved lumen is built for `blood.model` = 'stokes', "
+                             f"but got {fm.scene.values['blood']['model']!r}")
+        wall_velocity = None if rate is None else self.wall_only(rate)
+        u, p = fm._solve_linear(fm.A, fm._load(p_in, p_out), np.zeros(fm.p.N), wall_velocity)
+        return fm, FlowSolution(u, p, p_in, p_out)
