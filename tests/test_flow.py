@@ -102,5 +102,5 @@ def test_flowing_blood_adds_the_axial_pressure_gradient_and_shear(scene, flow):
 
 def test_point_outside_is_named(flow):
     pts = np.array([[0.0, 0.0, 1e-3], [2e-3, 0.0, 6e-3]]).T  # the second is in the wall
-    with pytest.raises(ValueError, match=r"velocity point 1 at \[0.002, 0.0, 0.006\] m lies outside"):
+    with pytest.raises(ValueError, match=r"velocity point 1 at \[0.002, 0, 0.006\] m lies outside"):
         observation_matrix(flow.u, pts, what="velocity point")

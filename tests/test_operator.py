@@ -112,3 +112,43 @@ def test_displacement_without_observing_it(models_dir):
     # velocity still depends on the (unobserved) wall displacement
     m2 = op.predict({"G_s": 1.5e7, "alpha": 2.0})
     assert np.abs(m2.velocity - m.velocity).max() > 1e-6 * np.abs(m.velocity).max()
+
+
+def test_user_point_files(models_dir, tmp_path):
+    vel = tmp_path / "doppler.csv"
+    vel.write_text("x,y,z\n0.0,0.0,6.5\n0.5,0.2,3.0\n")
+    disp = tmp_path / "tags.npy"
+    np.save(disp, np.array([[1.5, 0.0, 6.5], [0.0, -3.0, 2.0], [2.0, 2.0, 9.0]]))
+    scene = load_scene(models_dir / "coronary.toml",
+                       {"measurements.velocity_points_file": str(vel),
+                        "measurements.displacement_points_file": str(disp),
+                        "mesh.size": 1.5, "mesh.refine_radius": 0.0})
+    op = FullOrderOperator(scene, flow_perturbation="transpiration")
+    m = op.predict({"G_s": 8e6, "alpha": 2.0})
+    assert m.velocity.shape == (2, 3, 4) and m.displacement.shape == (3, 3, 4)
+    np.testing.assert_allclose(m.velocity_points[1], [0.5e-3, 0.2e-3, 3.0e-3])
+    assert m.velocity[0, 2, 1] > m.velocity[1, 2, 1] > 0  # the axis is fastest
+
+
+def test_bad_point_files_are_named(models_dir, tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0.0,0.0\n")
+    with pytest.raises(ValueError, match=r"velocity_points_file.*shape \(n, 3\).*\(1, 2\)"):
+        scene = load_scene(models_dir / "coronary.toml",
+                           {"measurements.velocity_points_file": str(bad)})
+        velocity_points(scene)
+    nan = tmp_path / "nan.csv"
+    nan.write_text("0.0,0.0,1.0\nnan,0.0,1.0\n")
+    scene = load_scene(models_dir / "coronary.toml", {"measurements.velocity_points_file": str(nan)})
+    with pytest.raises(ValueError, match="row 1 .* is not finite"):
+        velocity_points(scene)
+    with pytest.raises(ValueError, match="must name an existing file"):
+        load_scene(models_dir / "coronary.toml",
+                   {"measurements.velocity_points_file": str(tmp_path / "missing.csv")})
+    outside = tmp_path / "outside.csv"
+    outside.write_text("3.0,0.0,6.5\n")  # in the muscle, not the lumen
+    scene = load_scene(models_dir / "coronary.toml",
+                       {"measurements.velocity_points_file": str(outside),
+                        "mesh.size": 1.5, "mesh.refine_radius": 0.0})
+    with pytest.raises(ValueError, match=r"velocity point 0 at \[0.003, 0, 0.0065\] m lies outside"):
+        FullOrderOperator(scene)

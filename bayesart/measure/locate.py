@@ -97,7 +97,8 @@ def locate_points(mesh, mapping, x: np.ndarray, what: str = "point",
                 if len(ok):
                     cells[i], X[:, i] = c[ok[0]], Xi[:, ok[0]]
                     continue
-            raise ValueError(f"{what} {i} at {x[:, i].tolist()} m lies outside its subdomain")
+            where = ", ".join(f"{v:.6g}" for v in x[:, i])
+            raise ValueError(f"{what} {i} at [{where}] m lies outside its subdomain")
     return cells, X
 
 

@@ -11,11 +11,13 @@ tag positions that are observed.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..scene import Scene
 
-__all__ = ["displacement_points", "lumen_radius_at", "velocity_points"]
+__all__ = ["displacement_points", "load_points", "lumen_radius_at", "velocity_points"]
 
 WALL_CLEARANCE = 0.05  # sample volumes stay this fraction of the radius off the wall
 
@@ -41,9 +43,57 @@ def _annulus(rng, n: int, r_in: np.ndarray | float, r_out: float, z: np.ndarray)
     return np.vstack([r * np.cos(th), r * np.sin(th), z])
 
 
+def load_points(path: str | Path, unit: float, key: str) -> np.ndarray:
+    """Points from a ``.npy`` (n, 3) or ``.csv`` (x, y, z columns, optional header) file.
+
+    Coordinates are in the scene's length unit; returns shape (3, n) in m.
+
+    Raises
+    ------
+    ValueError
+        Naming ``key`` when the file cannot be read, is empty, has the wrong
+        shape, or holds non-finite values.
+    """
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".npy":
+            data = np.load(path, allow_pickle=False)
+        else:
+            data = np.loadtxt(path, delimiter=",", ndmin=2,
+                              skiprows=1 if _has_header(path) else 0)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"scene key `{key}`: cannot read points from {path}: {exc}") from None
+    data = np.asarray(data, dtype=float)
+    if data.ndim != 2 or data.shape[1] != 3 or data.shape[0] == 0:
+        raise ValueError(f"scene key `{key}`: {path} must hold rows of x, y, z (shape (n, 3) "
+                         f"with n >= 1), but has shape {data.shape}")
+    bad = ~np.isfinite(data).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"scene key `{key}`: row {i} of {path} is not finite: {data[i].tolist()}")
+    return data.T * unit
+
+
+def _has_header(path: Path) -> bool:
+    with open(path) as fh:
+        first = fh.readline()
+    try:
+        [float(v) for v in first.split(",")]
+    except ValueError:
+        return True
+    return False
+
+
 def velocity_points(scene: Scene) -> np.ndarray:
-    """The ``measurements.velocity_points`` sample volumes in the lumen, shape (3, n_v), m."""
-    n = scene.values["measurements"]["velocity_points"]
+    """The ``measurements.velocity_points`` sample volumes in the lumen, shape (3, n_v), m.
+
+    Read from ``measurements.velocity_points_file`` when it is given.
+    """
+    m = scene.values["measurements"]
+    if m["velocity_points_file"] is not None:
+        return load_points(m["velocity_points_file"], scene.unit,
+                           "measurements.velocity_points_file")
+    n = m["velocity_points"]
     if scene.values["geometry"]["kind"] == "mesh":
         raise ValueError("velocity points for `geometry.kind = 'mesh'` must be given as a file")
     rng = _rng(scene, 1)
@@ -57,8 +107,14 @@ def velocity_points(scene: Scene) -> np.ndarray:
 
 
 def displacement_points(scene: Scene) -> np.ndarray:
-    """The ``measurements.displacement_points`` in wall and muscle, shape (3, n_u), m."""
+    """The ``measurements.displacement_points`` in wall and muscle, shape (3, n_u), m.
+
+    Read from ``measurements.displacement_points_file`` when it is given.
+    """
     m = scene.values["measurements"]
+    if m["displacement_points_file"] is not None:
+        return load_points(m["displacement_points_file"], scene.unit,
+                           "measurements.displacement_points_file")
     n, sections, fraction = m["displacement_points"], m["displacement_sections"], \
         m["displacement_fraction"]
     if scene.values["geometry"]["kind"] == "mesh":

@@ -110,12 +110,14 @@ class FullOrderOperator:
         self.parameters = tuple(parameters)
         self.times = scene.times
         m = scene.values["measurements"]
-        self.n_velocity, self.n_displacement = m["velocity_points"], m["displacement_points"]
+        observes_velocity = m["velocity_points_file"] is not None or m["velocity_points"] > 0
+        self.displacement_points = displacement_points(scene)
+        self.velocity_points = velocity_points(scene) if observes_velocity else np.zeros((3, 0))
+        self.n_velocity = self.velocity_points.shape[1]
+        self.n_displacement = self.displacement_points.shape[1]
         raw = generate_mesh(scene)
         volumes = ("wall", "muscle") if scene.has_muscle else ("wall",)
         self.solid = SolidModel.from_scene(scene, region=region_mesh(raw, volumes))
-        self.displacement_points = displacement_points(scene)
-        self.velocity_points = velocity_points(scene) if self.n_velocity else np.zeros((3, 0))
         self.C_u = observation_matrix(self.solid.spaces.u, self.displacement_points,
                                       what="displacement point")
         self.flow = None

@@ -212,7 +212,13 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"scene file {path} is not valid TOML: {exc}") from None
     scene = _build(data, overrides, str(path))
-    mesh_file = scene.values["geometry"]["mesh_file"]
-    if mesh_file is not None and not Path(mesh_file).is_absolute():
-        scene.values["geometry"]["mesh_file"] = str((path.parent / mesh_file).resolve())
+    for section, key in (("geometry", "mesh_file"), ("measurements", "velocity_points_file"),
+                         ("measurements", "displacement_points_file")):
+        name = scene.values[section][key]
+        if name is not None and not Path(name).is_absolute():
+            name = str((path.parent / name).resolve())
+            scene.values[section][key] = name
+        if name is not None and not Path(name).is_file():
+            raise ValueError(f"scene key `{section}.{key}` must name an existing file, "
+                             f"but got {name!r}")
     return scene

@@ -130,6 +130,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "snr_db_velocity": Field("float", 15.0),
         "snr_db_displacement": Field("float", 15.0),
         "seed": Field("int", 0, low=0),
+        "velocity_points_file": Field("str", None,
+                                      doc="CSV or NPY of x, y, z (length_unit); replaces drawing"),
+        "displacement_points_file": Field("str", None,
+                                          doc="CSV or NPY of x, y, z (length_unit)"),
     },
 }
 
@@ -304,7 +308,8 @@ def _check_consistency(s: dict[str, dict[str, Any]]) -> None:
                 f"scene key `measurements.times` must hold times in [0, {period:g}] "
                 f"(the period), but got {m['times']!r}"
             )
-    if m["velocity_points"] == 0 and m["displacement_points"] == 0:
+    if m["velocity_points_file"] is None and m["displacement_points_file"] is None and \
+            m["velocity_points"] == 0 and m["displacement_points"] == 0:
         raise ValueError(
             "scene keys `measurements.velocity_points` and "
             "`measurements.displacement_points` cannot both be 0: nothing would be observed"
