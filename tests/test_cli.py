@@ -22,9 +22,11 @@ def test_forward_writes_json_and_vtu(models_dir, tmp_path, capsys):
     assert report["peak_pressure"] == 16000.0
     per_time = report["per_time"]
     assert [p["lumen_pressure"] for p in per_time] == [12000.0, 16000.0, 12000.0, 8000.0]
-    # linear in the load
+    # nearly linear in the load: 8 kPa vs 16 kPa; the blood pushes on the moved, larger wall,
+    # so the higher load displaces a little more than in proportion (a |delta| / R effect)
     ratio = per_time[3]["max_wall_displacement"] / per_time[1]["max_wall_displacement"]
-    assert ratio == pytest.approx(0.5, rel=1e-12)
+    assert ratio < 0.5
+    assert ratio == pytest.approx(0.5, rel=5 * report["max_wall_displacement"] / 1.25e-3)
     # the predicted measurements, at the scene's points
     assert np.array(report["displacement"]).shape == (250, 3, 4)
     assert np.array(report["velocity"]).shape == (1000, 3, 4)
