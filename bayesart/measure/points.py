@@ -84,18 +84,29 @@ def _has_header(path: Path) -> bool:
     return False
 
 
+def _given_points(scene: Scene, kind: str) -> np.ndarray | None:
+    """Points from ``measurements.<kind>_points_file``, or None when they are to be drawn."""
+    key = f"{kind}_points_file"
+    path = scene.values["measurements"][key]
+    if path is not None:
+        return load_points(path, scene.unit, f"measurements.{key}")
+    if scene.values["measurements"][f"{kind}_points"] == 0:
+        return np.zeros((3, 0))
+    if scene.values["geometry"]["kind"] == "mesh":
+        raise ValueError(f"scene key `measurements.{key}` is required when "
+                         "`geometry.kind` = 'mesh' (points cannot be drawn in a user mesh)")
+    return None
+
+
 def velocity_points(scene: Scene) -> np.ndarray:
     """The ``measurements.velocity_points`` sample volumes in the lumen, shape (3, n_v), m.
 
     Read from ``measurements.velocity_points_file`` when it is given.
     """
-    m = scene.values["measurements"]
-    if m["velocity_points_file"] is not None:
-        return load_points(m["velocity_points_file"], scene.unit,
-                           "measurements.velocity_points_file")
-    n = m["velocity_points"]
-    if scene.values["geometry"]["kind"] == "mesh":
-        raise ValueError("velocity points for `geometry.kind = 'mesh'` must be given as a file")
+    given = _given_points(scene, "velocity")
+    if given is not None:
+        return given
+    n = scene.values["measurements"]["velocity_points"]
     rng = _rng(scene, 1)
     L = scene.length("length")
     z = rng.uniform(0.0, L, n)
@@ -111,14 +122,12 @@ def displacement_points(scene: Scene) -> np.ndarray:
 
     Read from ``measurements.displacement_points_file`` when it is given.
     """
+    given = _given_points(scene, "displacement")
+    if given is not None:
+        return given
     m = scene.values["measurements"]
-    if m["displacement_points_file"] is not None:
-        return load_points(m["displacement_points_file"], scene.unit,
-                           "measurements.displacement_points_file")
     n, sections, fraction = m["displacement_points"], m["displacement_sections"], \
         m["displacement_fraction"]
-    if scene.values["geometry"]["kind"] == "mesh":
-        raise ValueError("displacement points for `geometry.kind = 'mesh'` must be given as a file")
     rng = _rng(scene, 2)
     L = scene.length("length")
     outer = scene.radii[-1]
