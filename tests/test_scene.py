@@ -74,7 +74,7 @@ BAD = [
     ("load.ends", "glued", r"load\.ends.*'sliding', 'clamped'"),
     ("measurements.velocity_points", 2.5, r"velocity_points.*integer.*2\.5"),
     ("measurements.times", [], r"measurements\.times.*non-empty"),
-    ("measurements.times", [2.0], r"measurements\.times.*\[0, 1\]"),
+    ("measurements.times", [2.0], r"measurements\.times.*\[0, `load.period` = 1\]"),
     ("mesh.order", 3, r"mesh\.order.*\[1, 2\]"),
     ("geometry.kind", "mesh", r"geometry\.mesh_file.*required"),
 ]

@@ -254,7 +254,7 @@ def _flatten_sections(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
         plain = {}
         for key, value in table.items():
             sub = f"{name}.{key}"
-            if isinstance(value, dict):
+            if isinstance(value, dict) and key not in SCHEMA.get(name, {}):
                 if sub not in SCHEMA:
                     raise ValueError(
                         f"unknown scene section `[{sub}]`; allowed sections are "
@@ -288,15 +288,17 @@ def _check_consistency(s: dict[str, dict[str, Any]]) -> None:
     elif g["stenosis_center_z"] > L:
         raise ValueError(
             f"scene key `geometry.stenosis_center_z` must be in [0, {L:g}] "
-            f"(the vessel length), but got {g['stenosis_center_z']!r}"
+            f"(0 to `geometry.length`), but got {g['stenosis_center_z']!r}"
         )
     outer = c if c is not None else b
+    outer_key = "geometry.muscle_outer_radius" if c is not None else "geometry.wall_outer_radius"
     center = s["wall.shear_modulus"]["center"]
     r = math.hypot(center[0], center[1])
     if not (0.0 <= center[2] <= L) or r > outer:
         raise ValueError(
             "scene key `wall.shear_modulus.center` must lie inside the geometry "
-            f"(0 <= z <= {L:g}, radius <= {outer:g}), but got {center!r}"
+            f"(0 <= z <= `geometry.length` = {L:g}, radius <= `{outer_key}` = {outer:g}), "
+            f"but got {center!r}"
         )
     if s["mesh"]["refine_center"] is None:
         s["mesh"]["refine_center"] = list(center)
@@ -305,8 +307,8 @@ def _check_consistency(s: dict[str, dict[str, Any]]) -> None:
     for t in m["times"]:
         if t > period:
             raise ValueError(
-                f"scene key `measurements.times` must hold times in [0, {period:g}] "
-                f"(the period), but got {m['times']!r}"
+                f"scene key `measurements.times` must hold times in [0, `load.period` = "
+                f"{period:g}], but got {m['times']!r}"
             )
     if m["velocity_points_file"] is None and m["displacement_points_file"] is None and \
             m["velocity_points"] == 0 and m["displacement_points"] == 0:
