@@ -201,6 +201,13 @@ class FullOrderOperator:
         return lu, lift, keep
 
     # --- evaluation ----------------------------------------------------------------
+    def end_pressures(self, j: int) -> tuple[float, float, float, float]:
+        """Inlet and outlet pressure (Pa) at time index ``j``, and w(t_j), dw/dt(t_j)."""
+        ld = self.scene.values["load"]
+        w = self._w[j]
+        amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+        return amp * w, (amp - drop) * w, w, self._dw[j]
+
     def _theta(self, theta) -> dict[str, float]:
         if isinstance(theta, Mapping):
             values = {k: float(theta[k]) for k in theta}
@@ -286,15 +293,12 @@ class FullOrderOperator:
         u0, du0 = self._dofs(x)
         lumen = self.moving_lumen()
         nf, p = self.solid._n[0], len(self.times)
-        ld = self.scene.values["load"]
         corr = np.zeros_like(rhs)
         vel = np.zeros((self.n_velocity, 3, p))
         for j in range(p):
             d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
             dd = lumen.wall_only(self.interface.to_flow(du0[:, j]))
-            w = self._w[j]
-            p_in = ld["pressure_amplitude"] * w
-            p_out = (ld["pressure_amplitude"] - ld["axial_pressure_drop"]) * w
+            p_in, p_out, w, _ = self.end_pressures(j)
             samples, forces = [], []
             for h in (MESH_STEP, -MESH_STEP):
                 fm, sol = lumen.solve(h * d, h * dd, p_in, p_out)

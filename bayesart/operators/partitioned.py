@@ -72,14 +72,8 @@ def partitioned_fsi(operator, theta, time_index: int, tol: float = 1e-10,
     if operator.flow is None:
         raise ValueError("partitioned FSI needs blood flow: the scene has no velocity points")
     start = time.perf_counter()
-    scene, solid, interface = operator.scene, operator.solid, operator.interface
-    t = operator.times[time_index]
-    T = scene.values["load"]["period"]
-    w = 1.5 - 0.5 * np.cos(2 * np.pi * t / T)
-    dw = (np.pi / T) * np.sin(2 * np.pi * t / T)
-    ld = scene.values["load"]
-    p_in = ld["pressure_amplitude"] * w
-    p_out = (ld["pressure_amplitude"] - ld["axial_pressure_drop"]) * w
+    solid, interface = operator.solid, operator.interface
+    p_in, p_out, w, dw = operator.end_pressures(time_index)
     A = solid.system(operator.shear_modulus(theta))
     nf = solid._n[0]
     lumen = operator.moving_lumen()

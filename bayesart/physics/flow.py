@@ -38,6 +38,7 @@ from skfem.quadrature import get_quadrature
 from ..linalg import solve_sparse
 from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
+from .spaces import dof_components
 
 __all__ = ["FlowModel", "FlowSolution", "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
 
@@ -127,9 +128,7 @@ class FlowModel:
         blood = self.scene.values["blood"]
         self.viscosity, self.density = blood["viscosity"], blood["density"]
         nu = self.u.N
-        comp = np.empty(nu, dtype=np.int64)
-        for k in range(self.u.element_dofs.shape[0]):
-            comp[self.u.element_dofs[k]] = k % 3
+        comp = dof_components(self.u)
         self.component = comp
         self.wall_dofs = self.u.get_dofs(mesh.boundaries["lumen_surface"]).flatten()
         ends = np.concatenate([self.u.get_dofs(mesh.boundaries[n]).flatten()

@@ -27,7 +27,7 @@ from ..linalg import solve_sparse
 from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
 from .assembly import ElasticityPattern, csr_positions, refill_numba, refill_numpy
-from .spaces import SolidSpaces
+from .spaces import SolidSpaces, dof_components
 
 __all__ = ["SolidModel", "SolidResult", "solve_solid"]
 
@@ -99,9 +99,7 @@ class SolidModel:
         sc, sp_ = self.scene, self.spaces
         u = sp_.u
         nu = sp_.n_displacement
-        comp = np.empty(nu, dtype=np.int64)
-        for k in range(u.element_dofs.shape[0]):
-            comp[u.element_dofs[k]] = k % 3
+        comp = dof_components(u)
         self.component = comp
         fixed = self._dirichlet_dofs(comp)
         self.free = np.setdiff1d(np.arange(nu), fixed)

@@ -17,7 +17,7 @@ from skfem.quadrature import get_quadrature
 
 from ..mesh import RegionMesh
 
-__all__ = ["SolidSpaces", "split_pressure_mesh"]
+__all__ = ["SolidSpaces", "dof_components", "split_pressure_mesh"]
 
 
 @dataclass
@@ -68,6 +68,14 @@ class SolidSpaces:
     def element_layer(self) -> np.ndarray:
         """Index into ``region.volumes`` of each element."""
         return self.region.element_volume()
+
+
+def dof_components(basis: Basis) -> np.ndarray:
+    """Component (0, 1, 2) of each global dof of a vector basis (local dof 3 i + a is a)."""
+    comp = np.empty(basis.N, dtype=np.int64)
+    for k in range(basis.element_dofs.shape[0]):
+        comp[basis.element_dofs[k]] = k % 3
+    return comp
 
 
 def split_pressure_mesh(region: RegionMesh) -> MeshTet1:
