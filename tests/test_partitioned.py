@@ -25,7 +25,7 @@ def _gap(reduced, full):
 
 
 @pytest.mark.slow
-def test_reduced_fsi_gap_is_small_and_second_order_in_the_load(models_dir):
+def test_reduced_fsi_relative_gap_is_small_and_second_order_in_the_load(models_dir):
     gaps, norms = [], []
     for amplitude in (8000.0, 4000.0):  # the wall load halves, the flow stays
         op = _operator(models_dir, amplitude)
@@ -42,10 +42,13 @@ def test_reduced_fsi_gap_is_small_and_second_order_in_the_load(models_dir):
             assert t_gap[0] / norms[0][0] < 1e-3 and t_gap[1] / norms[0][1] < 1e-3
     (gu, gv), (gu2, gv2) = gaps
     assert gu / norms[0][0] < 1e-3 and gv / norms[0][1] < 1e-3
-    assert gv / gv2 == pytest.approx(4.0, abs=0.6)
-    # the force of a pressure on a moved cylinder wall is linear in the wall motion, so the
-    # displacement gap is third order: at least the second order asked for
-    assert gu / gu2 > 3.4
+    # relative gaps, each against its own solution: the displacement scales with the load
+    # (its absolute gap is third order), the velocity is driven by the axial drop and stays
+    rel_u = (gu / norms[0][0]) / (gu2 / norms[1][0])
+    rel_v = (gv / norms[0][1]) / (gv2 / norms[1][1])
+    assert rel_u == pytest.approx(4.0, abs=0.6)
+    assert rel_v == pytest.approx(4.0, abs=0.6)
+    assert norms[0][0] / norms[1][0] == pytest.approx(2.0, rel=0.01)
 
 
 def test_navier_stokes_rejects_the_mesh_derivative(models_dir):
