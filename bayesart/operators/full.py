@@ -38,7 +38,7 @@ from ..physics.solid import SolidModel
 from ..scene import Scene
 from .measurements import Measurements
 
-__all__ = ["FullOrderOperator", "PARAMETERS"]
+__all__ = ["FullOrderOperator", "PARAMETERS", "parse_theta"]
 
 PARAMETERS = ("G_s", "alpha")
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
@@ -209,24 +209,7 @@ class FullOrderOperator:
         return amp * w, (amp - drop) * w, w, self._dw[j]
 
     def _theta(self, theta) -> dict[str, float]:
-        if isinstance(theta, Mapping):
-            values = {k: float(theta[k]) for k in theta}
-            extra = sorted(set(values) - set(self.parameters))
-            if extra:
-                raise ValueError(f"`theta` has {extra[0]!r}, which is not a free parameter "
-                                 f"(free: {self.parameters})")
-        else:
-            arr = np.atleast_1d(np.asarray(theta, dtype=float))
-            if arr.shape != (len(self.parameters),):
-                raise ValueError(f"`theta` must hold {len(self.parameters)} values "
-                                 f"{self.parameters}, but got shape {arr.shape}")
-            values = dict(zip(self.parameters, arr.tolist(), strict=True))
-        for k, v in values.items():
-            if not np.isfinite(v) or (k == "G_s" and v <= 0) or (k == "alpha" and v < 0):
-                allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
-                raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but got {v}")
-        g = self.scene.values["wall.shear_modulus"]
-        return {"G_s": values.get("G_s", g["G_s"]), "alpha": values.get("alpha", g["alpha"])}
+        return parse_theta(theta, self.parameters, self.scene)
 
     def shear_modulus(self, theta) -> np.ndarray:
         """G at the solid's quadrature points for ``theta``."""
@@ -264,6 +247,11 @@ class FullOrderOperator:
 
     def perturbation(self, j: int, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:
         """Flow perturbation v1 at time index j for a wall displacement (flow dofs)."""
+        return self.perturbation_solution(j, delta, delta_rate)[0]
+
+    def perturbation_solution(self, j: int, delta: np.ndarray, delta_rate: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+        """Velocity (flow dofs) and pressure of the flow perturbation at time index j."""
         flow = self.flow
         g = np.zeros(flow.u.N)
         nodes = self.wall_nodes
@@ -277,7 +265,7 @@ class FullOrderOperator:
         x = lu.solve(-(lift @ g[flow.fixed]))
         v1 = g.copy()
         v1[flow.free] = x[:len(flow.free)]
-        return v1
+        return v1, x[len(flow.free):]
 
     def moving_lumen(self):
         """The lumen that follows the wall (built on first use)."""
@@ -352,3 +340,30 @@ def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
     from skfem import asm
 
     return asm(_convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
+
+
+def parse_theta(theta, parameters: tuple[str, ...], scene: Scene) -> dict[str, float]:
+    """``{"G_s": Pa, "alpha": per length_unit^2}`` from a mapping or an array of the free values.
+
+    The parameters that are not free keep the scene's values. Raises
+    ``ValueError`` naming the parameter for a wrong shape, name or value.
+    """
+    if isinstance(theta, Mapping):
+        values = {k: float(theta[k]) for k in theta}
+        extra = sorted(set(values) - set(parameters))
+        if extra:
+            raise ValueError(f"`theta` has {extra[0]!r}, which is not a free parameter "
+                             f"(free: {parameters})")
+    else:
+        arr = np.atleast_1d(np.asarray(theta, dtype=float))
+        if arr.shape != (len(parameters),):
+            raise ValueError(f"`theta` must hold {len(parameters)} values "
+                             f"{parameters}, but got shape {arr.shape}")
+        values = dict(zip(parameters, arr.tolist(), strict=True))
+    for k, v in values.items():
+        if not np.isfinite(v) or (k == "G_s" and v <= 0) or (k == "alpha" and v < 0):
+            allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
+            raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but got {v}")
+    g = scene.values["wall.shear_modulus"]
+    return {"G_s": values.get("G_s", g["G_s"]), "alpha": values.get("alpha", g["alpha"])}
+
