@@ -1,6 +1,8 @@
-"""Reduced-order pieces: empirical interpolation and the affine solid."""
+"""Reduced-order pieces: empirical interpolation, the affine solid, the reduced operator."""
 
 from .affine import AffineSolid, stiffening_eim
 from .eim import EmpiricalInterpolation, empirical_interpolation
+from .operator import ErrorBound, ReducedOperator
 
-__all__ = ["AffineSolid", "EmpiricalInterpolation", "empirical_interpolation", "stiffening_eim"]
+__all__ = ["AffineSolid", "EmpiricalInterpolation", "ErrorBound", "ReducedOperator",
+           "empirical_interpolation", "stiffening_eim"]

@@ -1,0 +1,551 @@
+r"""The reduced-order forward operator: certified, numba-accelerated, cached.
+
+Online, for theta = (G_s, alpha): EIM coefficients c(alpha) from the field at
+a few magic points, A_r = A_base + (G_s - G_0) sum_m c_m A_m (r x r, SPD),
+one Cholesky factorization, the reduced states z = (a, b_1, ...) and the
+measurements as fixed linear maps of z (see :mod:`bayesart.reduced.offline`).
+The Gaussian misfit is a quadratic form in z, so the data are projected once
+and each log-likelihood costs O(r^2), whatever the number of points.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..cache import cache_dir, load_npz, save_npz
+from ..operators.full import PARAMETERS, FullOrderOperator, parse_theta
+from ..operators.measurements import Measurements
+from ..scene import Scene
+from .offline import DEFAULT_BOX, build_offline
+
+__all__ = ["ErrorBound", "ReducedOperator"]
+
+ROM_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class ErrorBound:
+    """A-posteriori bounds of one reduced evaluation against the full-order operator.
+
+    Attributes
+    ----------
+    displacement, velocity : float
+        Bounds on ||y_full - y_reduced|| / ||y_reduced|| of the displacement and
+        the velocity at the points (all times; velocity 0 without points).
+    energy : float
+        Bound on the energy-norm error of the unit-load displacement ``a``,
+        relative to its norm.
+    coercivity : float
+        The coercivity lower bound min_x G(x; theta) / G_ref(x) used.
+    """
+
+    displacement: float
+    velocity: float
+    energy: float
+    coercivity: float
+
+
+class ReducedOperator:
+    """Predicted measurements by the reduced-order model; build with :meth:`build`.
+
+    Same interface as :class:`~bayesart.operators.FullOrderOperator` (``predict``,
+    ``parameters``, ``times``, the points), plus :meth:`jacobian`,
+    :meth:`error_bound`, :meth:`log_likelihood` and :meth:`residual`.
+    """
+
+    def __init__(self, scene: Scene, parameters: Sequence[str], arrays: Mapping[str, np.ndarray],
+                 report: dict | None = None, backend: str = "numba"):
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"`backend` must be 'numba' or 'numpy', but got {backend!r}")
+        self.scene, self.parameters, self.backend = scene, tuple(parameters), backend
+        self.report = dict(report or {})
+        a = {k: np.asarray(v) for k, v in arrays.items()}
+        self._a = a
+        self.times = a["times"]
+        self.displacement_points = a["displacement_points"].T
+        self.velocity_points = a["velocity_points"].T
+        self.n_displacement = self.displacement_points.shape[1]
+        self.n_velocity = self.velocity_points.shape[1]
+        self.unit2 = scene.unit**2
+        self.G_0 = float(a["G_0"])
+        g = scene.values["wall.shear_modulus"]
+        self._fixed = {"G_s": g["G_s"], "alpha": g["alpha"]}
+        self._alpha_free = "alpha" in self.parameters
+        self.A_base = np.ascontiguousarray(a["A_base"])
+        self.A_terms = np.ascontiguousarray(a["A_terms"])
+        self.f = np.ascontiguousarray(a["f"])
+        self.P = np.ascontiguousarray(a["P"])
+        self.Cu = np.ascontiguousarray(a["Cu"])
+        self.disp_coef = a["disp_coef"]  # (n_states, p)
+        self.vel_coef = a["vel_coef"]  # (n_maps, n_states, p)
+        self.M = np.ascontiguousarray(a["M"]) if "M" in a else np.zeros((0, 0, self.size))
+        self.v0 = a["v0"]
+        self._eim_B, self._eim_d2 = a["eim_B"], a["eim_d2"]
+        self._projection: tuple | None = None
+
+    # --- construction --------------------------------------------------------------
+    @classmethod
+    def build(cls, scene: Scene, parameters: Sequence[str] = PARAMETERS,
+              box: Mapping[str, tuple[float, float]] | None = None, tol: float = 1e-6,
+              cache: bool = True, progress: Callable[[str], None] | None = None,
+              **options) -> ReducedOperator:
+        """Build the reduced operator of ``scene`` (or load it from the cache).
+
+        Parameters
+        ----------
+        scene : Scene
+        parameters : sequence of str
+            Free parameters, a subset of ``("G_s", "alpha")``.
+        box : mapping, optional
+            Bounds of each free parameter (Pa; per length_unit^2); by default
+            G_s in [3e6, 1.5e7], alpha in [0.2, 10].
+        tol : float
+            Target of the greedy: bound on the relative energy error of the
+            displacement over the training grid.
+        cache : bool
+            Load from and save to the cache (``$BAYESART_CACHE/reduced``).
+        progress : callable, optional
+            Receives one line of text per greedy step.
+        **options
+            ``max_size``, ``n_train`` of :func:`~bayesart.reduced.offline.build_offline`.
+        """
+        parameters = tuple(parameters)
+        unknown = [p for p in parameters if p not in PARAMETERS]
+        if unknown or not parameters or len(set(parameters)) != len(parameters):
+            raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
+                             f"but got {parameters}")
+        box = _check_box(parameters, box)
+        if not 0 < tol < 1:
+            raise ValueError(f"`tol` must be in (0, 1), but got {tol}")
+        bad = sorted(set(options) - {"max_size", "n_train"})
+        if bad:
+            raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train'")
+        key = _cache_key(scene, parameters, box, tol, options)
+        path = cache_dir("reduced") / f"{scene.name}-{key}.npz"
+        if cache:
+            start = time.perf_counter()
+            arrays = load_npz(path)
+            if arrays is not None and str(arrays.get("version", "")) == ROM_VERSION:
+                report = {k[7:]: float(v) for k, v in arrays.items() if k.startswith("report_")}
+                report["cached_load_s"] = time.perf_counter() - start
+                report["cache_file"] = str(path)
+                return cls(scene, parameters, arrays, report)
+        op = FullOrderOperator(scene, parameters)
+        result = build_offline(op, box, tol, progress=progress, **options)
+        arrays = dict(result.arrays)
+        arrays["version"] = np.array(ROM_VERSION)
+        for k, v in result.report.items():
+            arrays[f"report_{k}"] = np.array(float(v))
+        if cache:
+            save_npz(path, arrays)
+        report = dict(result.report, cache_file=str(path) if cache else None)
+        rom = cls(scene, parameters, arrays, report)
+        rom._full_order = op
+        return rom
+
+    @property
+    def full_order(self) -> FullOrderOperator:
+        """The full-order operator of the same scene (built on first use after a cached load)."""
+        if getattr(self, "_full_order", None) is None:
+            self._full_order = FullOrderOperator(self.scene, self.parameters)
+        return self._full_order
+
+    # --- sizes ---------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        """Reduced basis size r."""
+        return len(self.f)
+
+    @property
+    def box(self) -> dict[str, tuple[float, float]]:
+        """Bounds of each free parameter the operator was built (and certified) for."""
+        T = self._a["training_theta"]
+        return {k: (float(T[:, i].min()), float(T[:, i].max()))
+                for i, k in enumerate(self.parameters)}
+
+    @property
+    def n_terms(self) -> int:
+        """Number of theta-dependent affine terms (EIM terms, or 1 with alpha fixed)."""
+        return len(self.A_terms)
+
+    # --- the parameters ------------------------------------------------------------
+    def _values(self, theta) -> tuple[float, float]:
+        p = parse_theta(theta, self.parameters, self.scene)
+        return p["G_s"], p["alpha"]
+
+    def _eim(self, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+        """EIM coefficients e(alpha) and de/dalpha (alpha per length_unit^2)."""
+        if not self._alpha_free:
+            return np.ones(1), np.zeros(1)
+        from scipy.linalg import solve_triangular
+
+        g = np.exp(-(alpha / self.unit2) * self._eim_d2)
+        e = solve_triangular(self._eim_B, g, lower=True, check_finite=False)
+        de = solve_triangular(self._eim_B, -(self._eim_d2 / self.unit2) * g, lower=True,
+                              check_finite=False)
+        return e, de
+
+    def _coefficients(self, theta) -> tuple[np.ndarray, float]:
+        G_s, alpha = self._values(theta)
+        e, _ = self._eim(alpha)
+        return (G_s - self.G_0) * e, G_s
+
+    def _coefficients_batch(self, T: np.ndarray) -> np.ndarray:
+        """Affine coefficients for the rows of ``T`` (free values), shape (n, n_terms)."""
+        cols = {k: T[:, i] for i, k in enumerate(self.parameters)}
+        for k, v in cols.items():
+            bad = ~np.isfinite(v) | ((v <= 0) if k == "G_s" else (v < 0))
+            if np.any(bad):
+                allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
+                raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but row "
+                                 f"{int(np.argmax(bad))} has {v[bad][0]}")
+        n = len(T)
+        G_s = cols.get("G_s", np.full(n, self._fixed["G_s"]))
+        if not self._alpha_free:
+            return (G_s - self.G_0)[:, None]
+        from scipy.linalg import solve_triangular
+
+        g = np.exp(-np.outer(self._eim_d2, cols["alpha"] / self.unit2))
+        e = solve_triangular(self._eim_B, g, lower=True, check_finite=False)
+        return np.ascontiguousarray(((G_s - self.G_0) * e).T)
+
+    # --- online evaluation ---------------------------------------------------------
+    def states(self, theta) -> np.ndarray:
+        """Reduced states (a, b_1, ...) as columns, shape (r, n_states)."""
+        c, _ = self._coefficients(theta)
+        kernel = _states_numba if self.backend == "numba" else _states_numpy
+        return kernel(self.A_base, self.A_terms, self.f, self.P, c)
+
+    def _outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = len(self.times)
+        disp = (self.Cu @ Z) @ self.disp_coef
+        vel = np.zeros((3 * self.n_velocity, p))
+        if self.n_velocity:
+            vel = np.outer(self.v0, self._a["w"])
+            for m in range(len(self.M)):
+                vel += (self.M[m] @ Z) @ self.vel_coef[m]
+        return disp, vel
+
+    def predict(self, theta) -> Measurements:
+        """Predicted displacement and velocity at the measurement points (SI)."""
+        disp, vel = self._outputs(self.states(theta))
+        p = len(self.times)
+        return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
+                            velocity=vel.reshape(-1, 3, p),
+                            displacement_points=self.displacement_points.T,
+                            velocity_points=self.velocity_points.T)
+
+    def jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of the predictions in the free parameters.
+
+        Returns
+        -------
+        displacement : ndarray, shape (n_u, 3, p, k)
+        velocity : ndarray, shape (n_v, 3, p, k)
+            Per unit of each free parameter (Pa; per length_unit^2), in the
+            order of ``parameters``.
+        """
+        G_s, alpha = self._values(theta)
+        e, de = self._eim(alpha)
+        c = (G_s - self.G_0) * e
+        A = self.A_base + np.tensordot(c, self.A_terms, 1)
+        L = np.linalg.cholesky(A)
+        Z = _cho(L, np.column_stack([self.f] + [Pi @ _cho(L, self.f) for Pi in self.P]))
+        a, b = Z[:, 0], Z[:, 1:]
+        dc = {"G_s": e, "alpha": (G_s - self.G_0) * de}
+        p = len(self.times)
+        out_u, out_v = [], []
+        for name in self.parameters:
+            dA = np.tensordot(dc[name], self.A_terms, 1)
+            da = -_cho(L, dA @ a)
+            dZ = [da] + [_cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
+            du = (self.Cu @ np.column_stack(dZ)) @ self.disp_coef
+            dv = np.zeros((3 * self.n_velocity, p))
+            for m in range(len(self.M)):
+                dv += (self.M[m] @ np.column_stack(dZ)) @ self.vel_coef[m]
+            out_u.append(du.reshape(-1, 3, p))
+            out_v.append(dv.reshape(-1, 3, p))
+        return np.stack(out_u, axis=-1), np.stack(out_v, axis=-1)
+
+    # --- certification -------------------------------------------------------------
+    def error_bound(self, theta) -> ErrorBound:
+        """A-posteriori bounds of the reduced prediction at ``theta`` (see :class:`ErrorBound`).
+
+        The energy error of each state is bounded by its residual's dual norm
+        (from the precomputed Gram matrix of the residual's affine pieces),
+        plus the EIM error of the field, over the coercivity lower bound
+        min(1, G_s / G_0); errors of the correction states add the propagated
+        error of ``a``. The output bounds multiply by the norms of the output
+        maps.
+        """
+        c, G_s = self._coefficients(theta)
+        Z = self.states(theta)
+        r, ns = Z.shape
+        gram = self._a["gram"]
+        Q = 1 + len(c)
+        cq = np.concatenate([[1.0], c])
+        beta = min(1.0, G_s / self.G_0)
+        eim = abs(G_s - self.G_0) / self.G_0 * float(self._a["eim_error"])
+        gamma = self._a["gamma"]
+
+        def residual_norm(wvec):
+            return np.sqrt(max(float(wvec @ gram @ wvec), 0.0))
+
+        n = gram.shape[0]
+        w = np.zeros(n)
+        w[0] = 1.0
+        w[1:1 + Q * r] = -np.outer(cq, Z[:, 0]).ravel()
+        delta = [(residual_norm(w) + eim * np.linalg.norm(Z[:, 0])) / beta]
+        for i in range(ns - 1):
+            w = np.zeros(n)
+            w[1:1 + Q * r] = -np.outer(cq, Z[:, i + 1]).ravel()
+            start = 1 + Q * r + i * r
+            w[start:start + r] = Z[:, 0]
+            delta.append((residual_norm(w) + eim * np.linalg.norm(Z[:, i + 1])
+                          + gamma[i] * delta[0]) / beta)
+        delta = np.array(delta)
+        disp, vel = self._outputs(Z)
+        eu = float(self._a["sigma_u"]) * np.abs(self.disp_coef).T @ delta  # per time
+        rel_u = float(np.linalg.norm(eu) / np.linalg.norm(disp)) if disp.size else 0.0
+        rel_v = 0.0
+        if self.n_velocity:
+            sig = self._a["sigma_v"]
+            ev = sum(sig[m] * np.abs(self.vel_coef[m]).T @ delta for m in range(len(self.M)))
+            rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
+        return ErrorBound(displacement=rel_u, velocity=rel_v,
+                          energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
+
+    # --- likelihood ----------------------------------------------------------------
+    def _project(self, data: Measurements) -> tuple:
+        """Data-dependent pieces of the quadratic misfit (cached for the last data)."""
+        if self._projection is not None and self._projection[0] is data:
+            return self._projection[1]
+        p = len(self.times)
+        yu = np.asarray(data.displacement, dtype=float).reshape(-1, p)
+        yv = np.asarray(data.velocity, dtype=float).reshape(-1, p)
+        if yu.shape != (3 * self.n_displacement, p) or yv.shape != (3 * self.n_velocity, p):
+            raise ValueError(
+                f"`data` must hold displacement ({self.n_displacement}, 3, {p}) and velocity "
+                f"({self.n_velocity}, 3, {p}), but got {np.shape(data.displacement)} and "
+                f"{np.shape(data.velocity)}")
+        ns = self.disp_coef.shape[0]
+        r = self.size
+        # displacement: y_j ~ sum_s coef[s, j] Cu z_s
+        CtC = self.Cu.T @ self.Cu
+        Hu = np.kron(self.disp_coef @ self.disp_coef.T, CtC)
+        gu = ((self.Cu.T @ yu) @ self.disp_coef.T).T.ravel()  # state-major
+        cu = float(np.sum(yu**2))
+        Hv = np.zeros((ns * r, ns * r))
+        gv = np.zeros(ns * r)
+        cv = 0.0
+        if self.n_velocity:
+            yv = yv - np.outer(self.v0, self._a["w"])
+            cv = float(np.sum(yv**2))
+            for m in range(len(self.M)):
+                gv += ((self.M[m].T @ yv) @ self.vel_coef[m].T).T.ravel()
+                for m2 in range(len(self.M)):
+                    cross = self.vel_coef[m] @ self.vel_coef[m2].T  # (ns, ns)
+                    Hv += np.kron(cross, self.M[m].T @ self.M[m2])
+        proj = (Hu, gu, cu, Hv, gv, cv, yu.size, yv.size)
+        self._projection = (data, proj)
+        return proj
+
+    def _noise(self, noise) -> tuple[float, float]:
+        if not isinstance(noise, Mapping) or set(noise) != {"displacement", "velocity"}:
+            raise ValueError("`noise` must map 'displacement' and 'velocity' to variances "
+                             f"(m^2, m^2/s^2), but got {noise!r}")
+        s2u, s2v = float(noise["displacement"]), float(noise["velocity"])
+        for k, v in (("displacement", s2u), ("velocity", s2v)):
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"`noise[{k!r}]` must be a positive finite variance, but got {v}")
+        return s2u, s2v
+
+    def sum_of_squares(self, theta, data: Measurements) -> tuple[float, float]:
+        """||y - prediction||^2 of the displacement and of the velocity, in O(r^2)."""
+        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
+        z = self.states(theta).T.ravel()
+        return (max(cu - 2 * gu @ z + z @ Hu @ z, 0.0), max(cv - 2 * gv @ z + z @ Hv @ z, 0.0))
+
+    def log_likelihood(self, theta, data: Measurements, noise: Mapping[str, float]) -> float:
+        """Gaussian log-likelihood of ``data`` with per-entry noise variances ``noise``."""
+        s2u, s2v = self._noise(noise)
+        su, sv = self.sum_of_squares(theta, data)
+        *_, nu, nv = self._project(data)
+        return -0.5 * (su / s2u + sv / s2v + nu * np.log(2 * np.pi * s2u)
+                       + nv * np.log(2 * np.pi * s2v))
+
+    def log_likelihood_batch(self, thetas, data: Measurements, noise: Mapping[str, float]
+                             ) -> np.ndarray:
+        """:meth:`log_likelihood` for many theta at once (rows), one numba call."""
+        s2u, s2v = self._noise(noise)
+        Hu, gu, cu, Hv, gv, cv, nu, nv = self._project(data)
+        T = self._rows(thetas)
+        H = Hu / s2u + Hv / s2v
+        g = gu / s2u + gv / s2v
+        const = -0.5 * (cu / s2u + cv / s2v + nu * np.log(2 * np.pi * s2u)
+                        + nv * np.log(2 * np.pi * s2v))
+        return const - 0.5 * self._quadratic_batch(T, H, g)
+
+    def weighted_sum_of_squares_batch(self, thetas, data: Measurements,
+                                      weights: tuple[float, float]) -> np.ndarray:
+        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for the rows of ``thetas``, one numba call."""
+        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
+        wu, wv = (float(w) for w in weights)
+        T = self._rows(thetas)
+        q = self._quadratic_batch(T, wu * Hu + wv * Hv, wu * gu + wv * gv)
+        return np.maximum(q + wu * cu + wv * cv, 0.0)
+
+    def _rows(self, thetas) -> np.ndarray:
+        T = np.atleast_2d(np.asarray(thetas, dtype=float))
+        if T.ndim != 2 or T.shape[1] != len(self.parameters):
+            raise ValueError(f"`thetas` must have shape (n, {len(self.parameters)}), "
+                             f"but got {np.shape(thetas)}")
+        return T
+
+    def _quadratic_batch(self, T, H, g) -> np.ndarray:
+        """z^T H z - 2 g^T z for the states z of each row of T."""
+        C = self._coefficients_batch(T)
+        kernel = _quadratic_batch_numba if self.backend == "numba" else _quadratic_batch_numpy
+        return kernel(self.A_base, self.A_terms, self.f, self.P, C, H, g)
+
+    def residual(self, theta, data: Measurements) -> np.ndarray:
+        """Data minus prediction, all entries (displacements first), for least squares."""
+        pred = self.predict(theta)
+        return np.concatenate([(np.asarray(data.displacement) - pred.displacement).ravel(),
+                               (np.asarray(data.velocity) - pred.velocity).ravel()])
+
+
+def _check_box(parameters, box) -> dict[str, tuple[float, float]]:
+    box = dict(DEFAULT_BOX if box is None else box)
+    out = {}
+    for k in parameters:
+        if k not in box:
+            raise ValueError(f"`box` needs bounds for {k!r}, but has {sorted(box)}")
+        lo, hi = (float(x) for x in box[k])
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"`box[{k!r}]` must be 0 < low < high < inf, but got {box[k]}")
+        out[k] = (lo, hi)
+    return out
+
+
+def _cache_key(scene: Scene, parameters, box, tol, options) -> str:
+    values = {k: dict(v) for k, v in scene.values.items()}
+    values["measurements"] = {k: v for k, v in values["measurements"].items()
+                              if not k.startswith("snr")}
+    extra = {"parameters": parameters, "box": box, "tol": tol, "options": options,
+             "version": ROM_VERSION, "free_values_ignored": True}
+    for k in parameters:  # the free parameters' scene values do not enter the ROM
+        values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
+    files = [values["measurements"].get(k) for k in ("velocity_points_file",
+                                                     "displacement_points_file")]
+    extra["point_files"] = [_file_digest(f) for f in files]
+    import hashlib
+    import json
+
+    blob = json.dumps([values, extra], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _file_digest(path) -> str | None:
+    if path is None:
+        return None
+    import hashlib
+    from pathlib import Path
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _cho(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.linalg import solve_triangular
+
+    y = solve_triangular(L, b, lower=True, check_finite=False)
+    return solve_triangular(L.T, y, lower=False, check_finite=False)
+
+
+# --- kernels: NumPy reference and numba twins ------------------------------------------
+def _states_numpy(A_base, A_terms, f, P, c):
+    A = A_base + np.tensordot(c, A_terms, 1)
+    L = np.linalg.cholesky(A)
+    a = _cho(L, f)
+    if len(P) == 0:
+        return a[:, None]
+    return np.column_stack([a, _cho(L, np.column_stack([Pi @ a for Pi in P]))])
+
+
+@numba.njit(cache=True)
+def _states_numba(A_base, A_terms, f, P, c):
+    r = f.shape[0]
+    A = A_base.copy()
+    for q in range(c.shape[0]):
+        cq = c[q]
+        for i in range(r):
+            for j in range(r):
+                A[i, j] += cq * A_terms[q, i, j]
+    L = _cholesky(A)
+    ns = P.shape[0] + 1
+    Z = np.empty((r, ns))
+    Z[:, 0] = _cho_numba(L, f)
+    for s in range(1, ns):
+        Z[:, s] = _cho_numba(L, P[s - 1] @ np.ascontiguousarray(Z[:, 0]))
+    return Z
+
+
+@numba.njit(cache=True)
+def _cholesky(A):
+    n = A.shape[0]
+    L = np.zeros_like(A)
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s <= 0.0:
+            raise np.linalg.LinAlgError("reduced matrix is not positive definite")
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    return L
+
+
+@numba.njit(cache=True)
+def _cho_numba(L, b):
+    n = b.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
+    out = np.empty(len(C))
+    for n, c in enumerate(C):
+        z = _states_numpy(A_base, A_terms, f, P, c).T.ravel()
+        out[n] = z @ H @ z - 2 * g @ z
+    return out
+
+
+@numba.njit(cache=True)
+def _quadratic_batch_numba(A_base, A_terms, f, P, C, H, g):
+    n_theta = C.shape[0]
+    out = np.empty(n_theta)
+    for n in range(n_theta):
+        Z = _states_numba(A_base, A_terms, f, P, C[n])
+        z = Z.T.copy().ravel()
+        out[n] = z @ (H @ z) - 2.0 * (g @ z)
+    return out

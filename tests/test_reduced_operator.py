@@ -1,0 +1,153 @@
+"""The reduced-order operator against the full-order one: accuracy, bound, kernels, cache."""
+
+import warnings
+
+import numpy as np
+import pytest
+from conftest import BOX, COARSE
+
+from bayesart import load_scene
+from bayesart.reduced import ReducedOperator
+
+
+def _random_theta(rng, n):
+    return np.column_stack([rng.uniform(*BOX["G_s"], n),
+                            np.exp(rng.uniform(*np.log(BOX["alpha"]), n))])
+
+
+@pytest.fixture(scope="module")
+def rom_gs(models_dir):
+    """G_s free only, no flow: a small build for the cache tests."""
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
+    return ReducedOperator.build(scene, parameters=("G_s",), tol=1e-5)
+
+
+def _relative(a, b):
+    return np.linalg.norm(a - b) / np.linalg.norm(b)
+
+
+@pytest.mark.slow
+def test_reduced_matches_full_order_within_its_bound(rom, rng):
+    fom = rom.full_order
+    for theta in _random_theta(rng, 6):
+        full, red = fom.predict(theta), rom.predict(theta)
+        eu = _relative(red.displacement, full.displacement)
+        ev = _relative(red.velocity, full.velocity)
+        bound = rom.error_bound(theta)
+        assert eu <= bound.displacement and ev <= bound.velocity
+        assert eu < 1e-4 and ev < 1e-4
+
+
+@pytest.mark.slow
+def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
+    fom = rom.full_order
+    solid = fom.solid
+    nf, npr, _ = solid._n
+    A = solid.system(solid.shear_modulus(G_s=6e6))
+    B = A[nf:nf + npr, :nf]
+    V = rom._a["V"]
+    assert np.linalg.norm(B @ V) <= 1e-10 * abs(B).max() * np.linalg.norm(V)
+    for G_s in BOX["G_s"]:
+        for alpha in BOX["alpha"]:
+            c, _ = rom._coefficients([G_s, alpha])
+            Ar = rom.A_base + np.tensordot(c, rom.A_terms, 1)
+            assert np.allclose(Ar, Ar.T, rtol=0, atol=1e-14 * np.abs(Ar).max())
+            assert np.linalg.eigvalsh(Ar).min() > 0
+
+
+@pytest.mark.slow
+def test_numba_kernels_equal_numpy(rom, rng):
+    twin = ReducedOperator(rom.scene, rom.parameters, rom._a, backend="numpy")
+    thetas = _random_theta(rng, 8)
+    for theta in thetas:
+        fast, plain = rom.states(theta), twin.states(theta)
+        # each state to round-off of its norm (Cholesky sums in another order)
+        assert np.all(np.linalg.norm(fast - plain, axis=0) <= 1e-12 * np.linalg.norm(plain, axis=0))
+    data = rom.predict([9e6, 1.0])
+    noise = {"displacement": (1e-7) ** 2, "velocity": 1e-6}
+    np.testing.assert_allclose(rom.log_likelihood_batch(thetas, data, noise),
+                               twin.log_likelihood_batch(thetas, data, noise), rtol=1e-11)
+
+
+@pytest.mark.slow
+def test_jacobian_equals_central_differences(rom):
+    theta = np.array([8e6, 2.0])
+    Ju, Jv = rom.jacobian(theta)
+    for k, h in enumerate((1e2, 1e-5)):
+        e = np.zeros(2)
+        e[k] = h
+        plus, minus = rom.predict(theta + e), rom.predict(theta - e)
+        fd_u = (plus.displacement - minus.displacement) / (2 * h)
+        fd_v = (plus.velocity - minus.velocity) / (2 * h)
+        assert _relative(Ju[..., k], fd_u) < 1e-6
+        assert _relative(Jv[..., k], fd_v) < 1e-6
+
+
+@pytest.mark.slow
+def test_projected_likelihood_equals_the_direct_sum(rom, rng):
+    truth = rom.predict([1.1e7, 0.7])
+    noise = {"displacement": (2e-7) ** 2, "velocity": (1e-4) ** 2}
+    data = type(truth)(truth.times,
+                       truth.displacement + 2e-7 * rng.standard_normal(truth.displacement.shape),
+                       truth.velocity + 1e-4 * rng.standard_normal(truth.velocity.shape),
+                       truth.displacement_points, truth.velocity_points)
+    for theta in ([1.1e7, 0.7], [5e6, 4.0]):
+        r = rom.residual(theta, data)
+        nu = data.displacement.size
+        direct = -0.5 * (np.sum(r[:nu] ** 2) / noise["displacement"]
+                         + np.sum(r[nu:] ** 2) / noise["velocity"]
+                         + nu * np.log(2 * np.pi * noise["displacement"])
+                         + (r.size - nu) * np.log(2 * np.pi * noise["velocity"]))
+        assert rom.log_likelihood(theta, data, noise) == pytest.approx(direct, rel=1e-9)
+        assert rom.log_likelihood_batch([theta], data, noise)[0] == pytest.approx(direct, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_cache_reloads_and_a_corrupt_file_is_rebuilt(rom_gs):
+    path = rom_gs.report["cache_file"]
+    again = ReducedOperator.build(rom_gs.scene, parameters=("G_s",), tol=1e-5)
+    assert "cached_load_s" in again.report
+    np.testing.assert_array_equal(again.predict([7e6]).displacement,
+                                  rom_gs.predict([7e6]).displacement)
+    with open(path, "r+b") as fh:
+        fh.truncate(1000)
+    with pytest.warns(UserWarning, match="corrupt"):
+        rebuilt = ReducedOperator.build(rom_gs.scene, parameters=("G_s",), tol=1e-5)
+    assert "cached_load_s" not in rebuilt.report
+    np.testing.assert_allclose(rebuilt.predict([7e6]).displacement,
+                               rom_gs.predict([7e6]).displacement, rtol=1e-9)
+    # a changed scene value that the ROM depends on gives another cache entry
+    other = rom_gs.scene.with_values({"muscle.shear_modulus": 8e5})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        from bayesart.reduced.operator import _cache_key
+
+        assert _cache_key(other, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {}) != \
+            _cache_key(rom_gs.scene, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {})
+        # the free parameter's scene value and the SNRs do not change the ROM
+        same = rom_gs.scene.with_values({"wall.shear_modulus.G_s": 1e7,
+                                         "measurements.snr_db_velocity": 40.0})
+        assert _cache_key(same, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {}) == \
+            _cache_key(rom_gs.scene, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {})
+
+
+@pytest.mark.slow
+def test_alpha_fixed_is_exact_in_alpha_and_builds_no_eim(rom_gs):
+    assert rom_gs.n_terms == 1 and rom_gs.report.get("eim_terms", 0) == 0
+    full, red = rom_gs.full_order.predict([1.2e7]), rom_gs.predict([1.2e7])
+    assert _relative(red.displacement, full.displacement) <= \
+        rom_gs.error_bound([1.2e7]).displacement
+
+
+def test_bad_arguments_are_named(models_dir):
+    scene = load_scene(models_dir / "coronary.toml")
+    with pytest.raises(ValueError, match="`parameters` must be distinct names"):
+        ReducedOperator.build(scene, parameters=("E",))
+    with pytest.raises(ValueError, match=r"`box\['alpha'\]` must be 0 < low < high"):
+        ReducedOperator.build(scene, box={"G_s": (3e6, 1.5e7), "alpha": (5.0, 1.0)})
+    with pytest.raises(ValueError, match="`box` needs bounds for 'alpha'"):
+        ReducedOperator.build(scene, box={"G_s": (3e6, 1.5e7)})
+    with pytest.raises(ValueError, match="`tol` must be in"):
+        ReducedOperator.build(scene, tol=0.0)
+    with pytest.raises(ValueError, match="unknown option 'n_snapshots'"):
+        ReducedOperator.build(scene, n_snapshots=3)
