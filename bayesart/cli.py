@@ -35,10 +35,32 @@ def _bench(args) -> int:
 
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name
-    report = run_bench(scene, out, repeats=args.repeats)
+    report = run_bench(scene, out, repeats=args.repeats, rom_tests=args.rom_tests,
+                       rom_tol=args.rom_tol)
     for line in report["lines"]:
         print(line)
     print(f"wrote {out / 'bench.json'}")
+    return 0
+
+
+def _reduce(args) -> int:
+    from .io import write_json
+    from .reduced import ReducedOperator
+
+    scene = _scene(args)
+    out = Path(args.out) if args.out else Path("out") / scene.name
+    params = tuple(args.parameters.split(","))
+    rom = ReducedOperator.build(scene, parameters=params, tol=args.tol,
+                                progress=lambda line: print(f"  {line}", flush=True))
+    r = rom.report
+    summary = {"scene": scene.name, "parameters": list(params), "tol": args.tol,
+               "basis_size": rom.size, "affine_terms": rom.n_terms, **r}
+    where = (f"loaded from the cache in {r['cached_load_s']:.2f} s" if "cached_load_s" in r
+             else f"built in {r['offline_build_s']:.0f} s")
+    print(f"bayesart reduce: {scene.name}: basis {rom.size}, {rom.n_terms} affine term(s), "
+          f"training bound {r['training_bound']:.1e} (relative energy error), {where}")
+    write_json(out / "reduce.json", summary)
+    print(f"wrote {out / 'reduce.json'}")
     return 0
 
 
@@ -59,7 +81,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmark the forward model and print its figures")
     scene_args(p)
     p.add_argument("--repeats", type=int, default=5, help="timing repeats (median reported)")
+    p.add_argument("--rom-tests", type=int, default=50,
+                   help="random parameters at which the reduced operator is checked against "
+                        "the full-order one (0: no reduced-operator figures)")
+    p.add_argument("--rom-tol", type=float, default=1e-6,
+                   help="greedy target of the reduced operator (default 1e-6)")
     p.set_defaults(func=_bench)
+    p = sub.add_parser("reduce", help="build (or load) the reduced-order operator and report it")
+    scene_args(p)
+    p.add_argument("--parameters", default="G_s,alpha",
+                   help="free parameters, comma separated (default G_s,alpha)")
+    p.add_argument("--tol", type=float, default=1e-6,
+                   help="greedy target: bound on the relative energy error (default 1e-6)")
+    p.set_defaults(func=_reduce)
     return parser
 
 
