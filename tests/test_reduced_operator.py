@@ -63,6 +63,16 @@ def test_numba_kernels_equal_numpy(rom, rng):
         fast, plain = rom.states(theta), twin.states(theta)
         # each state to round-off of its norm (Cholesky sums in another order)
         assert np.all(np.linalg.norm(fast - plain, axis=0) <= 1e-12 * np.linalg.norm(plain, axis=0))
+        np.testing.assert_allclose(rom._coefficients(theta)[0], twin._coefficients(theta)[0],
+                                   rtol=1e-13, atol=1e-13 * rom.G_0)
+        for a, b in zip(rom._outputs(plain), twin._outputs(plain), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+        fused, reference = rom.predict(theta), twin.predict(theta)  # one numba call vs NumPy
+        for k in ("displacement", "velocity"):
+            a, b = getattr(fused, k), getattr(reference, k)
+            assert np.linalg.norm(a - b) <= 1e-12 * np.linalg.norm(b), k
+    np.testing.assert_allclose(rom._coefficients_batch(thetas), twin._coefficients_batch(thetas),
+                               rtol=1e-13, atol=1e-13 * rom.G_0)
     data = rom.predict([9e6, 1.0])
     noise = {"displacement": (1e-7) ** 2, "velocity": 1e-6}
     np.testing.assert_allclose(rom.log_likelihood_batch(thetas, data, noise),

@@ -86,6 +86,21 @@ class ReducedOperator:
         self.M = np.ascontiguousarray(a["M"]) if "M" in a else np.zeros((0, 0, self.size))
         self.v0 = a["v0"]
         self._eim_B, self._eim_d2 = a["eim_B"], a["eim_d2"]
+        if not self._alpha_free:  # exp(-alpha * 0) = 1: the same kernel gives c = G_s - G_0
+            self._eim_B, self._eim_d2 = np.ones((1, 1)), np.zeros(1)
+        self._eim_B = np.ascontiguousarray(self._eim_B, dtype=float)
+        self._eim_d2 = np.ascontiguousarray(self._eim_d2, dtype=float)
+        self._gs_col = self.parameters.index("G_s") if "G_s" in self.parameters else -1
+        self._alpha_col = self.parameters.index("alpha") if self._alpha_free else -1
+        # velocity = v0 w^T + [M_0 | M_1 | ...] [Z c_0; Z c_1; ...]: one product
+        n_maps = len(self.M)
+        self._M_stack = np.ascontiguousarray(
+            np.concatenate(list(self.M), axis=1) if n_maps else np.zeros((0, 0)))
+        self._vel_coef = np.ascontiguousarray(self.vel_coef, dtype=float) if n_maps else \
+            np.zeros((0, self.disp_coef.shape[0], len(self.times)))
+        self._v0w = np.ascontiguousarray(np.outer(self.v0, a["w"])) if self.n_velocity else \
+            np.zeros((0, len(self.times)))
+        self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
         self._projection: tuple | None = None
 
     # --- construction --------------------------------------------------------------
@@ -190,13 +205,28 @@ class ReducedOperator:
                               check_finite=False)
         return e, de
 
-    def _coefficients(self, theta) -> tuple[np.ndarray, float]:
-        G_s, alpha = self._values(theta)
-        e, _ = self._eim(alpha)
-        return (G_s - self.G_0) * e, G_s
+    def _fast_values(self, theta) -> tuple[float, float]:
+        """(G_s, alpha) of an array theta without the general parser when it is plainly valid."""
+        if isinstance(theta, np.ndarray) and theta.shape == (len(self.parameters),) \
+                and theta.dtype == np.float64:
+            G_s = theta[self._gs_col] if self._gs_col >= 0 else self._fixed["G_s"]
+            alpha = theta[self._alpha_col] if self._alpha_col >= 0 else self._fixed["alpha"]
+            if G_s > 0 and alpha >= 0 and G_s < np.inf and alpha < np.inf:
+                return float(G_s), float(alpha)
+        return self._values(theta)
 
-    def _coefficients_batch(self, T: np.ndarray) -> np.ndarray:
-        """Affine coefficients for the rows of ``T`` (free values), shape (n, n_terms)."""
+    def _coefficients(self, theta) -> tuple[np.ndarray, float]:
+        G_s, alpha = self._fast_values(theta)
+        c = np.empty(len(self._eim_d2))
+        if self.backend == "numba":
+            _eim_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2, self._eim_B, c)
+        else:
+            c[:] = _eim_numpy(G_s, alpha / self.unit2, self.G_0, self._eim_d2, self._eim_B)
+        return c, G_s
+
+    def _columns(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """G_s (Pa) and alpha (per m^2) of the rows of ``T``, checked."""
+        n = len(T)
         cols = {k: T[:, i] for i, k in enumerate(self.parameters)}
         for k, v in cols.items():
             bad = ~np.isfinite(v) | ((v <= 0) if k == "G_s" else (v < 0))
@@ -204,15 +234,19 @@ class ReducedOperator:
                 allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
                 raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but row "
                                  f"{int(np.argmax(bad))} has {v[bad][0]}")
-        n = len(T)
-        G_s = cols.get("G_s", np.full(n, self._fixed["G_s"]))
-        if not self._alpha_free:
-            return (G_s - self.G_0)[:, None]
-        from scipy.linalg import solve_triangular
+        G_s = np.ascontiguousarray(cols.get("G_s", np.full(n, self._fixed["G_s"])), dtype=float)
+        alpha = np.ascontiguousarray(cols.get("alpha", np.full(n, self._fixed["alpha"])),
+                                     dtype=float) / self.unit2
+        return G_s, alpha
 
-        g = np.exp(-np.outer(self._eim_d2, cols["alpha"] / self.unit2))
-        e = solve_triangular(self._eim_B, g, lower=True, check_finite=False)
-        return np.ascontiguousarray(((G_s - self.G_0) * e).T)
+    def _coefficients_batch(self, T: np.ndarray) -> np.ndarray:
+        """Affine coefficients for the rows of ``T`` (free values), shape (n, n_terms)."""
+        G_s, alpha = self._columns(T)
+        n = len(T)
+        if self.backend == "numba":
+            return _eim_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B)
+        return np.array([_eim_numpy(gs, al, self.G_0, self._eim_d2, self._eim_B)
+                         for gs, al in zip(G_s, alpha, strict=True)]).reshape(n, -1)
 
     # --- online evaluation ---------------------------------------------------------
     def states(self, theta) -> np.ndarray:
@@ -222,18 +256,22 @@ class ReducedOperator:
         return kernel(self.A_base, self.A_terms, self.f, self.P, c)
 
     def _outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p = len(self.times)
-        disp = (self.Cu @ Z) @ self.disp_coef
-        vel = np.zeros((3 * self.n_velocity, p))
-        if self.n_velocity:
-            vel = np.outer(self.v0, self._a["w"])
-            for m in range(len(self.M)):
-                vel += (self.M[m] @ Z) @ self.vel_coef[m]
-        return disp, vel
+        if self.backend == "numba":
+            return _outputs_numba(np.ascontiguousarray(Z), self.Cu, self._disp_coef,
+                                  self._M_stack, self._vel_coef, self._v0w)
+        return _outputs_numpy(Z, self.Cu, self._disp_coef, self._M_stack, self._vel_coef,
+                              self._v0w)
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points (SI)."""
-        disp, vel = self._outputs(self.states(theta))
+        if self.backend == "numba":  # one compiled call: coefficients, system, states, outputs
+            G_s, alpha = self._fast_values(theta)
+            disp, vel = _predict_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2,
+                                       self._eim_B, self.A_base, self.A_terms, self.f, self.P,
+                                       self.Cu, self._disp_coef, self._M_stack, self._vel_coef,
+                                       self._v0w)
+        else:
+            disp, vel = self._outputs(self.states(theta))
         p = len(self.times)
         return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
                             velocity=vel.reshape(-1, 3, p),
@@ -409,9 +447,12 @@ class ReducedOperator:
 
     def _quadratic_batch(self, T, H, g) -> np.ndarray:
         """z^T H z - 2 g^T z for the states z of each row of T."""
-        C = self._coefficients_batch(T)
-        kernel = _quadratic_batch_numba if self.backend == "numba" else _quadratic_batch_numpy
-        return kernel(self.A_base, self.A_terms, self.f, self.P, C, H, g)
+        if self.backend == "numpy":
+            C = self._coefficients_batch(T)
+            return _quadratic_batch_numpy(self.A_base, self.A_terms, self.f, self.P, C, H, g)
+        G_s, alpha = self._columns(T)
+        return _quadratic_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B,
+                                      self.A_base, self.A_terms, self.f, self.P, H, g)
 
     def residual(self, theta, data: Measurements) -> np.ndarray:
         """Data minus prediction, all entries (displacements first), for least squares."""
@@ -468,6 +509,56 @@ def _cho(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # --- kernels: NumPy reference and numba twins ------------------------------------------
+def _eim_numpy(G_s, alpha, G_0, d2, B):
+    """Affine coefficients (G_s - G_0) B^-1 exp(-alpha d2) (alpha per m^2; B lower triangular)."""
+    from scipy.linalg import solve_triangular
+
+    return (G_s - G_0) * solve_triangular(B, np.exp(-alpha * d2), lower=True, check_finite=False)
+
+
+@numba.njit(cache=True)
+def _eim_numba(G_s, alpha, G_0, d2, B, out):
+    Q = d2.shape[0]
+    for i in range(Q):
+        s = np.exp(-alpha * d2[i])
+        for k in range(i):
+            s -= B[i, k] * out[k]
+        out[i] = s / B[i, i]
+    for i in range(Q):
+        out[i] *= G_s - G_0
+
+
+@numba.njit(cache=True)
+def _eim_batch_numba(G_s, alpha, G_0, d2, B):
+    C = np.empty((G_s.shape[0], d2.shape[0]))
+    for n in range(G_s.shape[0]):
+        _eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
+    return C
+
+
+def _outputs_numpy(Z, Cu, disp_coef, M_stack, vel_coef, v0w):
+    disp = Cu @ (Z @ disp_coef)
+    if len(v0w) == 0:
+        return disp, v0w.copy()
+    W = np.concatenate([Z @ c for c in vel_coef], axis=0)
+    return disp, v0w + M_stack @ W
+
+
+@numba.njit(cache=True)
+def _outputs_numba(Z, Cu, disp_coef, M_stack, vel_coef, v0w):
+    disp = Cu @ (Z @ disp_coef)
+    vel = v0w.copy()
+    if v0w.shape[0] == 0:
+        return disp, vel
+    r = Z.shape[0]
+    n_maps = vel_coef.shape[0]
+    W = np.empty((n_maps * r, v0w.shape[1]))
+    for m in range(n_maps):
+        W[m * r:(m + 1) * r] = Z @ vel_coef[m]
+    vel += M_stack @ W
+    return disp, vel
+
+
 def _states_numpy(A_base, A_terms, f, P, c):
     A = A_base + np.tensordot(c, A_terms, 1)
     L = np.linalg.cholesky(A)
@@ -532,6 +623,15 @@ def _cho_numba(L, b):
     return x
 
 
+@numba.njit(cache=True)
+def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, Cu, disp_coef, M_stack,
+                   vel_coef, v0w):
+    c = np.empty(d2.shape[0])
+    _eim_numba(G_s, alpha, G_0, d2, B, c)
+    Z = _states_numba(A_base, A_terms, f, P, c)
+    return _outputs_numba(Z, Cu, disp_coef, M_stack, vel_coef, v0w)
+
+
 def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
     out = np.empty(len(C))
     for n, c in enumerate(C):
@@ -541,11 +641,13 @@ def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
 
 
 @numba.njit(cache=True)
-def _quadratic_batch_numba(A_base, A_terms, f, P, C, H, g):
-    n_theta = C.shape[0]
+def _quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, H, g):
+    n_theta = G_s.shape[0]
     out = np.empty(n_theta)
+    c = np.empty(d2.shape[0])
     for n in range(n_theta):
-        Z = _states_numba(A_base, A_terms, f, P, C[n])
+        _eim_numba(G_s[n], alpha[n], G_0, d2, B, c)
+        Z = _states_numba(A_base, A_terms, f, P, c)
         z = Z.T.copy().ravel()
         out[n] = z @ (H @ z) - 2.0 * (g @ z)
     return out
