@@ -26,6 +26,7 @@ from .offline import DEFAULT_BOX, build_offline
 __all__ = ["ErrorBound", "ReducedOperator"]
 
 ROM_VERSION = "1"
+CANCELLATION = 1e-8  # misfits below this fraction of ||y||^2 are summed over the entries
 
 
 @dataclass(frozen=True)
@@ -404,10 +405,25 @@ class ReducedOperator:
         return s2u, s2v
 
     def sum_of_squares(self, theta, data: Measurements) -> tuple[float, float]:
-        """||y - prediction||^2 of the displacement and of the velocity, in O(r^2)."""
+        """||y - prediction||^2 of the displacement and of the velocity, in O(r^2).
+
+        The projected form ||y||^2 - 2 g.z + z.H z loses digits to cancellation
+        when the misfit is far below ||y||^2 (near noise-free data); below
+        ``CANCELLATION`` ||y||^2 the sum is taken over the predicted entries instead.
+        """
         Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
         z = self.states(theta).T.ravel()
-        return (max(cu - 2 * gu @ z + z @ Hu @ z, 0.0), max(cv - 2 * gv @ z + z @ Hv @ z, 0.0))
+        su = cu - 2 * gu @ z + z @ Hu @ z
+        sv = cv - 2 * gv @ z + z @ Hv @ z
+        if su < CANCELLATION * cu or sv < CANCELLATION * cv:
+            return self._direct_sums(theta, data)
+        return float(su), float(sv)
+
+    def _direct_sums(self, theta, data: Measurements) -> tuple[float, float]:
+        pred = self.predict(np.asarray(theta, dtype=float))
+        ru = np.asarray(data.displacement) - pred.displacement
+        rv = np.asarray(data.velocity) - pred.velocity
+        return float(np.sum(ru**2)), float(np.sum(rv**2))
 
     def log_likelihood(self, theta, data: Measurements, noise: Mapping[str, float]) -> float:
         """Gaussian log-likelihood of ``data`` with per-entry noise variances ``noise``."""
@@ -435,8 +451,12 @@ class ReducedOperator:
         Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
         wu, wv = (float(w) for w in weights)
         T = self._rows(thetas)
-        q = self._quadratic_batch(T, wu * Hu + wv * Hv, wu * gu + wv * gv)
-        return np.maximum(q + wu * cu + wv * cv, 0.0)
+        total = wu * cu + wv * cv
+        out = self._quadratic_batch(T, wu * Hu + wv * Hv, wu * gu + wv * gv) + total
+        for i in np.flatnonzero(out < CANCELLATION * total):  # see `sum_of_squares`
+            su, sv = self._direct_sums(T[i], data)
+            out[i] = wu * su + wv * sv
+        return out
 
     def _rows(self, thetas) -> np.ndarray:
         T = np.atleast_2d(np.asarray(thetas, dtype=float))
