@@ -1,6 +1,28 @@
 """bayesart: Bayesian inference of arterial wall stiffness."""
 
+from importlib import import_module
+
 from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
-__all__ = ["Scene", "__version__", "load_scene"]
+
+# the heavy parts (scikit-fem, numba, scipy) load on first use
+_LAZY = {
+    "FullOrderOperator": "bayesart.operators",
+    "Measurements": "bayesart.operators",
+    "ReducedOperator": "bayesart.reduced",
+    "Dataset": "bayesart.estimation",
+    "simulate": "bayesart.estimation",
+    "estimate": "bayesart.estimation",
+    "cramer_rao": "bayesart.estimation",
+    "van_trees": "bayesart.estimation",
+    "performance": "bayesart.estimation",
+}
+
+__all__ = ["Scene", "__version__", "load_scene", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'bayesart' has no attribute {name!r}")

@@ -1,0 +1,344 @@
+r"""Classical estimators of the wall parameters: weighted least squares and maximum likelihood.
+
+All work on any forward operator with ``parameters`` and ``predict(theta)``;
+they use ``jacobian(theta)`` when the operator has one (the reduced operator)
+and the reduced operator's O(r^2) misfit (``weighted_sum_of_squares_batch``)
+for the start-point grid search and Nelder-Mead.
+
+Weighted least squares minimizes (thesis eq. 4.38)
+
+    C_LS(theta) = A ||y_v - a_v(theta)||^2 + B ||y_u - a_u(theta)||^2,
+
+by default with A, B the inverse per-entry noise variances. Maximum
+likelihood with unknown variances minimizes the profile (thesis eq.
+4.32-4.35, with the variances per entry rather than per time instant)
+
+    N_u log ||y_u - a_u||^2 + N_v log ||y_v - a_v||^2,
+
+whose stationary points are those of least squares with the weights
+N_u / ||y_u - a_u||^2 and N_v / ||y_v - a_v||^2: it is solved by least squares
+re-weighted until the weights settle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.optimize as so
+
+from ..operators.measurements import Measurements
+from .data import MODALITIES, Dataset
+
+__all__ = ["METHODS", "Estimate", "estimate", "grid_start"]
+
+METHODS = ("ls-nelder-mead", "ls-trust-region", "mle")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Result of :func:`estimate`.
+
+    Attributes
+    ----------
+    x : ndarray
+        Estimated free parameters, in the order of ``parameters``.
+    parameters : tuple of str
+    method : str
+    cov : ndarray or None
+        Asymptotic covariance (Gauss-Newton, inverse of J^T W J with the
+        known or estimated noise variances); None without a Jacobian or when
+        singular.
+    success : bool
+    message : str
+    n_evaluations : int
+        Forward evaluations, the start-point search included.
+    wall_time_s : float
+    noise : dict
+        Noise variances used for the weights or (``mle``) estimated.
+    cost : float
+        Final value of the objective.
+    x0 : ndarray
+        Starting point.
+    """
+
+    x: np.ndarray
+    parameters: tuple[str, ...]
+    method: str
+    cov: np.ndarray | None
+    success: bool
+    message: str
+    n_evaluations: int
+    wall_time_s: float
+    noise: dict[str, float]
+    cost: float
+    x0: np.ndarray = field(repr=False, default=None)
+
+    def as_dict(self) -> dict[str, float]:
+        """Estimated parameters by name."""
+        return dict(zip(self.parameters, self.x.tolist(), strict=True))
+
+
+class _Problem:
+    """Residuals, weighted misfits and Jacobians of one operator and one dataset."""
+
+    def __init__(self, operator, data: Measurements):
+        self.op = operator
+        self.data = data
+        self.yu = np.asarray(data.displacement, dtype=float).ravel()
+        self.yv = np.asarray(data.velocity, dtype=float).ravel()
+        self.n = {"displacement": self.yu.size, "velocity": self.yv.size}
+        self.evaluations = 0
+        self._fast = hasattr(operator, "weighted_sum_of_squares_batch")
+
+    def split(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        self.evaluations += 1
+        pred = self.op.predict(np.asarray(theta, dtype=float))
+        return self.yu - pred.displacement.ravel(), self.yv - pred.velocity.ravel()
+
+    def sums(self, theta) -> tuple[float, float]:
+        """||y_u - a_u||^2, ||y_v - a_v||^2."""
+        if hasattr(self.op, "sum_of_squares"):
+            self.evaluations += 1
+            return self.op.sum_of_squares(np.asarray(theta, dtype=float), self.data)
+        ru, rv = self.split(theta)
+        return float(ru @ ru), float(rv @ rv)
+
+    def cost_batch(self, T: np.ndarray, wu: float, wv: float) -> np.ndarray:
+        if self._fast:
+            self.evaluations += len(T)
+            return self.op.weighted_sum_of_squares_batch(T, self.data, (wu, wv))
+        out = []
+        for t in T:
+            su, sv = self.sums(t)
+            out.append(wu * su + wv * sv)
+        return np.array(out)
+
+    def jacobian(self, theta) -> np.ndarray | None:
+        """Derivatives of the prediction in theta, all entries (displacements first), shape (N, k)."""
+        if not hasattr(self.op, "jacobian"):
+            return None
+        Ju, Jv = self.op.jacobian(np.asarray(theta, dtype=float))
+        k = Ju.shape[-1]
+        return np.vstack([Ju.reshape(-1, k), Jv.reshape(-1, k)])
+
+
+def _box_of(operator, box) -> np.ndarray:
+    if box is None:
+        box = getattr(operator, "box", None)
+    if box is None:
+        raise ValueError("`box` (bounds of each free parameter) is needed: this operator "
+                         "has none")
+    out = []
+    for k in operator.parameters:
+        if k not in box:
+            raise ValueError(f"`box` needs bounds for {k!r}, but has {sorted(box)}")
+        lo, hi = (float(v) for v in box[k])
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"`box[{k!r}]` must be finite with low < high, but got {box[k]}")
+        out.append((lo, hi))
+    return np.array(out)
+
+
+def grid_start(operator, data: Measurements, weights: tuple[float, float], box=None,
+               n: int = 9, problem: _Problem | None = None) -> np.ndarray:
+    """The best point of an ``n``-per-parameter grid over ``box`` for the weighted misfit.
+
+    G_s is spaced linearly, alpha geometrically. With the reduced operator
+    the whole grid is one batched O(r^2)-per-point call.
+    """
+    b = _box_of(operator, box)
+    axes = [np.geomspace(lo, hi, n) if k == "alpha" and lo > 0 else np.linspace(lo, hi, n)
+            for k, (lo, hi) in zip(operator.parameters, b, strict=True)]
+    T = np.column_stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")])
+    prob = problem or _Problem(operator, data)
+    cost = prob.cost_batch(T, *weights)
+    return T[int(np.argmin(cost))]
+
+
+def _weights(data: Dataset, weights) -> tuple[float, float]:
+    """(w_u, w_v): given, or inverse noise variances, or inverse mean squares for noise-free data."""
+    if weights is not None:
+        w = tuple(float(x) for x in weights)
+        if len(w) != 2 or any(not math.isfinite(x) or x < 0 for x in w) or sum(w) == 0:
+            raise ValueError("`weights` must be two finite numbers >= 0 (displacement, "
+                             f"velocity), not both 0, but got {weights}")
+        return w
+    out = []
+    m = data.measurements
+    for k in MODALITIES:
+        s2 = data.noise.get(k, math.nan)
+        y = np.asarray(getattr(m, k))
+        if y.size == 0:
+            out.append(0.0)
+        elif math.isfinite(s2) and s2 > 0:
+            out.append(1.0 / s2)
+        else:  # noise-free or unknown: weigh each modality by its size
+            out.append(1.0 / max(float(np.mean(y**2)), np.finfo(float).tiny))
+    return out[0], out[1]
+
+
+def estimate(operator, data: Dataset | Measurements, method: str = "mle", x0=None,
+             weights: tuple[float, float] | None = None, box: Mapping | None = None,
+             grid: int = 9, xtol: float = 1e-10, max_evaluations: int = 2000) -> Estimate:
+    """Estimate the free parameters of ``operator`` from ``data``.
+
+    Parameters
+    ----------
+    operator : forward operator
+        ``parameters``, ``predict(theta)``; ``jacobian(theta)`` for the
+        trust-region method and MLE (the reduced operator has all).
+    data : Dataset or Measurements
+    method : {"ls-nelder-mead", "ls-trust-region", "mle"}
+    x0 : array_like, optional
+        Starting point; by default the best point of a ``grid`` x ``grid``
+        search over ``box``.
+    weights : (float, float), optional
+        Weights (B, A) of the displacement and velocity misfits of eq. 4.38;
+        by default the inverse noise variances of ``data``.
+    box : mapping, optional
+        Bounds of each free parameter; by default the operator's ``box``.
+    grid : int
+        Points per parameter of the start-point search.
+    xtol : float
+        Relative tolerance on the parameters.
+    max_evaluations : int
+        Budget of forward evaluations of the optimizer.
+
+    Returns
+    -------
+    Estimate
+    """
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, but got {method!r}")
+    if not isinstance(grid, int | np.integer) or grid < 2:
+        raise ValueError(f"`grid` must be an integer >= 2, but got {grid!r}")
+    dataset = data if isinstance(data, Dataset) else Dataset(
+        data, {k: math.nan for k in MODALITIES})
+    w = _weights(dataset, weights)
+    b = _box_of(operator, box)
+    k = len(operator.parameters)
+    prob = _Problem(operator, dataset.measurements)
+    start = time.perf_counter()
+    if x0 is None:
+        x0 = grid_start(operator, dataset.measurements, w, box=dict(zip(
+            operator.parameters, b.tolist(), strict=True)), n=grid, problem=prob)
+    x0 = np.asarray(x0, dtype=float).ravel()
+    if x0.shape != (k,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"`x0` must hold {k} finite values {operator.parameters}, but got {x0}")
+    outside = (x0 < b[:, 0]) | (x0 > b[:, 1])
+    if np.any(outside):
+        i = int(np.argmax(outside))
+        raise ValueError(f"`x0[{operator.parameters[i]!r}]` = {x0[i]} is outside the box "
+                         f"[{b[i, 0]}, {b[i, 1]}]")
+    scale = b[:, 1] - b[:, 0]
+    if method == "ls-nelder-mead":
+        x, ok, msg, cost = _nelder_mead(prob, x0, w, b, scale, xtol, max_evaluations)
+        noise = _noise_used(dataset, w, weights)
+    elif method == "ls-trust-region":
+        x, ok, msg, cost = _trust_region(prob, x0, w, b, scale, xtol, max_evaluations)
+        noise = _noise_used(dataset, w, weights)
+    else:
+        x, ok, msg, cost, noise = _mle(prob, x0, w, b, scale, xtol, max_evaluations)
+    cov = _covariance(prob, x, noise)
+    return Estimate(x=x, parameters=tuple(operator.parameters), method=method, cov=cov,
+                    success=ok, message=msg, n_evaluations=prob.evaluations,
+                    wall_time_s=time.perf_counter() - start, noise=noise, cost=cost, x0=x0)
+
+
+def _noise_used(dataset: Dataset, w, given) -> dict[str, float]:
+    if given is None:
+        return {k: (1.0 / wk if wk > 0 else math.nan) for k, wk in zip(MODALITIES, w, strict=True)}
+    return dict(dataset.noise)
+
+
+def _nelder_mead(prob, x0, w, b, scale, xtol, budget):
+    lo = b[:, 0]
+
+    def f(s):
+        return float(prob.cost_batch(np.atleast_2d(lo + s * scale), *w)[0])
+
+    s0 = (x0 - lo) / scale
+    f0 = f(s0)
+    res = so.minimize(lambda s: f(s) / f0 if f0 > 0 else f(s), s0, method="Nelder-Mead",
+                      bounds=[(0.0, 1.0)] * len(x0),
+                      options={"xatol": xtol, "fatol": 1e-14, "maxfev": budget,
+                               "adaptive": len(x0) > 2})
+    x = lo + res.x * scale
+    return x, bool(res.success), str(res.message), float(res.fun * (f0 if f0 > 0 else 1.0))
+
+
+def _trust_region(prob, x0, w, b, scale, xtol, budget):
+    su, sv = math.sqrt(w[0]), math.sqrt(w[1])
+
+    def residual(x):
+        ru, rv = prob.split(x)
+        return np.concatenate([su * ru, sv * rv])
+
+    def jac(x):
+        J = prob.jacobian(x)
+        if J is None:
+            raise ValueError("method 'ls-trust-region' needs an operator with `jacobian`")
+        nu = prob.n["displacement"]
+        return -np.vstack([su * J[:nu], sv * J[nu:]])
+
+    if not hasattr(prob.op, "jacobian"):
+        raise ValueError("methods 'ls-trust-region' and 'mle' need an operator with `jacobian`")
+    res = so.least_squares(residual, x0, jac=jac, bounds=(b[:, 0], b[:, 1]), method="trf",
+                           x_scale=scale, xtol=xtol, ftol=1e-15, gtol=1e-15,
+                           max_nfev=budget)
+    ok = res.status > 0
+    return res.x, ok, str(res.message), float(2 * res.cost)
+
+
+def _mle(prob, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
+    """Least squares re-weighted by N / SS of each modality until the weights settle."""
+    n = prob.n
+    x = x0
+    ok, msg, cost = False, "", math.nan
+    active = [k for k in MODALITIES if n[k] > 0]
+    for _ in range(max_rounds):
+        x, ok_ls, msg, _ = _trust_region(prob, x, w, b, scale, xtol, budget)
+        su, sv = prob.sums(x)
+        ss = {"displacement": su, "velocity": sv}
+        if any(ss[k] <= 0 for k in active):
+            msg = "a modality fits exactly (zero residual): its variance estimate is 0"
+            ok = False
+            break
+        new = tuple((n[k] / ss[k] if n[k] else 0.0) for k in MODALITIES)
+        settled = all(abs(a - c) <= 1e-9 * a for a, c in zip(new, w, strict=True) if a > 0)
+        w = new
+        if settled:
+            ok = ok_ls
+            msg = f"weights settled; last least squares: {msg}"
+            break
+    else:
+        msg = f"weights did not settle in {max_rounds} rounds"
+    su, sv = prob.sums(x)
+    noise = {"displacement": su / n["displacement"] if n["displacement"] else math.nan,
+             "velocity": sv / n["velocity"] if n["velocity"] else math.nan}
+    cost = sum(n[k] * math.log(s) for k, s in zip(MODALITIES, (su, sv), strict=True)
+               if n[k] and s > 0)
+    return x, ok, msg, float(cost), noise
+
+
+def _covariance(prob, x, noise) -> np.ndarray | None:
+    J = prob.jacobian(x)
+    if J is None:
+        return None
+    nu = prob.n["displacement"]
+    F = np.zeros((J.shape[1], J.shape[1]))
+    for rows, k in ((slice(0, nu), "displacement"), (slice(nu, None), "velocity")):
+        s2 = noise.get(k, math.nan)
+        if J[rows].size and math.isfinite(s2) and s2 > 0:
+            F += J[rows].T @ J[rows] / s2
+    d = np.sqrt(np.clip(np.diag(F), 0, None))
+    if np.any(d == 0):
+        return None
+    Fs = F / np.outer(d, d)
+    if np.linalg.cond(Fs) > 1e12:
+        return None
+    return np.linalg.inv(Fs) / np.outer(d, d)

@@ -1,0 +1,69 @@
+"""A linear forward operator with a closed-form answer, to check the estimators and bounds."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from ..operators.measurements import Measurements
+
+__all__ = ["LinearOperator"]
+
+
+class LinearOperator:
+    """Predictions y = offset + G theta for displacement and velocity entries.
+
+    Parameters
+    ----------
+    design_displacement : ndarray, shape (n_u, 3, p, k)
+    design_velocity : ndarray, shape (n_v, 3, p, k)
+        d prediction / d theta.
+    offset_displacement, offset_velocity : ndarray, optional
+        Predictions at theta = 0 (zeros by default).
+    parameters : sequence of str
+    box : mapping, optional
+        Bounds of each parameter, for the estimators' start-point search.
+    """
+
+    def __init__(self, design_displacement: np.ndarray, design_velocity: np.ndarray,
+                 offset_displacement: np.ndarray | None = None,
+                 offset_velocity: np.ndarray | None = None,
+                 parameters: Sequence[str] = ("G_s", "alpha"),
+                 box: Mapping[str, tuple[float, float]] | None = None):
+        self.Gu = np.asarray(design_displacement, dtype=float)
+        self.Gv = np.asarray(design_velocity, dtype=float)
+        self.parameters = tuple(parameters)
+        k = len(self.parameters)
+        p = self.Gu.shape[2] if self.Gu.size else self.Gv.shape[2]
+        for name, G in (("design_displacement", self.Gu), ("design_velocity", self.Gv)):
+            if G.ndim != 4 or G.shape[1] != 3 or G.shape[3] != k or G.shape[2] != p:
+                raise ValueError(f"`{name}` must have shape (n, 3, {p}, {k}), but got {G.shape}")
+        self.times = np.arange(1, p + 1) / p
+        self.bu = np.zeros(self.Gu.shape[:3]) if offset_displacement is None else \
+            np.asarray(offset_displacement, dtype=float)
+        self.bv = np.zeros(self.Gv.shape[:3]) if offset_velocity is None else \
+            np.asarray(offset_velocity, dtype=float)
+        self.box = None if box is None else dict(box)
+        self.displacement_points = np.zeros((len(self.Gu), 3))
+        self.velocity_points = np.zeros((len(self.Gv), 3))
+
+    def predict(self, theta) -> Measurements:
+        """Predicted entries at ``theta``."""
+        t = np.asarray(theta, dtype=float)
+        return Measurements(self.times, self.bu + self.Gu @ t, self.bv + self.Gv @ t,
+                            self.displacement_points, self.velocity_points)
+
+    def jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """The design arrays (the Jacobian does not depend on ``theta``)."""
+        return self.Gu, self.Gv
+
+    def generalized_least_squares(self, data: Measurements, weights: tuple[float, float]
+                                  ) -> np.ndarray:
+        """Closed-form minimizer of w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2."""
+        k = len(self.parameters)
+        Gu, Gv = self.Gu.reshape(-1, k), self.Gv.reshape(-1, k)
+        ru = (np.asarray(data.displacement) - self.bu).ravel()
+        rv = (np.asarray(data.velocity) - self.bv).ravel()
+        H = weights[0] * Gu.T @ Gu + weights[1] * Gv.T @ Gv
+        return np.linalg.solve(H, weights[0] * Gu.T @ ru + weights[1] * Gv.T @ rv)
