@@ -17,6 +17,9 @@ _LAZY = {
     "cramer_rao": "bayesart.estimation",
     "van_trees": "bayesart.estimation",
     "performance": "bayesart.estimation",
+    "Priors": "bayesart.posterior",
+    "sample_posterior": "bayesart.posterior",
+    "laplace": "bayesart.posterior",
 }
 
 __all__ = ["Scene", "__version__", "load_scene", *_LAZY]

@@ -58,6 +58,19 @@ class LinearOperator:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
+    def weighted_sum_of_squares_batch(self, thetas, data: Measurements,
+                                      weights: tuple[float, float]) -> np.ndarray:
+        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for each row of ``thetas``."""
+        T = np.atleast_2d(np.asarray(thetas, dtype=float))
+        k = len(self.parameters)
+        out = np.zeros(len(T))
+        for w, G, b, y in ((weights[0], self.Gu, self.bu, data.displacement),
+                           (weights[1], self.Gv, self.bv, data.velocity)):
+            if w and G.size:
+                R = (np.asarray(y) - b).reshape(-1, 1) - G.reshape(-1, k) @ T.T
+                out += w * np.einsum("ij,ij->j", R, R)
+        return out
+
     def generalized_least_squares(self, data: Measurements, weights: tuple[float, float]
                                   ) -> np.ndarray:
         """Closed-form minimizer of w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2."""

@@ -1,0 +1,9 @@
+"""Bayesian posterior: priors, emcee sampling with checkpoints, ArviZ summaries, Laplace."""
+
+from .priors import KINDS, LogNormal, LogUniform, Normal, Prior, Priors, TruncatedNormal, Uniform
+from .results import Laplace, Posterior, laplace
+from .sampler import NOISE_MODES, LogPosterior, sample_posterior
+
+__all__ = ["KINDS", "NOISE_MODES", "Laplace", "LogNormal", "LogPosterior", "LogUniform",
+           "Normal", "Posterior", "Prior", "Priors", "TruncatedNormal", "Uniform", "laplace",
+           "sample_posterior"]

@@ -1,0 +1,368 @@
+r"""Posterior sampling with emcee: vectorized likelihood, checkpoints, autocorrelation stopping.
+
+The log-posterior of all walkers is one call of the operator's batched
+likelihood (emcee ``vectorize=True``). Three treatments of the noise:
+
+- ``"known"``: the variances of the dataset;
+- ``"marginal"``: each variance integrated out under the Jeffreys prior
+  p(sigma^2) ~ 1/sigma^2, which leaves the Student-type marginal likelihood
+  -N/2 log ||y - a(theta)||^2 per modality;
+- ``"sample"``: log sigma_u^2 and log sigma_v^2 sampled with the parameters,
+  flat in the log (the same Jeffreys prior), named ``log_var_displacement``
+  and ``log_var_velocity``.
+
+A run goes in chunks of ``check_every`` steps. After each chunk the chain is
+written to the checkpoint (HDF5, through a temporary file and a rename, so a
+kill leaves the previous checkpoint whole) together with the random state,
+and the integrated autocorrelation time tau is estimated; the run stops when
+the chain is at least ``tau_multiple`` tau long and tau has settled to 1 %, or
+when ``max_steps`` is reached. Burn-in of ``ceil(burn_in_tau * tau)`` steps is
+discarded. A killed run started again with the same arguments resumes from
+its checkpoint and gives the chain an uninterrupted run would have given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+
+import emcee
+import numpy as np
+
+from ..estimation.data import MODALITIES, Dataset
+from .priors import Priors
+from .results import Posterior
+
+__all__ = ["NOISE_MODES", "LogPosterior", "sample_posterior"]
+
+NOISE_MODES = ("known", "marginal", "sample")
+LOG_VAR_NAMES = ("log_var_displacement", "log_var_velocity")
+
+
+class LogPosterior:
+    """Log-posterior of rows of parameters (and log-variances with ``noise = "sample"``).
+
+    Parameters
+    ----------
+    operator : forward operator
+    data : Dataset
+    priors : Priors
+        In the order of ``operator.parameters``.
+    noise : {"known", "marginal", "sample"}
+    """
+
+    def __init__(self, operator, data: Dataset, priors: Priors, noise: str = "known"):
+        if noise not in NOISE_MODES:
+            raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
+        self.op, self.data, self.noise = operator, data, noise
+        self.priors = priors.ordered(operator.parameters)
+        self.k = len(operator.parameters)
+        self.n = data.n_entries
+        self.active = [m for m in MODALITIES if self.n[m] > 0]
+        if not self.active:
+            raise ValueError("the dataset has no displacement and no velocity values")
+        if noise == "known":
+            bad = [m for m in self.active if not (data.noise.get(m, math.nan) > 0)]
+            if bad:
+                raise ValueError(f"`noise` = 'known' needs a positive variance of {bad[0]} in "
+                                 f"the dataset, but it has {data.noise.get(bad[0])}; use "
+                                 "'marginal' or 'sample' for unknown noise")
+        self.names = tuple(operator.parameters) + (
+            tuple(LOG_VAR_NAMES[MODALITIES.index(m)] for m in self.active)
+            if noise == "sample" else ())
+        self.calls = 0
+
+    @property
+    def ndim(self) -> int:
+        """Number of sampled coordinates."""
+        return len(self.names)
+
+    def _sums(self, T: np.ndarray) -> np.ndarray:
+        """||y - a||^2 per modality for each row, shape (n, 2)."""
+        op, m = self.op, self.data.measurements
+        if hasattr(op, "weighted_sum_of_squares_batch"):
+            return np.column_stack([op.weighted_sum_of_squares_batch(T, m, w)
+                                    for w in ((1.0, 0.0), (0.0, 1.0))])
+        out = np.empty((len(T), 2))
+        for i, t in enumerate(T):
+            pred = op.predict(t)
+            out[i] = [np.sum((np.asarray(getattr(m, k)) - getattr(pred, k)) ** 2)
+                      for k in MODALITIES]
+        return out
+
+    def __call__(self, X) -> np.ndarray:
+        """Log-posterior (up to a constant) of each row of ``X``."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        T = X[:, :self.k]
+        lp = self.priors.logpdf(T)
+        ok = np.isfinite(lp)
+        if self.noise == "sample":
+            ok &= np.all(np.isfinite(X[:, self.k:]), axis=1)
+        out = np.full(len(X), -np.inf)
+        if not np.any(ok):
+            return out
+        self.calls += int(np.sum(ok))
+        S = self._sums(T[ok])
+        ll = np.zeros(int(np.sum(ok)))
+        for j, m in enumerate(MODALITIES):
+            n = self.n[m]
+            if n == 0:
+                continue
+            if self.noise == "known":
+                s2 = self.data.noise[m]
+                ll -= 0.5 * (S[:, j] / s2 + n * math.log(2 * math.pi * s2))
+            elif self.noise == "marginal":
+                ll -= 0.5 * n * np.log(np.maximum(S[:, j], np.finfo(float).tiny))
+            else:
+                lv = X[ok, self.k + self.active.index(m)]
+                ll -= 0.5 * (S[:, j] * np.exp(-lv) + n * (lv + math.log(2 * math.pi)))
+        out[ok] = lp[ok] + ll
+        return out
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(np.ascontiguousarray(p).tobytes() if isinstance(p, np.ndarray)
+                 else repr(p).encode())
+    return h.hexdigest()[:16]
+
+
+def _save_checkpoint(path: Path, backend: emcee.backends.Backend, state: emcee.State,
+                     meta: dict) -> None:
+    import h5py
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        it = backend.iteration
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("chain", data=backend.chain[:it])
+            f.create_dataset("log_prob", data=backend.log_prob[:it])
+            f.create_dataset("accepted", data=backend.accepted)
+            name, keys, pos, has_gauss, cached = state.random_state
+            f.create_dataset("random_keys", data=keys)
+            f.attrs.update({"random_name": name, "random_pos": pos,
+                            "random_has_gauss": has_gauss, "random_cached": cached,
+                            "iteration": it, "complete": True, **meta})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_checkpoint(path: Path, meta: dict):
+    """(backend, state) from a checkpoint that matches ``meta``, or None (with a warning)."""
+    import h5py
+
+    if not path.is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            a = dict(f.attrs)
+            if not a.get("complete"):
+                raise ValueError("incomplete checkpoint")
+            for k, v in meta.items():
+                if str(a.get(k)) != str(v):
+                    warnings.warn(f"checkpoint {path} is of another run ({k} differs); "
+                                  "starting afresh", stacklevel=3)
+                    return None
+            chain, log_prob = f["chain"][()], f["log_prob"][()]
+            accepted = f["accepted"][()]
+            rstate = (str(a["random_name"]), f["random_keys"][()], int(a["random_pos"]),
+                      int(a["random_has_gauss"]), float(a["random_cached"]))
+    except (OSError, KeyError, ValueError) as exc:
+        warnings.warn(f"checkpoint {path} is unreadable ({exc}); starting afresh", stacklevel=3)
+        return None
+    it, nw, nd = chain.shape
+    backend = emcee.backends.Backend()
+    backend.reset(nw, nd)
+    backend.grow(it, None)
+    backend.chain[:] = chain
+    backend.log_prob[:] = log_prob
+    backend.accepted[:] = accepted
+    backend.iteration = it
+    backend.random_state = rstate
+    state = emcee.State(chain[-1], log_prob=log_prob[-1], random_state=rstate)
+    return backend, state
+
+
+def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generator,
+           ball: float) -> tuple[np.ndarray, dict]:
+    """Walkers in a small ball around ``start`` (by default the MLE) inside the priors."""
+    from ..estimation import estimate
+
+    op, priors, data = log_post.op, log_post.priors, log_post.data
+    info = {}
+    box = priors.box()
+    if start is None:
+        method = "mle" if hasattr(op, "jacobian") else "ls-nelder-mead"
+        if log_post.noise == "known" and hasattr(op, "jacobian"):
+            method = "ls-trust-region"
+        est = estimate(op, data, method=method, box=box)
+        x0 = est.x
+        info = {"start": "estimate", "method": method, "x": est.x.tolist(),
+                "success": est.success, "noise": est.noise}
+        noise = est.noise
+        sd = np.sqrt(np.diag(est.cov)) if est.cov is not None else None
+    else:
+        x0 = np.asarray([start[p] for p in op.parameters] if isinstance(start, Mapping)
+                        else start, dtype=float).ravel()
+        if x0.shape != (log_post.k,):
+            raise ValueError(f"`start` must hold {log_post.k} values {op.parameters}, "
+                             f"but got {x0}")
+        info = {"start": "given", "x": x0.tolist()}
+        noise, sd = data.noise, None
+    priors.check_start(x0)
+    width = np.array([hi - lo for lo, hi in (box[p] for p in op.parameters)])
+    spread = ball * (np.minimum(sd, width) if sd is not None else width)
+    lo = np.array([box[p][0] for p in op.parameters])
+    hi = np.array([box[p][1] for p in op.parameters])
+    X = x0 + spread * rng.standard_normal((n_walkers, log_post.k))
+    # fold into the support, keeping the ball's spread
+    X = np.clip(X, lo + 1e-9 * width, hi - 1e-9 * width)
+    if log_post.noise == "sample":
+        lv = []
+        for m in log_post.active:
+            s2 = noise.get(m, math.nan)
+            if not (s2 > 0):
+                s2 = data.noise.get(m, math.nan)
+            if not (s2 > 0):
+                y = np.asarray(getattr(data.measurements, m))
+                s2 = float(np.var(y)) * 1e-2
+            lv.append(math.log(s2))
+        X = np.column_stack([X, np.array(lv) + 1e-3 * rng.standard_normal((n_walkers, len(lv)))])
+    return X, info
+
+
+def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: str = "known",
+                     n_walkers: int = 32, max_steps: int = 20000, check_every: int = 500,
+                     tau_multiple: float = 50.0, burn_in_tau: float = 2.0,
+                     checkpoint: str | Path | None = None, seed: int = 0, start=None,
+                     ball: float = 0.1, progress: bool = False) -> Posterior:
+    """Sample the posterior of the free parameters of ``operator`` given ``data``.
+
+    Parameters
+    ----------
+    operator : forward operator
+        The reduced operator (batched likelihood) or any operator with ``predict``.
+    data : Dataset
+    priors : Priors or mapping
+        A prior for each free parameter (:class:`~bayesart.posterior.priors.Priors`
+        or plan tables).
+    noise : {"known", "marginal", "sample"}
+        Treatment of the noise variances (see the module notes).
+    n_walkers : int
+        emcee walkers (at least twice the number of sampled coordinates).
+    max_steps : int
+        Step budget.
+    check_every : int
+        Steps between checkpoints and autocorrelation checks.
+    tau_multiple : float
+        Stop when the chain is this many autocorrelation times long.
+    burn_in_tau : float
+        Burn-in discarded, in autocorrelation times (at least 2).
+    checkpoint : path, optional
+        HDF5 checkpoint; an existing one of the same run is resumed.
+    seed : int
+        Seeds the walkers' start and emcee's random state.
+    start : array_like or mapping, optional
+        Centre of the walkers' start; by default a least-squares or
+        maximum-likelihood estimate.
+    ball : float
+        Start spread, in estimated standard deviations (or prior widths).
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    Posterior
+    """
+    if not isinstance(priors, Priors):
+        priors = Priors(priors)
+    log_post = LogPosterior(operator, data, priors, noise)
+    ndim = log_post.ndim
+    for name, v, low in (("n_walkers", n_walkers, 2 * ndim), ("max_steps", max_steps, 1),
+                         ("check_every", check_every, 1)):
+        if not isinstance(v, int | np.integer) or v < low:
+            raise ValueError(f"`{name}` must be an integer >= {low}, but got {v!r}")
+    if not (tau_multiple > 0 and burn_in_tau >= 2):
+        raise ValueError(f"`tau_multiple` must be > 0 and `burn_in_tau` >= 2, but got "
+                         f"{tau_multiple} and {burn_in_tau}")
+    wall = time.perf_counter()
+    m = data.measurements
+    meta = {"run": _digest(np.asarray(m.displacement), np.asarray(m.velocity), log_post.names,
+                           noise, n_walkers, seed, repr(sorted(priors.as_dict().items())),
+                           start, ball, check_every)}
+    path = Path(checkpoint) if checkpoint is not None else None
+    resumed = _load_checkpoint(path, meta) if path is not None else None
+    if resumed is not None:
+        backend, state = resumed
+        start_info = {"start": "checkpoint", "iteration": backend.iteration}
+    else:
+        rng = np.random.default_rng(seed)
+        X0, start_info = _start(log_post, start, n_walkers, rng, ball)
+        backend = emcee.backends.Backend()
+        rs = np.random.RandomState(np.random.SeedSequence(seed).generate_state(1)[0])
+        state = emcee.State(X0, random_state=rs.get_state())
+    sampler = emcee.EnsembleSampler(n_walkers, ndim, log_post, vectorize=True, backend=backend)
+    if resumed is None:
+        sampler.random_state = state.random_state
+
+    def tau_at(it: int) -> np.ndarray:
+        chain = backend.get_chain()[:it]
+        return emcee.autocorr.integrated_time(chain, tol=0, quiet=True)
+
+    def settled(tau, old_tau, it) -> bool:
+        return bool(old_tau is not None and np.all(np.isfinite(tau))
+                    and it >= tau_multiple * np.max(tau)
+                    and np.all(np.abs(old_tau - tau) < 0.01 * tau))
+
+    reason, tau, old_tau = "max_steps", None, None
+    if resumed is not None:  # redo the checks an uninterrupted run made at this point
+        it = backend.iteration
+        tau = tau_at(it)
+        old_tau = tau_at(it - check_every) if it >= 2 * check_every else None
+        if settled(tau, old_tau, it):
+            reason = "converged"
+        old_tau = tau
+    while reason != "converged" and backend.iteration < max_steps:
+        n = min(check_every, max_steps - backend.iteration)
+        state = sampler.run_mcmc(state, n, progress=progress, skip_initial_state_check=True)
+        if path is not None:
+            _save_checkpoint(path, backend, state, meta)
+        tau = tau_at(backend.iteration)
+        if settled(tau, old_tau, backend.iteration):
+            reason = "converged"
+            break
+        old_tau = tau
+    steps = backend.iteration
+    if tau is None or not np.all(np.isfinite(tau)):
+        tau = np.full(ndim, np.nan)
+    tau_max = float(np.nanmax(tau)) if np.any(np.isfinite(tau)) else float(steps)
+    burn = min(int(math.ceil(burn_in_tau * tau_max)), steps - 1)
+    chain = backend.get_chain(discard=burn)  # (steps, walkers, ndim)
+    log_prob = backend.get_log_prob(discard=burn)
+    taus = ", ".join(f"{n} {t:.1f}" for n, t in zip(log_post.names, tau, strict=True))
+    why = (f"chain >= {tau_multiple:g} tau and tau settled" if reason == "converged"
+           else f"step budget {max_steps} reached")
+    message = (f"{steps} steps x {n_walkers} walkers ({why}); tau = {taus}; discarded {burn} "
+               f"steps (>= {burn_in_tau:g} tau) as burn-in")
+    if reason != "converged":
+        warnings.warn(f"the chain did not reach {tau_multiple:g} autocorrelation times in "
+                      f"{max_steps} steps ({message})", stacklevel=2)
+    run = {"steps": steps, "n_walkers": n_walkers, "burn_in": burn, "tau": tau.tolist(),
+           "stopping": reason, "message": message,
+           "acceptance": float(np.mean(backend.accepted) / max(steps, 1)),
+           "wall_time_s": time.perf_counter() - wall, "likelihood_calls": log_post.calls,
+           "noise": noise, **start_info}
+    return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
+                     parameters=tuple(operator.parameters), run=run,
+                     truth=data.truth, priors=log_post.priors)

@@ -1,0 +1,204 @@
+"""Priors, the emcee posterior, checkpoints and resume, ArviZ summaries, Laplace."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from bayesart.estimation import Dataset
+from bayesart.estimation.data import add_noise
+from bayesart.estimation.linear import LinearOperator
+from bayesart.posterior import (
+    LogNormal,
+    LogUniform,
+    Normal,
+    Priors,
+    TruncatedNormal,
+    Uniform,
+    laplace,
+    sample_posterior,
+)
+from bayesart.posterior.priors import prior_from_dict
+
+NOISE = {"displacement": 0.04, "velocity": 0.25}
+TRUTH = np.array([2.0, -1.0])
+
+
+@pytest.fixture
+def toy(rng):
+    Gu = 0.3 * rng.standard_normal((6, 3, 2, 2))
+    Gv = 0.2 * rng.standard_normal((8, 3, 2, 2))
+    return LinearOperator(Gu, Gv, parameters=("a", "b"))
+
+
+@pytest.mark.parametrize("prior", [Uniform(1.0, 3.0), LogUniform(0.2, 10.0), Normal(1.0, 2.0),
+                                   LogNormal(0.5, 0.4), TruncatedNormal(1.0, 2.0, 0.0, 4.0)])
+def test_priors_are_normalized_and_their_quantiles_invert_the_density(prior, rng):
+    from scipy import integrate
+
+    lo, hi = prior.support
+    a, b = (float(v) for v in prior.ppf(np.array([1e-9, 1 - 1e-9])))
+    lo, hi = max(lo, a), min(hi, b)
+    mass, _ = integrate.quad(lambda x: math.exp(prior.logpdf(x)), lo, hi, limit=200)
+    assert mass == pytest.approx(1.0, abs=1e-6)
+    q = np.array([0.1, 0.5, 0.9])
+    for qi, x in zip(q, prior.ppf(q), strict=True):
+        cdf, _ = integrate.quad(lambda t: math.exp(prior.logpdf(t)), lo, x, limit=200)
+        assert cdf == pytest.approx(qi, abs=1e-6)
+    x = prior.sample(rng, 4000)
+    assert np.all(prior.contains(x))
+    assert prior.logpdf(hi + 1.0) == -np.inf or not math.isfinite(prior.support[1])
+    # the curvature is -d2 log pi / dx2: central differences
+    x0 = float(prior.ppf(0.4))
+    h = 1e-4 * max(abs(x0), 1.0)
+    fd = -(prior.logpdf(x0 + h) - 2 * prior.logpdf(x0) + prior.logpdf(x0 - h)) / h**2
+    assert prior.curvature(x0) == pytest.approx(float(fd), rel=1e-4, abs=1e-6)
+
+
+def test_plan_tables_become_priors_and_bad_ones_are_named():
+    p = prior_from_dict("G_s", {"kind": "uniform", "low": 3e6, "high": 1.5e7})
+    assert p == Uniform(3e6, 1.5e7)
+    with pytest.raises(ValueError, match=r"prior `G_s.kind` must be one of"):
+        prior_from_dict("G_s", {"kind": "beta"})
+    with pytest.raises(ValueError, match="prior `alpha` \\(log-uniform\\) needs `high`"):
+        prior_from_dict("alpha", {"kind": "log-uniform", "low": 0.2})
+    with pytest.raises(ValueError, match="prior `alpha`: needs 0 < low < high"):
+        prior_from_dict("alpha", {"kind": "log-uniform", "low": 0.0, "high": 1.0})
+    with pytest.raises(ValueError, match="unknown key `mean`"):
+        prior_from_dict("G_s", {"kind": "uniform", "low": 1, "high": 2, "mean": 1})
+    with pytest.raises(ValueError, match="has no mass"):
+        TruncatedNormal(0.0, 1.0, 50.0, 60.0)
+    with pytest.raises(ValueError, match=r"starting point a = 5.0 is outside"):
+        Priors({"a": Uniform(0, 1)}).check_start([5.0])
+
+
+def _conjugate(toy, rng):
+    data = Dataset(add_noise(toy.predict(TRUTH), NOISE, rng), dict(NOISE))
+    mu, sd = np.array([1.0, 0.0]), np.array([1.5, 2.0])
+    priors = Priors({"a": Normal(mu[0], sd[0]), "b": Normal(mu[1], sd[1])})
+    Gu, Gv = toy.Gu.reshape(-1, 2), toy.Gv.reshape(-1, 2)
+    H = Gu.T @ Gu / NOISE["displacement"] + Gv.T @ Gv / NOISE["velocity"] + np.diag(1 / sd**2)
+    g = (Gu.T @ data.measurements.displacement.ravel() / NOISE["displacement"]
+         + Gv.T @ data.measurements.velocity.ravel() / NOISE["velocity"] + mu / sd**2)
+    cov = np.linalg.inv(H)
+    return data, priors, cov @ g, cov
+
+
+def test_conjugate_posterior_equals_the_closed_form(toy, rng):
+    data, priors, mean, cov = _conjugate(toy, rng)
+    post = sample_posterior(toy, data, priors, n_walkers=16, max_steps=20000, check_every=500,
+                            seed=3)
+    assert post.run["stopping"] == "converged", post.run["message"]
+    diag = post.diagnostics()
+    sd = np.sqrt(np.diag(cov))
+    for i, p in enumerate(("a", "b")):
+        mc_error = sd[i] / math.sqrt(diag["ess_bulk"][p])
+        assert abs(post.mean[p] - mean[i]) < 4 * mc_error, p
+        # the sd of a sample sd is about sd / sqrt(2 ess)
+        assert post.sd[p] == pytest.approx(sd[i], rel=4 / math.sqrt(2 * diag["ess_bulk"][p]))
+    emp = np.cov(post.draws.T)
+    rho, rho0 = emp[0, 1] / math.sqrt(emp[0, 0] * emp[1, 1]), cov[0, 1] / sd.prod()
+    assert abs(rho - rho0) < 4 / math.sqrt(min(diag["ess_bulk"].values()))
+    lap = laplace(toy, data, priors)
+    np.testing.assert_allclose(lap.mode, mean, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(lap.cov, cov, rtol=1e-8)
+    ci = post.interval(0.95, "eti")
+    for i, p in enumerate(("a", "b")):
+        lo, hi = mean[i] - 1.959964 * sd[i], mean[i] + 1.959964 * sd[i]
+        assert ci[p][0] == pytest.approx(lo, abs=0.1 * sd[i])
+        assert ci[p][1] == pytest.approx(hi, abs=0.1 * sd[i])
+
+
+@pytest.mark.slow
+def test_unknown_noise_marginal_and_sampled_agree(toy, rng):
+    data, priors, _, _ = _conjugate(toy, rng)
+    unknown = Dataset(data.measurements, {"displacement": math.nan, "velocity": math.nan})
+    with pytest.raises(ValueError, match="'known' needs a positive variance"):
+        sample_posterior(toy, unknown, priors, noise="known")
+    m = sample_posterior(toy, unknown, priors, noise="marginal", n_walkers=16, seed=1)
+    s = sample_posterior(toy, unknown, priors, noise="sample", n_walkers=16, seed=1)
+    assert s.names[2:] == ("log_var_displacement", "log_var_velocity")
+    for p in ("a", "b"):  # the same posterior of theta, within Monte-Carlo error
+        se = math.hypot(m.sd[p] / math.sqrt(m.diagnostics(warn=False)["ess_bulk"][p]),
+                        s.sd[p] / math.sqrt(s.diagnostics(warn=False)["ess_bulk"][p]))
+        assert abs(m.mean[p] - s.mean[p]) < 4 * se, p
+        assert m.sd[p] == pytest.approx(s.sd[p], rel=0.15)
+    # the sampled variances straddle the truth
+    for name, key in (("log_var_displacement", "displacement"), ("log_var_velocity", "velocity")):
+        z = (s.mean[name] - math.log(NOISE[key])) / s.sd[name]
+        assert abs(z) < 4, name
+
+
+class _Killed(Exception):
+    pass
+
+
+class _Dies:
+    """The toy operator, killed after a number of predictions (a SIGKILL stand-in)."""
+
+    def __init__(self, op, after):
+        self.op, self.after, self.calls = op, after, 0
+        self.parameters = op.parameters
+
+    def predict(self, theta):
+        return self.op.predict(theta)
+
+    def weighted_sum_of_squares_batch(self, thetas, data, weights):
+        self.calls += len(np.atleast_2d(thetas))
+        if self.calls > self.after:
+            raise _Killed
+        return self.op.weighted_sum_of_squares_batch(thetas, data, weights)
+
+    def jacobian(self, theta):
+        return self.op.jacobian(theta)
+
+
+@pytest.mark.filterwarnings("ignore:the chain did not reach")
+def test_a_killed_run_resumes_to_the_uninterrupted_chain(toy, rng, tmp_path):
+    data, priors, _, _ = _conjugate(toy, rng)
+    kw = {"n_walkers": 8, "max_steps": 3000, "check_every": 400, "seed": 5}
+    whole = sample_posterior(toy, data, priors, **kw)
+    ck = tmp_path / "chain.h5"
+    with pytest.raises(_Killed):  # dies in the fourth chunk, after three checkpoints
+        # (two batched sums per step of 8 walkers, one per modality)
+        sample_posterior(_Dies(toy, after=2 * 8 * 1500), data, priors, checkpoint=ck, **kw)
+    resumed = sample_posterior(toy, data, priors, checkpoint=ck, **kw)
+    assert resumed.run["start"] == "checkpoint" and resumed.run["iteration"] == 1200
+    np.testing.assert_array_equal(resumed.chain, whole.chain)
+    np.testing.assert_array_equal(resumed.log_prob, whole.log_prob)
+    # a corrupt checkpoint is reported and the run starts afresh, to the same chain
+    ck.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+    with pytest.warns(UserWarning, match="unreadable"):
+        again = sample_posterior(toy, data, priors, checkpoint=ck, **kw)
+    np.testing.assert_array_equal(again.chain, whole.chain)
+
+
+@pytest.mark.filterwarnings("ignore:the chain did not reach")
+def test_posterior_results_write_netcdf_and_plots(toy, rng, tmp_path):
+    data, priors, _, cov = _conjugate(toy, rng)
+    post = sample_posterior(toy, data, priors, n_walkers=8, max_steps=2000, seed=2)
+    table = post.summary()
+    assert {"mean", "sd", "ess_bulk", "ess_tail", "r_hat", "mcse_mean"} <= set(table.columns)
+    assert post.map["a"] == pytest.approx(post.mean["a"], abs=4 * post.sd["a"])
+    import arviz as az
+
+    back = az.from_netcdf(post.to_netcdf(tmp_path / "posterior.nc"))
+    np.testing.assert_array_equal(back["posterior"]["a"].values, post.chain[:, :, 0].T)
+    paths = post.plot(tmp_path / "plots", marks={"MLE": {"a": 2.0, "b": -1.0}}, crlb=cov,
+                      center=TRUTH)
+    assert sorted(p.name for p in paths) == ["marginals.png", "pair.png", "trace.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
+    with pytest.raises(ValueError, match="`kind` must be 'hdi' or 'eti'"):
+        post.interval(0.9, "central")
+
+
+def test_a_short_chain_warns_and_says_what_was_done(toy, rng):
+    data, priors, _, _ = _conjugate(toy, rng)
+    with pytest.warns(UserWarning, match="did not reach 50 autocorrelation times"):
+        post = sample_posterior(toy, data, priors, n_walkers=8, max_steps=100, check_every=50)
+    assert post.run["stopping"] == "max_steps" and "burn-in" in post.run["message"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(UserWarning, match="posterior not converged"):
+            post.diagnostics()
