@@ -161,3 +161,21 @@ def test_bad_arguments_are_named(models_dir):
         ReducedOperator.build(scene, tol=0.0)
     with pytest.raises(ValueError, match="unknown option 'n_snapshots'"):
         ReducedOperator.build(scene, n_snapshots=3)
+
+
+@pytest.mark.slow
+def test_a_truncated_operator_is_an_earlier_greedy_step_and_stays_certified(rom, rng):
+    same = rom.truncated()
+    theta = _random_theta(rng, 1)[0]
+    np.testing.assert_array_equal(same.predict(theta).displacement, rom.predict(theta).displacement)
+    half = rom.truncated(size=rom.size // 2)
+    full = rom.full_order.predict(theta)
+    e_half = _relative(half.predict(theta).displacement, full.displacement)
+    e_full = _relative(rom.predict(theta).displacement, full.displacement)
+    assert e_full < e_half <= half.error_bound(theta).displacement
+    few = rom.truncated(eim_terms=rom.n_terms // 2)
+    assert few.n_terms == rom.n_terms // 2
+    with pytest.raises(ValueError, match="not certified"):
+        few.error_bound(theta)
+    with pytest.raises(ValueError, match=r"`size` must be in \[1, "):
+        rom.truncated(size=0)

@@ -15,8 +15,9 @@ A run goes in chunks of ``check_every`` steps. After each chunk the chain is
 written to the checkpoint (HDF5, through a temporary file and a rename, so a
 kill leaves the previous checkpoint whole) together with the random state,
 and the integrated autocorrelation time tau is estimated; the run stops when
-the chain is at least ``tau_multiple`` tau long and tau has settled to 1 %, or
-when ``max_steps`` is reached. Burn-in of ``ceil(burn_in_tau * tau)`` steps is
+the chain is at least ``tau_multiple`` tau long, tau has settled to 1 % and the
+draws after burn-in pass r_hat <= 1.01 and ess_bulk >= 400 (the walkers taken
+as chains), or when ``max_steps`` is reached. Burn-in of ``ceil(burn_in_tau * tau)`` steps is
 discarded. A killed run started again with the same arguments resumes from
 its checkpoint and gives the chain an uninterrupted run would have given.
 """
@@ -37,7 +38,7 @@ import numpy as np
 
 from ..estimation.data import MODALITIES, Dataset
 from .priors import Priors
-from .results import Posterior
+from .results import ESS_MIN, RHAT_MAX, Posterior
 
 __all__ = ["NOISE_MODES", "LogPosterior", "sample_posterior"]
 
@@ -86,6 +87,8 @@ class LogPosterior:
     def _sums(self, T: np.ndarray) -> np.ndarray:
         """||y - a||^2 per modality for each row, shape (n, 2)."""
         op, m = self.op, self.data.measurements
+        if hasattr(op, "sums_of_squares_batch"):
+            return op.sums_of_squares_batch(T, m)
         if hasattr(op, "weighted_sum_of_squares_batch"):
             return np.column_stack([op.weighted_sum_of_squares_batch(T, m, w)
                                     for w in ((1.0, 0.0), (0.0, 1.0))])
@@ -124,6 +127,16 @@ class LogPosterior:
                 ll -= 0.5 * (S[:, j] * np.exp(-lv) + n * (lv + math.log(2 * math.pi)))
         out[ok] = lp[ok] + ll
         return out
+
+
+def _diagnostics_pass(chain: np.ndarray) -> bool:
+    """r_hat <= 1.01 and ess_bulk >= 400 for every coordinate (walkers as chains)."""
+    from arviz_stats.base import array_stats
+
+    x = np.transpose(chain, (1, 0, 2))  # (walkers, steps, ndim)
+    rhat = array_stats.rhat(x, chain_axis=0, draw_axis=1)
+    ess = array_stats.ess(x, chain_axis=0, draw_axis=1, method="bulk")
+    return bool(np.all(rhat <= RHAT_MAX) and np.all(ess >= ESS_MIN))
 
 
 def _digest(*parts) -> str:
@@ -321,9 +334,12 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         return emcee.autocorr.integrated_time(chain, tol=0, quiet=True)
 
     def settled(tau, old_tau, it) -> bool:
-        return bool(old_tau is not None and np.all(np.isfinite(tau))
-                    and it >= tau_multiple * np.max(tau)
-                    and np.all(np.abs(old_tau - tau) < 0.01 * tau))
+        if not (old_tau is not None and np.all(np.isfinite(tau))
+                and it >= tau_multiple * np.max(tau)
+                and np.all(np.abs(old_tau - tau) < 0.01 * tau)):
+            return False
+        burn = int(math.ceil(burn_in_tau * np.max(tau)))
+        return _diagnostics_pass(backend.get_chain()[burn:it])
 
     reason, tau, old_tau = "max_steps", None, None
     if resumed is not None:  # redo the checks an uninterrupted run made at this point
@@ -351,7 +367,8 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
     chain = backend.get_chain(discard=burn)  # (steps, walkers, ndim)
     log_prob = backend.get_log_prob(discard=burn)
     taus = ", ".join(f"{n} {t:.1f}" for n, t in zip(log_post.names, tau, strict=True))
-    why = (f"chain >= {tau_multiple:g} tau and tau settled" if reason == "converged"
+    why = (f"chain >= {tau_multiple:g} tau, tau settled, r_hat <= {RHAT_MAX}, ess_bulk >= "
+           f"{ESS_MIN}" if reason == "converged"
            else f"step budget {max_steps} reached")
     message = (f"{steps} steps x {n_walkers} walkers ({why}); tau = {taus}; discarded {burn} "
                f"steps (>= {burn_in_tau:g} tau) as burn-in")

@@ -171,6 +171,47 @@ class ReducedOperator:
             self._full_order = FullOrderOperator(self.scene, self.parameters)
         return self._full_order
 
+    def truncated(self, size: int | None = None, eim_terms: int | None = None
+                  ) -> ReducedOperator:
+        """The reduced operator on the first ``size`` basis vectors and ``eim_terms`` EIM terms.
+
+        The greedy basis and the EIM are hierarchical, so this is exactly the
+        operator an earlier greedy step (and a shorter EIM) would have given; it
+        is the cheap end of the fidelity ladder. With fewer EIM terms the error
+        bound is not certified and :meth:`error_bound` refuses.
+        """
+        R, Q = self.size, self.n_terms
+        size = R if size is None else int(size)
+        q = Q if eim_terms is None else int(eim_terms)
+        if not 1 <= size <= R:
+            raise ValueError(f"`size` must be in [1, {R}], but got {size}")
+        if not 1 <= q <= Q or (q != Q and not self._alpha_free):
+            raise ValueError(f"`eim_terms` must be in [1, {Q}] (alpha free) or {Q}, but got {q}")
+        a = dict(self._a)
+        r = size
+        a["A_base"] = a["A_base"][:r, :r]
+        a["A_terms"] = a["A_terms"][:q, :r, :r]
+        a["f"] = a["f"][:r]
+        a["P"] = a["P"][:, :r, :r]
+        a["Cu"] = a["Cu"][:, :r]
+        if "M" in a:
+            a["M"] = a["M"][:, :, :r]
+        a["V"] = a["V"][:, :r]
+        if self._alpha_free:
+            a["eim_B"], a["eim_d2"] = a["eim_B"][:q, :q], a["eim_d2"][:q]
+        # Gram matrix ordered [f | K_0 V | K_1 V ... | P_0 V | ...]: keep the kept pieces
+        keep = [0]
+        for k in range(1 + q):
+            keep += list(range(1 + k * R, 1 + k * R + r))
+        start = 1 + (1 + Q) * R
+        for i in range(len(a["P"])):
+            keep += list(range(start + i * R, start + i * R + r))
+        a["gram"] = a["gram"][np.ix_(keep, keep)]
+        if q != Q:
+            a["eim_error"] = np.array(np.nan)
+        report = dict(self.report, basis_size=r, eim_terms=q if self._alpha_free else 0)
+        return type(self)(self.scene, self.parameters, a, report, self.backend)
+
     # --- sizes ---------------------------------------------------------------------
     @property
     def size(self) -> int:
@@ -322,6 +363,9 @@ class ReducedOperator:
         error of ``a``. The output bounds multiply by the norms of the output
         maps.
         """
+        if not np.isfinite(float(self._a["eim_error"])):
+            raise ValueError("this operator keeps fewer EIM terms than were built "
+                             "(`truncated`): its error bound is not certified")
         c, G_s = self._coefficients(theta)
         Z = self.states(theta)
         r, ns = Z.shape
@@ -466,13 +510,31 @@ class ReducedOperator:
         return T
 
     def _quadratic_batch(self, T, H, g) -> np.ndarray:
-        """z^T H z - 2 g^T z for the states z of each row of T."""
+        """z^T H z - 2 g^T z for the states z of each row of T (H, g: one form, or stacked)."""
+        single = np.ndim(g) == 1
+        H = np.ascontiguousarray(H[None] if single else H)
+        g = np.ascontiguousarray(g[None] if single else g)
         if self.backend == "numpy":
             C = self._coefficients_batch(T)
-            return _quadratic_batch_numpy(self.A_base, self.A_terms, self.f, self.P, C, H, g)
-        G_s, alpha = self._columns(T)
-        return _quadratic_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B,
-                                      self.A_base, self.A_terms, self.f, self.P, H, g)
+            out = _quadratic_batch_numpy(self.A_base, self.A_terms, self.f, self.P, C, H, g)
+        else:
+            G_s, alpha = self._columns(T)
+            out = _quadratic_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B,
+                                         self.A_base, self.A_terms, self.f, self.P, H, g)
+        return out[:, 0] if single else out
+
+    def sums_of_squares_batch(self, thetas, data: Measurements) -> np.ndarray:
+        """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``: shape (n, 2).
+
+        One states computation per row serves both (one numba call).
+        """
+        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
+        T = self._rows(thetas)
+        out = self._quadratic_batch(T, np.stack([Hu, Hv]), np.stack([gu, gv])) + [cu, cv]
+        small = np.flatnonzero((out[:, 0] < CANCELLATION * cu) | (out[:, 1] < CANCELLATION * cv))
+        for i in small:  # see `sum_of_squares`
+            out[i] = self._direct_sums(T[i], data)
+        return out
 
     def residual(self, theta, data: Measurements) -> np.ndarray:
         """Data minus prediction, all entries (displacements first), for least squares."""
@@ -653,21 +715,25 @@ def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, Cu, disp_coef,
 
 
 def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
-    out = np.empty(len(C))
+    """z^T H_m z - 2 g_m^T z for each row of C (states z) and each form m: shape (n, m)."""
+    out = np.empty((len(C), len(H)))
     for n, c in enumerate(C):
         z = _states_numpy(A_base, A_terms, f, P, c).T.ravel()
-        out[n] = z @ H @ z - 2 * g @ z
+        for m in range(len(H)):
+            out[n, m] = z @ H[m] @ z - 2 * g[m] @ z
     return out
 
 
 @numba.njit(cache=True)
 def _quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, H, g):
     n_theta = G_s.shape[0]
-    out = np.empty(n_theta)
+    n_forms = H.shape[0]
+    out = np.empty((n_theta, n_forms))
     c = np.empty(d2.shape[0])
     for n in range(n_theta):
         _eim_numba(G_s[n], alpha[n], G_0, d2, B, c)
         Z = _states_numba(A_base, A_terms, f, P, c)
         z = Z.T.copy().ravel()
-        out[n] = z @ (H @ z) - 2.0 * (g @ z)
+        for m in range(n_forms):
+            out[n, m] = z @ (H[m] @ z) - 2.0 * (g[m] @ z)
     return out
