@@ -36,7 +36,7 @@ def _bench(args) -> int:
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name
     report = run_bench(scene, out, repeats=args.repeats, rom_tests=args.rom_tests,
-                       rom_tol=args.rom_tol)
+                       rom_tol=args.rom_tol, ladder=not args.no_ladder)
     for line in report["lines"]:
         print(line)
     print(f"wrote {out / 'bench.json'}")
@@ -64,6 +64,32 @@ def _reduce(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    from .plan import PLAN_SCHEMA, load_plan
+    from .run import run_plan
+
+    plan_sections = {"parameters", *PLAN_SCHEMA}
+    scene_sets, plan_sets = [], {}
+    for text in args.set:
+        key, value = parse_override(text)
+        if key.split(".")[0] in plan_sections:
+            plan_sets[key] = value
+        else:
+            scene_sets.append(text)
+    plan = load_plan(args.plan, plan_sets)
+    args.set = scene_sets
+    scene = _scene(args)
+    out = Path(args.out) if args.out else Path("out") / scene.name / plan.name
+    print(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
+    summary = run_plan(scene, plan, out, resume=args.resume)
+    inside = summary["truth_inside_95"]
+    print("truth inside the 95 % intervals: " + "; ".join(
+        f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"
+        for p, v in inside.items()))
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``bayesart`` command."""
     parser = argparse.ArgumentParser(prog="bayesart", description=__doc__)
@@ -86,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the full-order one (0: no reduced-operator figures)")
     p.add_argument("--rom-tol", type=float, default=1e-6,
                    help="greedy target of the reduced operator (default 1e-6)")
+    p.add_argument("--no-ladder", action="store_true",
+                   help="skip the fidelity ladder (error vs time against a fine full-order model)")
     p.set_defaults(func=_bench)
     p = sub.add_parser("reduce", help="build (or load) the reduced-order operator and report it")
     scene_args(p)
@@ -94,6 +122,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tol", type=float, default=1e-6,
                    help="greedy target: bound on the relative energy error (default 1e-6)")
     p.set_defaults(func=_reduce)
+    p = sub.add_parser("run", help="run an inference plan on a scene (the main job)")
+    p.add_argument("scene", help="scene file (TOML), e.g. models/coronary.toml")
+    p.add_argument("plan", help="inference plan (TOML), e.g. inference/posterior.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene or plan key, e.g. --set sampler.walkers=64 "
+                        "--set measurements.snr_db_velocity=20")
+    p.add_argument("--out", help="output folder (default out/<scene name>/<plan name>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoint of an interrupted run in the output folder")
+    p.set_defaults(func=_run)
     return parser
 
 

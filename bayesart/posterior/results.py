@@ -273,6 +273,14 @@ def laplace(operator, data, priors, noise: dict[str, float] | None = None,
                       bounds=[(0, 1)] * len(x0), options={"xatol": 1e-10, "fatol": 1e-12,
                                                           "maxfev": 4000})
     mode = lo + res.x * scale
+    edge = [p for p, s in zip(operator.parameters, res.x, strict=True) if min(s, 1 - s) < 1e-6]
+    if edge:
+        raise ValueError(f"the Laplace approximation is not defined: the posterior mode lies on "
+                         f"the prior's bound in {', '.join(edge)}")
     crb = cramer_rao(operator, mode, noise)
     H = crb.information + priors.curvature(mode)
+    ev = np.linalg.eigvalsh(0.5 * (H + H.T))
+    if ev[0] <= 1e-12 * abs(ev[-1]):
+        raise ValueError("the Laplace approximation is not defined: the curvature of the "
+                         f"log-posterior at its mode is not positive definite ({crb.message})")
     return Laplace(mode=mode, cov=np.linalg.inv(H), parameters=tuple(operator.parameters))

@@ -138,12 +138,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
 }
 
 
-def _check_value(key: str, spec: Field, value: Any) -> Any:
-    """Check one value against its field; return it normalized."""
+def _check_value(key: str, spec: Field, value: Any, what: str = "scene") -> Any:
+    """Check one value against its field; return it normalized (errors say ``what`` key)."""
 
     def fail(extra: str = "") -> ValueError:
         return ValueError(
-            f"scene key `{key}` must be {spec.allowed()}{extra}, but got {value!r}"
+            f"{what} key `{key}` must be {spec.allowed()}{extra}, but got {value!r}"
         )
 
     def number(v: Any) -> float:

@@ -1,0 +1,190 @@
+"""Inference plans (TOML in ``inference/``): free parameters and priors, noise, estimators, sampler.
+
+A plan is data: loading one parses and validates it and executes nothing. Every
+key has a type, a default and an allowed range; a bad value is a ``ValueError``
+naming the key, the allowed values and the value received.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .estimation.estimators import METHODS
+from .posterior.priors import Priors, prior_from_dict
+from .scene.schema import Field, _check_value
+
+__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "Plan", "load_plan"]
+
+PLAN_KINDS = ("posterior",)
+
+PLAN_SCHEMA: dict[str, dict[str, Field]] = {
+    "plan": {
+        "name": Field("str", "plan"),
+        "description": Field("str", ""),
+        "kind": Field("str", "posterior", choices=PLAN_KINDS),
+    },
+    "data": {
+        "source": Field("str", "finer", choices=("finer", "same"),
+                        doc="data from a finer full-order model, or from the inverting one"),
+        "seed": Field("int", 1, low=0, doc="seed of the noise"),
+        "snr_db_velocity": Field("float", None, doc="the scene's value when absent"),
+        "snr_db_displacement": Field("float", None, doc="the scene's value when absent"),
+    },
+    "noise": {
+        "treatment": Field("str", "known", choices=("known", "marginal", "sample")),
+    },
+    "estimators": {
+        "grid": Field("int", 9, low=2, high=200, doc="start-point grid per parameter"),
+    },
+    "sampler": {
+        "walkers": Field("int", 32, low=4, high=10**4),
+        "max_steps": Field("int", 20000, low=1, high=10**8),
+        "check_every": Field("int", 500, low=1, high=10**7),
+        "tau_multiple": Field("float", 50.0, low=0.0, low_open=True),
+        "burn_in_tau": Field("float", 2.0, low=2.0),
+        "ball": Field("float", 0.1, low=0.0, low_open=True),
+        "seed": Field("int", 0, low=0),
+    },
+    "reduced": {
+        "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
+    },
+}
+DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated inference plan.
+
+    Attributes
+    ----------
+    values : dict
+        ``{section: {key: value}}`` with every key of :data:`PLAN_SCHEMA`, plus
+        ``estimators.methods``.
+    priors : Priors
+        One prior per free parameter, in the plan's order.
+    source : str or None
+        The file it came from.
+    """
+
+    values: dict[str, dict[str, Any]]
+    priors: Priors
+    source: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The plan's name."""
+        return self.values["plan"]["name"]
+
+    @property
+    def parameters(self) -> tuple[str, ...]:
+        """The free parameters."""
+        return self.priors.parameters
+
+    def as_dict(self) -> dict[str, Any]:
+        """All values, with the priors as tables (for reports)."""
+        out = copy.deepcopy(self.values)
+        out["parameters"] = self.priors.as_dict()
+        return out
+
+
+def _validate(data: dict[str, Any]) -> Plan:
+    if not isinstance(data, dict):
+        raise ValueError(f"a plan must be a TOML table, but got {type(data).__name__}")
+    data = copy.deepcopy(data)
+    params = data.pop("parameters", None)
+    allowed = ("G_s", "alpha")
+    if not isinstance(params, dict) or not params:
+        raise ValueError("plan section [parameters] must give a prior for each free parameter "
+                         f"(a subset of {allowed}), e.g. G_s = {{kind = \"uniform\", low = 3e6, "
+                         "high = 1.5e7}")
+    bad = [k for k in params if k not in allowed]
+    if bad:
+        raise ValueError(f"plan key `parameters.{bad[0]}` is not a parameter; allowed: "
+                         f"{', '.join(allowed)}")
+    priors = Priors({k: prior_from_dict(f"parameters.{k}", v) for k, v in params.items()})
+    values: dict[str, dict[str, Any]] = {}
+    for section, fields in PLAN_SCHEMA.items():
+        given = data.pop(section, {})
+        if not isinstance(given, dict):
+            raise ValueError(f"plan key `{section}` must be a table such as [{section}], but got "
+                             f"{given!r}")
+        given = dict(given)
+        methods = given.pop("methods", None) if section == "estimators" else None
+        unknown = sorted(set(given) - set(fields))
+        if unknown:
+            keys = sorted(fields) + (["methods"] if section == "estimators" else [])
+            raise ValueError(f"unknown plan key `{section}.{unknown[0]}`; allowed keys in "
+                             f"[{section}] are {', '.join(keys)}")
+        out = {}
+        for key, spec in fields.items():
+            if key in given and given[key] is not None:
+                out[key] = _check_value(f"{section}.{key}", spec, given[key], what="plan")
+            else:
+                out[key] = spec.default
+        if section == "estimators":
+            out["methods"] = _methods(methods)
+        values[section] = out
+    if data:
+        bad = sorted(data)[0]
+        raise ValueError(f"unknown plan section `[{bad}]`; allowed sections are "
+                         + ", ".join(f"[{s}]" for s in ("parameters", *PLAN_SCHEMA)))
+    s = values["sampler"]
+    ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
+    if s["walkers"] < 2 * ndim:
+        raise ValueError(f"plan key `sampler.walkers` must be at least twice the number of "
+                         f"sampled coordinates ({2 * ndim}), but got {s['walkers']}")
+    return Plan(values, priors)
+
+
+def _methods(methods) -> list[str]:
+    if methods is None:
+        return list(DEFAULT_METHODS)
+    if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
+        raise ValueError(f"plan key `estimators.methods` must be a list of names from {METHODS}, "
+                         f"but got {methods!r}")
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ValueError(f"plan key `estimators.methods` must name methods from {METHODS}, but "
+                         f"got {bad[0]!r}")
+    return list(dict.fromkeys(methods))
+
+
+def load_plan(path: str | Path, overrides: dict[str, Any] | None = None) -> Plan:
+    """Load and validate an inference plan.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML plan (see ``inference/posterior.toml``); parsed as data.
+    overrides : dict, optional
+        Dotted keys and values, e.g. ``{"sampler.walkers": 64}``.
+
+    Returns
+    -------
+    Plan
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"plan file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"plan file {path} is not valid TOML: {exc}") from None
+    for key, value in (overrides or {}).items():
+        parts = key.split(".")
+        if len(parts) < 2:
+            raise ValueError(f"a plan override must look like `section.key=value`, but got "
+                             f"{key!r}")
+        node = data
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"plan override `{key}`: `{part}` is not a table")
+        node[parts[-1]] = value
+    plan = _validate(data)
+    return Plan(plan.values, plan.priors, str(path))

@@ -1,0 +1,201 @@
+"""``bayesart run SCENE PLAN``: data, classical estimates, Cramér-Rao bound and the posterior.
+
+For a posterior plan the run writes, in ``out``:
+
+- ``summary.json``: truth, estimates (per estimator: values, wall time,
+  evaluations), 95 % credible intervals (HDI and equal-tailed), posterior mean,
+  sd and MAP, the Cramér-Rao variances, sampler diagnostics (r_hat, ess_bulk,
+  ess_tail), the Laplace approximation and its difference to the samples,
+  what the sampler did, the reduced operator used and the timing;
+- ``data.npz`` (the dataset), ``chain.h5`` (the sampler checkpoint),
+  ``posterior.nc`` (ArviZ DataTree), ``trace.png``, ``pair.png``,
+  ``marginals.png``;
+- ``report.md``, which shows all of it with the plots.
+
+Every file is written through a temporary file and a rename. With ``resume``
+an existing checkpoint of the same run is continued; without it the run
+starts afresh.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cache import atomic_write_bytes
+from .io import write_json
+from .plan import Plan
+from .scene import Scene
+
+__all__ = ["run_plan"]
+
+
+def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
+             say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run ``plan`` on ``scene`` and write its results to ``out`` (see the module notes)."""
+    if plan.values["plan"]["kind"] != "posterior":  # pragma: no cover - one kind so far
+        raise ValueError(f"plan kind {plan.values['plan']['kind']!r} is not runnable yet")
+    return _run_posterior(scene, plan, Path(out), resume, say)
+
+
+def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> dict[str, Any]:
+    from .estimation import cramer_rao, estimate, simulate
+    from .posterior import laplace, sample_posterior
+    from .reduced import ReducedOperator
+
+    start = time.perf_counter()
+    timing: dict[str, float] = {}
+    v = plan.values
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / "chain.h5"
+    if not resume:
+        checkpoint.unlink(missing_ok=True)
+    priors = plan.priors
+    box = priors.box()
+    # --- the forward model ---------------------------------------------------------
+    t = time.perf_counter()
+    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
+                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    timing["reduced_operator_s"] = time.perf_counter() - t
+    say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms "
+        f"({'loaded from the cache' if 'cached_load_s' in rom.report else 'built'} in "
+        f"{timing['reduced_operator_s']:.1f} s)")
+    # --- data -----------------------------------------------------------------------
+    t = time.perf_counter()
+    d = v["data"]
+    snr = {k: d[f"snr_db_{k}"] for k in ("displacement", "velocity")
+           if d[f"snr_db_{k}"] is not None}
+    data = simulate(scene, seed=d["seed"], source=d["source"], snr_db=snr or None,
+                    operator=rom if d["source"] == "same" else None)
+    data.save(out / "data.npz")
+    timing["data_s"] = time.perf_counter() - t
+    truth = {p: data.truth[p] for p in plan.parameters}
+    say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
+        f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
+        f"[{timing['data_s']:.1f} s]")
+    # --- classical estimates and the bound -----------------------------------------------
+    estimates = {}
+    for method in v["estimators"]["methods"]:
+        est = estimate(rom, data, method=method, box=box, grid=v["estimators"]["grid"])
+        estimates[method] = {"value": est.as_dict(), "success": est.success,
+                             "message": est.message, "wall_time_s": est.wall_time_s,
+                             "evaluations": est.n_evaluations,
+                             "noise": {k: (x if math.isfinite(x) else None)
+                                       for k, x in est.noise.items()}}
+        say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.as_dict().items())
+            + f"  ({est.wall_time_s * 1e3:.0f} ms, {est.n_evaluations} evaluations)")
+    crb = cramer_rao(rom, [truth[p] for p in plan.parameters], data.noise)
+    crlb = {"identifiable": crb.identifiable, "message": crb.message,
+            "condition": crb.condition if math.isfinite(crb.condition) else None,
+            "variance": (dict(zip(plan.parameters, np.diag(crb.crlb).tolist(), strict=True))
+                         if crb.identifiable else None),
+            "information_share": {k: dict(zip(plan.parameters, s.tolist(), strict=True))
+                                  for k, s in crb.share.items()}}
+    # --- the posterior ---------------------------------------------------------------------
+    t = time.perf_counter()
+    s = v["sampler"]
+    post = sample_posterior(rom, data, priors, noise=v["noise"]["treatment"],
+                            n_walkers=s["walkers"], max_steps=s["max_steps"],
+                            check_every=s["check_every"], tau_multiple=s["tau_multiple"],
+                            burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
+                            seed=s["seed"], ball=s["ball"])
+    timing["sampling_s"] = time.perf_counter() - t
+    say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
+    diag = post.diagnostics()
+    hdi, eti = post.interval(0.95, "hdi"), post.interval(0.95, "eti")
+    noise_for_laplace = data.noise if v["noise"]["treatment"] == "known" else \
+        estimates.get("mle", {}).get("noise")
+    lap = {"message": "the Laplace approximation needs noise variances; there are none"}
+    if noise_for_laplace and all(x and x > 0 for k, x in noise_for_laplace.items()
+                                 if data.n_entries[k]):
+        try:
+            lap_fit = laplace(rom, data, priors, noise=noise_for_laplace,
+                              start=[post.map[p] for p in plan.parameters])
+            lap = {"mode": dict(zip(plan.parameters, lap_fit.mode.tolist(), strict=True)),
+                   "sd": dict(zip(plan.parameters, lap_fit.sd.tolist(), strict=True)),
+                   "difference": lap_fit.compare(post),
+                   "message": "the Laplace approximation at the posterior mode"}
+        except ValueError as exc:  # a mode on the prior's bound, or a flat direction
+            lap = {"message": str(exc)}
+        say(lap["message"])
+    post.to_netcdf(out / "posterior.nc")
+    marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
+    plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
+                      center=np.array([truth[p] for p in plan.parameters]))
+    timing["total_s"] = time.perf_counter() - start
+    inside = {p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1],
+                  "eti": eti[p][0] <= truth[p] <= eti[p][1]} for p in plan.parameters}
+    summary = {
+        "scene": scene.name, "plan": plan.as_dict(), "truth": truth,
+        "noise": data.noise, "snr_db": data.snr_db, "n_entries": data.n_entries,
+        "estimates": estimates,
+        "credible_intervals": {p: {"hdi95": list(hdi[p]), "eti95": list(eti[p])}
+                               for p in post.names},
+        "truth_inside_95": inside,
+        "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
+        "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
+        "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
+                             "training_bound": rom.report.get("training_bound"),
+                             "cache_file": rom.report.get("cache_file")},
+        "timing": timing,
+        "files": sorted(["summary.json", "report.md", "data.npz", "chain.h5", "posterior.nc"]
+                        + [p.name for p in plots]),
+    }
+    write_json(out / "summary.json", summary)
+    atomic_write_bytes(out / "report.md", _report(summary, post).encode())
+    say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
+    return summary
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else f"{x:.4g}"
+
+
+def _report(s: dict, post) -> str:
+    ps = list(s["truth"])
+    lines = [f"# Posterior of {', '.join(ps)}: scene `{s['scene']}`, plan "
+             f"`{s['plan']['plan']['name']}`", "",
+             f"Data: {s['plan']['data']['source']} model, SNR {s['snr_db']['velocity']:g} dB "
+             f"(velocity, {s['n_entries']['velocity']} values), {s['snr_db']['displacement']:g} "
+             f"dB (displacement, {s['n_entries']['displacement']} values); noise "
+             f"{s['plan']['noise']['treatment']}. Reduced operator: basis "
+             f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
+             "affine terms.", "",
+             "| | " + " | ".join(ps) + " |", "|---|" + "---|" * len(ps),
+             "| truth | " + " | ".join(_fmt(s["truth"][p]) for p in ps) + " |"]
+    for m, e in s["estimates"].items():
+        lines.append(f"| {m} ({e['wall_time_s'] * 1e3:.0f} ms) | "
+                     + " | ".join(_fmt(e["value"][p]) for p in ps) + " |")
+    lines.append("| posterior mean | " + " | ".join(_fmt(s["posterior_mean"][p]) for p in ps)
+                 + " |")
+    lines.append("| posterior sd | " + " | ".join(_fmt(s["posterior_sd"][p]) for p in ps) + " |")
+    lines.append("| 95 % HDI | " + " | ".join(
+        f"[{_fmt(s['credible_intervals'][p]['hdi95'][0])}, "
+        f"{_fmt(s['credible_intervals'][p]['hdi95'][1])}]" for p in ps) + " |")
+    lines.append("| 95 % equal-tailed | " + " | ".join(
+        f"[{_fmt(s['credible_intervals'][p]['eti95'][0])}, "
+        f"{_fmt(s['credible_intervals'][p]['eti95'][1])}]" for p in ps) + " |")
+    var = s["crlb"]["variance"]
+    lines.append("| Cramér-Rao sd at the truth | " + " | ".join(
+        _fmt(math.sqrt(var[p]) if var else None) for p in ps) + " |")
+    if "sd" in s["laplace"]:
+        lines.append("| Laplace sd | " + " | ".join(_fmt(s["laplace"]["sd"][p]) for p in ps)
+                     + " |")
+    d = s["diagnostics"]
+    lines.append("| r_hat | " + " | ".join(f"{d['r_hat'][p]:.4f}" for p in ps) + " |")
+    lines.append("| ess_bulk | " + " | ".join(f"{d['ess_bulk'][p]:.0f}" for p in ps) + " |")
+    inside = s["truth_inside_95"]
+    lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
+        f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
+        f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + ".",
+        f"Identifiability: {s['crlb']['message']}.",
+        f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
+        f"Sampler: {s['sampler']['message']}; acceptance {s['sampler']['acceptance']:.2f}.",
+        "", "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".", "",
+        "![marginals](marginals.png)", "", "![pair](pair.png)", "", "![trace](trace.png)", ""]
+    return "\n".join(lines)

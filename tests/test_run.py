@@ -1,0 +1,86 @@
+"""Inference plans and ``bayesart run``."""
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import COARSE
+
+from bayesart.cli import main
+from bayesart.plan import load_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAN = ROOT / "inference" / "posterior.toml"
+
+
+def test_the_default_plan_loads_with_its_priors():
+    plan = load_plan(PLAN)
+    assert plan.parameters == ("G_s", "alpha")
+    assert plan.priors["G_s"].support == (3e6, 1.5e7)
+    assert plan.priors["alpha"].kind == "log-uniform"
+    assert plan.values["sampler"]["walkers"] == 32
+    assert plan.values["estimators"]["methods"] == ["ls-nelder-mead", "ls-trust-region", "mle"]
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"sampler.walkers": 3}, r"plan key `sampler.walkers` must be an integer in \[4, 10000\], "
+                             r"but got 3"),
+    ({"noise.treatment": "guess"}, r"`noise.treatment` must be one of 'known', 'marginal', "
+                                   r"'sample', but got 'guess'"),
+    ({"estimators.methods": ["bfgs"]}, r"`estimators.methods` must name methods from"),
+    ({"sampler.speed": 1}, r"unknown plan key `sampler.speed`; allowed keys in \[sampler\]"),
+    ({"parameters.E": {"kind": "uniform", "low": 1, "high": 2}},
+     r"plan key `parameters.E` is not a parameter"),
+    ({"parameters.alpha": {"kind": "log-uniform", "low": -1, "high": 2}},
+     r"prior `parameters.alpha`: needs 0 < low < high"),
+    ({"reduced.tol": 2.0}, r"plan key `reduced.tol` must be a finite number in \(0, 1\)"),
+    ({"data.source": "measured"}, r"`data.source` must be one of 'finer', 'same'"),
+])
+def test_bad_plan_values_are_named(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_plan(PLAN, override)
+
+
+def test_a_plan_is_data(tmp_path):
+    # TOML has no code: a string that looks like code stays a string, and is refused by name
+    bad = tmp_path / "p.toml"
+    bad.write_text('[parameters]\nG_s = {kind = "uniform", low = 3e6, high = 1.5e7}\n'
+                   '[plan]\nkind = "__import__(\'os\').system(\'false\')"\n')
+    with pytest.raises(ValueError, match="plan key `plan.kind` must be one of 'posterior'"):
+        load_plan(bad)
+    (tmp_path / "q.toml").write_text("[plan\nname = 1")
+    with pytest.raises(ValueError, match="is not valid TOML"):
+        load_plan(tmp_path / "q.toml")
+    (tmp_path / "r.toml").write_text("[plan]\nname = 'x'\n")
+    with pytest.raises(ValueError, match=r"\[parameters\] must give a prior"):
+        load_plan(tmp_path / "r.toml")
+
+
+@pytest.mark.slow
+def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    args = ["run", str(ROOT / "models" / "coronary.toml"), str(PLAN), "--out", str(tmp_path),
+            *sets, "--set", "reduced.tol=1e-4", "--set", "data.source=same",
+            "--set", "sampler.walkers=16"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert f"report: {tmp_path / 'report.md'}" in out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("truth", "estimates", "credible_intervals", "posterior_mean", "crlb",
+                "diagnostics", "timing"):
+        assert key in s, key
+    for p in ("G_s", "alpha"):
+        lo, hi = s["credible_intervals"][p]["hdi95"]
+        assert lo < s["posterior_mean"][p] < hi
+        assert s["diagnostics"]["r_hat"][p] <= 1.01 and s["diagnostics"]["ess_bulk"][p] >= 400
+        assert s["crlb"]["variance"][p] > 0
+    assert set(s["estimates"]) == {"ls-nelder-mead", "ls-trust-region", "mle"}
+    assert all(e["wall_time_s"] > 0 and e["evaluations"] > 0 for e in s["estimates"].values())
+    for f in s["files"]:
+        assert (tmp_path / f).stat().st_size > 0, f
+    assert "![pair](pair.png)" in (tmp_path / "report.md").read_text()
+    # resume: the checkpoint of the finished run is complete, so the run ends at once
+    assert main([*args, "--resume"]) == 0
+    again = json.loads((tmp_path / "summary.json").read_text())
+    assert again["sampler"]["start"] == "checkpoint"
+    assert again["posterior_mean"] == s["posterior_mean"]
