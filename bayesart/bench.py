@@ -26,14 +26,21 @@ def median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return float(np.median(times)), times
 
 
+LADDER_MESH_FACTORS = (2.0, 1.5, 1.0)  # full-order rungs: element sizes x the scene's
+REFERENCE_FACTOR = 0.75  # the fine reference of the ladder (as the synthetic data's model)
+
+
 def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 50,
-              rom_tol: float = 1e-6, seed: int = 0) -> dict[str, Any]:
+              rom_tol: float = 1e-6, seed: int = 0, ladder: bool = True) -> dict[str, Any]:
     """Time set-up, stiffness refill (numba, NumPy), generic assembly, solid solve, FSI evaluation.
 
     With ``rom_tests`` > 0 also the reduced-order operator: offline build (or
     cached load), its error against the full-order operator and its bound at
-    ``rom_tests`` random parameters of the box, and its online speed.
-    Writes ``out/bench.json``; returns its content with printable ``lines``.
+    ``rom_tests`` random parameters of the box, and its online speed; with
+    ``ladder`` the error against a fine full-order reference and the time per
+    evaluation for full-order meshes and reduced operators of several sizes
+    (``ladder.png``). Writes ``out/bench.json``; returns its content with
+    printable ``lines``.
     """
     if repeats < 1:
         raise ValueError(f"`repeats` must be >= 1, but got {repeats}")
@@ -84,13 +91,106 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         f"{report['flow_dofs']} flow unknowns; set-up {setup:.1f} s, once)",
     ]
     if rom_tests:
-        _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
+        rom = _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
+        if ladder:
+            _bench_ladder(scene, op, rom, report, repeats, seed, out)
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report
 
 
+def _relative_errors(pred, ref) -> float:
+    """Largest relative error of the displacement and (when observed) the velocity."""
+    errs = [np.linalg.norm(pred.displacement - ref.displacement) / np.linalg.norm(ref.displacement)]
+    if ref.velocity.size:
+        errs.append(np.linalg.norm(pred.velocity - ref.velocity) / np.linalg.norm(ref.velocity))
+    return float(max(errs))
+
+
+def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeats: int,
+                  seed: int, out: Path, n_theta: int = 3) -> None:
+    """Error against a fine full-order reference and time per evaluation, per fidelity."""
+    import timeit
+
+    from .estimation.data import finer_scene
+    from .reduced.offline import DEFAULT_BOX
+
+    rng = np.random.default_rng(seed + 1)
+    box = DEFAULT_BOX
+    thetas = np.column_stack([rng.uniform(*box["G_s"], n_theta),
+                              np.exp(rng.uniform(*np.log(box["alpha"]), n_theta))])
+    start = time.perf_counter()
+    fine = FullOrderOperator(finer_scene(scene, REFERENCE_FACTOR))
+    refs = [fine.predict(t) for t in thetas]
+    report["ladder_reference"] = {"mesh_factor": REFERENCE_FACTOR,
+                                  "mesh_size": scene.values["mesh"]["size"] * REFERENCE_FACTOR,
+                                  "dofs": int(fine.solid.n_unknowns),
+                                  "time_s": (time.perf_counter() - start) / n_theta}
+    del fine
+    m = scene.values["mesh"]
+    rungs = []
+    for factor in LADDER_MESH_FACTORS:
+        fom = op if factor == 1.0 else FullOrderOperator(finer_scene(scene, factor))
+        t0 = time.perf_counter()
+        preds = [fom.predict(t) for t in thetas]
+        rungs.append({"model": "full-order", "mesh_size": m["size"] * factor,
+                      "basis_size": None, "eim_terms": None,
+                      "dofs": int(fom.solid.n_unknowns),
+                      "error": max(_relative_errors(p, r) for p, r in zip(preds, refs, strict=True)),
+                      "time_s": (time.perf_counter() - t0) / n_theta})
+    R, Q = rom.size, rom.n_terms
+    sizes = sorted({max(2, R // 8), max(2, R // 4), max(2, R // 2), R})
+    terms = sorted({max(1, Q // 4), max(1, Q // 2), Q}) if "alpha" in rom.parameters else [Q]
+    for q in terms:
+        for r in sizes:
+            sub = rom.truncated(size=r, eim_terms=q)
+            sub.predict(thetas[0])
+            t = float(np.median(timeit.repeat(lambda sub=sub: sub.predict(thetas[0]), number=200,
+                                              repeat=max(3, repeats)))) / 200
+            err = max(_relative_errors(sub.predict(th), ref)
+                      for th, ref in zip(thetas, refs, strict=True))
+            rungs.append({"model": "reduced", "mesh_size": m["size"], "basis_size": r,
+                          "eim_terms": q, "dofs": r, "error": err, "time_s": t})
+    report["ladder"] = rungs
+    report["lines"].append(f"fidelity ladder against the full-order model at {REFERENCE_FACTOR} x "
+                           f"the element size ({n_theta} theta):")
+    for g in rungs:
+        what = (f"full order, mesh {g['mesh_size']:.2f}" if g["model"] == "full-order" else
+                f"reduced, r = {g['basis_size']:3d}, EIM {g['eim_terms']:2d}")
+        report["lines"].append(f"  {what:28s} error {g['error']:.2e}  time {g['time_s']:.2e} s")
+    _plot_ladder(rungs, out / "ladder.png")
+
+
+def _plot_ladder(rungs: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    full = [g for g in rungs if g["model"] == "full-order"]
+    ax.loglog([g["time_s"] for g in full], [g["error"] for g in full], "ks-",
+              label="full order (mesh size)")
+    for g in full:
+        ax.annotate(f"h = {g['mesh_size']:.2g}", (g["time_s"], g["error"]), fontsize=7,
+                    xytext=(4, 4), textcoords="offset points")
+    for q in sorted({g["eim_terms"] for g in rungs if g["model"] == "reduced"}):
+        sel = [g for g in rungs if g["model"] == "reduced" and g["eim_terms"] == q]
+        ax.loglog([g["time_s"] for g in sel], [g["error"] for g in sel], "o-",
+                  label=f"reduced, {q} EIM terms (basis size grows)")
+    ax.set_xlabel("time per evaluation [s]")
+    ax.set_ylabel("max relative error vs fine full order")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)  # atomic: a kill never leaves half a plot
+
+
 def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: int,
-                   n_test: int, tol: float, seed: int) -> None:
+                   n_test: int, tol: float, seed: int):
     """Reduced-operator figures: accuracy and bound against ``op``, online speed."""
     import timeit
 
@@ -122,9 +222,12 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         return float(np.median(timeit.repeat(fn, number=n, repeat=max(3, repeats)))) / n
 
     t_predict = med(lambda: rom.predict(theta), number)
-    data = rom.predict(theta)
-    noise = {k: float(np.mean(v**2)) * 0.03 if v.size else 1.0  # ~15 dB
-             for k, v in (("displacement", data.displacement), ("velocity", data.velocity))}
+    from .estimation.data import add_noise, noise_variances
+
+    clean = rom.predict(theta)  # noisy data: a misfit near 0 would time the exact fallback
+    noise = noise_variances(clean, {"displacement": 15.0, "velocity": 15.0})
+    data = add_noise(clean, noise, rng)
+    noise = {k: v if v > 0 else 1.0 for k, v in noise.items()}
     batch = thetas[:32] if len(thetas) >= 32 else np.resize(thetas, (32, 2))
     t_ll = med(lambda: rom.log_likelihood_batch(batch, data, noise), 50) / len(batch)
     t_ll1 = med(lambda: rom.log_likelihood(theta, data, noise), number)
@@ -160,3 +263,4 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"  predict {t_predict * 1e6:.1f} us, log-likelihood {t_ll1 * 1e6:.1f} us, batched "
         f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster",
     ]
+    return rom

@@ -94,3 +94,12 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
     assert "reduced operator: basis" in capsys.readouterr().out
+    ladder = bench["ladder"]
+    assert {"mesh_size", "basis_size", "eim_terms", "error", "time_s"} <= set(ladder[0])
+    full = sorted((g for g in ladder if g["model"] == "full-order"), key=lambda g: -g["mesh_size"])
+    errors = [g["error"] for g in full]
+    assert len(full) == 3 and errors == sorted(errors, reverse=True)  # finer mesh, smaller error
+    reduced = sorted((g for g in ladder if g["model"] == "reduced"), key=lambda g: g["basis_size"])
+    assert reduced[-1]["error"] <= reduced[0]["error"]
+    assert reduced[-1]["time_s"] < full[-1]["time_s"]
+    assert (tmp_path / "ladder.png").stat().st_size > 0
