@@ -179,3 +179,23 @@ def test_a_truncated_operator_is_an_earlier_greedy_step_and_stays_certified(rom,
         few.error_bound(theta)
     with pytest.raises(ValueError, match=r"`size` must be in \[1, "):
         rom.truncated(size=0)
+
+
+@pytest.mark.slow
+def test_other_displacement_points_reuse_the_basis(rom, rng, tmp_path):
+    from bayesart.operators import FullOrderOperator
+
+    theta = _random_theta(rng, 1)[0]
+    ref = rom.predict(theta).displacement
+    same = rom.at_displacement_points(rom.displacement_points.T)
+    np.testing.assert_allclose(same.predict(theta).displacement, ref, rtol=1e-12,
+                               atol=1e-12 * np.abs(ref).max())
+    pts = rom.displacement_points.T[:12] * np.array([1.0, 1.0, 0.97])  # moved along the axis
+    np.savetxt(tmp_path / "u.csv", pts / rom.scene.unit, delimiter=",")
+    fom = FullOrderOperator(rom.scene.with_values(
+        {"measurements.displacement_points_file": str(tmp_path / "u.csv")}))
+    full = fom.predict(theta).displacement
+    other = rom.at_displacement_points(pts)
+    assert _relative(other.predict(theta).displacement, full) < 1e-4
+    with pytest.raises(ValueError, match="not certified"):
+        other.error_bound(theta)

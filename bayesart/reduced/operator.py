@@ -212,6 +212,29 @@ class ReducedOperator:
         report = dict(self.report, basis_size=r, eim_terms=q if self._alpha_free else 0)
         return type(self)(self.scene, self.parameters, a, report, self.backend)
 
+    def at_displacement_points(self, points: np.ndarray) -> ReducedOperator:
+        """The same reduced operator observing the displacement at other ``points`` (n, 3; m).
+
+        The basis is kept and only the observation rows C_u V are rebuilt (it
+        needs the full-order solid, set up on first use). The displacement bound
+        is not certified at the new points (its output norm is not recomputed):
+        :meth:`error_bound` refuses.
+        """
+        from ..measure import observation_matrix
+
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"`points` must be finite with shape (n, 3), but got {pts.shape}")
+        solid = self.full_order.solid
+        C = observation_matrix(solid.spaces.u, pts.T, what="displacement point")
+        a = dict(self._a)
+        a["Cu"] = np.ascontiguousarray(C.tocsr()[:, solid.free] @ a["V"])
+        a["displacement_points"] = pts
+        a["sigma_u"] = np.array(np.nan)
+        rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
+        rom._full_order = self._full_order
+        return rom
+
     # --- sizes ---------------------------------------------------------------------
     @property
     def size(self) -> int:
@@ -363,6 +386,9 @@ class ReducedOperator:
         error of ``a``. The output bounds multiply by the norms of the output
         maps.
         """
+        if not np.isfinite(float(self._a["sigma_u"])):
+            raise ValueError("this operator observes displacement points it was not built for "
+                             "(`at_displacement_points`): its error bound is not certified")
         if not np.isfinite(float(self._a["eim_error"])):
             raise ValueError("this operator keeps fewer EIM terms than were built "
                              "(`truncated`): its error bound is not certified")
