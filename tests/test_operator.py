@@ -30,9 +30,12 @@ def test_shapes_and_points_are_reproducible(homogeneous, models_dir):
     counts = np.histogram(m.displacement_points[:, 2], bins=5, range=(0, 13e-3))[0]
     assert counts.tolist() == [20] * 5
     m2 = op.predict(np.array([6e6, 2.0]))  # an array theta means the same as the mapping
-    # (threaded PARDISO reproduces a solve to round-off, not bit for bit)
-    np.testing.assert_allclose(m2.velocity, m.velocity, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(m2.displacement, m.displacement, rtol=1e-9, atol=1e-18)
+    # threaded PARDISO reproduces a solve to round-off of the whole field, not bit for bit:
+    # a small transverse component carries the round-off of the axial flow (seen: 2e-12 m/s
+    # on 0.5 m/s under load), so the absolute tolerance is relative to the field's size
+    for k in ("velocity", "displacement"):
+        a, b = getattr(m2, k), getattr(m, k)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10 * np.abs(b).max(), err_msg=k)
 
 
 def test_theta_is_validated(homogeneous):
