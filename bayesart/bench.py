@@ -94,6 +94,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         rom = _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
         if ladder:
             _bench_ladder(scene, op, rom, report, repeats, seed, out)
+        _bench_mle_bias(scene, rom, report)
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report
 
@@ -158,6 +159,48 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
                 f"reduced, r = {g['basis_size']:3d}, EIM {g['eim_terms']:2d}")
         report["lines"].append(f"  {what:28s} error {g['error']:.2e}  time {g['time_s']:.2e} s")
     _plot_ladder(rungs, out / "ladder.png")
+
+
+def _bench_mle_bias(scene: Scene, rom, report: dict, snr_db: float = 40.0,
+                    n_displacement: int = 1000) -> None:
+    """Bias the reduced operator's error puts into the MLE, in Cramér-Rao standard deviations.
+
+    At the most demanding study point (``snr_db`` on both modalities,
+    ``n_displacement`` displacement points and the scene's velocity points): the
+    full-order operator's noise-free data at the scene's parameters are fitted
+    by maximum likelihood with known variances (weighted least squares) with the
+    reduced operator; the full-order fit of its own noise-free data is the truth.
+    """
+    from .estimation import Dataset, cramer_rao, estimate
+    from .estimation.data import noise_variances
+
+    start = time.perf_counter()
+    demanding = scene.with_values({"measurements.displacement_points": n_displacement})
+    fom = FullOrderOperator(demanding, rom.parameters)
+    g = scene.values["wall.shear_modulus"]
+    truth = np.array([g[p] for p in rom.parameters])
+    clean = fom.predict(truth)
+    noise = noise_variances(clean, {"displacement": snr_db, "velocity": snr_db})
+    red = rom.at_displacement_points(fom.displacement_points.T)
+    est = estimate(red, Dataset(clean, noise), method="ls-trust-region", x0=truth)
+    crb = cramer_rao(red, truth, noise)
+    if not crb.identifiable:
+        report["mle_bias_message"] = crb.message
+        return
+    bias = (est.x - truth) / crb.sd
+    report.update({
+        "mle_bias_in_crlb_sd": float(np.max(np.abs(bias))),
+        "mle_bias_in_crlb_sd_per_parameter": dict(zip(rom.parameters, bias.tolist(), strict=True)),
+        "mle_bias_point": {"snr_db": snr_db, "displacement_points": n_displacement,
+                           "velocity_points": int(fom.n_velocity),
+                           "crlb_sd": dict(zip(rom.parameters, crb.sd.tolist(), strict=True))},
+        "mle_bias_time_s": time.perf_counter() - start,
+    })
+    report["lines"].append(
+        f"MLE bias from the reduced operator's error at {snr_db:g} dB, {n_displacement} + "
+        f"{fom.n_velocity} points: " + ", ".join(f"{p} {b:+.2e}" for p, b in
+                                                zip(rom.parameters, bias, strict=True))
+        + " Cramér-Rao sd")
 
 
 def _plot_ladder(rungs: list[dict], path: Path) -> None:

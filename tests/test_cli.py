@@ -103,3 +103,5 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     assert reduced[-1]["error"] <= reduced[0]["error"]
     assert reduced[-1]["time_s"] < full[-1]["time_s"]
     assert (tmp_path / "ladder.png").stat().st_size > 0
+    assert bench["mle_bias_point"]["displacement_points"] == 1000
+    assert np.isfinite(bench["mle_bias_in_crlb_sd"])
