@@ -685,32 +685,13 @@ def _states_numba(A_base, A_terms, f, P, c):
         for i in range(r):
             for j in range(r):
                 A[i, j] += cq * A_terms[q, i, j]
-    L = _cholesky(A)
+    L = np.ascontiguousarray(np.linalg.cholesky(A))  # LAPACK; raises if not positive definite
     ns = P.shape[0] + 1
     Z = np.empty((r, ns))
     Z[:, 0] = _cho_numba(L, f)
     for s in range(1, ns):
         Z[:, s] = _cho_numba(L, P[s - 1] @ np.ascontiguousarray(Z[:, 0]))
     return Z
-
-
-@numba.njit(cache=True)
-def _cholesky(A):
-    n = A.shape[0]
-    L = np.zeros_like(A)
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if s <= 0.0:
-            raise np.linalg.LinAlgError("reduced matrix is not positive definite")
-        L[j, j] = np.sqrt(s)
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
-    return L
 
 
 @numba.njit(cache=True)
