@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import COARSE
 
@@ -84,3 +85,54 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["sampler"]["start"] == "checkpoint"
     assert again["posterior_mean"] == s["posterior_mean"]
+
+
+def _outputs_are_whole(out: Path) -> None:
+    """Every output present is complete: JSON parses, netCDF and HDF5 open, npz loads."""
+    import arviz as az
+    import h5py
+
+    from bayesart.estimation import Dataset
+
+    if (out / "summary.json").exists():
+        json.loads((out / "summary.json").read_text())
+    if (out / "posterior.nc").exists():
+        az.from_netcdf(out / "posterior.nc")
+    if (out / "chain.h5").exists():
+        with h5py.File(out / "chain.h5", "r") as f:
+            assert f.attrs["complete"] and f["chain"].shape[0] == f.attrs["iteration"]
+    if (out / "data.npz").exists():
+        Dataset.load(out / "data.npz")
+
+
+@pytest.mark.slow
+def test_a_killed_run_leaves_no_corrupt_output_and_resumes(rom, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    base = [sys.executable, "-m", "bayesart.cli", "run", str(ROOT / "models" / "coronary.toml"),
+            str(PLAN), *sets, "--set", "reduced.tol=1e-4", "--set", "data.source=same",
+            "--set", "sampler.walkers=16", "--set", "sampler.check_every=200"]
+    whole = tmp_path / "whole"
+    subprocess.run([*base, "--out", str(whole)], check=True, capture_output=True, timeout=600)
+    reference = json.loads((whole / "summary.json").read_text())
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(3)
+    for delay in sorted(rng.uniform(2.0, 12.0, 3)):  # several moments of one run
+        proc = subprocess.Popen([*base, "--out", str(out), "--resume"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        _outputs_are_whole(out)
+    subprocess.run([*base, "--out", str(out), "--resume"], check=True, capture_output=True,
+                   timeout=600)
+    _outputs_are_whole(out)
+    final = json.loads((out / "summary.json").read_text())
+    assert final["posterior_mean"] == reference["posterior_mean"]
+    assert final["credible_intervals"] == reference["credible_intervals"]
