@@ -18,6 +18,7 @@ from bayesart.posterior import (
     Uniform,
     laplace,
     sample_posterior,
+    simulation_based_calibration,
 )
 from bayesart.posterior.priors import prior_from_dict
 
@@ -202,3 +203,19 @@ def test_a_short_chain_warns_and_says_what_was_done(toy, rng):
         warnings.simplefilter("error")
         with pytest.raises(UserWarning, match="posterior not converged"):
             post.diagnostics()
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
+    """Truths from the prior, data from the model: deciles of the ranks uniform, coverage 90 %."""
+    priors = Priors({"a": Normal(1.0, 1.5), "b": Normal(0.0, 2.0)})
+
+    def simulate(theta, seed):
+        clean = toy.predict(theta)
+        return Dataset(add_noise(clean, NOISE, np.random.default_rng(1000 + seed)), dict(NOISE))
+
+    cal = simulation_based_calibration(toy, priors, simulate, n_datasets=200, n_walkers=8,
+                                       max_steps=1500, check_every=1500)
+    assert np.all(cal.rank_pvalue > 0.01), cal.counts()
+    # 90 % intervals over 200 datasets: binomial sd 2.1 %
+    assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage

@@ -1,0 +1,94 @@
+"""Simulation-based calibration: truths drawn from the prior, ranks of the truth, coverage."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .priors import Priors
+from .sampler import sample_posterior
+
+__all__ = ["Calibration", "simulation_based_calibration"]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of :func:`simulation_based_calibration`.
+
+    Attributes
+    ----------
+    parameters : tuple of str
+    truths : ndarray, shape (n, k)
+    rank_deciles : ndarray, shape (n, k)
+        Decile (0-9) of the truth's rank among the posterior draws of each dataset;
+        uniform for a calibrated posterior.
+    rank_pvalue : ndarray, shape (k,)
+        Chi-square test of uniform deciles per parameter.
+    coverage : ndarray, shape (k,)
+        Share of datasets whose equal-tailed interval of probability ``prob`` holds the truth.
+    prob : float
+    """
+
+    parameters: tuple[str, ...]
+    truths: np.ndarray
+    rank_deciles: np.ndarray
+    rank_pvalue: np.ndarray
+    coverage: np.ndarray
+    prob: float
+
+    def counts(self) -> np.ndarray:
+        """Datasets per rank decile, shape (10, k)."""
+        return np.stack([np.bincount(self.rank_deciles[:, i], minlength=10)
+                         for i in range(self.rank_deciles.shape[1])], axis=1)
+
+
+def simulation_based_calibration(operator, priors: Priors, simulate: Callable, n_datasets: int = 200,
+                                 n_draws: int = 99, prob: float = 0.9, seed: int = 7,
+                                 **sampler) -> Calibration:
+    """Draw truths from the prior, data from ``simulate(truth, seed)``, and rank each truth.
+
+    Parameters
+    ----------
+    operator : forward operator
+    priors : Priors
+    simulate : callable
+        ``simulate(theta, seed) -> Dataset`` for free values ``theta``.
+    n_datasets, n_draws : int
+        Datasets, and near-independent draws per posterior (taken 2 tau apart).
+    prob : float
+        Probability of the equal-tailed intervals whose coverage is counted.
+    seed : int
+    **sampler
+        Passed to :func:`~bayesart.posterior.sample_posterior` (``n_walkers``,
+        ``max_steps``, ...).
+    """
+    from scipy import stats
+
+    priors = priors.ordered(operator.parameters)
+    rng = np.random.default_rng(seed)
+    k = len(operator.parameters)
+    truths, deciles, covered = [], [], []
+    for i in range(n_datasets):
+        truth = priors.sample(rng, 1)[0]
+        data = simulate(truth, i)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="the chain did not reach")
+            post = sample_posterior(operator, data, priors, seed=i, **sampler)
+        tau = int(np.ceil(np.nanmax(post.run["tau"])))
+        spaced = post.chain[::max(1, 2 * tau), :, :k].reshape(-1, k)
+        n = min(n_draws, len(spaced))
+        draws = spaced[rng.choice(len(spaced), n, replace=False)]
+        deciles.append(np.sum(draws < truth, axis=0) * 10 // (n + 1))
+        ci = post.interval(prob, "eti")
+        covered.append([ci[p][0] <= t <= ci[p][1]
+                        for p, t in zip(operator.parameters, truth, strict=True)])
+        truths.append(truth)
+    deciles = np.array(deciles)
+    pvalues = np.array([stats.chisquare(np.bincount(deciles[:, j], minlength=10)).pvalue
+                        for j in range(k)])
+    return Calibration(parameters=tuple(operator.parameters), truths=np.array(truths),
+                       rank_deciles=deciles, rank_pvalue=pvalues,
+                       coverage=np.array(covered).mean(axis=0), prob=prob)
