@@ -8,13 +8,13 @@ naming the key, the allowed values and the value received.
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
+from .scene.scene import read_toml
 from .scene.schema import Field, _check_value
 
 __all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "Plan", "load_plan"]
@@ -169,12 +169,7 @@ def load_plan(path: str | Path, overrides: dict[str, Any] | None = None) -> Plan
     Plan
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"plan file not found: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"plan file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "plan")
     for key, value in (overrides or {}).items():
         parts = key.split(".")
         if len(parts) < 2:

@@ -180,6 +180,16 @@ def _build(data: dict[str, Any], overrides: dict[str, Any] | None, source: str |
     return Scene(validate(data), source)
 
 
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """Parse a TOML data file (nothing executes); errors say which ``what`` file and why."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{what} file {path} is not valid TOML: {exc}") from None
+
+
 def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Scene:
     """Load and validate a scene file.
 
@@ -205,12 +215,7 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
         When ``path`` does not exist.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"scene file not found: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"scene file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "scene")
     scene = _build(data, overrides, str(path))
     for section, key in (("geometry", "mesh_file"), ("measurements", "velocity_points_file"),
                          ("measurements", "displacement_points_file")):
