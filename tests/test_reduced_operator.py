@@ -124,8 +124,11 @@ def test_cache_reloads_and_a_corrupt_file_is_rebuilt(rom_gs):
     with pytest.warns(UserWarning, match="corrupt"):
         rebuilt = ReducedOperator.build(rom_gs.scene, parameters=("G_s",), tol=1e-5)
     assert "cached_load_s" not in rebuilt.report
-    np.testing.assert_allclose(rebuilt.predict([7e6]).displacement,
-                               rom_gs.predict([7e6]).displacement, rtol=1e-9)
+    # A rebuild repeats the threaded sparse solves, whose summation order varies:
+    # equal to 1e-9 of the field's size (entries near zero differ in their last digits).
+    expected = rom_gs.predict([7e6]).displacement
+    np.testing.assert_allclose(rebuilt.predict([7e6]).displacement, expected,
+                               rtol=1e-9, atol=1e-9 * np.abs(expected).max())
     # a changed scene value that the ROM depends on gives another cache entry
     other = rom_gs.scene.with_values({"muscle.shear_modulus": 8e5})
     with warnings.catch_warnings():
