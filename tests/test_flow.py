@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from bayesart import load_scene
-from bayesart.measure import observation_matrix
+from bayesart.measure import gradient_observation_matrix, observation_matrix
 from bayesart.mesh import generate_mesh, region_mesh
 from bayesart.physics import SolidModel
 from bayesart.physics.coupling import LumenInterface
@@ -104,3 +104,29 @@ def test_point_outside_is_named(flow):
     pts = np.array([[0.0, 0.0, 1e-3], [2e-3, 0.0, 6e-3]]).T  # the second is in the wall
     with pytest.raises(ValueError, match=r"velocity point 1 at \[0.002, 0, 0.006\] m lies outside"):
         observation_matrix(flow.u, pts, what="velocity point")
+
+
+def test_gradient_observation_is_exact_for_linear_fields(flow, scene, rng):
+    # a linear field lies in the isoparametric P2 space, so its sampled gradient is exact
+    M = rng.normal(size=(3, 3))
+    c = rng.normal(size=3)
+    nodes = flow.node_locations()
+    field = (M @ nodes + c[:, None]).T.ravel()
+    R, L = scene.length("lumen_radius"), scene.length("length")
+    n = 200
+    r = R * np.sqrt(rng.uniform(0, 1.0, n))
+    th = rng.uniform(0, 2 * np.pi, n)
+    pts = np.vstack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
+    G = (gradient_observation_matrix(flow.u, pts) @ field).reshape(n, 3, 3)
+    np.testing.assert_allclose(G, np.broadcast_to(M, G.shape), rtol=0, atol=1e-9 * np.abs(M).max())
+    # and it is the gradient of what observation_matrix samples (central differences)
+    h = 1e-6 * R
+    sol = flow.solve_stokes(8000.0 + 100.0, 8000.0)
+    inner = pts[:, r < 0.9 * R][:, :20]
+    G = (gradient_observation_matrix(flow.u, inner) @ sol.velocity).reshape(-1, 3, 3)
+    for b in range(3):
+        e = np.zeros((3, 1))
+        e[b] = h
+        fd = ((observation_matrix(flow.u, inner + e) - observation_matrix(flow.u, inner - e))
+              @ sol.velocity).reshape(-1, 3) / (2 * h)
+        np.testing.assert_allclose(G[:, :, b], fd, rtol=0, atol=1e-5 * np.abs(G).max())

@@ -155,3 +155,31 @@ def test_bad_point_files_are_named(models_dir, tmp_path):
                         "mesh.size": 1.5, "mesh.refine_radius": 0.0})
     with pytest.raises(ValueError, match=r"velocity point 0 at \[0.003, 0, 0.0065\] m lies outside"):
         FullOrderOperator(scene)
+
+
+def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
+    # the flow's change at fixed points, wall moved by d, is linear in d up to the central
+    # difference's O(step^2) term: the reduced operator's sum of responses to basis modes
+    # is then the response to their sum
+    op = homogeneous
+    u, _ = op.solve_displacement({"G_s": 9e6, "alpha": 2.0})
+    w, _ = op.solve_displacement({"G_s": 4e6, "alpha": 0.5})
+    lumen = op.moving_lumen()
+    p_in, p_out, _, _ = op.end_pressures(1)
+    base = op._base.velocity[1]
+    d1 = lumen.wall_only(op.interface.to_flow(u[:, 1]))
+    d2 = lumen.wall_only(op.interface.to_flow(w[:, 3]))
+
+    def change(d):
+        return op.mesh_derivative(d, None, p_in, p_out, base)
+
+    def gap(a, b):
+        return np.abs(a - b).max() / np.abs(a).max()
+
+    (v1, f1), (v2, f2), (v12, f12) = change(d1), change(d2), change(d1 + 2 * d2)
+    assert gap(v12, v1 + 2 * v2) < 1e-8
+    assert gap(f12, f1 + 2 * f2) < 1e-8
+    # walls moved 10 and 40 times as far (velocity points cross element faces): the gap
+    # grows as the square of the motion, the difference's truncation, with no jumps
+    g10, g40 = (gap(change(s * d1)[0], s * v1) for s in (10, 40))
+    assert 8 < g40 / g10 < 32

@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-__all__ = ["locate_points", "observation_matrix"]
+__all__ = ["gradient_observation_matrix", "locate_points", "observation_matrix"]
 
 INSIDE_TOL = 1e-9
 
@@ -124,3 +124,27 @@ def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matr
             vals.append(phi[a, nz])
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                          shape=(comp * n, basis.N))
+
+
+def gradient_observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matrix:
+    """Sparse matrix that evaluates the gradient of a vector field of ``basis`` at ``x``.
+
+    Row ``9 i + 3 a + b`` is d(component a)/d(x_b) at point ``i``, taken in the
+    element that contains the point (the one :func:`observation_matrix` uses).
+    """
+    cells, X = locate_points(basis.mesh, basis.mapping, x, what)
+    n = len(cells)
+    Xq = X[:, :, None]
+    rows, cols, vals = [], [], []
+    for k in range(basis.Nbfun):
+        g = np.asarray(basis.elem.gbasis(basis.mapping, Xq, k, tind=cells)[0].grad)
+        g = g.reshape(3, 3, n)
+        dofs = basis.element_dofs[k, cells]
+        for a in range(3):
+            for b in range(3):
+                nz = g[a, b] != 0.0
+                rows.append(9 * np.nonzero(nz)[0] + 3 * a + b)
+                cols.append(dofs[nz])
+                vals.append(g[a, b, nz])
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(9 * n, basis.N))

@@ -29,7 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..linalg import solve_sparse
-from ..measure import observation_matrix
+from ..measure import gradient_observation_matrix, observation_matrix
 from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh
 from ..physics.coupling import LumenInterface
@@ -275,6 +275,55 @@ class FullOrderOperator:
             self._moving = MovingLumen(self.flow)
         return self._moving
 
+    @property
+    def velocity_gradient_matrix(self) -> sp.csr_matrix:
+        """Gradient of a flow field at the velocity points (rows ``9 i + 3 a + b``), built once."""
+        if getattr(self, "_G_v", None) is None:
+            self._G_v = gradient_observation_matrix(self.flow.u, self.velocity_points,
+                                                    what="velocity point")
+        return self._G_v
+
+    def mesh_derivative(self, d: np.ndarray, rate: np.ndarray | None, p_in: float,
+                        p_out: float, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Change of the velocity at the (fixed) points and of the wall force, wall moved by d.
+
+        Central difference of the flow on the lumen moved by +-MESH_STEP d
+        (wall velocity +-MESH_STEP ``rate``), divided by the step. The
+        velocity at a fixed point x is v_h(x) = sum_i v_i(h) phi_i(xi_h(x)):
+        its derivative is C dv/dh - grad v0(x) . m(x), with m the mesh
+        displacement and xi the reference coordinates in the element that
+        holds x on the reference lumen. Unlike a difference of samples taken
+        on each moved mesh, this is linear in d even for a point that an
+        element face crosses as the mesh moves, so the sum of the responses to
+        basis modes is the response to their sum.
+
+        Parameters
+        ----------
+        d, rate : ndarray
+            Wall displacement and its rate (flow dofs, wall only).
+        p_in, p_out : float
+            End pressures, Pa.
+        base : ndarray
+            The flow (velocity dofs) on the reference lumen at these pressures.
+
+        Returns
+        -------
+        velocity : ndarray, shape (n_velocity, 3)
+        force : ndarray
+            On the solid's free dofs.
+        """
+        lumen = self.moving_lumen()
+        dofs, forces = [], []
+        for h in (MESH_STEP, -MESH_STEP):
+            fm, sol = lumen.solve(h * d, None if rate is None else h * rate, p_in, p_out)
+            dofs.append(sol.velocity)
+            forces.append(self.interface.to_solid(fm.wall_force(sol))[self.solid.free])
+        dv = (dofs[0] - dofs[1]) / (2 * MESH_STEP)
+        m = (self.C_v @ lumen.extend(d)).reshape(-1, 3)
+        grad = (self.velocity_gradient_matrix @ base).reshape(-1, 3, 3)
+        velocity = (self.C_v @ dv).reshape(-1, 3) - np.einsum("nab,nb->na", grad, m)
+        return velocity, (forces[0] - forces[1]) / (2 * MESH_STEP)
+
     def _predict_mesh_derivative(self, theta) -> Measurements:
         """Prediction with the discrete moved-lumen derivative for both flow and wall force."""
         A, rhs, x = self._solid_solves(theta)
@@ -287,17 +336,10 @@ class FullOrderOperator:
             d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
             dd = lumen.wall_only(self.interface.to_flow(du0[:, j]))
             p_in, p_out, w, _ = self.end_pressures(j)
-            samples, forces = [], []
-            for h in (MESH_STEP, -MESH_STEP):
-                fm, sol = lumen.solve(h * d, h * dd, p_in, p_out)
-                C = observation_matrix(fm.u, self.velocity_points, what="velocity point")
-                samples.append((C @ sol.velocity).reshape(-1, 3))
-                forces.append(self.interface.to_solid(fm.wall_force(sol))[self.solid.free])
-            df = (forces[0] - forces[1]) / (2 * MESH_STEP)  # the force's change, wall moved by u0
-            corr[:nf, j] = df
+            dv, df = self.mesh_derivative(d, dd, p_in, p_out, self._base.velocity[j])
+            corr[:nf, j] = df  # the force's change, wall moved by u0
             corr[:nf, p + j] = (self._dw[j] / w) * df
-            vel[:, :, j] = ((self.C_v @ self._base.velocity[j]).reshape(-1, 3)
-                            + (samples[0] - samples[1]) / (2 * MESH_STEP))
+            vel[:, :, j] = (self.C_v @ self._base.velocity[j]).reshape(-1, 3) + dv
         dx = solve_sparse(A, corr)
         u, _ = self._dofs(x + dx)
         # the velocity's derivative was taken about u0; the small rest u - u0 (|delta| / R of

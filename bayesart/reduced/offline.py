@@ -31,8 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..linalg import Factorized
-from ..measure import observation_matrix
-from ..operators.full import MESH_STEP, FullOrderOperator
+from ..operators.full import FullOrderOperator
 from .affine import AffineSolid, stiffening_eim
 
 __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "training_grid"]
@@ -98,7 +97,8 @@ class _Structure:
             sc = op.scene.values["load"]
             self.p_unit = (sc["pressure_amplitude"], sc["pressure_amplitude"]
                            - sc["axial_pressure_drop"])
-            self.v0 = (op.C_v @ op._base.velocity[0]) / w[0]
+            self.base_unit = op._base.velocity[0] / w[0]  # the base flow at p_unit
+            self.v0 = op.C_v @ self.base_unit
             self.grad_scale = w[0]
 
     def full(self, v: np.ndarray) -> np.ndarray:
@@ -127,16 +127,10 @@ class _Structure:
         if self.kind == "mesh-derivative":
             from ..physics.flow import FlowSolution
 
-            lumen = op.moving_lumen()
-            d = lumen.wall_only(op.interface.to_flow(scale * u))
-            samples, forces = [], []
-            for h in (MESH_STEP, -MESH_STEP):
-                fm, sol = lumen.solve(h * d, None, *self.p_unit)
-                C = observation_matrix(fm.u, op.velocity_points, what="velocity point")
-                samples.append(C @ sol.velocity)
-                forces.append(op.interface.to_solid(fm.wall_force(sol))[op.solid.free])
-            out["mesh"] = (samples[0] - samples[1]) / (2 * MESH_STEP * scale)
-            out["P0"] = (forces[0] - forces[1]) / (2 * MESH_STEP * scale)
+            d = op.moving_lumen().wall_only(op.interface.to_flow(scale * u))
+            dv, df = op.mesh_derivative(d, None, *self.p_unit, self.base_unit)
+            out["mesh"] = dv.ravel() / scale
+            out["P0"] = df / scale
             viscous = op.flow.wall_force(FlowSolution(rate_v, rate_p, 0.0, 0.0))
             out["P1"] = op.interface.to_solid(viscous)[op.solid.free]
         return out

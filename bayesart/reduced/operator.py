@@ -25,7 +25,7 @@ from .offline import DEFAULT_BOX, build_offline
 
 __all__ = ["ErrorBound", "ReducedOperator"]
 
-ROM_VERSION = "1"
+ROM_VERSION = "2"  # 2: mesh derivative at fixed points (linear in the wall motion)
 CANCELLATION = 1e-8  # misfits below this fraction of ||y||^2 are summed over the entries
 
 
@@ -233,6 +233,36 @@ class ReducedOperator:
         a["sigma_u"] = np.array(np.nan)
         rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
         rom._full_order = self._full_order
+        return rom
+
+    def observing(self, displacement=None, velocity=None) -> ReducedOperator:
+        """The same reduced operator observing only some of its points.
+
+        Parameters
+        ----------
+        displacement, velocity : array_like of int, optional
+            Indices of the displacement and velocity points kept (all when None).
+
+        The rows of the output maps are selected, nothing is recomputed. The
+        error bound stays certified: the norm of a map's rows is at most the
+        norm of the whole map.
+        """
+        from ..operators.measurements import _indices
+
+        a = dict(self._a)
+        du = _indices(displacement, self.n_displacement, "displacement")
+        dv = _indices(velocity, self.n_velocity, "velocity")
+        rows_u = (3 * du[:, None] + np.arange(3)).ravel()
+        rows_v = (3 * dv[:, None] + np.arange(3)).ravel()
+        a["Cu"] = a["Cu"][rows_u]
+        a["displacement_points"] = a["displacement_points"][du]
+        a["velocity_points"] = a["velocity_points"][dv]
+        if self.n_velocity:
+            a["v0"] = a["v0"][rows_v]
+            if "M" in a:
+                a["M"] = a["M"][:, rows_v]
+        rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
+        rom._full_order = getattr(self, "_full_order", None)
         return rom
 
     # --- sizes ---------------------------------------------------------------------
