@@ -81,7 +81,11 @@ def _run(args) -> int:
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name / plan.name
     print(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
-    summary = run_plan(scene, plan, out, resume=args.resume)
+    summary = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
+                       workers=args.workers)
+    if plan.values["plan"]["kind"] == "study":
+        print(f"report: {out / 'report.md'}")
+        return 0
     inside = summary["truth_inside_95"]
     print("truth inside the 95 % intervals: " + "; ".join(
         f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"
@@ -130,7 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "--set measurements.snr_db_velocity=20")
     p.add_argument("--out", help="output folder (default out/<scene name>/<plan name>)")
     p.add_argument("--resume", action="store_true",
-                   help="continue from the checkpoint of an interrupted run in the output folder")
+                   help="continue an interrupted run in the output folder (the sampler's "
+                        "checkpoint, or a study's finished trials)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="study plans: run the trials on this dask scheduler, e.g. "
+                        "tcp://127.0.0.1:8786 (default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="study plans: LocalCluster workers (default: one per core; 0 runs the "
+                        "trials in this process)")
     p.set_defaults(func=_run)
     return parser
 

@@ -17,9 +17,11 @@ from .posterior.priors import Priors, prior_from_dict
 from .scene.scene import read_toml
 from .scene.schema import Field, _check_value
 
-__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "Plan", "load_plan"]
+__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan"]
 
-PLAN_KINDS = ("posterior",)
+PLAN_KINDS = ("posterior", "study")
+SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
+          "displacement_points")
 
 PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     "plan": {
@@ -51,6 +53,17 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     },
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
+    },
+    "study": {  # kind = "study" only: Monte-Carlo trials over a sweep
+        "sweep": Field("str", None, choices=SWEEPS,
+                       doc="what is swept: an SNR (dB; snr_db sets both) or a number of points"),
+        "values": Field("floats", None, doc="the swept values"),
+        "trials": Field("int", 100, low=1, high=10**6, doc="noise draws per swept value"),
+        "seed": Field("int", 0, low=0, doc="seeds every trial's noise and sampler"),
+        "posterior_mean": Field("bool", True, doc="add the posterior mean as an estimator"),
+        "posterior_steps": Field("int", 1500, low=50, high=10**7,
+                                 doc="sampler steps per trial for the posterior mean"),
+        "posterior_walkers": Field("int", 16, low=4, high=10**4),
     },
 }
 DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
@@ -108,6 +121,7 @@ def _validate(data: dict[str, Any]) -> Plan:
                          f"{', '.join(allowed)}")
     priors = Priors({k: prior_from_dict(f"parameters.{k}", v) for k, v in params.items()})
     values: dict[str, dict[str, Any]] = {}
+    given_sections = set(data)
     for section, fields in PLAN_SCHEMA.items():
         given = data.pop(section, {})
         if not isinstance(given, dict):
@@ -133,12 +147,40 @@ def _validate(data: dict[str, Any]) -> Plan:
         bad = sorted(data)[0]
         raise ValueError(f"unknown plan section `[{bad}]`; allowed sections are "
                          + ", ".join(f"[{s}]" for s in ("parameters", *PLAN_SCHEMA)))
+    _check_study(values, "study" in given_sections)
     s = values["sampler"]
     ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
     if s["walkers"] < 2 * ndim:
         raise ValueError(f"plan key `sampler.walkers` must be at least twice the number of "
                          f"sampled coordinates ({2 * ndim}), but got {s['walkers']}")
+    if values["study"]["posterior_walkers"] < 2 * ndim:
+        raise ValueError(f"plan key `study.posterior_walkers` must be at least twice the number "
+                         f"of sampled coordinates ({2 * ndim}), but got "
+                         f"{values['study']['posterior_walkers']}")
     return Plan(values, priors)
+
+
+def _check_study(values: dict[str, dict[str, Any]], given: bool) -> None:
+    kind, st = values["plan"]["kind"], values["study"]
+    if kind != "study":
+        if given:
+            raise ValueError(f"plan section [study] is for `plan.kind` = 'study', but the plan's "
+                             f"kind is {kind!r}")
+        return
+    for key in ("sweep", "values"):
+        if st[key] is None:
+            raise ValueError(f"plan key `study.{key}` is required when `plan.kind` = 'study'; "
+                             + ("allowed: " + ", ".join(SWEEPS) if key == "sweep" else
+                                "give a list of numbers, e.g. values = [0, 10, 20]"))
+    if st["sweep"].endswith("_points"):
+        bad = [x for x in st["values"] if x < 1 or not float(x).is_integer()]
+        if bad:
+            raise ValueError(f"plan key `study.values` must be whole numbers >= 1 of "
+                             f"{st['sweep'].replace('_', ' ')}, but got {bad[0]!r}")
+        st["values"] = [int(x) for x in st["values"]]
+    if len(set(st["values"])) != len(st["values"]):
+        raise ValueError(f"plan key `study.values` must not repeat a value, but got "
+                         f"{st['values']!r}")
 
 
 def _methods(methods) -> list[str]:

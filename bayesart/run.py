@@ -36,10 +36,21 @@ __all__ = ["run_plan"]
 
 
 def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
-             say: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run ``plan`` on ``scene`` and write its results to ``out`` (see the module notes)."""
-    if plan.values["plan"]["kind"] != "posterior":  # pragma: no cover - one kind so far
-        raise ValueError(f"plan kind {plan.values['plan']['kind']!r} is not runnable yet")
+             say: Callable[[str], None] = print, scheduler: str | None = None,
+             workers: int | None = None) -> dict[str, Any]:
+    """Run ``plan`` on ``scene`` and write its results to ``out`` (see the module notes).
+
+    A study plan (``plan.kind = "study"``) runs its trials on dask
+    (:func:`bayesart.study.run_study`: ``scheduler``, ``workers``).
+    """
+    if plan.values["plan"]["kind"] == "study":
+        from .study import run_study
+
+        return run_study(scene, plan, out, resume=resume, scheduler=scheduler,
+                         workers=workers, say=say)
+    if scheduler is not None or workers is not None:
+        raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
+                         "a posterior plan runs in this process")
     return _run_posterior(scene, plan, Path(out), resume, say)
 
 

@@ -36,3 +36,29 @@ class Measurements:
     def as_vector(self) -> np.ndarray:
         """All predicted values in one vector: displacements first, then velocities."""
         return np.concatenate([self.displacement.ravel(), self.velocity.ravel()])
+
+    def subset(self, displacement=None, velocity=None) -> Measurements:
+        """The values at some of the points only.
+
+        Parameters
+        ----------
+        displacement, velocity : array_like of int, optional
+            Indices of the points kept (all when None).
+        """
+        du = _indices(displacement, len(self.displacement_points), "displacement")
+        dv = _indices(velocity, len(self.velocity_points), "velocity")
+        return Measurements(self.times, self.displacement[du], self.velocity[dv],
+                            self.displacement_points[du], self.velocity_points[dv])
+
+
+def _indices(idx, n: int, what: str) -> np.ndarray:
+    """Checked point indices (all n when ``idx`` is None)."""
+    if idx is None:
+        return np.arange(n)
+    out = np.asarray(idx)
+    if out.ndim != 1 or (out.size and not np.issubdtype(out.dtype, np.integer)):
+        raise ValueError(f"`{what}` must be a 1-D array of point indices, but got {idx!r}")
+    if out.size and (out.min() < 0 or out.max() >= n):
+        raise ValueError(f"`{what}` indices must lie in [0, {n - 1}], but got "
+                         f"{int(out.min())}..{int(out.max())}")
+    return out.astype(np.int64)

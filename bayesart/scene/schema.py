@@ -21,8 +21,8 @@ class Field:
     Parameters
     ----------
     kind : str
-        ``"float"``, ``"int"``, ``"str"``, ``"vec3"`` or ``"floats"`` (a non-empty
-        list of floats).
+        ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"vec3"`` or ``"floats"``
+        (a non-empty list of floats).
     default : object
         Value used when the key is absent; ``None`` means "absent is allowed and
         means off"; ``_MISSING`` means the key is required.
@@ -57,6 +57,7 @@ class Field:
             "str": "a string",
             "vec3": "a list of 3 finite numbers",
             "floats": "a non-empty list of finite numbers",
+            "bool": "true or false",
         }[self.kind]
         if self.low is None and self.high is None:
             return what
@@ -161,6 +162,10 @@ def _check_value(key: str, spec: Field, value: Any, what: str = "scene") -> Any:
             raise fail()
         return v
 
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise fail()
+        return value
     if spec.kind == "str":
         if not isinstance(value, str):
             raise fail()

@@ -1,0 +1,636 @@
+"""Monte-Carlo studies: every estimator's error over a sweep, against the Cramér-Rao bound.
+
+A study plan (``plan.kind = "study"``) sweeps one quantity (an SNR, or a
+number of velocity or displacement points) and at each swept value draws
+``study.trials`` noisy datasets from one noise-free prediction of the truth
+(by default a finer full-order model than the one that inverts). Each trial
+runs every estimator of the plan (and the posterior mean when asked) on the
+reduced operator. A trial is a pure function of the study seed, the sweep
+index and the trial number, so trials can run anywhere, in any order.
+
+Trials run on dask.distributed: a ``LocalCluster`` sized to the machine by
+default, an existing cluster given by its scheduler address, or in this
+process (``workers = 0``). Each finished trial is written at once to
+``out/trials/``; with ``resume`` the written trials are kept and only the
+others run, so a killed study loses nothing and ends with the same table as an
+uninterrupted one. A study writes, in ``out``:
+
+- ``study.json``: what the study is (checked on resume);
+- ``trials/``: one JSON file per finished trial;
+- ``trials.csv``: the tidy table of all trials (one row per trial and estimator);
+- ``summary.json``: per swept value and estimator, bias, relative MSE,
+  MSE / CRLB, convergence and run time; the Cramér-Rao bound; the findings;
+- ``mse.png``, ``efficiency.png``, ``fit.png`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cache import atomic_write_bytes
+from .io import write_json
+from .plan import Plan
+from .scene import Scene
+
+__all__ = ["POSTERIOR_MEAN", "StudyPoint", "run_study", "run_trial", "read_table"]
+
+POSTERIOR_MEAN = "posterior-mean"
+SNR_SWEEPS = {"snr_db_velocity": ("velocity",), "snr_db_displacement": ("displacement",),
+              "snr_db": ("velocity", "displacement")}
+TIMING_COLUMNS = ("wall_time_s",)  # the columns that differ between two runs of one study
+STUDY_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class StudyPoint:
+    """One swept value: what its trials need.
+
+    Attributes
+    ----------
+    index : int
+        Position in the sweep.
+    value : float
+        The swept value (dB, or a number of points).
+    clean : Measurements
+        Noise-free data at the observed points.
+    noise : dict
+        Per-entry noise variance of each modality.
+    snr_db : dict
+        SNR of each modality.
+    displacement, velocity : ndarray or None
+        Indices of the observed points among the reduced operator's (None: all).
+    """
+
+    index: int
+    value: float
+    clean: Any
+    noise: dict[str, float]
+    snr_db: dict[str, float]
+    displacement: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+
+
+def _trial_seed(seed: int, index: int, trial: int) -> list[int]:
+    return [int(seed), int(index), int(trial)]
+
+
+def run_trial(rom, point: StudyPoint, trial: int, spec: Mapping[str, Any]) -> list[dict]:
+    """One trial of a study: draw the noise, run each estimator; one table row per estimator.
+
+    Parameters
+    ----------
+    rom : ReducedOperator
+        The study's operator (all points); the trial observes ``point``'s.
+    point : StudyPoint
+    trial : int
+        Trial number (with the study seed and the sweep index, it seeds everything).
+    spec : mapping
+        ``seed``, ``methods``, ``box``, ``grid``, ``truth`` (mapping), ``priors``,
+        ``noise_treatment``, ``posterior_mean`` (bool), ``posterior_steps``,
+        ``posterior_walkers``, ``tau_multiple``, ``parameters``.
+    """
+    from .estimation import Dataset, estimate, goodness_of_fit
+    from .estimation.data import add_noise
+    from .posterior import sample_posterior
+
+    op = rom if point.displacement is None and point.velocity is None else \
+        rom.observing(point.displacement, point.velocity)
+    rng = np.random.default_rng(_trial_seed(spec["seed"], point.index, trial))
+    noisy = add_noise(point.clean, point.noise, rng)
+    data = Dataset(noisy, dict(point.noise), dict(spec["truth"]), dict(point.snr_db), "study",
+                   None, point.clean)
+    base = {"index": point.index, "value": point.value, "trial": trial}
+    rows, mle = [], None
+    for method in spec["methods"]:
+        est = estimate(op, data, method=method, box=spec["box"], grid=spec["grid"])
+        if method == "mle":
+            mle = est.x
+        rows.append({**base, "method": method, **est.as_dict(), "success": bool(est.success),
+                     "evaluations": int(est.n_evaluations), "wall_time_s": est.wall_time_s,
+                     "fit": goodness_of_fit(op.predict(est.x), noisy),
+                     "noise_displacement": _finite(est.noise.get("displacement")),
+                     "noise_velocity": _finite(est.noise.get("velocity"))})
+    if spec["posterior_mean"]:
+        start = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            post = sample_posterior(
+                op, data, spec["priors"], noise=spec["noise_treatment"],
+                n_walkers=spec["posterior_walkers"], max_steps=spec["posterior_steps"],
+                check_every=spec["posterior_steps"], tau_multiple=spec["tau_multiple"],
+                seed=int(rng.integers(2**31)), start=mle)
+        diag = post.diagnostics(warn=False)
+        x = [post.mean[p] for p in spec["parameters"]]
+        rhat = max(diag["r_hat"].values())
+        ess = min(diag["ess_bulk"].values())
+        rows.append({**base, "method": POSTERIOR_MEAN, **dict(zip(spec["parameters"], x,
+                                                                   strict=True)),
+                     "success": bool(rhat <= 1.05 and ess >= 100),
+                     "evaluations": int(post.run.get("steps", 0)) * spec["posterior_walkers"],
+                     "wall_time_s": time.perf_counter() - start,
+                     "fit": goodness_of_fit(op.predict(x), noisy),
+                     "noise_displacement": None, "noise_velocity": None,
+                     "r_hat": rhat, "ess_bulk": ess, "warnings": len(caught)})
+    return rows
+
+
+def _finite(x) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+# --- the study -----------------------------------------------------------------------------
+def _points(scene: Scene, plan: Plan, rom, clean) -> list[StudyPoint]:
+    """The study points of the sweep (noise levels, or subsets of the points)."""
+    from .estimation.data import noise_variances
+
+    st, d = plan.values["study"], plan.values["data"]
+    m = scene.values["measurements"]
+    snr = {"displacement": m["snr_db_displacement"], "velocity": m["snr_db_velocity"]}
+    snr.update({k: d[f"snr_db_{k}"] for k in snr if d[f"snr_db_{k}"] is not None})
+    sweep = st["sweep"]
+    out = []
+    order = {k: np.random.default_rng([st["seed"], 7, i]).permutation(n) for i, (k, n) in
+             enumerate((("displacement", rom.n_displacement), ("velocity", rom.n_velocity)))}
+    for i, value in enumerate(st["values"]):
+        s = dict(snr)
+        keep: dict[str, np.ndarray | None] = {"displacement": None, "velocity": None}
+        if sweep in SNR_SWEEPS:
+            s.update({k: float(value) for k in SNR_SWEEPS[sweep]})
+            c = clean
+        else:  # nested random subsets of the scene's points: the same design grows
+            k = sweep.removesuffix("_points")
+            keep[k] = np.sort(order[k][:int(value)])
+            c = clean.subset(keep["displacement"], keep["velocity"])
+        out.append(StudyPoint(i, float(value), c, noise_variances(c, s), s,
+                              keep["displacement"], keep["velocity"]))
+    return out
+
+
+def _check_sweep(scene: Scene, plan: Plan) -> None:
+    """Refuse a sweep the scene cannot give, before any expensive work."""
+    st = plan.values["study"]
+    if st["sweep"].endswith("_points"):
+        key = f"measurements.{st['sweep']}"
+        n = scene.values["measurements"][st["sweep"]]
+        if not isinstance(n, int | np.integer):
+            raise ValueError(f"a `{st['sweep']}` sweep takes subsets of the scene's random points; "
+                             f"scene key `{key}` must be a number, but got {n!r}")
+        if max(st["values"]) > n:
+            raise ValueError(f"plan key `study.values` asks for up to {max(st['values'])} "
+                             f"points, but scene key `{key}` gives {n}; raise it (e.g. --set "
+                             f"{key}={max(st['values'])})")
+
+
+def _identity(scene: Scene, plan: Plan) -> dict[str, Any]:
+    """What makes two runs the same study (scene values, plan values, code version)."""
+    ident = {"scene": scene.digest(extra=["study"]), "plan": plan.as_dict(),
+             "version": STUDY_VERSION}
+    text = json.dumps(ident, sort_keys=True, default=str)
+    return {**ident, "digest": hashlib.sha256(text.encode()).hexdigest()[:16]}
+
+
+def _trial_path(folder: Path, index: int, trial: int) -> Path:
+    return folder / f"p{index:03d}-t{trial:05d}.json"
+
+
+def _done(folder: Path, n_points: int, trials: int) -> dict[tuple[int, int], list[dict]]:
+    """Finished trials on disk (a file that does not parse is not finished)."""
+    out = {}
+    for i in range(n_points):
+        for k in range(trials):
+            path = _trial_path(folder, i, k)
+            if path.exists():
+                try:
+                    out[(i, k)] = json.loads(path.read_text())["rows"]
+                except (ValueError, KeyError):
+                    path.unlink()
+    return out
+
+
+def _executor(scheduler: str | None, workers: int | None):
+    """A dask client (and the cluster it owns), or None to run in this process."""
+    if scheduler is None and workers == 0:
+        return None, None
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        return Client(scheduler), None
+    n = workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=None,
+                           env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                                "OPENBLAS_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"})
+    return Client(cluster), cluster
+
+
+def _run_trials(rom, points: list[StudyPoint], todo: list[tuple[int, int]], spec: dict,
+                folder: Path, scheduler: str | None, workers: int | None,
+                progress: bool) -> Iterable[tuple[tuple[int, int], list[dict]]]:
+    """Run the trials ``todo``; yield each one as it finishes (written to disk first)."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=not progress)
+
+    def finished(key, rows):
+        write_json(_trial_path(folder, *key), {"rows": rows})
+        bar.update()
+        return key, rows
+
+    client, cluster = _executor(scheduler, workers)
+    try:
+        if client is None:
+            for i, k in todo:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    yield finished((i, k), run_trial(rom, points[i], k, spec))
+            return
+        from distributed import as_completed
+
+        rom_f = client.scatter(rom, broadcast=True)
+        point_f = [client.scatter(p, broadcast=True) for p in points]
+        futures = {client.submit(run_trial, rom_f, point_f[i], k, spec, pure=False): (i, k)
+                   for i, k in todo}
+        for fut in as_completed(futures):
+            yield finished(futures[fut], fut.result())
+    finally:
+        bar.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
+              scheduler: str | None = None, workers: int | None = None,
+              say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
+    """Run a study plan on ``scene`` and write its results to ``out`` (see the module notes).
+
+    Parameters
+    ----------
+    scene : Scene
+    plan : Plan
+        ``plan.kind = "study"``.
+    out : path
+        Output folder.
+    resume : bool
+        Keep the trials already written in ``out`` (of the same study) and run the rest.
+    scheduler : str, optional
+        Address of a running dask scheduler.
+    workers : int, optional
+        Workers of the ``LocalCluster`` (default: one per core); 0 runs the
+        trials in this process.
+    say : callable
+        Where progress lines go.
+    progress : bool
+        Show a progress bar over trials.
+
+    Returns
+    -------
+    dict
+        The content of ``summary.json``.
+    """
+    from .estimation import cramer_rao
+    from .estimation.data import noise_free
+    from .reduced import ReducedOperator
+
+    if plan.values["plan"]["kind"] != "study":
+        raise ValueError(f"`plan` must be a study plan (plan.kind = 'study'), but its kind is "
+                         f"{plan.values['plan']['kind']!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"`workers` must be an integer >= 0, but got {workers!r}")
+    _check_sweep(scene, plan)
+    start = time.perf_counter()
+    out = Path(out)
+    folder = out / "trials"
+    ident = _identity(scene, plan)
+    if resume and (out / "study.json").exists():
+        old = json.loads((out / "study.json").read_text())
+        if old.get("digest") != ident["digest"]:
+            raise ValueError(f"--resume: {out} holds another study (scene or plan differ); "
+                             "run without --resume or choose another --out")
+    elif folder.exists():
+        for f in folder.glob("*.json"):
+            f.unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(out / "study.json", ident)
+    v, st = plan.values, plan.values["study"]
+    box = plan.priors.box()
+    t = time.perf_counter()
+    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
+                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    timing = {"reduced_operator_s": time.perf_counter() - t}
+    say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms "
+        f"[{timing['reduced_operator_s']:.1f} s]")
+    t = time.perf_counter()
+    source = v["data"]["source"]
+    clean, truth_all = noise_free(scene, source=source,
+                                  operator=rom if source == "same" else None)
+    truth = {p: truth_all[p] for p in plan.parameters}
+    timing["data_s"] = time.perf_counter() - t
+    points = _points(scene, plan, rom, clean)
+    theta = [truth[p] for p in plan.parameters]
+    bounds = []
+    for p in points:
+        op = rom if p.displacement is None and p.velocity is None else \
+            rom.observing(p.displacement, p.velocity)
+        bounds.append(cramer_rao(op, theta, p.noise))
+    methods = list(v["estimators"]["methods"]) + ([POSTERIOR_MEAN] if st["posterior_mean"]
+                                                  else [])
+    spec = {"seed": st["seed"], "methods": list(v["estimators"]["methods"]),
+            "box": box, "grid": v["estimators"]["grid"], "truth": truth,
+            "priors": plan.priors, "noise_treatment": v["noise"]["treatment"],
+            "posterior_mean": st["posterior_mean"], "posterior_steps": st["posterior_steps"],
+            "posterior_walkers": st["posterior_walkers"],
+            "tau_multiple": v["sampler"]["tau_multiple"], "parameters": list(plan.parameters)}
+    done = _done(folder, len(points), st["trials"]) if resume else {}
+    todo = [(i, k) for i in range(len(points)) for k in range(st["trials"]) if (i, k) not in done]
+    say(f"study {plan.name}: {st['sweep']} over {st['values']}, {st['trials']} trials each, "
+        f"estimators {', '.join(methods)}; {len(done)} trials on disk, {len(todo)} to run "
+        + ("in this process" if workers == 0 and scheduler is None else
+           f"on {scheduler or 'a LocalCluster'}"))
+    t = time.perf_counter()
+    for key, rows in _run_trials(rom, points, todo, spec, folder, scheduler, workers, progress):
+        done[key] = rows
+    timing["trials_s"] = time.perf_counter() - t
+    rows = [r for key in sorted(done) for r in done[key]]
+    columns = _columns(plan.parameters, rows)
+    atomic_write_bytes(out / "trials.csv", _csv(rows, columns).encode())
+    summary = _summarize(scene, plan, points, bounds, rows, truth, methods)
+    summary["n_trials_run"] = len(todo)
+    timing["total_s"] = time.perf_counter() - start
+    summary["timing"] = timing
+    summary["reduced_operator"] = {"basis_size": rom.size, "affine_terms": rom.n_terms,
+                                   "training_bound": rom.report.get("training_bound")}
+    plots = _plots(summary, out)
+    summary["files"] = sorted(["study.json", "trials.csv", "summary.json", "report.md"]
+                              + [p.name for p in plots])
+    write_json(out / "summary.json", summary)
+    atomic_write_bytes(out / "report.md", _report(summary).encode())
+    for line in summary["findings"]:
+        say(line)
+    say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
+    return summary
+
+
+# --- the table -----------------------------------------------------------------------------
+def _columns(parameters, rows) -> list[str]:
+    base = ["index", "value", "trial", "method", *parameters, "success", "evaluations",
+            "wall_time_s", "fit", "noise_displacement", "noise_velocity"]
+    extra = sorted({k for r in rows for k in r} - set(base))
+    return base + extra
+
+
+def _csv(rows: list[dict], columns: list[str]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({c: ("" if r.get(c) is None else (repr(r[c]) if isinstance(r[c], float)
+                                                     else r[c])) for c in columns})
+    return buf.getvalue()
+
+
+def read_table(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a study's ``trials.csv`` (numbers parsed; empty cells None)."""
+    rows = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            row: dict[str, Any] = {}
+            for k, x in r.items():
+                if x == "":
+                    row[k] = None
+                elif x in ("True", "False"):
+                    row[k] = x == "True"
+                else:
+                    try:
+                        row[k] = int(x) if x.lstrip("-").isdigit() else float(x)
+                    except ValueError:
+                        row[k] = x
+            rows.append(row)
+    return rows
+
+
+# --- what the trials say -------------------------------------------------------------------
+def _summarize(scene, plan, points, bounds, rows, truth, methods) -> dict[str, Any]:
+    from .estimation import performance
+
+    ps = list(plan.parameters)
+    t = np.array([truth[p] for p in ps])
+    sweep = []
+    for p, crb in zip(points, bounds, strict=True):
+        entry = {"value": p.value, "snr_db": p.snr_db, "noise": p.noise,
+                 "n_points": {"displacement": len(p.clean.displacement_points),
+                              "velocity": len(p.clean.velocity_points)},
+                 "crlb": {"identifiable": crb.identifiable, "message": crb.message,
+                          "variance": (dict(zip(ps, np.diag(crb.crlb).tolist(), strict=True))
+                                       if crb.identifiable else None),
+                          "relative": (dict(zip(ps, (np.diag(crb.crlb) / t**2).tolist(),
+                                                strict=True)) if crb.identifiable else None)},
+                 "fit_at_truth": _expected_fit(p), "methods": {}}
+        for m in methods:
+            rs = [r for r in rows if r["index"] == p.index and r["method"] == m]
+            if not rs:
+                continue
+            E = np.array([[r[q] for q in ps] for r in rs], dtype=float)
+            perf = performance(E, t, np.diag(crb.crlb) if crb.identifiable else None)
+            entry["methods"][m] = {
+                "trials": len(rs),
+                "converged": float(np.mean([r["success"] for r in rs])),
+                "bias": dict(zip(ps, perf.bias.tolist(), strict=True)),
+                "relative_mse": dict(zip(ps, perf.relative_mse.tolist(), strict=True)),
+                "relative_mse_se": dict(zip(ps, (perf.mse_standard_error / t**2).tolist(),
+                                            strict=True)),
+                "lumped_relative_mse": perf.lumped_relative_mse,
+                "mse_over_crlb": (dict(zip(ps, perf.efficiency.tolist(), strict=True))
+                                  if perf.efficiency is not None else None),
+                "bias_in_crlb_sd": (dict(zip(ps, perf.bias_in_sd.tolist(), strict=True))
+                                    if perf.bias_in_sd is not None else None),
+                "fit": float(np.mean([r["fit"] for r in rs])),
+                "median_wall_time_s": float(np.median([r["wall_time_s"] for r in rs])),
+                "median_evaluations": float(np.median([r["evaluations"] for r in rs])),
+            }
+        sweep.append(entry)
+    st = plan.values["study"]
+    summary = {"scene": scene.name, "plan": plan.as_dict(), "truth": truth,
+               "sweep": {"what": st["sweep"], "values": st["values"], "trials": st["trials"]},
+               "methods": methods, "points": sweep}
+    summary["findings"] = _findings(summary)
+    return summary
+
+
+def _expected_fit(p: StudyPoint) -> float:
+    """Mean of the goodness of fit (eq. 5.6) at the truth: the noise floor of the fit."""
+    nu, nv = len(p.clean.displacement_points), len(p.clean.velocity_points)
+    return 3 * (nu * p.noise["displacement"] + nv * p.noise["velocity"]) / max(nu + nv, 1)
+
+
+def _label(what: str) -> str:
+    return {"snr_db_velocity": "velocity SNR (dB)", "snr_db_displacement":
+            "displacement SNR (dB)", "snr_db": "SNR of both modalities (dB)",
+            "velocity_points": "velocity points n_v",
+            "displacement_points": "displacement points n_u"}[what]
+
+
+def _findings(s: dict) -> list[str]:
+    """The study's results in sentences with numbers."""
+    ps = list(s["truth"])
+    pts = s["points"]
+    x = [p["value"] for p in pts]
+    what = _label(s["sweep"]["what"])
+    lines = []
+    for m in s["methods"]:
+        have = [p for p in pts if m in p["methods"]]
+        if not have:
+            continue
+        for q in ps:
+            mse = [p["methods"][m]["relative_mse"][q] for p in have]
+            falls = sum(b < a for a, b in zip(mse, mse[1:], strict=False))
+            lines.append(f"{m}: relative MSE of {q} goes from {mse[0]:.3g} at {what} = "
+                         f"{have[0]['value']:g} to {mse[-1]:.3g} at {have[-1]['value']:g} "
+                         f"(falls at {falls} of {len(mse) - 1} steps).")
+        conv = min(p["methods"][m]["converged"] for p in have)
+        wall = np.median([p["methods"][m]["median_wall_time_s"] for p in have])
+        lines.append(f"{m}: converged in at least {100 * conv:.1f} % of trials at every value; "
+                     f"median run time {wall * 1e3:.0f} ms.")
+        ratios = [p["methods"][m]["mse_over_crlb"] for p in have]
+        if all(r is not None for r in ratios):
+            under = sum(all(p["methods"][m]["relative_mse"][q] + 2 * p["methods"][m][
+                "relative_mse_se"][q] >= p["crlb"]["relative"][q] for q in ps) for p in have)
+            lines.append(f"{m}: the Cramér-Rao bound lies under the MSE (within 2 standard "
+                         f"errors) at {under} of {len(have)} values.")
+            eff = [all(r[q] <= 1 / 0.9 for q in ps) for r in ratios]
+            first = next((i for i in range(len(eff)) if all(eff[i:])), None)
+            lines.append(
+                f"{m}: efficiency CRLB/MSE >= 0.9 for every parameter "
+                + (f"from {what} = {have[first]['value']:g} on." if first is not None else
+                   f"at no value up to {have[-1]['value']:g} (largest MSE/CRLB at the last "
+                   "value: " + ", ".join(f"{q} {ratios[-1][q]:.2f}" for q in ps) + ")."))
+    if x and all(p["crlb"]["identifiable"] for p in pts):
+        lines.append("Cramér-Rao relative bound: " + "; ".join(
+            f"{q} from {pts[0]['crlb']['relative'][q]:.3g} to {pts[-1]['crlb']['relative'][q]:.3g}"
+            for q in ps) + ".")
+    return lines
+
+
+def _plots(s: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ps = list(s["truth"])
+    pts = s["points"]
+    x = np.array([p["value"] for p in pts])
+    xlabel = _label(s["sweep"]["what"])
+    logx = s["sweep"]["what"].endswith("_points")
+    files = []
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        atomic_write_bytes(out / name, buf.getvalue())
+        files.append(out / name)
+
+    fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 4), squeeze=False)
+    for ax, q in zip(axes[0], ps, strict=True):
+        for m in s["methods"]:
+            have = [p for p in pts if m in p["methods"]]
+            y = np.array([p["methods"][m]["relative_mse"][q] for p in have])
+            e = np.array([p["methods"][m]["relative_mse_se"][q] for p in have])
+            ax.errorbar([p["value"] for p in have], y, yerr=2 * e, marker="o", ms=3,
+                        capsize=2, label=m)
+        if all(p["crlb"]["identifiable"] for p in pts):
+            ax.plot(x, [p["crlb"]["relative"][q] for p in pts], "k--", label="Cramér-Rao")
+        ax.set_yscale("log")
+        if logx:
+            ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(f"relative MSE of {q}")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    save(fig, "mse.png")
+    if all(p["crlb"]["identifiable"] for p in pts):
+        fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 3.6), squeeze=False)
+        for ax, q in zip(axes[0], ps, strict=True):
+            for m in s["methods"]:
+                have = [p for p in pts if m in p["methods"]]
+                ax.plot([p["value"] for p in have],
+                        [p["methods"][m]["mse_over_crlb"][q] for p in have], marker="o", ms=3,
+                        label=m)
+            ax.axhline(1.0, color="k", ls="--", lw=1)
+            ax.set_yscale("log")
+            if logx:
+                ax.set_xscale("log")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(f"MSE / CRLB of {q}")
+            ax.grid(alpha=0.3)
+        axes[0][0].legend(fontsize=8)
+        fig.tight_layout()
+        save(fig, "efficiency.png")
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for m in s["methods"]:
+        have = [p for p in pts if m in p["methods"]]
+        ax.plot([p["value"] for p in have], [p["methods"][m]["fit"] for p in have], marker="o",
+                ms=3, label=m)
+    ax.plot(x, [p["fit_at_truth"] for p in pts], "k--", label="at the truth (noise floor)")
+    ax.set_yscale("log")
+    if logx:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("goodness of fit (eq. 5.6)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save(fig, "fit.png")
+    return files
+
+
+def _report(s: dict) -> str:
+    ps = list(s["truth"])
+    st = s["plan"]["study"]
+    what = _label(st["sweep"])
+    lines = [f"# Study `{s['plan']['plan']['name']}` on scene `{s['scene']}`", "",
+             s["plan"]["plan"]["description"], "",
+             f"{what} over {st['values']}; {st['trials']} trials per value; truth "
+             + ", ".join(f"{q} = {s['truth'][q]:.4g}" for q in ps)
+             + f"; data from the {s['plan']['data']['source']} model. Reduced operator: basis "
+             f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
+             "affine terms.", "", "## Findings", ""]
+    lines += [f"- {line}" for line in s["findings"]]
+    lines += ["", "![MSE](mse.png)", ""]
+    if "efficiency.png" in s.get("files", []):
+        lines += ["![MSE / CRLB](efficiency.png)", ""]
+    lines += ["![fit](fit.png)", "", "## Table", "",
+              "Relative MSE (MSE / truth²) per parameter, MSE / CRLB, converged share and "
+              "median run time.", ""]
+    head = "| value | estimator | " + " | ".join(f"rel. MSE {q} | MSE/CRLB {q}" for q in ps) \
+        + " | converged | median ms |"
+    lines += [head, "|" + "---|" * (4 + 2 * len(ps))]
+    for p in s["points"]:
+        crb = p["crlb"]
+        lines.append(f"| {p['value']:g} | Cramér-Rao | " + " | ".join(
+            (f"{crb['relative'][q]:.3g} | 1" if crb["identifiable"] else "— | —") for q in ps)
+            + " | | |")
+        for m, e in p["methods"].items():
+            lines.append(f"| {p['value']:g} | {m} | " + " | ".join(
+                f"{e['relative_mse'][q]:.3g} | "
+                + (f"{e['mse_over_crlb'][q]:.2f}" if e["mse_over_crlb"] else "—") for q in ps)
+                + f" | {100 * e['converged']:.1f} % | {e['median_wall_time_s'] * 1e3:.0f} |")
+    lines += ["", "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".",
+              ""]
+    return "\n".join(lines)

@@ -1,0 +1,193 @@
+"""Monte-Carlo studies: plans, trials on dask, resume, and the subsets of points they sweep."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import COARSE
+
+from bayesart import load_scene
+from bayesart.plan import load_plan
+from bayesart.study import TIMING_COLUMNS, read_table, run_study
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDIES = {"snr_velocity": "snr_db_velocity", "snr_displacement": "snr_db_displacement",
+           "snr_one_parameter": "snr_db", "points_velocity": "velocity_points",
+           "points_displacement": "displacement_points"}
+
+SMALL = """
+[plan]
+name = "small"
+kind = "study"
+description = "a small study for the tests"
+[parameters]
+G_s = {kind = "uniform", low = 3e6, high = 1.5e7}
+alpha = {kind = "log-uniform", low = 0.2, high = 10.0}
+[data]
+source = "same"
+[estimators]
+methods = ["ls-trust-region", "mle"]
+[study]
+sweep = "snr_db"
+values = [10, 30]
+trials = 3
+posterior_steps = 200
+[reduced]
+tol = 1e-4
+"""
+
+
+@pytest.fixture
+def small_plan(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+@pytest.mark.parametrize("name", STUDIES)
+def test_the_study_plans_load(name):
+    plan = load_plan(ROOT / "inference" / f"{name}.toml")
+    assert plan.values["plan"]["kind"] == "study"
+    assert plan.values["study"]["sweep"] == STUDIES[name]
+    assert plan.parameters == (("G_s",) if name == "snr_one_parameter" else ("G_s", "alpha"))
+    assert len(plan.values["study"]["values"]) >= 3
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"study.sweep": "mesh"}, r"plan key `study.sweep` must be one of 'snr_db_velocity'"),
+    ({"study.values": []}, r"plan key `study.values` must be a non-empty list"),
+    ({"study.values": [10, 10]}, r"must not repeat a value"),
+    ({"study.sweep": "velocity_points", "study.values": [100, 2.5]},
+     r"`study.values` must be whole numbers >= 1 of velocity points, but got 2.5"),
+    ({"study.posterior_mean": "yes"}, r"`study.posterior_mean` must be true or false"),
+    ({"study.trials": 0}, r"`study.trials` must be an integer in \[1, 1e\+06\]"),
+    ({"plan.kind": "posterior"}, r"plan section \[study\] is for `plan.kind` = 'study'"),
+])
+def test_bad_study_values_are_named(small_plan, override, message):
+    with pytest.raises(ValueError, match=message):
+        load_plan(small_plan, override)
+
+
+def test_a_study_without_a_sweep_is_refused(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text(SMALL.replace('sweep = "snr_db"\n', ""))
+    with pytest.raises(ValueError, match=r"plan key `study.sweep` is required"):
+        load_plan(path)
+
+
+def test_a_points_sweep_beyond_the_scene_is_refused_before_any_work(small_plan, models_dir,
+                                                                     tmp_path):
+    plan = load_plan(small_plan, {"study.sweep": "displacement_points",
+                                  "study.values": [100, 500]})
+    scene = load_scene(models_dir / "coronary.toml", COARSE)
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"asks for up to 500 points, but scene key "
+                                         r"`measurements.displacement_points` gives 60"):
+        run_study(scene, plan, tmp_path / "out")
+    assert time.perf_counter() - start < 5
+
+
+def test_subsets_of_points_predict_the_same_values(rom, rng):
+    du = np.sort(rng.choice(rom.n_displacement, 17, replace=False))
+    dv = np.sort(rng.choice(rom.n_velocity, 23, replace=False))
+    sub = rom.observing(du, dv)
+    theta = [8e6, 1.5]
+    whole, part = rom.predict(theta), sub.predict(theta)
+    np.testing.assert_array_equal(part.displacement_points, whole.displacement_points[du])
+    np.testing.assert_allclose(part.displacement, whole.displacement[du], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(part.velocity, whole.velocity[dv], rtol=1e-12, atol=0)
+    cut = whole.subset(du, dv)
+    np.testing.assert_array_equal(cut.velocity, whole.velocity[dv])
+    Ju, Jv = sub.jacobian(theta)
+    Wu, Wv = rom.jacobian(theta)
+    np.testing.assert_allclose(Ju, Wu[du], rtol=1e-10, atol=1e-12 * np.abs(Wu).max())
+    np.testing.assert_allclose(Jv, Wv[dv], rtol=1e-10, atol=1e-12 * np.abs(Wv).max())
+    # the projected likelihood of the subset equals the direct sum over its entries
+    noisy = whole.subset(du, dv)
+    ss = sub.sums_of_squares_batch(np.array([[9e6, 1.0]]), noisy)[0]
+    direct = sub._direct_sums([9e6, 1.0], noisy)
+    np.testing.assert_allclose(ss, direct, rtol=1e-8)
+    with pytest.raises(ValueError, match=r"`velocity` indices must lie in \[0, 59\]"):
+        rom.observing(velocity=[0, 60])
+
+
+def _untimed(x):
+    if isinstance(x, dict):
+        return {k: _untimed(v) for k, v in x.items() if k != "median_wall_time_s"}
+    return [_untimed(v) for v in x] if isinstance(x, list) else x
+
+
+def _table(path):
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS}
+            for row in read_table(path)]
+
+
+@pytest.mark.slow
+def test_a_study_gives_the_same_table_in_process_and_on_a_cluster(rom, small_plan, models_dir,
+                                                                  tmp_path):
+    from distributed import LocalCluster
+
+    scene = load_scene(models_dir / "coronary.toml", COARSE)
+    plan = load_plan(small_plan)
+    here = run_study(scene, plan, tmp_path / "here", workers=0, progress=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        there = run_study(scene, plan, tmp_path / "there", scheduler=cluster.scheduler_address,
+                          progress=False)
+    a, b = _table(tmp_path / "here" / "trials.csv"), _table(tmp_path / "there" / "trials.csv")
+    assert len(a) == 2 * 3 * 3  # values x trials x (two estimators and the posterior mean)
+    assert a == b
+    assert _untimed(here["points"]) == _untimed(there["points"])
+    s = json.loads((tmp_path / "here" / "summary.json").read_text())
+    for p in s["points"]:  # MSE and CRLB per parameter, from the rows of the table
+        crb = p["crlb"]
+        assert crb["identifiable"]
+        rows = [r for r in a if r["value"] == p["value"] and r["method"] == "mle"]
+        mse = np.mean([(r["G_s"] - s["truth"]["G_s"]) ** 2 for r in rows])
+        assert p["methods"]["mle"]["relative_mse"]["G_s"] == pytest.approx(
+            mse / s["truth"]["G_s"] ** 2, rel=1e-12)
+        assert p["methods"]["mle"]["mse_over_crlb"]["G_s"] == pytest.approx(
+            mse / crb["variance"]["G_s"], rel=1e-12)
+    # the bound falls as the noise does (both SNRs swept by 20 dB: variance / 100)
+    v = [p["crlb"]["variance"]["G_s"] for p in s["points"]]
+    assert v[1] == pytest.approx(v[0] / 100, rel=1e-6)
+    for name in ("mse.png", "efficiency.png", "fit.png", "report.md"):
+        assert (tmp_path / "here" / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_a_killed_study_resumes_to_the_same_table(rom, small_plan, tmp_path):
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    base = [sys.executable, "-m", "bayesart.cli", "run", str(ROOT / "models" / "coronary.toml"),
+            str(small_plan), *sets, "--workers", "0"]
+    whole = tmp_path / "whole"
+    subprocess.run([*base, "--out", str(whole)], check=True, capture_output=True, timeout=900)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*base, "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(list((out / "trials").glob("*.json"))) >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the study ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = {p.name for p in (out / "trials").glob("*.json")}
+    assert 2 <= len(kept) < 6 and not (out / "trials.csv").exists()
+    for p in (out / "trials").glob("*.json"):  # every file there is whole
+        json.loads(p.read_text())
+    run = subprocess.run([*base, "--out", str(out), "--resume"], check=True,
+                         capture_output=True, timeout=900, text=True)
+    assert f"{len(kept)} trials on disk, {6 - len(kept)} to run" in run.stdout
+    assert _table(out / "trials.csv") == _table(whole / "trials.csv")
+    # another study in the same folder is refused on --resume
+    bad = subprocess.run([*base, "--out", str(out), "--resume", "--set", "study.trials=4"],
+                         capture_output=True, timeout=300, text=True)
+    assert bad.returncode != 0 and "holds another study" in bad.stderr
