@@ -21,7 +21,7 @@ __all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan"]
 
 PLAN_KINDS = ("posterior", "study")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
-          "displacement_points")
+          "displacement_points", "basis_size")
 
 PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     "plan": {
@@ -56,7 +56,8 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     },
     "study": {  # kind = "study" only: Monte-Carlo trials over a sweep
         "sweep": Field("str", None, choices=SWEEPS,
-                       doc="what is swept: an SNR (dB; snr_db sets both) or a number of points"),
+                       doc="what is swept: an SNR (dB; snr_db sets both), a number of points, "
+                           "or the reduced basis size (error against run time)"),
         "values": Field("floats", None, doc="the swept values"),
         "trials": Field("int", 100, low=1, high=10**6, doc="noise draws per swept value"),
         "seed": Field("int", 0, low=0, doc="seeds every trial's noise and sampler"),
@@ -172,11 +173,12 @@ def _check_study(values: dict[str, dict[str, Any]], given: bool) -> None:
             raise ValueError(f"plan key `study.{key}` is required when `plan.kind` = 'study'; "
                              + ("allowed: " + ", ".join(SWEEPS) if key == "sweep" else
                                 "give a list of numbers, e.g. values = [0, 10, 20]"))
-    if st["sweep"].endswith("_points"):
+    if st["sweep"].endswith("_points") or st["sweep"] == "basis_size":
         bad = [x for x in st["values"] if x < 1 or not float(x).is_integer()]
         if bad:
+            what = st["sweep"].replace("_", " ") + ("s" if st["sweep"] == "basis_size" else "")
             raise ValueError(f"plan key `study.values` must be whole numbers >= 1 of "
-                             f"{st['sweep'].replace('_', ' ')}, but got {bad[0]!r}")
+                             f"{what}, but got {bad[0]!r}")
         st["values"] = [int(x) for x in st["values"]]
     if len(set(st["values"])) != len(st["values"]):
         raise ValueError(f"plan key `study.values` must not repeat a value, but got "

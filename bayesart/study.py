@@ -26,6 +26,7 @@ uninterrupted one. A study writes, in ``out``:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -72,6 +73,8 @@ class StudyPoint:
         SNR of each modality.
     displacement, velocity : ndarray or None
         Indices of the observed points among the reduced operator's (None: all).
+    basis_size : int or None
+        The reduced operator truncated to this many basis vectors (None: all).
     """
 
     index: int
@@ -81,6 +84,16 @@ class StudyPoint:
     snr_db: dict[str, float]
     displacement: np.ndarray | None = None
     velocity: np.ndarray | None = None
+    basis_size: int | None = None
+    noise_stream: int | None = None  # trials of points with the same stream share their noise
+
+    def operator(self, rom):
+        """The reduced operator this point's trials use."""
+        if self.basis_size is not None and self.basis_size < rom.size:
+            rom = rom.truncated(self.basis_size)
+        if self.displacement is None and self.velocity is None:
+            return rom
+        return rom.observing(self.displacement, self.velocity)
 
 
 def _trial_seed(seed: int, index: int, trial: int) -> list[int]:
@@ -106,9 +119,9 @@ def run_trial(rom, point: StudyPoint, trial: int, spec: Mapping[str, Any]) -> li
     from .estimation.data import add_noise
     from .posterior import sample_posterior
 
-    op = rom if point.displacement is None and point.velocity is None else \
-        rom.observing(point.displacement, point.velocity)
-    rng = np.random.default_rng(_trial_seed(spec["seed"], point.index, trial))
+    op = point.operator(rom)
+    stream = point.index if point.noise_stream is None else point.noise_stream
+    rng = np.random.default_rng(_trial_seed(spec["seed"], stream, trial))
     noisy = add_noise(point.clean, point.noise, rng)
     data = Dataset(noisy, dict(point.noise), dict(spec["truth"]), dict(point.snr_db), "study",
                    None, point.clean)
@@ -167,15 +180,20 @@ def _points(scene: Scene, plan: Plan, rom, clean) -> list[StudyPoint]:
     for i, value in enumerate(st["values"]):
         s = dict(snr)
         keep: dict[str, np.ndarray | None] = {"displacement": None, "velocity": None}
+        size = None
         if sweep in SNR_SWEEPS:
             s.update({k: float(value) for k in SNR_SWEEPS[sweep]})
             c = clean
+        elif sweep == "basis_size":  # a value >= the basis size is the whole operator
+            size, c = min(int(value), rom.size), clean
         else:  # nested random subsets of the scene's points: the same design grows
             k = sweep.removesuffix("_points")
             keep[k] = np.sort(order[k][:int(value)])
             c = clean.subset(keep["displacement"], keep["velocity"])
+        # fidelities are compared on the same noise draws (common random numbers)
         out.append(StudyPoint(i, float(value), c, noise_variances(c, s), s,
-                              keep["displacement"], keep["velocity"]))
+                              keep["displacement"], keep["velocity"], size,
+                              0 if sweep == "basis_size" else None))
     return out
 
 
@@ -342,11 +360,10 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     timing["data_s"] = time.perf_counter() - t
     points = _points(scene, plan, rom, clean)
     theta = [truth[p] for p in plan.parameters]
-    bounds = []
-    for p in points:
-        op = rom if p.displacement is None and p.velocity is None else \
-            rom.observing(p.displacement, p.velocity)
-        bounds.append(cramer_rao(op, theta, p.noise))
+    # the bound of the data, by the full reduced operator (a truncated one is what is tested)
+    bounds = [cramer_rao(dataclasses.replace(p, basis_size=None).operator(rom), theta, p.noise)
+              for p in points]
+    fidelity = _fidelity(rom, points, plan) if st["sweep"] == "basis_size" else None
     methods = list(v["estimators"]["methods"]) + ([POSTERIOR_MEAN] if st["posterior_mean"]
                                                   else [])
     spec = {"seed": st["seed"], "methods": list(v["estimators"]["methods"]),
@@ -369,6 +386,9 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     columns = _columns(plan.parameters, rows)
     atomic_write_bytes(out / "trials.csv", _csv(rows, columns).encode())
     summary = _summarize(scene, plan, points, bounds, rows, truth, methods)
+    if fidelity is not None:
+        for entry, f in zip(summary["points"], fidelity, strict=True):
+            entry["forward"] = f
     summary["n_trials_run"] = len(todo)
     timing["total_s"] = time.perf_counter() - start
     summary["timing"] = timing
@@ -383,6 +403,35 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         say(line)
     say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
     return summary
+
+
+def _fidelity(rom, points: list[StudyPoint], plan: Plan, n_theta: int = 20,
+              seed: int = 0) -> list[dict[str, float]]:
+    """Forward error and time per prediction of each truncated reduced operator.
+
+    The error is the largest relative error of each modality over ``n_theta``
+    prior draws against the full reduced operator, which is itself certified
+    to its training bound against the full-order model.
+    """
+    import timeit
+
+    thetas = plan.priors.sample(np.random.default_rng(seed), n_theta)
+    full = [rom.predict(t) for t in thetas]
+    out = []
+    for p in points:
+        op = p.operator(rom)
+        err = {}
+        for k in ("displacement", "velocity"):
+            e = [float(np.linalg.norm(getattr(op.predict(t), k) - getattr(f, k))
+                       / np.linalg.norm(getattr(f, k)))
+                 for t, f in zip(thetas, full, strict=True) if getattr(f, k).size]
+            err[k] = max(e) if e else 0.0
+        per = float(np.median(timeit.repeat(lambda op=op: op.predict(thetas[0]), number=50,
+                                            repeat=5))) / 50
+        out.append({"basis_size": op.size, "max_relative_error": max(err.values()),
+                    "max_relative_error_displacement": err["displacement"],
+                    "max_relative_error_velocity": err["velocity"], "predict_s": per})
+    return out
 
 
 # --- the table -----------------------------------------------------------------------------
@@ -481,6 +530,7 @@ def _label(what: str) -> str:
     return {"snr_db_velocity": "velocity SNR (dB)", "snr_db_displacement":
             "displacement SNR (dB)", "snr_db": "SNR of both modalities (dB)",
             "velocity_points": "velocity points n_v",
+            "basis_size": "reduced basis size r",
             "displacement_points": "displacement points n_u"}[what]
 
 
@@ -511,13 +561,32 @@ def _findings(s: dict) -> list[str]:
                 "relative_mse_se"][q] >= p["crlb"]["relative"][q] for q in ps) for p in have)
             lines.append(f"{m}: the Cramér-Rao bound lies under the MSE (within 2 standard "
                          f"errors) at {under} of {len(have)} values.")
-            eff = [all(r[q] <= 1 / 0.9 for q in ps) for r in ratios]
-            first = next((i for i in range(len(eff)) if all(eff[i:])), None)
+            # at the bound: MSE / CRLB = 1 within 2 Monte-Carlo standard errors plus 10 %
+            at = [all(abs(r[q] - 1) <= 2 * p["methods"][m]["relative_mse_se"][q]
+                      / p["crlb"]["relative"][q] + 0.1 for q in ps)
+                  for p, r in zip(have, ratios, strict=True)]
+            first = next((i for i in range(len(at)) if all(at[i:])), None)
+            span = ", ".join(f"{q} {min(r[q] for r in ratios):.2f}-{max(r[q] for r in ratios):.2f}"
+                             for q in ps)
             lines.append(
-                f"{m}: efficiency CRLB/MSE >= 0.9 for every parameter "
+                f"{m}: MSE / CRLB ranges over {span}; it equals 1 (within 2 standard errors "
+                "+ 10 %) for every parameter "
                 + (f"from {what} = {have[first]['value']:g} on." if first is not None else
-                   f"at no value up to {have[-1]['value']:g} (largest MSE/CRLB at the last "
-                   "value: " + ", ".join(f"{q} {ratios[-1][q]:.2f}" for q in ps) + ")."))
+                   f"at no value up to {have[-1]['value']:g}."))
+    if all("forward" in p for p in pts):
+        for m in s["methods"]:
+            have = [p for p in pts if m in p["methods"]]
+            ref = have[-1]["methods"][m]
+            ok = next((p for p in have if all(
+                abs(p["methods"][m]["relative_mse"][q] - ref["relative_mse"][q])
+                <= 2 * ref["relative_mse_se"][q] + 0.05 * ref["relative_mse"][q] for q in ps)), None)
+            if ok is not None:
+                lines.append(f"{m}: from basis size {ok['forward']['basis_size']} on (forward error "
+                             f"{ok['forward']['max_relative_error']:.1e}) the MSE equals that of the "
+                             f"full basis within its standard error; median estimate "
+                             f"{ok['methods'][m]['median_wall_time_s'] * 1e3:.0f} ms vs "
+                             f"{ref['median_wall_time_s'] * 1e3:.0f} ms with all "
+                             f"{have[-1]['forward']['basis_size']} vectors.")
     if x and all(p["crlb"]["identifiable"] for p in pts):
         lines.append("Cramér-Rao relative bound: " + "; ".join(
             f"{q} from {pts[0]['crlb']['relative'][q]:.3g} to {pts[-1]['crlb']['relative'][q]:.3g}"
@@ -582,6 +651,8 @@ def _plots(s: dict, out: Path) -> list[Path]:
         axes[0][0].legend(fontsize=8)
         fig.tight_layout()
         save(fig, "efficiency.png")
+    if all("forward" in p for p in pts):
+        save(_error_vs_time(plt, s), "error_vs_time.png")
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     for m in s["methods"]:
         have = [p for p in pts if m in p["methods"]]
@@ -600,6 +671,47 @@ def _plots(s: dict, out: Path) -> list[Path]:
     return files
 
 
+def _error_vs_time(plt, s: dict):
+    """Estimator error against its run time, and forward error against time, per fidelity."""
+    ps = list(s["truth"])
+    pts = s["points"]
+    fig, axes = plt.subplots(1, len(ps) + 1, figsize=(5.0 * (len(ps) + 1), 4), squeeze=False)
+    for ax, q in zip(axes[0], ps, strict=False):
+        for m in s["methods"]:
+            have = [p for p in pts if m in p["methods"]]
+            t = [p["methods"][m]["median_wall_time_s"] for p in have]
+            y = [p["methods"][m]["relative_mse"][q] for p in have]
+            ax.plot(t, y, marker="o", ms=3, label=m)
+            for p, ti, yi in zip(have, t, y, strict=True):
+                ax.annotate(f"r={p['forward']['basis_size']}", (ti, yi), fontsize=6)
+        if all(p["crlb"]["identifiable"] for p in pts):
+            ax.axhline(pts[-1]["crlb"]["relative"][q], color="k", ls="--", lw=1,
+                       label="Cramér-Rao")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("median wall time per estimate (s)")
+        ax.set_ylabel(f"relative MSE of {q}")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    ax = axes[0][-1]
+    f = [p["forward"] for p in pts]
+    for k in ("displacement", "velocity"):  # the whole operator (error 0) is left off
+        keep = [x for x in f if x[f"max_relative_error_{k}"] > 0]
+        ax.plot([x["predict_s"] for x in keep], [x[f"max_relative_error_{k}"] for x in keep],
+                "o-", ms=3, label=k)
+        for x in keep:
+            ax.annotate(f"r={x['basis_size']}", (x["predict_s"], x[f"max_relative_error_{k}"]),
+                        fontsize=6)
+    ax.legend(fontsize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time per prediction (s)")
+    ax.set_ylabel("forward error vs the full reduced operator")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def _report(s: dict) -> str:
     ps = list(s["truth"])
     st = s["plan"]["study"]
@@ -613,6 +725,15 @@ def _report(s: dict) -> str:
              "affine terms.", "", "## Findings", ""]
     lines += [f"- {line}" for line in s["findings"]]
     lines += ["", "![MSE](mse.png)", ""]
+    if "error_vs_time.png" in s.get("files", []):
+        lines += ["![error against run time](error_vs_time.png)", "",
+                  "| basis size | displacement error | velocity error | time per prediction |",
+                  "|---|---|---|---|"]
+        lines += [f"| {p['forward']['basis_size']} | "
+                  f"{p['forward']['max_relative_error_displacement']:.2e} | "
+                  f"{p['forward']['max_relative_error_velocity']:.2e} | "
+                  f"{p['forward']['predict_s'] * 1e6:.0f} µs |" for p in s["points"]]
+        lines.append("")
     if "efficiency.png" in s.get("files", []):
         lines += ["![MSE / CRLB](efficiency.png)", ""]
     lines += ["![fit](fit.png)", "", "## Table", "",

@@ -19,7 +19,7 @@ from bayesart.study import TIMING_COLUMNS, read_table, run_study
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = {"snr_velocity": "snr_db_velocity", "snr_displacement": "snr_db_displacement",
            "snr_one_parameter": "snr_db", "points_velocity": "velocity_points",
-           "points_displacement": "displacement_points"}
+           "points_displacement": "displacement_points", "error_vs_runtime": "basis_size"}
 
 SMALL = """
 [plan]
@@ -191,3 +191,28 @@ def test_a_killed_study_resumes_to_the_same_table(rom, small_plan, tmp_path):
     bad = subprocess.run([*base, "--out", str(out), "--resume", "--set", "study.trials=4"],
                          capture_output=True, timeout=300, text=True)
     assert bad.returncode != 0 and "holds another study" in bad.stderr
+
+
+@pytest.mark.slow
+def test_error_against_run_time_over_the_basis_size(rom, small_plan, models_dir, tmp_path):
+    scene = load_scene(models_dir / "coronary.toml", COARSE)
+    plan = load_plan(small_plan, {"study.sweep": "basis_size", "study.values": [3, 16, 1000],
+                                  "study.trials": 3, "study.posterior_mean": False,
+                                  "data.snr_db_velocity": 40, "data.snr_db_displacement": 40})
+    s = run_study(scene, plan, tmp_path / "b", workers=0, progress=False)
+    f = [p["forward"] for p in s["points"]]
+    assert [x["basis_size"] for x in f] == [3, 16, rom.size]  # 1000 is the whole operator
+    for k in ("displacement", "velocity"):
+        err = [x[f"max_relative_error_{k}"] for x in f]
+        assert err[0] > err[1] > err[2] == 0.0
+    # fidelities are compared on the same noise draws: with r = 16 the estimates are those
+    # of the whole operator to a small part of their Cramér-Rao sd (the truncation's bias)
+    rows = _table(tmp_path / "b" / "trials.csv")
+    sd = {q: np.sqrt(s["points"][-1]["crlb"]["variance"][q]) for q in ("G_s", "alpha")}
+    for q in ("G_s", "alpha"):
+        est = {v: np.array([r[q] for r in rows if r["value"] == v and r["method"] == "mle"])
+               for v in (16, 1000)}
+        assert len(est[1000]) == 3
+        assert np.max(np.abs(est[16] - est[1000])) < 0.2 * sd[q]
+    assert (tmp_path / "b" / "error_vs_time.png").stat().st_size > 0
+    assert "| 16 |" in (tmp_path / "b" / "report.md").read_text()
