@@ -111,6 +111,20 @@ def test_conjugate_posterior_equals_the_closed_form(toy, rng):
         assert ci[p][1] == pytest.approx(hi, abs=0.1 * sd[i])
 
 
+def test_walkers_started_from_the_prior_reach_the_same_posterior(toy, rng):
+    data, priors, mean, cov = _conjugate(toy, rng)
+    post = sample_posterior(toy, data, priors, n_walkers=16, max_steps=20000, check_every=500,
+                            seed=4, start="prior")
+    assert post.run["start"] == "prior"
+    assert post.run["stopping"] == "converged", post.run["message"]
+    ess = post.diagnostics()["ess_bulk"]
+    sd = np.sqrt(np.diag(cov))
+    for i, p in enumerate(("a", "b")):
+        assert abs(post.mean[p] - mean[i]) < 4 * sd[i] / math.sqrt(ess[p]), p
+    with pytest.raises(ValueError, match=r"`start` must be 'prior', values of"):
+        sample_posterior(toy, data, priors, n_walkers=16, max_steps=100, start="mle")
+
+
 @pytest.mark.slow
 def test_unknown_noise_marginal_and_sampled_agree(toy, rng):
     data, priors, _, _ = _conjugate(toy, rng)

@@ -215,6 +215,14 @@ def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generat
     op, priors, data = log_post.op, log_post.priors, log_post.data
     info = {}
     box = priors.box()
+    if isinstance(start, str):
+        if start != "prior":
+            raise ValueError(f"`start` must be 'prior', values of {op.parameters} or None, but "
+                             f"got {start!r}")
+        if log_post.noise == "sample":
+            raise ValueError("`start` = 'prior' needs the noise variances known or marginalized; "
+                             "with noise = 'sample' start from an estimate (start=None)")
+        return priors.sample(rng, n_walkers), {"start": "prior"}
     if start is None:
         method = "mle" if hasattr(op, "jacobian") else "ls-nelder-mead"
         if log_post.noise == "known" and hasattr(op, "jacobian"):
@@ -286,9 +294,11 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         HDF5 checkpoint; an existing one of the same run is resumed.
     seed : int
         Seeds the walkers' start and emcee's random state.
-    start : array_like or mapping, optional
+    start : array_like, mapping or "prior", optional
         Centre of the walkers' start; by default a least-squares or
-        maximum-likelihood estimate.
+        maximum-likelihood estimate. ``"prior"`` draws each walker from the
+        prior instead (over-dispersed: for posteriors with several modes or a
+        ridge, e.g. alpha where G_s is near G_0).
     ball : float
         Start spread, in estimated standard deviations (or prior widths).
     progress : bool
