@@ -116,7 +116,8 @@ def test_a_killed_run_leaves_no_corrupt_output_and_resumes(rom, tmp_path):
     sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
     base = [sys.executable, "-m", "bayesart.cli", "run", str(ROOT / "models" / "coronary.toml"),
             str(PLAN), *sets, "--set", "reduced.tol=1e-4", "--set", "data.source=same",
-            "--set", "sampler.walkers=16", "--set", "sampler.check_every=200"]
+            "--set", "sampler.walkers=16", "--set", "sampler.check_every=200",
+            "--set", "sampler.max_steps=2000"]
     whole = tmp_path / "whole"
     subprocess.run([*base, "--out", str(whole)], check=True, capture_output=True, timeout=600)
     reference = json.loads((whole / "summary.json").read_text())

@@ -82,15 +82,20 @@ def test_a_study_without_a_sweep_is_refused(tmp_path):
 
 
 def test_a_points_sweep_beyond_the_scene_is_refused_before_any_work(small_plan, models_dir,
-                                                                     tmp_path):
+                                                                     tmp_path, monkeypatch):
+    from bayesart.reduced import ReducedOperator
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the reduced operator was built before the plan was checked")
+
+    monkeypatch.setattr(ReducedOperator, "build", no_build)
     plan = load_plan(small_plan, {"study.sweep": "displacement_points",
                                   "study.values": [100, 500]})
     scene = load_scene(models_dir / "coronary.toml", COARSE)
-    start = time.perf_counter()
     with pytest.raises(ValueError, match=r"asks for up to 500 points, but scene key "
                                          r"`measurements.displacement_points` gives 60"):
         run_study(scene, plan, tmp_path / "out")
-    assert time.perf_counter() - start < 5
+    assert not (tmp_path / "out").exists()
 
 
 def test_subsets_of_points_predict_the_same_values(rom, rng):
