@@ -211,7 +211,7 @@ def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
         free = {k: truth[k] for k in operator.parameters}
         return operator.predict(free), truth
     model_scene = finer_scene(scene) if source == "finer" else scene
-    key = model_scene.digest(extra=["noise_free", truth, "1"])
+    key = model_scene.digest(extra=["noise_free", truth, "2"])
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
     if cache:
         a = load_npz(path)
