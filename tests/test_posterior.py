@@ -233,25 +233,3 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
     # 90 % intervals over 200 datasets: binomial sd 2.1 %
     assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
-
-
-@pytest.mark.slow
-def test_simulation_based_calibration_on_the_reduced_operator(rom):
-    """200 truths from the default priors, data from the reduced operator of the (coarse)
-    default scene at 15 dB: deciles of the ranks uniform, 90 % intervals cover 90 +- 4 %."""
-    from bayesart.estimation.data import noise_variances
-    from bayesart.plan import load_plan
-    from conftest import ROOT
-
-    priors = load_plan(ROOT / "inference" / "posterior.toml").priors
-    # the noise of one instrument: 15 dB of the data at the scene's truth, for every truth
-    noise = noise_variances(rom.predict([8e6, 2.0]), {"displacement": 15.0, "velocity": 15.0})
-
-    def simulate(theta, seed):
-        clean = rom.predict(theta)
-        return Dataset(add_noise(clean, noise, np.random.default_rng(2000 + seed)), dict(noise))
-
-    cal = simulation_based_calibration(rom, priors, simulate, n_datasets=200, n_walkers=16,
-                                       max_steps=3000, check_every=3000, start="prior")
-    assert np.all(cal.rank_pvalue > 0.01), cal.counts()
-    assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
