@@ -233,3 +233,22 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
     # 90 % intervals over 200 datasets: binomial sd 2.1 %
     assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
+
+
+@pytest.mark.slow
+def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
+    from bayesart.estimation import simulate
+    from bayesart.posterior.sampler import LogPosterior
+    from bayesart.plan import load_plan
+    from conftest import ROOT
+
+    priors = load_plan(ROOT / "inference" / "posterior.toml").priors
+    data = simulate(rom.scene, source="same", operator=rom, seed=3)
+    fast = LogPosterior(rom, data, priors, "known")
+    slow = LogPosterior(rom, data, priors, "known")
+    slow._one_form = False
+    assert fast._one_form
+    X = priors.sample(np.random.default_rng(1), 40)
+    X[0, 0] = 1.0  # outside the prior: -inf in both
+    np.testing.assert_allclose(fast(X)[1:], slow(X)[1:], rtol=1e-10)
+    assert fast(X)[0] == slow(X)[0] == -np.inf

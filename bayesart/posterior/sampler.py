@@ -78,6 +78,9 @@ class LogPosterior:
             tuple(LOG_VAR_NAMES[MODALITIES.index(m)] for m in self.active)
             if noise == "sample" else ())
         self.calls = 0
+        # the reduced operator's projected likelihood: both modalities in one form
+        self._one_form = (noise == "known" and len(self.active) == len(MODALITIES)
+                          and hasattr(operator, "log_likelihood_batch"))
 
     @property
     def ndim(self) -> int:
@@ -111,6 +114,10 @@ class LogPosterior:
         if not np.any(ok):
             return out
         self.calls += int(np.sum(ok))
+        if self._one_form:  # known noise: one weighted quadratic form per theta
+            out[ok] = lp[ok] + self.op.log_likelihood_batch(T[ok], self.data.measurements,
+                                                            self.data.noise)
+            return out
         S = self._sums(T[ok])
         ll = np.zeros(int(np.sum(ok)))
         for j, m in enumerate(MODALITIES):

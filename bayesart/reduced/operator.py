@@ -491,8 +491,22 @@ class ReducedOperator:
                     cross = self.vel_coef[m] @ self.vel_coef[m2].T  # (ns, ns)
                     Hv += np.kron(cross, self.M[m].T @ self.M[m2])
         proj = (Hu, gu, cu, Hv, gv, cv, yu.size, yv.size)
-        self._projection = (data, proj)
+        # both forms stacked for `sums_of_squares_batch`, and weighted forms by weights
+        self._projection = (data, proj, (np.ascontiguousarray(np.stack([Hu, Hv])),
+                                         np.ascontiguousarray(np.stack([gu, gv]))), {})
         return proj
+
+    def _weighted_form(self, data: Measurements, wu: float, wv: float):
+        """w_u H_u + w_v H_v and w_u g_u + w_v g_v for ``data`` (cached by the weights)."""
+        Hu, gu, _, Hv, gv, _, _, _ = self._project(data)
+        cache = self._projection[3]
+        key = (wu, wv)
+        if key not in cache:
+            if len(cache) > 8:
+                cache.clear()
+            cache[key] = (np.ascontiguousarray(wu * Hu + wv * Hv),
+                          np.ascontiguousarray(wu * gu + wv * gv))
+        return cache[key]
 
     def _noise(self, noise) -> tuple[float, float]:
         if not isinstance(noise, Mapping) or set(noise) != {"displacement", "velocity"}:
@@ -539,8 +553,7 @@ class ReducedOperator:
         s2u, s2v = self._noise(noise)
         Hu, gu, cu, Hv, gv, cv, nu, nv = self._project(data)
         T = self._rows(thetas)
-        H = Hu / s2u + Hv / s2v
-        g = gu / s2u + gv / s2v
+        H, g = self._weighted_form(data, 1.0 / s2u, 1.0 / s2v)
         const = -0.5 * (cu / s2u + cv / s2v + nu * np.log(2 * np.pi * s2u)
                         + nv * np.log(2 * np.pi * s2v))
         return const - 0.5 * self._quadratic_batch(T, H, g)
@@ -552,7 +565,7 @@ class ReducedOperator:
         wu, wv = (float(w) for w in weights)
         T = self._rows(thetas)
         total = wu * cu + wv * cv
-        out = self._quadratic_batch(T, wu * Hu + wv * Hv, wu * gu + wv * gv) + total
+        out = self._quadratic_batch(T, *self._weighted_form(data, wu, wv)) + total
         for i in np.flatnonzero(out < CANCELLATION * total):  # see `sum_of_squares`
             su, sv = self._direct_sums(T[i], data)
             out[i] = wu * su + wv * sv
@@ -586,7 +599,7 @@ class ReducedOperator:
         """
         Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
         T = self._rows(thetas)
-        out = self._quadratic_batch(T, np.stack([Hu, Hv]), np.stack([gu, gv])) + [cu, cv]
+        out = self._quadratic_batch(T, *self._projection[2]) + [cu, cv]
         small = np.flatnonzero((out[:, 0] < CANCELLATION * cu) | (out[:, 1] < CANCELLATION * cv))
         for i in small:  # see `sum_of_squares`
             out[i] = self._direct_sums(T[i], data)
