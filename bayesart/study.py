@@ -607,6 +607,14 @@ def _plots(s: dict, out: Path) -> list[Path]:
     logx = s["sweep"]["what"].endswith("_points")
     files = []
 
+    def style(ax, ylabel):
+        ax.set_yscale("log")
+        if logx:
+            ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+
     def save(fig, name):
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110)
@@ -624,12 +632,7 @@ def _plots(s: dict, out: Path) -> list[Path]:
                         capsize=2, label=m)
         if all(p["crlb"]["identifiable"] for p in pts):
             ax.plot(x, [p["crlb"]["relative"][q] for p in pts], "k--", label="Cramér-Rao")
-        ax.set_yscale("log")
-        if logx:
-            ax.set_xscale("log")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(f"relative MSE of {q}")
-        ax.grid(alpha=0.3)
+        style(ax, f"relative MSE of {q}")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     save(fig, "mse.png")
@@ -642,12 +645,7 @@ def _plots(s: dict, out: Path) -> list[Path]:
                         [p["methods"][m]["mse_over_crlb"][q] for p in have], marker="o", ms=3,
                         label=m)
             ax.axhline(1.0, color="k", ls="--", lw=1)
-            ax.set_yscale("log")
-            if logx:
-                ax.set_xscale("log")
-            ax.set_xlabel(xlabel)
-            ax.set_ylabel(f"MSE / CRLB of {q}")
-            ax.grid(alpha=0.3)
+            style(ax, f"MSE / CRLB of {q}")
         axes[0][0].legend(fontsize=8)
         fig.tight_layout()
         save(fig, "efficiency.png")
@@ -659,12 +657,7 @@ def _plots(s: dict, out: Path) -> list[Path]:
         ax.plot([p["value"] for p in have], [p["methods"][m]["fit"] for p in have], marker="o",
                 ms=3, label=m)
     ax.plot(x, [p["fit_at_truth"] for p in pts], "k--", label="at the truth (noise floor)")
-    ax.set_yscale("log")
-    if logx:
-        ax.set_xscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("goodness of fit (eq. 5.6)")
-    ax.grid(alpha=0.3)
+    style(ax, "goodness of fit (eq. 5.6)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     save(fig, "fit.png")
