@@ -237,10 +237,11 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
 
 @pytest.mark.slow
 def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
-    from bayesart.estimation import simulate
-    from bayesart.posterior.sampler import LogPosterior
-    from bayesart.plan import load_plan
     from conftest import ROOT
+
+    from bayesart.estimation import simulate
+    from bayesart.plan import load_plan
+    from bayesart.posterior.sampler import LogPosterior
 
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors
     data = simulate(rom.scene, source="same", operator=rom, seed=3)
