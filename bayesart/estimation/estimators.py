@@ -204,7 +204,9 @@ def estimate(operator, data: Dataset | Measurements, method: str = "mle", x0=Non
     grid : int
         Points per parameter of the start-point search.
     xtol : float
-        Relative tolerance on the parameters.
+        Tolerance on the parameters, relative to the box (Nelder-Mead uses at
+        least ``NM_XATOL`` = 1e-8: finer than that its cost differences are
+        round-off).
     max_evaluations : int
         Budget of forward evaluations of the optimizer.
 
@@ -255,6 +257,10 @@ def _noise_used(dataset: Dataset, w, given) -> dict[str, float]:
     return dict(dataset.noise)
 
 
+NM_XATOL = 1e-8  # ~sqrt(machine epsilon), in units of the box
+NM_FATOL = 1e-11  # of the cost at the start
+
+
 def _nelder_mead(prob, x0, w, b, scale, xtol, budget):
     lo = b[:, 0]
 
@@ -263,9 +269,13 @@ def _nelder_mead(prob, x0, w, b, scale, xtol, budget):
 
     s0 = (x0 - lo) / scale
     f0 = f(s0)
+    # a simplex cannot resolve the minimum finer than sqrt(eps) of the box, nor the cost
+    # finer than its round-off (the projected misfit carries ~1e-12 of the start's cost
+    # at 40 dB): asking for more only spends the budget
     res = so.minimize(lambda s: f(s) / f0 if f0 > 0 else f(s), s0, method="Nelder-Mead",
                       bounds=[(0.0, 1.0)] * len(x0),
-                      options={"xatol": xtol, "fatol": 1e-14, "maxfev": budget,
+                      options={"xatol": max(xtol, NM_XATOL), "fatol": NM_FATOL,
+                               "maxfev": budget,
                                "adaptive": len(x0) > 2})
     x = lo + res.x * scale
     return x, bool(res.success), str(res.message), float(res.fun * (f0 if f0 > 0 else 1.0))
