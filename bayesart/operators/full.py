@@ -32,6 +32,7 @@ from ..linalg import solve_sparse
 from ..measure import gradient_observation_matrix, observation_matrix
 from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh
+from ..physics.checks import check_small_strain
 from ..physics.coupling import LumenInterface
 from ..physics.flow import FlowModel, _convection_jacobian
 from ..physics.solid import SolidModel
@@ -120,6 +121,8 @@ class FullOrderOperator:
         self.solid = SolidModel.from_scene(scene, region=region_mesh(raw, volumes))
         self.C_u = observation_matrix(self.solid.spaces.u, self.displacement_points,
                                       what="displacement point")
+        self.resolution = self.solid.resolution(stacklevel=3)
+        self._strain_checked = False
         self.flow = None
         w, dw = _waveform(scene, self.times)
         ld = scene.values["load"]
@@ -243,7 +246,11 @@ class FullOrderOperator:
             Du = D @ uj
             corr[:nf, j] = -Du
             corr[:nf, p + j] = -(ratio[j] * Du + D @ duj)
-        return self._dofs(x + solve_sparse(A, corr))
+        u, du = self._dofs(x + solve_sparse(A, corr))
+        if not self._strain_checked:  # once per operator: the strain scales with the load
+            self._strain_checked = True
+            check_small_strain(self.solid.max_strain(u), stacklevel=3)
+        return u, du
 
     def perturbation(self, j: int, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:
         """Flow perturbation v1 at time index j for a wall displacement (flow dofs)."""

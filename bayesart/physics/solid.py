@@ -27,6 +27,7 @@ from ..linalg import solve_sparse
 from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
 from .assembly import ElasticityPattern, csr_positions, refill_numba, refill_numpy
+from .checks import Resolution, check_small_strain, resolution
 from .spaces import SolidSpaces, dof_components
 
 __all__ = ["SolidModel", "SolidResult", "solve_solid"]
@@ -272,6 +273,27 @@ class SolidModel:
         """Displacement at the P2 nodes, shape (3, n_nodes)."""
         return u.reshape(-1, 3).T
 
+    def max_strain(self, u: np.ndarray) -> float:
+        """Largest |u| in the wall over the lumen radius, for the columns of ``u`` (dofs)."""
+        u = np.asarray(u).reshape(self.spaces.n_displacement, -1)
+        R = self.scene.radii[0]
+        return max(self.max_displacement(u[:, k], "wall") for k in range(u.shape[1])) / R
+
+    def resolution(self, alpha: float | None = None, warn: bool = True,
+                   stacklevel: int = 2) -> Resolution:
+        """Whether the mesh resolves exp(-alpha d^2) (``alpha`` in m^-2; the scene's by default).
+
+        Warns (:class:`~bayesart.physics.checks.UnderResolvedWarning`) with the
+        element size that would resolve it when it does not.
+        """
+        field = self.scene.shear_modulus
+        a = field.alpha if alpha is None else float(alpha)
+        if field.G_s == field.G_0 and alpha is None:
+            a = 0.0  # homogeneous: nothing to resolve
+        mesh = self.spaces.region.mesh
+        return resolution(mesh.p, mesh.t, field.center, a, self.scene.unit, warn=warn,
+                          stacklevel=stacklevel + 1)
+
     def max_displacement(self, u: np.ndarray, volume: str = "wall") -> float:
         """Largest |u| at the nodes of a volume, m."""
         nodes = np.unique(self.spaces.scalar.element_dofs[:, self.spaces.region.mesh.subdomains[volume]])
@@ -359,8 +381,12 @@ def solve_solid(scene: Scene, G_s: float | None = None, alpha: float | None = No
     """
     start = time.perf_counter()
     model = SolidModel.from_scene(scene) if model is None else model
+    field = scene.shear_modulus
+    homogeneous = (field.G_s if G_s is None else G_s) == field.G_0
+    model.resolution(0.0 if homogeneous else (field.alpha if alpha is None else alpha))
     u, p = model.solve(model.shear_modulus(G_s, alpha), lumen_pressure=1.0)
     peak = 2.0 * scene.values["load"]["pressure_amplitude"]
+    check_small_strain(peak * model.max_strain(u))
     return SolidResult(
         times=scene.times,
         lumen_pressure=scene.pressure(scene.times),
