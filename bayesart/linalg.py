@@ -6,7 +6,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["Factorized", "solve_sparse"]
+__all__ = ["Factorized", "condition_number", "equilibrate", "solve_sparse"]
 
 try:  # pragma: no cover - depends on the platform
     import pypardiso as _pardiso
@@ -76,3 +76,44 @@ class Factorized:
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("the linear system is singular (non-finite solution)")
         return x
+
+
+def equilibrate(A: sp.spmatrix, iterations: int = 20, tol: float = 1e-3) -> np.ndarray:
+    """Symmetric scaling ``d`` that makes every row and column of ``D A D`` of max-norm ~1.
+
+    Ruiz's iteration: d <- d / sqrt(max_j |(D A D)_ij|), which keeps a
+    symmetric matrix symmetric. It brings blocks of very different size (the
+    solid's G h next to its h^2 divergence block, SI lengths) to one scale.
+
+    Returns
+    -------
+    ndarray
+        The diagonal of D (rows that are entirely zero keep 1).
+    """
+    A = abs(sp.csr_matrix(A, dtype=float))
+    d = np.ones(A.shape[0])
+    for _ in range(iterations):
+        S = sp.diags(d) @ A @ sp.diags(d)
+        m = np.asarray(S.max(axis=1).todense()).ravel()
+        m[m == 0] = 1.0
+        d /= np.sqrt(m)
+        if np.max(np.abs(m - 1.0)) <= tol:
+            break
+    return d
+
+
+def condition_number(A: sp.spmatrix, factorized: Factorized | None = None) -> float:
+    """Estimate of the 1-norm condition number ||A||_1 ||A^-1||_1 (Hager-Higham).
+
+    ||A^-1||_1 comes from :func:`scipy.sparse.linalg.onenormest` with solves on
+    the factorization (a few, not an inverse). ``A`` must be symmetric or a
+    transposed factorization is made for the adjoint solves.
+    """
+    A = sp.csr_matrix(A, dtype=float)
+    F = Factorized(A) if factorized is None else factorized
+    asym = abs(A - A.T).max() if A.nnz else 0.0
+    FT = F if asym <= 1e-12 * abs(A).max() else Factorized(A.T)
+    inv = spla.LinearOperator(A.shape, matvec=F.solve, rmatvec=FT.solve,
+                              matmat=F.solve, rmatmat=FT.solve, dtype=float)
+    norm_inv = spla.onenormest(inv)
+    return float(spla.norm(A, 1) * norm_inv)

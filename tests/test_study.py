@@ -122,6 +122,28 @@ def test_subsets_of_points_predict_the_same_values(rom, rng):
         rom.observing(velocity=[0, 60])
 
 
+def test_one_time_instant_predicts_that_column(rom):
+    theta = [8e6, 1.5]
+    whole = rom.predict(theta)
+    for keep in ([2], [0, 3]):
+        sub = rom.observing(times=keep)
+        part = sub.predict(theta)
+        np.testing.assert_array_equal(part.times, whole.times[keep])
+        np.testing.assert_allclose(part.displacement, whole.displacement[..., keep], rtol=1e-12)
+        np.testing.assert_allclose(part.velocity, whole.velocity[..., keep], rtol=1e-12)
+        cut = whole.subset(times=keep)
+        ss = sub.sums_of_squares_batch(np.array([[9e6, 1.0]]), cut)[0]
+        np.testing.assert_allclose(ss, sub._direct_sums([9e6, 1.0], cut), rtol=1e-8)
+        # the bound's absolute size on fewer columns is at most that on all of them
+        kept = sub.error_bound(theta).displacement * np.linalg.norm(part.displacement)
+        whole_bound = rom.error_bound(theta).displacement * np.linalg.norm(whole.displacement)
+        assert 0 < kept <= whole_bound * (1 + 1e-12)
+    none = rom.observing(velocity=[])
+    assert none.predict(theta).velocity.shape == (0, 3, len(rom.times))
+    with pytest.raises(ValueError, match="at least one time instant"):
+        rom.observing(times=[])
+
+
 def _untimed(x):
     if isinstance(x, dict):
         return {k: _untimed(v) for k, v in x.items() if k != "median_wall_time_s"}

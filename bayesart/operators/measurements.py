@@ -37,18 +37,22 @@ class Measurements:
         """All predicted values in one vector: displacements first, then velocities."""
         return np.concatenate([self.displacement.ravel(), self.velocity.ravel()])
 
-    def subset(self, displacement=None, velocity=None) -> Measurements:
-        """The values at some of the points only.
+    def subset(self, displacement=None, velocity=None, times=None) -> Measurements:
+        """The values at some of the points (and times) only.
 
         Parameters
         ----------
         displacement, velocity : array_like of int, optional
             Indices of the points kept (all when None).
+        times : array_like of int, optional
+            Indices of the time instants kept (all when None; at least one).
         """
         du = _indices(displacement, len(self.displacement_points), "displacement")
         dv = _indices(velocity, len(self.velocity_points), "velocity")
-        return Measurements(self.times, self.displacement[du], self.velocity[dv],
-                            self.displacement_points[du], self.velocity_points[dv])
+        dt = _time_indices(times, len(self.times))
+        return Measurements(self.times[dt], self.displacement[du][..., dt],
+                            self.velocity[dv][..., dt], self.displacement_points[du],
+                            self.velocity_points[dv])
 
 
 def _indices(idx, n: int, what: str) -> np.ndarray:
@@ -62,3 +66,11 @@ def _indices(idx, n: int, what: str) -> np.ndarray:
         raise ValueError(f"`{what}` indices must lie in [0, {n - 1}], but got "
                          f"{int(out.min())}..{int(out.max())}")
     return out.astype(np.int64)
+
+
+def _time_indices(idx, n: int) -> np.ndarray:
+    """Checked time indices: all n when ``idx`` is None, never none."""
+    out = _indices(idx, n, "times")
+    if out.size == 0:
+        raise ValueError("`times` must keep at least one time instant, but got none")
+    return out

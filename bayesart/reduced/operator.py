@@ -235,23 +235,31 @@ class ReducedOperator:
         rom._full_order = self._full_order
         return rom
 
-    def observing(self, displacement=None, velocity=None) -> ReducedOperator:
-        """The same reduced operator observing only some of its points.
+    def observing(self, displacement=None, velocity=None, times=None) -> ReducedOperator:
+        """The same reduced operator observing only some of its points (and times).
 
         Parameters
         ----------
         displacement, velocity : array_like of int, optional
             Indices of the displacement and velocity points kept (all when None).
+        times : array_like of int, optional
+            Indices of the time instants kept (all when None).
 
         The rows of the output maps are selected, nothing is recomputed. The
         error bound stays certified: the norm of a map's rows is at most the
         norm of the whole map.
         """
-        from ..operators.measurements import _indices
+        from ..operators.measurements import _indices, _time_indices
 
         a = dict(self._a)
         du = _indices(displacement, self.n_displacement, "displacement")
         dv = _indices(velocity, self.n_velocity, "velocity")
+        dt = _time_indices(times, len(self.times))
+        a["times"] = a["times"][dt]
+        if "w" in a:
+            a["w"] = a["w"][dt]
+        a["disp_coef"] = a["disp_coef"][:, dt]
+        a["vel_coef"] = a["vel_coef"][..., dt]
         rows_u = (3 * du[:, None] + np.arange(3)).ravel()
         rows_v = (3 * dv[:, None] + np.arange(3)).ravel()
         a["Cu"] = a["Cu"][rows_u]
