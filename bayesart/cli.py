@@ -86,6 +86,8 @@ def _run(args) -> int:
     if plan.values["plan"]["kind"] == "study":
         print(f"report: {out / 'report.md'}")
         return 0
+    if plan.values["plan"]["kind"] == "stability":  # exit status 1 when a case is wrong
+        return 0 if summary["ok"] else 1
     inside = summary["truth_inside_95"]
     print("truth inside the 95 % intervals: " + "; ".join(
         f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"

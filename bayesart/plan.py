@@ -19,7 +19,7 @@ from .scene.schema import Field, _check_value
 
 __all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan"]
 
-PLAN_KINDS = ("posterior", "study")
+PLAN_KINDS = ("posterior", "study", "stability")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
           "displacement_points", "basis_size")
 
@@ -67,7 +67,34 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "posterior_walkers": Field("int", 16, low=4, high=10**4),
     },
 }
+PLAN_SCHEMA["stability"] = {  # kind = "stability" only: the matrix of extreme cases
+    "poisson_ratio": Field("floats", [0.3, 0.49, 0.499, 0.4999, 0.5], low=0.0, high=0.5,
+                           low_open=True, doc="wall and muscle nu (homogeneous wall, Lamé)"),
+    "shear_modulus": Field("floats", [1e3, 1e4, 1e5, 1e6, 1e7, 1e8], low=0.0, low_open=True,
+                           doc="homogeneous wall G, Pa (Lamé)"),
+    "contrast": Field("floats", [1e-3, 1e-2, 0.1, 1.0, 10.0, 100.0, 1000.0], low=0.0,
+                      low_open=True, doc="G_s / G_0 (finer reference)"),
+    "alpha": Field("floats", [0.0, 1e-3, 2.0, 50.0, 1e3], low=0.0,
+                   doc="decay constant, per length_unit^2"),
+    "snr_db": Field("floats", [-10.0, 0.0, 15.0, 40.0, 80.0], doc="both modalities, dB"),
+    "noise_free": Field("bool", True, doc="add a noise-free case to the SNR group"),
+    "pressure_drop": Field("floats", [50.0, 5e3, 5e5], low=0.0, low_open=True,
+                           doc="axial pressure drops of the Navier-Stokes cases, Pa"),
+    "refinement": Field("float", 0.7, low=0.3, high=1.0, high_open=True,
+                        doc="element-size factor of the finer reference"),
+    "lame_tolerance": Field("float", 2e-2, low=0.0, low_open=True,
+                            doc="relative error allowed against an analytic solution"),
+    "reference_tolerance": Field("float", 5e-2, low=0.0, low_open=True,
+                                 doc="relative error allowed against the finer model"),
+    "sd_tolerance": Field("float", 4.0, low=0.0, low_open=True,
+                          doc="estimate error allowed, in Cramér-Rao standard deviations"),
+    "seed": Field("int", 0, low=0),
+}
+STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
+                    "snr_db", "navier_stokes", "measurements")
+MEASUREMENT_CASES = ("no-velocity", "no-displacement", "none", "one-time")
 DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
+LIST_KEYS = {"stability": {"groups": STABILITY_GROUPS, "measurements": MEASUREMENT_CASES}}
 
 
 @dataclass(frozen=True)
@@ -130,9 +157,11 @@ def _validate(data: dict[str, Any]) -> Plan:
                              f"{given!r}")
         given = dict(given)
         methods = given.pop("methods", None) if section == "estimators" else None
+        lists = {k: given.pop(k, None) for k in LIST_KEYS.get(section, {})}
         unknown = sorted(set(given) - set(fields))
         if unknown:
-            keys = sorted(fields) + (["methods"] if section == "estimators" else [])
+            keys = sorted(fields) + (["methods"] if section == "estimators" else []) + \
+                sorted(LIST_KEYS.get(section, {}))
             raise ValueError(f"unknown plan key `{section}.{unknown[0]}`; allowed keys in "
                              f"[{section}] are {', '.join(keys)}")
         out = {}
@@ -143,12 +172,18 @@ def _validate(data: dict[str, Any]) -> Plan:
                 out[key] = spec.default
         if section == "estimators":
             out["methods"] = _methods(methods)
+        for key, choices in LIST_KEYS.get(section, {}).items():
+            out[key] = _names(f"{section}.{key}", lists[key], choices)
         values[section] = out
     if data:
         bad = sorted(data)[0]
         raise ValueError(f"unknown plan section `[{bad}]`; allowed sections are "
                          + ", ".join(f"[{s}]" for s in ("parameters", *PLAN_SCHEMA)))
     _check_study(values, "study" in given_sections)
+    kind = values["plan"]["kind"]
+    if "stability" in given_sections and kind != "stability":
+        raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
+                         f"plan's kind is {kind!r}")
     s = values["sampler"]
     ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
     if s["walkers"] < 2 * ndim:
@@ -183,6 +218,19 @@ def _check_study(values: dict[str, dict[str, Any]], given: bool) -> None:
     if len(set(st["values"])) != len(st["values"]):
         raise ValueError(f"plan key `study.values` must not repeat a value, but got "
                          f"{st['values']!r}")
+
+
+def _names(key: str, names, choices: tuple[str, ...]) -> list[str]:
+    """A list of names from ``choices`` (all of them when absent), in the given order."""
+    if names is None:
+        return list(choices)
+    if not isinstance(names, list) or not all(isinstance(m, str) for m in names) or not names:
+        raise ValueError(f"plan key `{key}` must be a non-empty list of names from {choices}, "
+                         f"but got {names!r}")
+    bad = [m for m in names if m not in choices]
+    if bad:
+        raise ValueError(f"plan key `{key}` must name entries of {choices}, but got {bad[0]!r}")
+    return list(dict.fromkeys(names))
 
 
 def _methods(methods) -> list[str]:

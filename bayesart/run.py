@@ -50,7 +50,11 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
                          workers=workers, say=say)
     if scheduler is not None or workers is not None:
         raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
-                         "a posterior plan runs in this process")
+                         f"a {plan.values['plan']['kind']} plan runs in this process")
+    if plan.values["plan"]["kind"] == "stability":
+        from .stability import run_stability
+
+        return run_stability(scene, plan, out, resume=resume, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say)
 
 
