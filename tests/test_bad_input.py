@@ -1,13 +1,17 @@
-"""Property tests: any mutated scene either loads or is refused naming the mutated key."""
+"""Property tests: a mutated scene, plan or dataset either loads or is refused naming the key."""
 
 import math
 import tomllib
+from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bayesart import load_scene
+from bayesart.estimation import Dataset
+from bayesart.plan import PLAN_SCHEMA, load_plan
 from bayesart.scene import SCHEMA
 
 KEYS = [f"{section}.{key}" for section, fields in SCHEMA.items() for key in fields
@@ -65,3 +69,128 @@ def test_unknown_keys_are_refused_by_name(models_dir, section, key):
         return
     with pytest.raises(ValueError, match="unknown scene"):
         load_scene(models_dir / "coronary.toml", {f"{section}.{key}": 1.0})
+
+
+# --- plans -------------------------------------------------------------------------------------
+PLAN_KEYS = [f"{section}.{key}" for section, fields in PLAN_SCHEMA.items() for key in fields]
+PLAN_KEYS += ["estimators.methods", "stability.groups", "stability.measurements",
+              "parameters.G_s.low", "parameters.alpha.kind", "parameters.alpha.high"]
+
+
+@pytest.fixture(scope="module")
+def plans_dir():
+    return Path(__file__).resolve().parents[1] / "inference"
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=st.sampled_from(["posterior.toml", "snr_velocity.toml", "stability.toml"]),
+       key=st.sampled_from(PLAN_KEYS), value=ODD_VALUES)
+def test_mutated_plan_loads_or_names_the_key(plans_dir, plan, key, value):
+    try:
+        loaded = load_plan(plans_dir / plan, {key: value})
+    except ValueError as exc:
+        # the key, or for a prior its table, or the section the key needs
+        section, name = key.split(".", 1)
+        names = (f"`{key}`", f"`{key.rsplit('.', 1)[0]}`", f"[{section}]", f"`{section}`")
+        assert any(n in str(exc) for n in names), (key, value, str(exc))
+        return
+    for section in loaded.values.values():
+        for v in section.values():
+            for x in v if isinstance(v, list) else [v]:
+                if isinstance(x, float):
+                    assert math.isfinite(x), (key, value, x)
+    for prior in loaded.priors.priors.values():
+        lo, hi = prior.support
+        assert lo < hi
+
+
+# --- datasets ------------------------------------------------------------------------------------
+ARRAYS = ("times", "displacement", "velocity", "displacement_points", "velocity_points", "noise")
+
+
+def _dataset_arrays(rng):
+    p, nu, nv = 2, 4, 3
+    return {"times": np.array([0.25, 0.5]), "displacement": rng.normal(size=(nu, 3, p)) * 1e-6,
+            "velocity": rng.normal(size=(nv, 3, p)) * 0.1,
+            "displacement_points": rng.normal(size=(nu, 3)) * 1e-3,
+            "velocity_points": rng.normal(size=(nv, 3)) * 1e-3, "noise": np.array([1e-14, 1e-4])}
+
+
+def _mutate(x: np.ndarray, how: str, rng) -> np.ndarray | None:
+    if how == "delete":
+        return None
+    if how in ("nan", "inf", "-inf", "huge"):
+        y = np.array(x, dtype=float, copy=True)
+        if y.size:
+            y.flat[rng.integers(y.size)] = {"nan": np.nan, "inf": np.inf, "-inf": -np.inf,
+                                            "huge": 1e308}[how]
+        return y
+    if how == "negative":
+        return -np.abs(x) - 1.0
+    if how == "transpose":
+        return np.asarray(x).T
+    if how == "flatten":
+        return np.asarray(x).ravel()
+    if how == "extra-axis":
+        return np.asarray(x)[None]
+    if how == "empty":
+        return np.zeros((0,))
+    if how == "strings":
+        return np.array(["a"] * max(np.size(x), 1))
+    if how == "scalar":
+        return np.array(1.0)
+    if how == "integers":
+        return np.asarray(x).astype(np.int64)
+    raise AssertionError(how)
+
+
+MUTATIONS = ("delete", "nan", "inf", "-inf", "huge", "negative", "transpose", "flatten",
+             "extra-axis", "empty", "strings", "scalar", "integers")
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(key=st.sampled_from(ARRAYS), how=st.sampled_from(MUTATIONS),
+       seed=st.integers(0, 2**32 - 1))
+def test_mutated_dataset_loads_or_names_the_array(tmp_path_factory, key, how, seed):
+    rng = np.random.default_rng(seed)
+    arrays = _dataset_arrays(rng)
+    new = _mutate(arrays[key], how, rng)
+    if new is None:
+        del arrays[key]
+    else:
+        arrays[key] = new
+    path = tmp_path_factory.mktemp("data") / "data.npz"
+    np.savez(path, **arrays)
+    try:
+        data = Dataset.load(path)
+    except ValueError as exc:
+        assert f"`{key}`" in str(exc) or f"{key!r}" in str(exc), (key, how, str(exc))
+        return
+    m = data.measurements
+    p = len(m.times)
+    assert m.displacement.shape == (len(m.displacement_points), 3, p)
+    assert m.velocity.shape == (len(m.velocity_points), 3, p)
+    for a in (m.times, m.displacement, m.velocity, m.displacement_points, m.velocity_points):
+        assert np.all(np.isfinite(a))
+    for v in data.noise.values():
+        assert math.isnan(v) or (math.isfinite(v) and v >= 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(cut=st.integers(min_value=0, max_value=4000), junk=st.binary(max_size=64))
+def test_a_truncated_or_garbled_dataset_file_is_refused(tmp_path_factory, cut, junk):
+    arrays = _dataset_arrays(np.random.default_rng(0))
+    folder = tmp_path_factory.mktemp("cut")
+    whole = folder / "whole.npz"
+    np.savez(whole, **arrays)
+    raw = whole.read_bytes()
+    if cut >= len(raw):
+        return
+    path = folder / "data.npz"
+    path.write_bytes(raw[:cut] + junk)
+    try:
+        data = Dataset.load(path)
+    except ValueError as exc:
+        assert str(path) in str(exc), str(exc)
+        return
+    np.testing.assert_array_equal(data.measurements.times, arrays["times"])

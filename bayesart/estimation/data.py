@@ -102,7 +102,7 @@ class Dataset:
         if not path.is_file():
             raise ValueError(f"dataset file {path} does not exist")
         try:
-            with np.load(path, allow_pickle=False) as f:
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
                 a = {k: f[k] for k in f.files}
         except Exception as exc:  # zip, header or dtype problems of a bad file
             raise ValueError(f"dataset file {path} cannot be read as .npz: {exc}") from None
@@ -112,10 +112,10 @@ class Dataset:
         meas = measurements_from_arrays(a, str(path))
         noise = {k: math.nan for k in MODALITIES}
         if "noise" in a:
-            v = np.asarray(a["noise"], dtype=float)
-            if v.shape != (2,) or np.any(v < 0):
-                raise ValueError(f"`noise` in {path} must be two variances >= 0 (displacement, "
-                                 f"velocity), but got {v}")
+            v = _floats(a, "noise", str(path))
+            if v.shape != (2,) or np.any(v < 0) or np.any(np.isinf(v)):
+                raise ValueError(f"`noise` in {path} must be two finite variances >= 0 "
+                                 f"(displacement, velocity; nan: unknown), but got {v}")
             noise = dict(zip(MODALITIES, v.tolist(), strict=True))
         truth = None
         if "truth_names" in a:
@@ -129,22 +129,32 @@ class Dataset:
         return cls(meas, noise, truth, snr, str(a.get("source", "measured")), seed, clean)
 
 
+def _floats(a: Mapping[str, np.ndarray], key: str, where: str) -> np.ndarray:
+    """``a[key]`` as floats; an array of another kind is refused by name."""
+    x = np.asarray(a[key])
+    if x.dtype.kind not in "biuf":
+        raise ValueError(f"`{key}` in {where} must hold numbers, but has dtype {x.dtype}")
+    return x.astype(float)
+
+
 def measurements_from_arrays(a: Mapping[str, np.ndarray], where: str) -> Measurements:
     """Measurements from arrays, with shapes and finiteness checked (errors name the array)."""
-    t = np.asarray(a["times"], dtype=float)
+    t = _floats(a, "times", where)
     if t.ndim != 1 or t.size == 0:
         raise ValueError(f"`times` in {where} must be a non-empty 1-D array, but has shape "
                          f"{t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"`times` in {where} must be finite, but got {t.tolist()}")
     p = t.size
     out = {"times": t}
     for k, pts in (("displacement", "displacement_points"), ("velocity", "velocity_points")):
-        x = np.asarray(a[pts], dtype=float).reshape(-1, 3) if np.size(a[pts]) == 0 else \
-            np.asarray(a[pts], dtype=float)
+        x = _floats(a, pts, where)
+        x = x.reshape(-1, 3) if x.size == 0 else x
         if x.ndim != 2 or x.shape[1] != 3:
             raise ValueError(f"`{pts}` in {where} must have shape (n, 3), but has {x.shape}")
-        y = np.asarray(a[k], dtype=float)
-        if y.size == 0:
-            y = y.reshape(len(x), 3, p)
+        y = _floats(a, k, where)
+        if y.size == 0 and len(x) == 0:
+            y = y.reshape(0, 3, p)
         if y.shape != (len(x), 3, p):
             raise ValueError(f"`{k}` in {where} must have shape ({len(x)}, 3, {p}) to match "
                              f"`{pts}` and `times`, but has {y.shape}")

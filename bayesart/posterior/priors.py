@@ -221,7 +221,7 @@ def prior_from_dict(name: str, spec: Mapping) -> Prior:
     if not isinstance(spec, Mapping):
         raise ValueError(f"prior `{name}` must be a table with `kind`, but got {spec!r}")
     kind = spec.get("kind")
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:
         raise ValueError(f"prior `{name}.kind` must be one of {tuple(KINDS)}, but got {kind!r}")
     cls, keys = KINDS[kind]
     extra = sorted(set(spec) - {"kind", *keys})
