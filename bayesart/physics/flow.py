@@ -45,6 +45,9 @@ __all__ = ["FlowModel", "FlowSolution", "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
 WOMERSLEY_LIMIT = 2.0
 
 
+STALL_ITERATIONS = 6  # Newton steps without halving the best update before giving up
+
+
 class QuasiSteadyWarning(UserWarning):
     """The scene's Womersley number is too large for quasi-steady flow."""
 
@@ -185,7 +188,7 @@ class FlowModel:
         sol = self.solve_stokes(p_in, p_out)
         u, p = sol.velocity, sol.pressure
         load = self._load(p_in, p_out)
-        update = np.inf
+        update, best, stalled = np.inf, np.inf, 0
         for it in range(1, max_iterations + 1):
             uk = self.u.interpolate(u)
             J = self.A + asm(_convection_jacobian, self.u, uk=uk, rho=self.density)
@@ -199,8 +202,13 @@ class FlowModel:
                 break
             if update <= tol:
                 return FlowSolution(u, p, p_in, p_out, iterations=it)
+            # Newton near a solution at least halves the update each step; six steps
+            # without that is a stall (no steady solution nearby), not slow convergence
+            best, stalled = (update, 0) if update < 0.5 * best else (best, stalled + 1)
+            if stalled >= STALL_ITERATIONS:
+                break
         raise RuntimeError(
-            f"steady Navier-Stokes did not converge in {max_iterations} Newton iterations "
+            f"steady Navier-Stokes did not converge in {it} Newton iterations "
             f"(Reynolds number {self.reynolds_number(sol):.0f}, last relative update "
             f"{update:.2e}); lower `load.axial_pressure_drop` or use `blood.model = 'stokes'`")
 

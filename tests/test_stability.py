@@ -1,0 +1,80 @@
+"""The stability study: every extreme case is right within its tolerance or clearly stopped."""
+
+import json
+
+import pytest
+from conftest import COARSE, MODELS
+
+from bayesart import load_scene
+from bayesart import stability as stab
+from bayesart.plan import load_plan
+
+PLAN = MODELS.parent / "inference" / "stability.toml"
+
+SMALL = {  # one case of each kind of outcome, on the coarse test scene
+    "stability.groups": ["poisson_ratio", "shear_modulus", "alpha", "navier_stokes",
+                         "identifiability", "snr_db", "measurements"],
+    "stability.poisson_ratio": [0.4999], "stability.shear_modulus": [1e3],
+    "stability.alpha": [50.0], "stability.pressure_drop": [50.0, 5e5],
+    "stability.snr_db": [15.0], "stability.noise_free": False, "reduced.tol": 1e-4,
+}
+EXPECTED = {  # a-priori outcome of each case and a phrase its message must hold
+    "poisson_ratio=0.4999": ("right", ""),
+    "shear_modulus=1000": ("warned", "finite-strain solver"),
+    "alpha=50": ("warned", "mesh.refine_size"),
+    "navier_stokes=50": ("right", ""),
+    "navier_stokes=500000": ("refused", "did not converge"),
+    "identifiability=G_s = G_0": ("warned", "not identifiable"),
+    "snr_db=15": ("right", ""),
+    "measurements=no-velocity": ("right", ""),
+    "measurements=no-displacement": ("right", ""),
+    "measurements=none": ("refused", "cannot both be 0"),
+    "measurements=one-time": ("right", ""),
+}
+
+
+def test_the_stability_plan_loads_and_bad_values_are_named():
+    plan = load_plan(PLAN)
+    st = plan.values["stability"]
+    assert st["poisson_ratio"][-1] == 0.5 and st["contrast"] == [1e-3, 1e-2, 0.1, 1, 10, 100, 1e3]
+    assert len(stab._cases(st)) == 5 + 6 + 7 + 5 + 1 + 6 + 3 + 4
+    with pytest.raises(ValueError, match=r"`stability.groups`.*'flow'"):
+        load_plan(PLAN, {"stability.groups": ["flow"]})
+    with pytest.raises(ValueError, match=r"`stability.poisson_ratio`"):
+        load_plan(PLAN, {"stability.poisson_ratio": [0.6]})
+    with pytest.raises(ValueError, match=r"\[stability\] is for `plan.kind` = 'stability'"):
+        load_plan(PLAN, {"plan.kind": "posterior"})
+
+
+@pytest.mark.slow
+def test_every_case_is_right_or_clearly_stopped_and_a_rerun_resumes(rom, tmp_path, monkeypatch):
+    scene = load_scene(MODELS / "coronary.toml", COARSE)
+    plan = load_plan(PLAN, SMALL)
+    summary = stab.run_stability(scene, plan, tmp_path, say=lambda s: None)
+    got = {r["case"]: r for r in summary["cases"]}
+    assert sorted(got) == sorted(EXPECTED)
+    for name, (status, phrase) in EXPECTED.items():
+        r = got[name]
+        assert r["status"] == status, (name, r)
+        assert phrase in r["message"], (name, r["message"])
+        if status == "right":
+            assert r["error"] <= r["tolerance"]
+    assert summary["ok"] and summary["counts"]["fault"] == summary["counts"]["wrong"] == 0
+    # conditioning: equilibration takes the SI saddle-point matrix from ~1e23 to ~1e7
+    nu = got["poisson_ratio=0.4999"]
+    assert nu["condition"] > 1e15 * nu["condition_scaled"]
+    assert nu["residual"] < 1e-12 and nu["scaling_change"] < 1e-10
+    text = (tmp_path / "report.md").read_text()
+    assert "| measurements=none | refused |" in text
+    assert json.loads((tmp_path / "summary.json").read_text())["counts"] == summary["counts"]
+    # a rerun with resume computes nothing and gives the same table
+
+    def no_run(*args):
+        raise AssertionError("a finished case was run again")
+
+    monkeypatch.setattr(stab, "run_case", no_run)
+    again = stab.run_stability(scene, plan, tmp_path, resume=True, say=lambda s: None)
+    assert again["cases"] == summary["cases"]
+    with pytest.raises(ValueError, match="holds another stability run"):
+        stab.run_stability(scene, load_plan(PLAN, {**SMALL, "stability.seed": 1}), tmp_path,
+                           resume=True)
