@@ -78,7 +78,7 @@ PLAN_SCHEMA["stability"] = {  # kind = "stability" only: the matrix of extreme c
                    doc="decay constant, per length_unit^2"),
     "snr_db": Field("floats", [-10.0, 0.0, 15.0, 40.0, 80.0], doc="both modalities, dB"),
     "noise_free": Field("bool", True, doc="add a noise-free case to the SNR group"),
-    "pressure_drop": Field("floats", [50.0, 5e3, 5e5], low=0.0, low_open=True,
+    "pressure_drop": Field("floats", [50.0, 500.0, 5e3, 5e5], low=0.0, low_open=True,
                            doc="axial pressure drops of the Navier-Stokes cases, Pa"),
     "refinement": Field("float", 0.7, low=0.3, high=1.0, high_open=True,
                         doc="element-size factor of the finer reference"),

@@ -209,10 +209,12 @@ def _case_alpha(ctx, alpha, row):
 
 # --- estimation on the reduced operator --------------------------------------------------------
 def _estimate_case(ctx: _Context, rom, data, row: dict, bound: bool = True) -> None:
-    from .estimation import cramer_rao, estimate
+    from .estimation import cramer_rao, estimate, misfit_ratio
 
     truth = np.array([data.truth[k] for k in rom.parameters])
     est = estimate(rom, data, method="mle", grid=ctx.plan.values["estimators"]["grid"])
+    ratio = misfit_ratio(rom, data, est.x)  # warns when the model error exceeds the noise
+    row["misfit_ratio"] = max(ratio.values()) if ratio else None
     row["iterations"] = est.n_evaluations
     row["estimate"] = {k: float(v) for k, v in zip(rom.parameters, est.x, strict=True)}
     if not est.success:

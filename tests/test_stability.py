@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from conftest import COARSE, MODELS
 
@@ -37,7 +38,7 @@ def test_the_stability_plan_loads_and_bad_values_are_named():
     plan = load_plan(PLAN)
     st = plan.values["stability"]
     assert st["poisson_ratio"][-1] == 0.5 and st["contrast"] == [1e-3, 1e-2, 0.1, 1, 10, 100, 1e3]
-    assert len(stab._cases(st)) == 5 + 6 + 7 + 5 + 1 + 6 + 3 + 4
+    assert len(stab._cases(st)) == 5 + 6 + 7 + 5 + 1 + 6 + 4 + 4
     with pytest.raises(ValueError, match=r"`stability.groups`.*'flow'"):
         load_plan(PLAN, {"stability.groups": ["flow"]})
     with pytest.raises(ValueError, match=r"`stability.poisson_ratio`"):
@@ -78,3 +79,25 @@ def test_every_case_is_right_or_clearly_stopped_and_a_rerun_resumes(rom, tmp_pat
     with pytest.raises(ValueError, match="holds another stability run"):
         stab.run_stability(scene, load_plan(PLAN, {**SMALL, "stability.seed": 1}), tmp_path,
                            resume=True)
+
+
+def test_the_misfit_ratio_is_one_with_the_right_model_and_warns_without(rom):
+    from bayesart.estimation import ModelMisfitWarning, misfit_ratio, simulate
+
+    truth = {"G_s": 8e6, "alpha": 2.0}
+    data = simulate(rom.scene, truth, seed=4, source="same", operator=rom,
+                    snr_db={"displacement": 60.0, "velocity": 60.0})
+    right = misfit_ratio(rom, data, [8e6, 2.0])
+    for k, r in right.items():  # chi-square over n entries: 1 within 5 sqrt(2 / n)
+        n = getattr(data.measurements, k).size
+        assert abs(r - 1) < 5 * np.sqrt(2 / n), (k, r)
+    with pytest.warns(ModelMisfitWarning, match="displacement residual"):
+        wrong = misfit_ratio(rom, data, [8.4e6, 2.0])  # 5 % off: far above 60 dB noise
+    # the ratio grows by the squared change of the prediction over the noise, up to the
+    # cross term with the noise (sd 2 sqrt(D var) / (n var))
+    shift = rom.predict([8.4e6, 2.0]).displacement - rom.predict([8e6, 2.0]).displacement
+    n, var = shift.size, data.noise["displacement"]
+    D = float(np.sum(shift**2))
+    expected = right["displacement"] + D / (n * var)
+    assert expected > 2
+    assert abs(wrong["displacement"] - expected) < 5 * 2 * np.sqrt(D * var) / (n * var)

@@ -3,8 +3,9 @@
 from .crlb import CramerRao, cramer_rao, fisher_information, van_trees
 from .data import Dataset, add_noise, noise_free, noise_variances, simulate
 from .estimators import METHODS, Estimate, estimate, grid_start
-from .metrics import Performance, goodness_of_fit, performance
+from .metrics import ModelMisfitWarning, Performance, goodness_of_fit, misfit_ratio, performance
 
-__all__ = ["METHODS", "CramerRao", "Dataset", "Estimate", "Performance", "add_noise",
-           "cramer_rao", "estimate", "fisher_information", "goodness_of_fit", "grid_start",
-           "noise_free", "noise_variances", "performance", "simulate", "van_trees"]
+__all__ = ["METHODS", "CramerRao", "Dataset", "Estimate", "ModelMisfitWarning", "Performance",
+           "add_noise", "cramer_rao", "estimate", "fisher_information", "goodness_of_fit",
+           "grid_start", "misfit_ratio", "noise_free", "noise_variances", "performance",
+           "simulate", "van_trees"]

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..operators.measurements import Measurements
 
-__all__ = ["Performance", "goodness_of_fit", "performance"]
+__all__ = ["ModelMisfitWarning", "Performance", "goodness_of_fit", "misfit_ratio", "performance"]
 
 
 @dataclass(frozen=True)
@@ -79,3 +79,60 @@ def goodness_of_fit(predicted: Measurements, data: Measurements) -> float:
     p = len(data.times)
     n = data.displacement.shape[0] + data.velocity.shape[0]
     return float((np.sum(ru**2) + np.sum(rv**2)) / (p * n))
+
+
+class ModelMisfitWarning(UserWarning):
+    """The fit leaves residuals well above the noise: the model's own error dominates."""
+
+
+def misfit_ratio(operator, dataset, theta, warn: bool = True, sigmas: float = 5.0
+                 ) -> dict[str, float]:
+    """Residual mean square over the noise variance, per modality, at ``theta``.
+
+    With the right model and known noise it is 1 within sqrt(2 / n) (chi-square
+    over n entries). Far above that, the model's own error (discretization, a
+    reduced operator, missing physics) exceeds the noise: estimates are biased
+    by more than their Cramér-Rao sd says, and credible intervals are too narrow.
+
+    Parameters
+    ----------
+    operator : forward operator
+    dataset : Dataset
+        Its ``noise`` holds the variances (modalities with 0, nan or no entries
+        are left out).
+    theta : array_like or mapping
+    warn : bool
+        Issue a :class:`ModelMisfitWarning` when a ratio exceeds 1 by more than
+        ``sigmas`` chi-square standard deviations.
+
+    Returns
+    -------
+    dict
+        ``{modality: ratio}`` for the modalities with a known noise variance.
+    """
+    import warnings
+
+    m = dataset.measurements
+    if hasattr(operator, "sum_of_squares"):
+        ss = dict(zip(("displacement", "velocity"), operator.sum_of_squares(theta, m),
+                      strict=True))
+    else:
+        pred = operator.predict(theta)
+        ss = {k: float(np.sum((getattr(m, k) - getattr(pred, k)) ** 2))
+              for k in ("displacement", "velocity")}
+    out = {}
+    for k, s in ss.items():
+        n = getattr(m, k).size
+        var = dataset.noise.get(k, float("nan"))
+        if n == 0 or not np.isfinite(var) or var <= 0:
+            continue
+        out[k] = s / (n * var)
+        limit = 1.0 + sigmas * np.sqrt(2.0 / n)
+        if warn and out[k] > limit:
+            warnings.warn(
+                f"the {k} residual is {out[k]:.3g} times its noise variance (1 within "
+                f"{limit - 1:.2g} expected): the model's own error exceeds the noise, so the "
+                "estimate is biased by more than its Cramér-Rao sd and credible intervals are "
+                "too narrow; use a finer model or trust only lower SNRs",
+                ModelMisfitWarning, stacklevel=2)
+    return out
