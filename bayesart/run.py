@@ -59,7 +59,7 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
 
 
 def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> dict[str, Any]:
-    from .estimation import cramer_rao, estimate, simulate
+    from .estimation import cramer_rao, estimate, misfit_ratio, simulate
     from .posterior import laplace, sample_posterior
     from .reduced import ReducedOperator
 
@@ -97,11 +97,14 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
     estimates = {}
     for method in v["estimators"]["methods"]:
         est = estimate(rom, data, method=method, box=box, grid=v["estimators"]["grid"])
+        # residual over noise variance: ~1 when the model fits to the noise (warns if not)
+        ratio = misfit_ratio(rom, data, est.x)
         estimates[method] = {"value": est.as_dict(), "success": est.success,
                              "message": est.message, "wall_time_s": est.wall_time_s,
                              "evaluations": est.n_evaluations,
                              "noise": {k: (x if math.isfinite(x) else None)
-                                       for k, x in est.noise.items()}}
+                                       for k, x in est.noise.items()},
+                             "misfit_ratio": ratio}
         say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.as_dict().items())
             + f"  ({est.wall_time_s * 1e3:.0f} ms, {est.n_evaluations} evaluations)")
     crb = cramer_rao(rom, [truth[p] for p in plan.parameters], data.noise)
