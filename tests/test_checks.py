@@ -72,3 +72,25 @@ def test_the_full_order_operator_says_when_the_scene_is_under_resolved(models_di
     with pytest.warns(UnderResolvedWarning, match="under-resolved"):
         op = FullOrderOperator(scene)
     assert not op.resolution.resolved
+
+
+def test_navier_stokes_at_a_high_cell_reynolds_number_says_it_is_under_resolved(models_dir):
+    """Straight lumen, Poiseuille exact: at Re ~240 the default lumen mesh is 1 % off."""
+    import math
+
+    from bayesart.physics.flow import CELL_REYNOLDS_LIMIT, FlowModel, FlowResolutionWarning
+
+    scene = load_scene(models_dir / "coronary.toml",
+                       {**COARSE, "blood.model": "navier-stokes"})
+    flow = FlowModel.from_scene(scene)
+    calm = flow.solve_navier_stokes(50.0, 0.0)  # Re ~80: no warning (warnings are errors here)
+    assert flow.cell_reynolds_number(calm) < CELL_REYNOLDS_LIMIT
+    with pytest.warns(FlowResolutionWarning, match="wall_layers"):
+        fast = flow.solve_navier_stokes(150.0, 0.0)
+    R, L = scene.radii[0], scene.length("length")
+
+    def error(sol, drop):  # relative error of the flow rate against Poiseuille
+        return abs(flow.flow_rate(sol) / (math.pi * R**4 * drop / (8 * flow.viscosity * L)) - 1)
+
+    # the error the warning is about: far larger than at Re ~80
+    assert error(fast, 150.0) > 10 * error(calm, 50.0)

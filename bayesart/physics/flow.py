@@ -40,12 +40,25 @@ from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
 from .spaces import dof_components
 
-__all__ = ["FlowModel", "FlowSolution", "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
+__all__ = ["CELL_REYNOLDS_LIMIT", "FlowModel", "FlowResolutionWarning", "FlowSolution",
+           "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
 
 WOMERSLEY_LIMIT = 2.0
 
 
 STALL_ITERATIONS = 6  # Newton steps without halving the best update before giving up
+
+
+CELL_REYNOLDS_LIMIT = 50.0
+"""Cell Reynolds number above which unstabilized Galerkin Navier-Stokes loses accuracy.
+
+Measured on the straight default lumen (Poiseuille is exact there): flow-rate error
+3e-4 at cell Reynolds number 26, 1e-2 at 78, 6e-2 at 241 (element size 0.80 mm);
+2e-5 at 13, 1.5e-4 at 39, 1.8e-3 at 129 (0.41 mm)."""
+
+
+class FlowResolutionWarning(UserWarning):
+    """The steady Navier-Stokes flow is likely under-resolved (high cell Reynolds number)."""
 
 
 class QuasiSteadyWarning(UserWarning):
@@ -201,7 +214,9 @@ class FlowModel:
             if not np.isfinite(update):
                 break
             if update <= tol:
-                return FlowSolution(u, p, p_in, p_out, iterations=it)
+                sol = FlowSolution(u, p, p_in, p_out, iterations=it)
+                self.check_resolution(sol, stacklevel=3)
+                return sol
             # Newton near a solution at least halves the update each step; six steps
             # without that is a stall (no steady solution nearby), not slow convergence
             best, stalled = (update, 0) if update < 0.5 * best else (best, stalled + 1)
@@ -255,6 +270,30 @@ class FlowModel:
         np.add.at(total, slot[keep], vals)
         np.add.at(count, slot[keep], 1.0)
         return total / count[:, None, None]
+
+    def cell_reynolds_number(self, sol: FlowSolution) -> float:
+        """The cell Reynolds number rho max|u| h / (2 mu), h the lumen's median longest edge."""
+        from .checks import local_element_size
+
+        mesh = self.region.mesh
+        h = local_element_size(mesh.p, mesh.t, mesh.p.mean(axis=1), np.inf)
+        speed = float(np.max(np.linalg.norm(self.nodal_velocity(sol.velocity), axis=0)))
+        return self.density * speed * h / (2.0 * self.viscosity)
+
+    def check_resolution(self, sol: FlowSolution, stacklevel: int = 2) -> float:
+        """The cell Reynolds number; warns when it exceeds :data:`CELL_REYNOLDS_LIMIT`.
+
+        The warning is a :class:`FlowResolutionWarning`.
+        """
+        re_h = self.cell_reynolds_number(sol)
+        if re_h > CELL_REYNOLDS_LIMIT:
+            warnings.warn(
+                f"cell Reynolds number {re_h:.0f} > {CELL_REYNOLDS_LIMIT:g}: the steady "
+                "Navier-Stokes flow is likely under-resolved on this lumen mesh (in the straight "
+                "default lumen its flow rate is 1 % off Poiseuille at 78 and 6 % at 241); raise "
+                "`mesh.wall_layers` (the lumen's element size is the wall thickness over it)",
+                FlowResolutionWarning, stacklevel=stacklevel + 1)
+        return re_h
 
     def reynolds_number(self, sol: FlowSolution) -> float:
         """Re = rho U D / mu with U the mean velocity through the outlet."""
