@@ -12,19 +12,19 @@ from bayesart.plan import load_plan
 
 PLAN = MODELS.parent / "inference" / "stability.toml"
 
-SMALL = {  # one case of each kind of outcome, on the coarse test scene
-    "stability.groups": ["poisson_ratio", "shear_modulus", "alpha", "navier_stokes",
-                         "identifiability", "snr_db", "measurements"],
+SMALL = {  # each kind of outcome, on the coarse test scene (the range checks themselves, the
+    # under-resolved stiffening and Navier-Stokes that does not converge, are in test_checks
+    # and test_flow)
+    "stability.groups": ["poisson_ratio", "shear_modulus", "navier_stokes", "identifiability",
+                         "snr_db", "measurements"],
     "stability.poisson_ratio": [0.4999], "stability.shear_modulus": [1e3],
-    "stability.alpha": [50.0], "stability.pressure_drop": [50.0, 5e5],
-    "stability.snr_db": [15.0], "stability.noise_free": False, "reduced.tol": 1e-4,
+    "stability.pressure_drop": [50.0], "stability.snr_db": [15.0],
+    "stability.noise_free": False, "reduced.tol": 1e-4,
 }
 EXPECTED = {  # a-priori outcome of each case and a phrase its message must hold
     "poisson_ratio=0.4999": ("right", ""),
     "shear_modulus=1000": ("warned", "finite-strain solver"),
-    "alpha=50": ("warned", "mesh.refine_size"),
     "navier_stokes=50": ("right", ""),
-    "navier_stokes=500000": ("refused", "did not converge"),
     "identifiability=G_s = G_0": ("warned", "not identifiable"),
     "snr_db=15": ("right", ""),
     "measurements=no-velocity": ("right", ""),
