@@ -23,7 +23,6 @@ Only ``wrong`` and ``fault`` are failures. Written in ``out``:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -376,13 +375,6 @@ def run_case(ctx: _Context, group: str, value, name: str) -> dict[str, Any]:
             for k, v in row.items()}
 
 
-def _identity(scene: Scene, plan: Plan) -> dict[str, Any]:
-    ident = {"scene": scene.digest(extra=["stability"]), "plan": plan.as_dict(),
-             "version": STABILITY_VERSION}
-    text = json.dumps(ident, sort_keys=True, default=str)
-    return {**ident, "digest": hashlib.sha256(text.encode()).hexdigest()[:16]}
-
-
 def _case_path(folder: Path, index: int) -> Path:
     return folder / f"case-{index:03d}.json"
 
@@ -397,22 +389,13 @@ def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
         The summary (also ``out/summary.json``): every case row, the count of
         each status and ``ok`` (no case wrong or at fault).
     """
-    from .study import _csv
+    from .study import _csv, _identity, prepare_output
 
     start = time.perf_counter()
     out = Path(out)
     folder = out / "cases"
-    ident = _identity(scene, plan)
-    if resume and (out / "stability.json").exists():
-        old = json.loads((out / "stability.json").read_text())
-        if old.get("digest") != ident["digest"]:
-            raise ValueError(f"--resume: {out} holds another stability run (scene or plan "
-                             "differ); run without --resume or choose another --out")
-    elif folder.exists():
-        for f in folder.glob("*.json"):
-            f.unlink()
-    folder.mkdir(parents=True, exist_ok=True)
-    write_json(out / "stability.json", ident)
+    prepare_output(out, folder, _identity(scene, plan, "stability", STABILITY_VERSION), resume,
+                   "stability")
     ctx = _Context(scene, plan, say)
     cases = _cases(plan.values["stability"])
     rows = []

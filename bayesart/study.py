@@ -212,12 +212,34 @@ def _check_sweep(scene: Scene, plan: Plan) -> None:
                              f"{key}={max(st['values'])})")
 
 
-def _identity(scene: Scene, plan: Plan) -> dict[str, Any]:
-    """What makes two runs the same study (scene values, plan values, code version)."""
-    ident = {"scene": scene.digest(extra=["study"]), "plan": plan.as_dict(),
-             "version": STUDY_VERSION}
+def _identity(scene: Scene, plan: Plan, kind: str = "study",
+              version: str = STUDY_VERSION) -> dict[str, Any]:
+    """What makes two runs the same (scene values, plan values, code version)."""
+    ident = {"scene": scene.digest(extra=[kind]), "plan": plan.as_dict(), "version": version}
     text = json.dumps(ident, sort_keys=True, default=str)
     return {**ident, "digest": hashlib.sha256(text.encode()).hexdigest()[:16]}
+
+
+def prepare_output(out: Path, folder: Path, ident: dict[str, Any], resume: bool,
+                   what: str) -> None:
+    """Write ``out/<what>.json``; keep ``folder``'s finished parts only when resuming the same run.
+
+    Raises
+    ------
+    ValueError
+        With ``resume``, when ``out`` holds another run (scene, plan or version differ).
+    """
+    marker = out / f"{what}.json"
+    if resume and marker.exists():
+        old = json.loads(marker.read_text())
+        if old.get("digest") != ident["digest"]:
+            raise ValueError(f"--resume: {out} holds another {what} run (scene or plan "
+                             "differ); run without --resume or choose another --out")
+    elif folder.exists():
+        for f in folder.glob("*.json"):
+            f.unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(marker, ident)
 
 
 def _trial_path(folder: Path, index: int, trial: int) -> Path:
@@ -333,17 +355,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     start = time.perf_counter()
     out = Path(out)
     folder = out / "trials"
-    ident = _identity(scene, plan)
-    if resume and (out / "study.json").exists():
-        old = json.loads((out / "study.json").read_text())
-        if old.get("digest") != ident["digest"]:
-            raise ValueError(f"--resume: {out} holds another study (scene or plan differ); "
-                             "run without --resume or choose another --out")
-    elif folder.exists():
-        for f in folder.glob("*.json"):
-            f.unlink()
-    folder.mkdir(parents=True, exist_ok=True)
-    write_json(out / "study.json", ident)
+    prepare_output(out, folder, _identity(scene, plan), resume, "study")
     v, st = plan.values, plan.values["study"]
     box = plan.priors.box()
     t = time.perf_counter()

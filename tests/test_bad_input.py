@@ -1,5 +1,6 @@
 """Property tests: a mutated scene, plan or dataset either loads or is refused naming the key."""
 
+import dataclasses
 import math
 import tomllib
 from pathlib import Path
@@ -194,3 +195,26 @@ def test_a_truncated_or_garbled_dataset_file_is_refused(tmp_path_factory, cut, j
         assert str(path) in str(exc), str(exc)
         return
     np.testing.assert_array_equal(data.measurements.times, arrays["times"])
+
+
+def test_data_from_other_points_or_times_are_refused_before_any_numerics(rng):
+    from bayesart.estimation import estimate
+    from bayesart.estimation.linear import LinearOperator
+
+    op = LinearOperator(0.3 * rng.standard_normal((6, 3, 2, 2)),
+                        0.2 * rng.standard_normal((8, 3, 2, 2)), parameters=("a", "b"),
+                        box={"a": (-5.0, 5.0), "b": (-5.0, 5.0)})
+    clean = op.predict([1.0, 2.0])
+    data = Dataset(clean, {"displacement": 0.01, "velocity": 0.01})
+    assert estimate(op, data, method="ls-trust-region").success
+    fewer = Dataset(clean.subset(velocity=[0, 1, 2]), data.noise)
+    with pytest.raises(ValueError, match=r"`velocity_points` have shape \(3, 3\), the "
+                                         r"operator's \(8, 3\)"):
+        estimate(op, fewer)
+    moved = Dataset(dataclasses.replace(clean, displacement_points=clean.displacement_points
+                                        + 1e-3), data.noise)
+    with pytest.raises(ValueError, match="`displacement_points` differ from the operator's"):
+        estimate(op, moved)
+    later = Dataset(dataclasses.replace(clean, times=clean.times + 0.1), data.noise)
+    with pytest.raises(ValueError, match="`times` differ"):
+        estimate(op, later)

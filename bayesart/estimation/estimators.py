@@ -82,10 +82,44 @@ class Estimate:
         return dict(zip(self.parameters, self.x.tolist(), strict=True))
 
 
+def check_matches(operator, data: Measurements) -> None:
+    """Refuse data whose points or times are not the operator's (before any numerics).
+
+    Raises
+    ------
+    ValueError
+        Naming the array that differs, with both shapes (or the largest gap).
+    """
+    def rows(points) -> np.ndarray:  # operators hold points as (3, n), data as (n, 3)
+        x = np.asarray(points, dtype=float)
+        return x.T if x.ndim == 2 and x.shape[0] == 3 else x.reshape(-1, 3)
+
+    pairs = []
+    for name in ("times", "displacement_points", "velocity_points"):
+        mine = getattr(operator, name, None)
+        if mine is None:  # an operator that does not say (a toy): nothing to check
+            continue
+        theirs = np.asarray(getattr(data, name), dtype=float)
+        pairs.append((name, np.asarray(mine, dtype=float) if name == "times" else rows(mine),
+                      theirs if name == "times" else theirs.reshape(-1, 3)))
+    for name, mine, theirs in pairs:
+        if mine.shape != theirs.shape:
+            raise ValueError(f"the data's `{name}` have shape {theirs.shape}, the operator's "
+                             f"{mine.shape}: build the operator for the data's points and times "
+                             "(`measurements.*_points_file`), or subset it (`observing`)")
+        scale = max(float(np.max(np.abs(mine))) if mine.size else 0.0, 1e-300)
+        gap = float(np.max(np.abs(mine - theirs))) if mine.size else 0.0
+        if not gap <= 1e-9 * scale:
+            raise ValueError(f"the data's `{name}` differ from the operator's (largest gap "
+                             f"{gap:.3g}, {gap / scale:.2g} of their size): build the operator "
+                             "for the data's points and times, or subset it (`observing`)")
+
+
 class _Problem:
     """Residuals, weighted misfits and Jacobians of one operator and one dataset."""
 
     def __init__(self, operator, data: Measurements):
+        check_matches(operator, data)
         self.op = operator
         self.data = data
         self.yu = np.asarray(data.displacement, dtype=float).ravel()

@@ -61,6 +61,9 @@ class LogPosterior:
     def __init__(self, operator, data: Dataset, priors: Priors, noise: str = "known"):
         if noise not in NOISE_MODES:
             raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
+        from ..estimation.estimators import check_matches
+
+        check_matches(operator, data.measurements)
         self.op, self.data, self.noise = operator, data, noise
         self.priors = priors.ordered(operator.parameters)
         self.k = len(operator.parameters)
