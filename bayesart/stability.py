@@ -71,10 +71,9 @@ class _Context:
         return ("wall", "muscle") if scene.has_muscle else ("wall",)
 
     def finer(self, scene: Scene) -> Scene:
-        f = self.st["refinement"]
-        m = scene.values["mesh"]
-        return scene.with_values({"mesh.size": m["size"] * f,
-                                  "mesh.refine_size": m["refine_size"] * f})
+        from .estimation.data import finer_scene
+
+        return finer_scene(scene, self.st["refinement"])
 
     @property
     def rom(self):
