@@ -6,11 +6,13 @@ import os
 import tempfile
 import warnings
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "cache_dir", "load_npz", "save_npz"]
+__all__ = ["atomic_write_bytes", "build_lock", "cache_dir", "load_npz", "save_npz"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -19,6 +21,30 @@ def cache_dir(kind: str) -> Path:
     path = root / kind
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+@contextmanager
+def build_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive lock on building ``path`` (a lock file beside it).
+
+    Processes that build the same cache file (pytest-xdist or dask workers, two runs
+    at once) take turns: the first builds, the others wait and then find the file.
+    Check the cache again after taking the lock. Without ``fcntl`` (Windows) it
+    does not lock.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(path.with_name(f".{path.name}.lock"), "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _atomic(path: Path, write) -> None:

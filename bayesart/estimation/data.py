@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import cache_dir, load_npz, save_npz
+from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..operators.full import PARAMETERS, parse_theta
 from ..operators.measurements import Measurements
 from ..scene import Scene
@@ -223,19 +223,22 @@ def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
     model_scene = finer_scene(scene) if source == "finer" else scene
     key = model_scene.digest(extra=["noise_free", truth, "2"])
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
-    if cache:
-        a = load_npz(path)
-        if a is not None:
-            return measurements_from_arrays(a, str(path)), truth
     from ..operators import FullOrderOperator
 
-    pred = FullOrderOperator(model_scene, PARAMETERS).predict(truth)
-    if cache:
-        save_npz(path, {"times": pred.times, "displacement": pred.displacement,
-                        "velocity": pred.velocity,
-                        "displacement_points": pred.displacement_points,
-                        "velocity_points": pred.velocity_points})
-    return pred, truth
+    if not cache:
+        return FullOrderOperator(model_scene, PARAMETERS).predict(truth), truth
+    a = load_npz(path)
+    if a is None:
+        with build_lock(path):  # one process solves, the others wait and load
+            a = load_npz(path)
+            if a is None:
+                pred = FullOrderOperator(model_scene, PARAMETERS).predict(truth)
+                save_npz(path, {"times": pred.times, "displacement": pred.displacement,
+                                "velocity": pred.velocity,
+                                "displacement_points": pred.displacement_points,
+                                "velocity_points": pred.velocity_points})
+                return pred, truth
+    return measurements_from_arrays(a, str(path)), truth
 
 
 def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "finer",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import cache_dir, load_npz, save_npz
+from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..scene import Scene
 
 __all__ = ["RawMesh", "VOLUMES", "SURFACES", "export_msh", "generate_mesh", "read_msh"]
@@ -93,11 +93,15 @@ def generate_mesh(scene: Scene, use_cache: bool = True) -> RawMesh:
         arrays = load_npz(path_npz)
         if arrays is not None:
             return RawMesh(**arrays)
-    if geometry["kind"] == "mesh":
-        raw = read_msh(Path(geometry["mesh_file"]), unit=scene.unit)
-    else:
-        raw = _mesh_with_gmsh(scene)
-    save_npz(path_npz, raw.arrays())
+    with build_lock(path_npz):  # one process meshes, the others wait and load
+        arrays = load_npz(path_npz) if use_cache else None
+        if arrays is not None:
+            return RawMesh(**arrays)
+        if geometry["kind"] == "mesh":
+            raw = read_msh(Path(geometry["mesh_file"]), unit=scene.unit)
+        else:
+            raw = _mesh_with_gmsh(scene)
+        save_npz(path_npz, raw.arrays())
     return raw
 
 

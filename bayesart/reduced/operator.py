@@ -13,11 +13,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numba
 import numpy as np
 
-from ..cache import cache_dir, load_npz, save_npz
+from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..operators.full import PARAMETERS, FullOrderOperator, parse_theta
 from ..operators.measurements import Measurements
 from ..scene import Scene
@@ -143,23 +144,40 @@ class ReducedOperator:
             raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train'")
         key = _cache_key(scene, parameters, box, tol, options)
         path = cache_dir("reduced") / f"{scene.name}-{key}.npz"
-        if cache:
-            start = time.perf_counter()
-            arrays = load_npz(path)
-            if arrays is not None and str(arrays.get("version", "")) == ROM_VERSION:
-                report = {k[7:]: float(v) for k, v in arrays.items() if k.startswith("report_")}
-                report["cached_load_s"] = time.perf_counter() - start
-                report["cache_file"] = str(path)
-                return cls(scene, parameters, arrays, report)
+        if not cache:
+            return cls._build(scene, parameters, box, tol, progress, options, None)
+        rom = cls._load(scene, parameters, path)
+        if rom is not None:
+            return rom
+        with build_lock(path):  # one process builds, the others wait and load
+            rom = cls._load(scene, parameters, path)
+            if rom is not None:
+                return rom
+            return cls._build(scene, parameters, box, tol, progress, options, path)
+
+    @classmethod
+    def _load(cls, scene: Scene, parameters: tuple, path: Path) -> ReducedOperator | None:
+        start = time.perf_counter()
+        arrays = load_npz(path)
+        if arrays is None or str(arrays.get("version", "")) != ROM_VERSION:
+            return None
+        report = {k[7:]: float(v) for k, v in arrays.items() if k.startswith("report_")}
+        report["cached_load_s"] = time.perf_counter() - start
+        report["cache_file"] = str(path)
+        return cls(scene, parameters, arrays, report)
+
+    @classmethod
+    def _build(cls, scene: Scene, parameters: tuple, box, tol: float, progress, options,
+               path: Path | None) -> ReducedOperator:
         op = FullOrderOperator(scene, parameters)
         result = build_offline(op, box, tol, progress=progress, **options)
         arrays = dict(result.arrays)
         arrays["version"] = np.array(ROM_VERSION)
         for k, v in result.report.items():
             arrays[f"report_{k}"] = np.array(float(v))
-        if cache:
+        if path is not None:
             save_npz(path, arrays)
-        report = dict(result.report, cache_file=str(path) if cache else None)
+        report = dict(result.report, cache_file=str(path) if path is not None else None)
         rom = cls(scene, parameters, arrays, report)
         rom._full_order = op
         return rom
