@@ -27,6 +27,9 @@ from .offline import DEFAULT_BOX, build_offline
 __all__ = ["ErrorBound", "ReducedOperator"]
 
 ROM_VERSION = "2"  # 2: mesh derivative at fixed points (linear in the wall motion)
+# velocity map compression: truncation over the wall-driven velocity ||M W|| on the training
+# set (the base flow v0 is exact and much larger; the parameters act only through M W)
+OUTPUT_TOL = 1e-7
 CANCELLATION = 1e-8  # misfits below this fraction of ||y||^2 are summed over the entries
 
 
@@ -104,6 +107,7 @@ class ReducedOperator:
             np.zeros((0, len(self.times)))
         self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
         self._projection: tuple | None = None
+        self._vmap: tuple | None = None
 
     # --- construction --------------------------------------------------------------
     @classmethod
@@ -376,20 +380,65 @@ class ReducedOperator:
         kernel = _states_numba if self.backend == "numba" else _states_numpy
         return kernel(self.A_base, self.A_terms, self.f, self.P, c)
 
+    def _stacked_states(self, Z: np.ndarray) -> np.ndarray:
+        """W = [Z c_0; Z c_1; ...], the input of the stacked velocity map, shape (n_maps r, p)."""
+        return np.concatenate([Z @ c for c in self._vel_coef], axis=0)
+
+    def _velocity_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The velocity map compressed to the outputs it reaches (built on first use).
+
+        ``M_stack = Q R`` (thin QR), and ``U_k`` spans the first ``k`` left singular
+        vectors of ``R W`` over the training set, so that the velocity is
+        ``v0 w^T + (Q U_k) (U_k^T R W)``: ``(n_v 3) k p`` products instead of
+        ``(n_v 3) (n_maps r) p``. ``k`` is the smallest for which the truncation,
+        ``||(I - U_k U_k^T) R W||``, is at most ``OUTPUT_TOL`` of the wall-driven velocity
+        ``||M W|| = ||R W||`` at every training point. :meth:`error_bound` adds that
+        truncation exactly; :meth:`jacobian` differentiates the same compressed map.
+
+        Returns
+        -------
+        Mk, Pk : ndarray
+            ``Q U_k`` of shape (3 n_v, k) and ``U_k^T R`` of shape (k, n_maps r).
+        R, Uk : ndarray
+            The triangular factor, and ``U_k``.
+        """
+        if self._vmap is None:
+            n_in = self._M_stack.shape[1] if self._M_stack.size else 0
+            if not self.n_velocity or n_in == 0:
+                self._vmap = (np.zeros((3 * self.n_velocity, 0)), np.zeros((0, n_in)),
+                              np.zeros((n_in, n_in)), np.zeros((n_in, 0)))
+                return self._vmap
+            Q, R = np.linalg.qr(self._M_stack)
+            RW = [R @ self._stacked_states(self.states(t)) for t in self._a["training_theta"]]
+            p = len(self.times)
+            RWs = np.concatenate(RW, axis=1)  # (n_in, N p)
+            U, _, _ = np.linalg.svd(RWs, full_matrices=False)  # square: R W = U U^T R W
+            C2 = (U.T @ RWs) ** 2
+            # squared truncation per training point for k = 0, 1, ..., n_in: the trailing
+            # coefficients' sum (no cancellation)
+            tail = np.vstack([np.cumsum(C2[::-1], axis=0)[::-1], np.zeros(RWs.shape[1])])
+            tail = tail.reshape(len(tail), -1, p).sum(axis=2)
+            ok = np.all(tail <= OUTPUT_TOL**2 * tail[0], axis=1)
+            k = int(np.argmax(ok)) if np.any(ok) else U.shape[1]
+            Uk = U[:, :k]
+            self._vmap = (np.ascontiguousarray(Q @ Uk), np.ascontiguousarray(Uk.T @ R), R, Uk)
+        return self._vmap
+
     def _outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Mk, Pk, _, _ = self._velocity_map()
         if self.backend == "numba":
-            return _outputs_numba(np.ascontiguousarray(Z), self.Cu, self._disp_coef,
-                                  self._M_stack, self._vel_coef, self._v0w)
-        return _outputs_numpy(Z, self.Cu, self._disp_coef, self._M_stack, self._vel_coef,
-                              self._v0w)
+            return _outputs_numba(np.ascontiguousarray(Z), self.Cu, self._disp_coef, Mk, Pk,
+                                  self._vel_coef, self._v0w)
+        return _outputs_numpy(Z, self.Cu, self._disp_coef, Mk, Pk, self._vel_coef, self._v0w)
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points (SI)."""
         if self.backend == "numba":  # one compiled call: coefficients, system, states, outputs
             G_s, alpha = self._fast_values(theta)
+            Mk, Pk, _, _ = self._velocity_map()
             disp, vel = _predict_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2,
                                        self._eim_B, self.A_base, self.A_terms, self.f, self.P,
-                                       self.Cu, self._disp_coef, self._M_stack, self._vel_coef,
+                                       self.Cu, self._disp_coef, Mk, Pk, self._vel_coef,
                                        self._v0w)
         else:
             disp, vel = self._outputs(self.states(theta))
@@ -418,6 +467,7 @@ class ReducedOperator:
         a, b = Z[:, 0], Z[:, 1:]
         dc = {"G_s": e, "alpha": (G_s - self.G_0) * de}
         p = len(self.times)
+        Mk, Pk, _, _ = self._velocity_map()
         out_u, out_v = [], []
         for name in self.parameters:
             dA = np.tensordot(dc[name], self.A_terms, 1)
@@ -425,8 +475,8 @@ class ReducedOperator:
             dZ = [da] + [_cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
             du = (self.Cu @ np.column_stack(dZ)) @ self.disp_coef
             dv = np.zeros((3 * self.n_velocity, p))
-            for m in range(len(self.M)):
-                dv += (self.M[m] @ np.column_stack(dZ)) @ self.vel_coef[m]
+            if len(Pk):  # the compressed velocity map of `predict`
+                dv = Mk @ (Pk @ self._stacked_states(np.column_stack(dZ)))
             out_u.append(du.reshape(-1, 3, p))
             out_v.append(dv.reshape(-1, 3, p))
         return np.stack(out_u, axis=-1), np.stack(out_v, axis=-1)
@@ -481,6 +531,10 @@ class ReducedOperator:
         if self.n_velocity:
             sig = self._a["sigma_v"]
             ev = sum(sig[m] * np.abs(self.vel_coef[m]).T @ delta for m in range(len(self.M)))
+            _, _, R, Uk = self._velocity_map()  # plus the compression's truncation, exactly
+            if len(R):
+                RW = R @ self._stacked_states(Z)
+                ev = ev + np.linalg.norm(RW - Uk @ (Uk.T @ RW), axis=0)
             rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
         return ErrorBound(displacement=rel_u, velocity=rel_v,
                           energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
@@ -713,26 +767,26 @@ def _eim_batch_numba(G_s, alpha, G_0, d2, B):
     return C
 
 
-def _outputs_numpy(Z, Cu, disp_coef, M_stack, vel_coef, v0w):
+def _outputs_numpy(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w):
     disp = Cu @ (Z @ disp_coef)
-    if len(v0w) == 0:
+    if len(v0w) == 0 or Mk.shape[1] == 0:
         return disp, v0w.copy()
     W = np.concatenate([Z @ c for c in vel_coef], axis=0)
-    return disp, v0w + M_stack @ W
+    return disp, v0w + Mk @ (Pk @ W)
 
 
 @numba.njit(cache=True)
-def _outputs_numba(Z, Cu, disp_coef, M_stack, vel_coef, v0w):
+def _outputs_numba(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w):
     disp = Cu @ (Z @ disp_coef)
     vel = v0w.copy()
-    if v0w.shape[0] == 0:
+    if v0w.shape[0] == 0 or Mk.shape[1] == 0:
         return disp, vel
     r = Z.shape[0]
     n_maps = vel_coef.shape[0]
     W = np.empty((n_maps * r, v0w.shape[1]))
     for m in range(n_maps):
         W[m * r:(m + 1) * r] = Z @ vel_coef[m]
-    vel += M_stack @ W
+    vel += Mk @ (Pk @ W)
     return disp, vel
 
 
@@ -782,12 +836,12 @@ def _cho_numba(L, b):
 
 
 @numba.njit(cache=True)
-def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, Cu, disp_coef, M_stack,
+def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, Cu, disp_coef, Mk, Pk,
                    vel_coef, v0w):
     c = np.empty(d2.shape[0])
     _eim_numba(G_s, alpha, G_0, d2, B, c)
     Z = _states_numba(A_base, A_terms, f, P, c)
-    return _outputs_numba(Z, Cu, disp_coef, M_stack, vel_coef, v0w)
+    return _outputs_numba(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w)
 
 
 def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
