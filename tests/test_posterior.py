@@ -16,6 +16,7 @@ from bayesart.posterior import (
     Priors,
     TruncatedNormal,
     Uniform,
+    grid_posterior,
     laplace,
     sample_posterior,
     simulation_based_calibration,
@@ -109,6 +110,42 @@ def test_conjugate_posterior_equals_the_closed_form(toy, rng):
         lo, hi = mean[i] - 1.959964 * sd[i], mean[i] + 1.959964 * sd[i]
         assert ci[p][0] == pytest.approx(lo, abs=0.1 * sd[i])
         assert ci[p][1] == pytest.approx(hi, abs=0.1 * sd[i])
+
+
+def test_grid_posterior_equals_the_closed_form(toy, rng):
+    """Midpoint grid in prior quantile, zoomed to the mass: conjugate mean, sd and quantiles."""
+    from scipy import stats
+
+    data, priors, mean, cov = _conjugate(toy, rng)
+    grid = grid_posterior(toy, data, priors, n=201)
+    sd = np.sqrt(np.diag(cov))
+    assert grid.mass.shape == (201, 201) and grid.mass.sum() == pytest.approx(1.0, abs=1e-12)
+    assert grid.neglected < 1e-8
+    for i, p in enumerate(("a", "b")):
+        assert grid.mean[p] == pytest.approx(mean[i], abs=1e-4 * sd[i])
+        assert grid.sd[p] == pytest.approx(sd[i], rel=1e-3)
+        lo, hi = grid.interval(0.9)[p]
+        assert lo == pytest.approx(mean[i] - 1.644854 * sd[i], abs=1e-3 * sd[i])
+        assert hi == pytest.approx(mean[i] + 1.644854 * sd[i], abs=1e-3 * sd[i])
+        x = mean[i] + 0.7 * sd[i]
+        assert grid.cdf(p, x) == pytest.approx(stats.norm.cdf(0.7), abs=1e-4)
+    # the correlation, from the joint mass
+    A, B = np.meshgrid(*grid.axes, indexing="ij")
+    m = grid.mean
+    c = np.sum(grid.mass * (A - m["a"]) * (B - m["b"]))
+    assert c == pytest.approx(cov[0, 1], rel=1e-3, abs=1e-6 * sd.prod())
+
+
+def test_grid_posterior_refuses_what_it_cannot_grid(toy, rng):
+    data, priors, _, _ = _conjugate(toy, rng)
+    with pytest.raises(ValueError, match="`noise` must be 'known' or 'marginal'"):
+        grid_posterior(toy, data, priors, noise="sample")
+    with pytest.raises(ValueError, match="`n` must be an integer >= 3, but got 2"):
+        grid_posterior(toy, data, priors, n=2)
+    three = LinearOperator(toy.Gu[..., :1].repeat(3, -1), toy.Gv[..., :1].repeat(3, -1),
+                           parameters=("a", "b", "c"))
+    with pytest.raises(ValueError, match="1 or 2 free parameters, but the operator has 3"):
+        grid_posterior(three, data, {**priors.priors, "c": Normal(0.0, 1.0)})
 
 
 def test_walkers_started_from_the_prior_reach_the_same_posterior(toy, rng):
