@@ -31,7 +31,8 @@ REFERENCE_FACTOR = 0.75  # the fine reference of the ladder (as the synthetic da
 
 
 def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 50,
-              rom_tol: float = 1e-6, seed: int = 0, ladder: bool = True) -> dict[str, Any]:
+              rom_tol: float = 1e-6, seed: int = 0, ladder: bool = True,
+              ladder_thetas: int = 3) -> dict[str, Any]:
     """Time set-up, stiffness refill (numba, NumPy), generic assembly, solid solve, FSI evaluation.
 
     With ``rom_tests`` > 0 also the reduced-order operator: offline build (or
@@ -39,13 +40,13 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     ``rom_tests`` random parameters of the box, and its online speed; with
     ``ladder`` the error against a fine full-order reference and the time per
     evaluation for full-order meshes and reduced operators of several sizes
-    (``ladder.png``). Writes ``out/bench.json``; returns its content with
-    printable ``lines``.
+    (``ladder.png``), the largest error over ``ladder_thetas`` random parameters.
+    Writes ``out/bench.json``; returns its content with printable ``lines``.
     """
-    if repeats < 1:
-        raise ValueError(f"`repeats` must be >= 1, but got {repeats}")
-    if rom_tests < 0:
-        raise ValueError(f"`rom_tests` must be >= 0, but got {rom_tests}")
+    for name, v, low in (("repeats", repeats, 1), ("rom_tests", rom_tests, 0),
+                         ("ladder_thetas", ladder_thetas, 1)):
+        if not isinstance(v, int | np.integer) or v < low:
+            raise ValueError(f"`{name}` must be an integer >= {low}, but got {v!r}")
     out = Path(out)
     start = time.perf_counter()
     op = FullOrderOperator(scene)
@@ -93,7 +94,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     if rom_tests:
         rom = _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
         if ladder:
-            _bench_ladder(scene, op, rom, report, repeats, seed, out)
+            _bench_ladder(scene, op, rom, report, repeats, seed, out, n_theta=ladder_thetas)
         _bench_mle_bias(scene, rom, report)
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report

@@ -36,7 +36,8 @@ def _bench(args) -> int:
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name
     report = run_bench(scene, out, repeats=args.repeats, rom_tests=args.rom_tests,
-                       rom_tol=args.rom_tol, ladder=not args.no_ladder)
+                       rom_tol=args.rom_tol, ladder=not args.no_ladder,
+                       ladder_thetas=args.ladder_thetas)
     for line in report["lines"]:
         print(line)
     print(f"wrote {out / 'bench.json'}")
@@ -120,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="greedy target of the reduced operator (default 1e-6)")
     p.add_argument("--no-ladder", action="store_true",
                    help="skip the fidelity ladder (error vs time against a fine full-order model)")
+    p.add_argument("--ladder-thetas", type=int, default=3,
+                   help="random parameters at which each rung of the ladder is compared "
+                        "(largest error reported; default 3)")
     p.set_defaults(func=_bench)
     p = sub.add_parser("reduce", help="build (or load) the reduced-order operator and report it")
     scene_args(p)

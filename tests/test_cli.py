@@ -50,15 +50,6 @@ def test_bad_override_is_a_clear_error(models_dir, tmp_path, capsys):
     assert not (tmp_path / "forward.json").exists()
 
 
-def test_bench_prints_and_writes_figures(models_dir, tmp_path, capsys):
-    rc = main(["bench", str(models_dir / "coronary.toml"), "--out", str(tmp_path), "--repeats",
-               "2", "--rom-tests", "0", *COARSE])
-    assert rc == 0
-    bench = json.loads((tmp_path / "bench.json").read_text())
-    assert bench["refill_numba_median_s"] > 0 and bench["generic_assembly_median_s"] > 0
-    assert "speed-up" in capsys.readouterr().out
-
-
 @pytest.mark.slow
 def test_reduce_builds_then_loads_from_the_cache(models_dir, tmp_path, capsys):
     args = ["reduce", str(models_dir / "coronary.toml"), "--out", str(tmp_path),
@@ -84,16 +75,18 @@ def test_reduce_rejects_an_unknown_parameter(models_dir, tmp_path, capsys):
 @pytest.mark.slow
 def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     rc = main(["bench", str(models_dir / "coronary.toml"), "--out", str(tmp_path), "--repeats",
-               "1", "--rom-tests", "3", "--rom-tol", "1e-3", *COARSE,
+               "1", "--rom-tests", "3", "--rom-tol", "1e-3", "--ladder-thetas", "1", *COARSE,
                "--set", "measurements.velocity_points=0"])
     assert rc == 0
     bench = json.loads((tmp_path / "bench.json").read_text())
+    assert bench["refill_numba_median_s"] > 0 and bench["generic_assembly_median_s"] > 0
     for key in ("rom_max_relative_error", "error_bound_min_ratio", "error_bound_median_effectivity",
                 "predict_median_s", "loglik_batched_median_s_per_theta", "full_order_median_s",
                 "offline_build_s", "cached_load_s"):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
-    assert "reduced operator: basis" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "speed-up" in out and "reduced operator: basis" in out
     ladder = bench["ladder"]
     assert {"mesh_size", "basis_size", "eim_terms", "error", "time_s"} <= set(ladder[0])
     full = sorted((g for g in ladder if g["model"] == "full-order"), key=lambda g: -g["mesh_size"])

@@ -265,8 +265,9 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
         clean = toy.predict(theta)
         return Dataset(add_noise(clean, NOISE, np.random.default_rng(1000 + seed)), dict(NOISE))
 
-    cal = simulation_based_calibration(toy, priors, simulate, n_datasets=200, n_walkers=8,
-                                       max_steps=1500, check_every=1500)
+    # 32 walkers x 500 steps: about 25 autocorrelation times (tau ~ 20 steps)
+    cal = simulation_based_calibration(toy, priors, simulate, n_datasets=200, n_walkers=32,
+                                       max_steps=500, check_every=500)
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
     # 90 % intervals over 200 datasets: binomial sd 2.1 %
     assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
@@ -290,3 +291,57 @@ def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
     X[0, 0] = 1.0  # outside the prior: -inf in both
     np.testing.assert_allclose(fast(X)[1:], slow(X)[1:], rtol=1e-10)
     assert fast(X)[0] == slow(X)[0] == -np.inf
+
+
+def _rom_problem(rom):
+    """Priors of inference/posterior.toml, and data of the reduced operator at 15 dB."""
+    from conftest import ROOT
+
+    from bayesart.estimation.data import noise_variances
+    from bayesart.plan import load_plan
+
+    priors = load_plan(ROOT / "inference" / "posterior.toml").priors
+    noise = noise_variances(rom.predict([8e6, 2.0]), {"displacement": 15, "velocity": 15})
+
+    def simulate(theta, seed):
+        clean = rom.predict(theta)
+        return Dataset(add_noise(clean, noise, np.random.default_rng(2000 + seed)), dict(noise))
+
+    return priors, simulate
+
+
+@pytest.mark.slow
+def test_the_sampled_posterior_equals_a_dense_grid_on_the_reduced_operator(rom):
+    """The truth's posterior quantile from the chain against the grid's, and the intervals."""
+    priors, simulate = _rom_problem(rom)
+    rng = np.random.default_rng(5)
+    for i in range(3):
+        truth = priors.ordered(rom.parameters).sample(rng, 1)[0]
+        data = simulate(truth, i)
+        grid = grid_posterior(rom, data, priors, n=151)
+        with warnings.catch_warnings():  # 3000 steps are ~90 tau; tau need not settle to 1 %
+            warnings.filterwarnings("ignore", message="the chain did not reach")
+            post = sample_posterior(rom, data, priors, n_walkers=32, max_steps=3000,
+                                    check_every=500, seed=i)
+        ess = post.diagnostics(warn=False)["ess_bulk"]
+        draws = post.chain.reshape(-1, post.chain.shape[-1])
+        for j, p in enumerate(rom.parameters):
+            q_chain = float(np.mean(draws[:, j] < truth[j]))
+            q_grid = grid.cdf(p, truth[j])
+            # Monte-Carlo sd of a chain's quantile: sqrt(q (1 - q) / ess)
+            assert abs(q_chain - q_grid) <= 4 * np.sqrt(q_grid * (1 - q_grid) / ess[p]) + 1e-3, p
+            lo, hi = grid.interval(0.9)[p]
+            assert np.quantile(draws[:, j], 0.05) == pytest.approx(lo, rel=0.05), p
+            assert np.quantile(draws[:, j], 0.95) == pytest.approx(hi, rel=0.05), p
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_on_the_reduced_operator(rom):
+    """Truths from the priors of inference/posterior.toml, data from the coarse reduced operator
+    at 15 dB: rank deciles uniform and 90 % intervals covering 90 +- 4 % of 400 datasets
+    (binomial sd 1.5 %, so a calibrated posterior fails the band with probability < 1 %)."""
+    priors, simulate = _rom_problem(rom)
+    cal = simulation_based_calibration(rom, priors, simulate, n_datasets=400, n_walkers=32,
+                                       max_steps=500, check_every=500)
+    assert np.all(cal.rank_pvalue > 0.01), cal.counts()
+    assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage

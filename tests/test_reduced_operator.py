@@ -80,28 +80,32 @@ def test_numba_kernels_equal_numpy(rom, rng):
 
 
 @pytest.mark.slow
-def test_compressed_velocity_map_and_its_truncation(rom, rng):
-    """v0 w^T + (Q U_k)(U_k^T R) W against the full stacked map M W: the difference is the
-    truncation ||(I - U_k U_k^T) R W|| (Q orthonormal), at most OUTPUT_TOL of ||M W|| in
-    training."""
+def test_compressed_output_maps_and_their_truncation(rom, rng):
+    """(Q U_k)(U_k^T R) Y against the full map M Y (Cu with Y = Z d; the stacked velocity map
+    with Y = W): the difference is the truncation ||(I - U_k U_k^T) R Y|| (Q orthonormal), at
+    most OUTPUT_TOL of ||M Y|| at the training points."""
     from bayesart.reduced.operator import OUTPUT_TOL
 
-    Mk, Pk, R, Uk = rom._velocity_map()
-    k = Uk.shape[1]
-    assert 0 < k < R.shape[0]
-    np.testing.assert_allclose(Uk.T @ Uk, np.eye(k), atol=1e-12)
-    for theta, training in [(t, True) for t in rom._a["training_theta"][::37]] + \
-            [(t, False) for t in _random_theta(rng, 6)]:
-        Z = rom.states(theta)
-        W = rom._stacked_states(Z)
-        exact = rom._v0w + rom._M_stack @ W
-        compressed = rom._outputs(Z)[1]
-        RW = R @ W
-        truncation = np.linalg.norm(RW - Uk @ (Uk.T @ RW))
-        assert np.linalg.norm(compressed - exact) == pytest.approx(truncation, rel=1e-6,
-                                                                  abs=1e-14 * np.linalg.norm(exact))
-        limit = OUTPUT_TOL if training else 10 * OUTPUT_TOL
-        assert truncation <= limit * np.linalg.norm(RW)
+    maps = rom._output_maps()
+    full = [(rom.Cu, lambda Z: Z @ rom._disp_coef, 0.0),
+            (rom._M_stack, rom._stacked_states, rom._v0w)]
+    thetas = [(t, True) for t in rom._a["training_theta"][::37]] + \
+        [(t, False) for t in _random_theta(rng, 6)]
+    for which, ((_, _, R, Uk), (M, inputs, offset)) in enumerate(zip(maps, full, strict=True)):
+        k = Uk.shape[1]
+        assert 0 < k <= R.shape[0], which
+        np.testing.assert_allclose(Uk.T @ Uk, np.eye(k), atol=1e-12)
+        for theta, training in thetas:
+            Z = rom.states(theta)
+            Y = inputs(Z)
+            exact = offset + M @ Y
+            compressed = rom._outputs(Z)[which]
+            RY = R @ Y
+            truncation = np.linalg.norm(RY - Uk @ (Uk.T @ RY))
+            assert np.linalg.norm(compressed - exact) == pytest.approx(
+                truncation, rel=1e-6, abs=1e-14 * np.linalg.norm(exact)), which
+            limit = OUTPUT_TOL if training else 10 * OUTPUT_TOL
+            assert truncation <= limit * np.linalg.norm(RY), which
 
 
 @pytest.mark.slow

@@ -82,9 +82,10 @@ def simulation_based_calibration(operator, priors: Priors, simulate: Callable, n
         n = min(n_draws, len(spaced))
         draws = spaced[rng.choice(len(spaced), n, replace=False)]
         deciles.append(np.sum(draws < truth, axis=0) * 10 // (n + 1))
-        ci = post.interval(prob, "eti")
-        covered.append([ci[p][0] <= t <= ci[p][1]
-                        for p, t in zip(operator.parameters, truth, strict=True)])
+        # equal-tailed interval: the quantiles of all draws after burn-in
+        ci = np.quantile(post.chain[:, :, :k].reshape(-1, k), [(1 - prob) / 2, (1 + prob) / 2],
+                         axis=0)
+        covered.append((ci[0] <= truth) & (truth <= ci[1]))
         truths.append(truth)
     deciles = np.array(deciles)
     pvalues = np.array([stats.chisquare(np.bincount(deciles[:, j], minlength=10)).pvalue

@@ -83,6 +83,7 @@ class ReducedOperator:
         self._alpha_free = "alpha" in self.parameters
         self.A_base = np.ascontiguousarray(a["A_base"])
         self.A_terms = np.ascontiguousarray(a["A_terms"])
+        self._A_packed = _pack_lower(self.A_terms)  # the numba kernels' form of the terms
         self.f = np.ascontiguousarray(a["f"])
         self.P = np.ascontiguousarray(a["P"])
         self.Cu = np.ascontiguousarray(a["Cu"])
@@ -107,7 +108,7 @@ class ReducedOperator:
             np.zeros((0, len(self.times)))
         self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
         self._projection: tuple | None = None
-        self._vmap: tuple | None = None
+        self._maps: tuple | None = None
 
     # --- construction --------------------------------------------------------------
     @classmethod
@@ -377,68 +378,58 @@ class ReducedOperator:
     def states(self, theta) -> np.ndarray:
         """Reduced states (a, b_1, ...) as columns, shape (r, n_states)."""
         c, _ = self._coefficients(theta)
-        kernel = _states_numba if self.backend == "numba" else _states_numpy
-        return kernel(self.A_base, self.A_terms, self.f, self.P, c)
+        if self.backend == "numba":
+            return _states_numba(self.A_base, self._A_packed, self.f, self.P, c)
+        return _states_numpy(self.A_base, self.A_terms, self.f, self.P, c)
 
     def _stacked_states(self, Z: np.ndarray) -> np.ndarray:
         """W = [Z c_0; Z c_1; ...], the input of the stacked velocity map, shape (n_maps r, p)."""
         return np.concatenate([Z @ c for c in self._vel_coef], axis=0)
 
-    def _velocity_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The velocity map compressed to the outputs it reaches (built on first use).
+    def _output_maps(self) -> tuple[tuple, tuple]:
+        """The displacement and velocity maps compressed to the outputs they reach.
 
-        ``M_stack = Q R`` (thin QR), and ``U_k`` spans the first ``k`` left singular
-        vectors of ``R W`` over the training set, so that the velocity is
-        ``v0 w^T + (Q U_k) (U_k^T R W)``: ``(n_v 3) k p`` products instead of
-        ``(n_v 3) (n_maps r) p``. ``k`` is the smallest for which the truncation,
-        ``||(I - U_k U_k^T) R W||``, is at most ``OUTPUT_TOL`` of the wall-driven velocity
-        ``||M W|| = ||R W||`` at every training point. :meth:`error_bound` adds that
-        truncation exactly; :meth:`jacobian` differentiates the same compressed map.
+        Built on first use, by :func:`_compress` of ``Cu`` with inputs ``Z d`` and of the
+        stacked velocity map ``M`` with inputs ``W`` over the training set: each map
+        becomes ``(Q U_k)(U_k^T R)``, with ``k`` the smallest for which the truncation
+        ``||(I - U_k U_k^T) R Y||`` is at most ``OUTPUT_TOL`` of ``||M Y|| = ||R Y||`` at
+        every training point (for the velocity, of the wall-driven part; the base flow
+        ``v0`` is exact). :meth:`error_bound` adds that truncation exactly, and
+        :meth:`jacobian` differentiates the same compressed maps.
 
         Returns
         -------
-        Mk, Pk : ndarray
-            ``Q U_k`` of shape (3 n_v, k) and ``U_k^T R`` of shape (k, n_maps r).
-        R, Uk : ndarray
-            The triangular factor, and ``U_k``.
+        displacement, velocity : tuple
+            ``(Mk, Pk, R, Uk)`` of each map.
         """
-        if self._vmap is None:
-            n_in = self._M_stack.shape[1] if self._M_stack.size else 0
-            if not self.n_velocity or n_in == 0:
-                self._vmap = (np.zeros((3 * self.n_velocity, 0)), np.zeros((0, n_in)),
-                              np.zeros((n_in, n_in)), np.zeros((n_in, 0)))
-                return self._vmap
-            Q, R = np.linalg.qr(self._M_stack)
-            RW = [R @ self._stacked_states(self.states(t)) for t in self._a["training_theta"]]
+        if self._maps is None:
+            Zs = [self.states(t) for t in self._a["training_theta"]]
             p = len(self.times)
-            RWs = np.concatenate(RW, axis=1)  # (n_in, N p)
-            U, _, _ = np.linalg.svd(RWs, full_matrices=False)  # square: R W = U U^T R W
-            C2 = (U.T @ RWs) ** 2
-            # squared truncation per training point for k = 0, 1, ..., n_in: the trailing
-            # coefficients' sum (no cancellation)
-            tail = np.vstack([np.cumsum(C2[::-1], axis=0)[::-1], np.zeros(RWs.shape[1])])
-            tail = tail.reshape(len(tail), -1, p).sum(axis=2)
-            ok = np.all(tail <= OUTPUT_TOL**2 * tail[0], axis=1)
-            k = int(np.argmax(ok)) if np.any(ok) else U.shape[1]
-            Uk = U[:, :k]
-            self._vmap = (np.ascontiguousarray(Q @ Uk), np.ascontiguousarray(Uk.T @ R), R, Uk)
-        return self._vmap
+            disp = _compress(self.Cu, [Z @ self._disp_coef for Z in Zs], p)
+            if self.n_velocity and self._M_stack.size:
+                vel = _compress(self._M_stack, [self._stacked_states(Z) for Z in Zs], p)
+            else:
+                n_in = self._M_stack.shape[1] if self._M_stack.size else 0
+                vel = (np.zeros((3 * self.n_velocity, 0)), np.zeros((0, n_in)),
+                       np.zeros((0, 0)), np.zeros((0, 0)))
+            self._maps = (disp, vel)
+        return self._maps
 
     def _outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Mk, Pk, _, _ = self._velocity_map()
+        (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
         if self.backend == "numba":
-            return _outputs_numba(np.ascontiguousarray(Z), self.Cu, self._disp_coef, Mk, Pk,
+            return _outputs_numba(np.ascontiguousarray(Z), Mu, Pu, self._disp_coef, Mk, Pk,
                                   self._vel_coef, self._v0w)
-        return _outputs_numpy(Z, self.Cu, self._disp_coef, Mk, Pk, self._vel_coef, self._v0w)
+        return _outputs_numpy(Z, Mu, Pu, self._disp_coef, Mk, Pk, self._vel_coef, self._v0w)
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points (SI)."""
         if self.backend == "numba":  # one compiled call: coefficients, system, states, outputs
             G_s, alpha = self._fast_values(theta)
-            Mk, Pk, _, _ = self._velocity_map()
+            (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
             disp, vel = _predict_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2,
-                                       self._eim_B, self.A_base, self.A_terms, self.f, self.P,
-                                       self.Cu, self._disp_coef, Mk, Pk, self._vel_coef,
+                                       self._eim_B, self.A_base, self._A_packed, self.f, self.P,
+                                       Mu, Pu, self._disp_coef, Mk, Pk, self._vel_coef,
                                        self._v0w)
         else:
             disp, vel = self._outputs(self.states(theta))
@@ -467,13 +458,13 @@ class ReducedOperator:
         a, b = Z[:, 0], Z[:, 1:]
         dc = {"G_s": e, "alpha": (G_s - self.G_0) * de}
         p = len(self.times)
-        Mk, Pk, _, _ = self._velocity_map()
+        (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
         out_u, out_v = [], []
         for name in self.parameters:
             dA = np.tensordot(dc[name], self.A_terms, 1)
             da = -_cho(L, dA @ a)
             dZ = [da] + [_cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
-            du = (self.Cu @ np.column_stack(dZ)) @ self.disp_coef
+            du = Mu @ (Pu @ (np.column_stack(dZ) @ self.disp_coef))
             dv = np.zeros((3 * self.n_velocity, p))
             if len(Pk):  # the compressed velocity map of `predict`
                 dv = Mk @ (Pk @ self._stacked_states(np.column_stack(dZ)))
@@ -525,14 +516,16 @@ class ReducedOperator:
                           + gamma[i] * delta[0]) / beta)
         delta = np.array(delta)
         disp, vel = self._outputs(Z)
+        (_, _, Ru, Uu), (_, _, R, Uk) = self._output_maps()
         eu = float(self._a["sigma_u"]) * np.abs(self.disp_coef).T @ delta  # per time
+        RY = Ru @ (Z @ self._disp_coef)  # plus the compression's truncation, exactly
+        eu = eu + np.linalg.norm(RY - Uu @ (Uu.T @ RY), axis=0)
         rel_u = float(np.linalg.norm(eu) / np.linalg.norm(disp)) if disp.size else 0.0
         rel_v = 0.0
         if self.n_velocity:
             sig = self._a["sigma_v"]
             ev = sum(sig[m] * np.abs(self.vel_coef[m]).T @ delta for m in range(len(self.M)))
-            _, _, R, Uk = self._velocity_map()  # plus the compression's truncation, exactly
-            if len(R):
+            if len(R):  # plus the compression's truncation, exactly
                 RW = R @ self._stacked_states(Z)
                 ev = ev + np.linalg.norm(RW - Uk @ (Uk.T @ RW), axis=0)
             rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
@@ -669,7 +662,7 @@ class ReducedOperator:
         else:
             G_s, alpha = self._columns(T)
             out = _quadratic_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B,
-                                         self.A_base, self.A_terms, self.f, self.P, H, g)
+                                         self.A_base, self._A_packed, self.f, self.P, H, g)
         return out[:, 0] if single else out
 
     def sums_of_squares_batch(self, thetas, data: Measurements) -> np.ndarray:
@@ -767,8 +760,30 @@ def _eim_batch_numba(G_s, alpha, G_0, d2, B):
     return C
 
 
-def _outputs_numpy(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w):
-    disp = Cu @ (Z @ disp_coef)
+def _compress(M: np.ndarray, Ys: list[np.ndarray], p: int) -> tuple:
+    """A map ``M`` compressed to the outputs it reaches from the inputs ``Ys``.
+
+    ``M = Q R``, and ``U`` holds the left singular vectors of ``[R Y_1, R Y_2, ...]``;
+    the map ``(Q U_k)(U_k^T R)`` keeps the smallest ``k`` whose truncation is at most
+    ``OUTPUT_TOL`` of ``||R Y_i||`` for every ``i`` (``Y_i`` of ``p`` columns).
+    Returns ``(Q U_k, U_k^T R, R, U_k)``.
+    """
+    Q, R = np.linalg.qr(M)
+    RY = np.concatenate([R @ Y for Y in Ys], axis=1)
+    U, _, _ = np.linalg.svd(RY, full_matrices=False)  # R Y = U U^T R Y over the training set
+    C2 = (U.T @ RY) ** 2
+    # squared truncation of each training point for k = 0, 1, ...: the trailing
+    # coefficients' sum (no cancellation)
+    tail = np.vstack([np.cumsum(C2[::-1], axis=0)[::-1], np.zeros(RY.shape[1])])
+    tail = tail.reshape(len(tail), -1, p).sum(axis=2)
+    ok = np.all(tail <= OUTPUT_TOL**2 * tail[0], axis=1)
+    k = int(np.argmax(ok)) if np.any(ok) else U.shape[1]
+    Uk = np.ascontiguousarray(U[:, :k])
+    return np.ascontiguousarray(Q @ Uk), np.ascontiguousarray(Uk.T @ R), R, Uk
+
+
+def _outputs_numpy(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w):
+    disp = Mu @ (Pu @ (Z @ disp_coef))
     if len(v0w) == 0 or Mk.shape[1] == 0:
         return disp, v0w.copy()
     W = np.concatenate([Z @ c for c in vel_coef], axis=0)
@@ -776,8 +791,8 @@ def _outputs_numpy(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w):
 
 
 @numba.njit(cache=True)
-def _outputs_numba(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w):
-    disp = Cu @ (Z @ disp_coef)
+def _outputs_numba(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w):
+    disp = Mu @ (Pu @ (Z @ disp_coef))
     vel = v0w.copy()
     if v0w.shape[0] == 0 or Mk.shape[1] == 0:
         return disp, vel
@@ -799,15 +814,36 @@ def _states_numpy(A_base, A_terms, f, P, c):
     return np.column_stack([a, _cho(L, np.column_stack([Pi @ a for Pi in P]))])
 
 
+def _pack_lower(A_terms: np.ndarray) -> np.ndarray:
+    """The lower triangles of symmetric terms, row by row: shape (n_terms, r (r + 1) / 2)."""
+    i, j = np.tril_indices(A_terms.shape[1])
+    return np.ascontiguousarray(A_terms[:, i, j])
+
+
 @numba.njit(cache=True)
-def _states_numba(A_base, A_terms, f, P, c):
+def _unpack_symmetric(A_base, v):
+    """A_base + the symmetric matrix whose lower triangle is ``v`` (row by row)."""
+    r = A_base.shape[0]
+    A = np.empty((r, r))
+    k = 0
+    for i in range(r):
+        for j in range(i + 1):
+            x = A_base[i, j] + v[k]
+            A[i, j] = x
+            A[j, i] = x
+            k += 1
+    return A
+
+
+@numba.njit(cache=True)
+def _states_numba(A_base, A_packed, f, P, c):
+    # one matrix-vector product over the packed terms reads half the data of a full sum
+    return _states_from_matrix(_unpack_symmetric(A_base, c @ A_packed), f, P)
+
+
+@numba.njit(cache=True)
+def _states_from_matrix(A, f, P):
     r = f.shape[0]
-    A = A_base.copy()
-    for q in range(c.shape[0]):
-        cq = c[q]
-        for i in range(r):
-            for j in range(r):
-                A[i, j] += cq * A_terms[q, i, j]
     L = np.ascontiguousarray(np.linalg.cholesky(A))  # LAPACK; raises if not positive definite
     ns = P.shape[0] + 1
     Z = np.empty((r, ns))
@@ -836,12 +872,12 @@ def _cho_numba(L, b):
 
 
 @numba.njit(cache=True)
-def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, Cu, disp_coef, Mk, Pk,
+def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, Mu, Pu, disp_coef, Mk, Pk,
                    vel_coef, v0w):
     c = np.empty(d2.shape[0])
     _eim_numba(G_s, alpha, G_0, d2, B, c)
-    Z = _states_numba(A_base, A_terms, f, P, c)
-    return _outputs_numba(Z, Cu, disp_coef, Mk, Pk, vel_coef, v0w)
+    Z = _states_numba(A_base, A_packed, f, P, c)
+    return _outputs_numba(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w)
 
 
 def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
@@ -855,14 +891,16 @@ def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
 
 
 @numba.njit(cache=True)
-def _quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_terms, f, P, H, g):
+def _quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, H, g):
     n_theta = G_s.shape[0]
     n_forms = H.shape[0]
     out = np.empty((n_theta, n_forms))
-    c = np.empty(d2.shape[0])
+    C = np.empty((n_theta, d2.shape[0]))
     for n in range(n_theta):
-        _eim_numba(G_s[n], alpha[n], G_0, d2, B, c)
-        Z = _states_numba(A_base, A_terms, f, P, c)
+        _eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
+    V = C @ A_packed  # all the systems in one matrix product
+    for n in range(n_theta):
+        Z = _states_from_matrix(_unpack_symmetric(A_base, np.ascontiguousarray(V[n])), f, P)
         z = Z.T.copy().ravel()
         for m in range(n_forms):
             out[n, m] = z @ (H[m] @ z) - 2.0 * (g[m] @ z)
