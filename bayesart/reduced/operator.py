@@ -294,6 +294,11 @@ class ReducedOperator:
                 a["M"] = a["M"][:, rows_v]
         rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
         rom._full_order = getattr(self, "_full_order", None)
+        # the rows of the compressed maps: the same values as this operator's; its truncation
+        # (computed in the bound from R and U_k) bounds the rows' truncation
+        (Mu, Pu, Ru, Uu), (Mv, Pv, Rv, Uv) = self._output_maps()
+        rom._maps = ((np.ascontiguousarray(Mu[rows_u]), Pu, Ru, Uu),
+                     (np.ascontiguousarray(Mv[rows_v]) if len(Mv) else Mv, Pv, Rv, Uv))
         return rom
 
     # --- sizes ---------------------------------------------------------------------
@@ -547,10 +552,12 @@ class ReducedOperator:
                 f"{np.shape(data.velocity)}")
         ns = self.disp_coef.shape[0]
         r = self.size
-        # displacement: y_j ~ sum_s coef[s, j] Cu z_s
-        CtC = self.Cu.T @ self.Cu
+        # the compressed maps of `predict` (C = Mk Pk), so that the misfit is predict's
+        (Mu, Pu, _, _), (Mv, Pv, _, _) = self._output_maps()
+        # displacement: y_j ~ sum_s coef[s, j] C z_s
+        CtC = Pu.T @ (Mu.T @ Mu) @ Pu
         Hu = np.kron(self.disp_coef @ self.disp_coef.T, CtC)
-        gu = ((self.Cu.T @ yu) @ self.disp_coef.T).T.ravel()  # state-major
+        gu = ((Pu.T @ (Mu.T @ yu)) @ self.disp_coef.T).T.ravel()  # state-major
         cu = float(np.sum(yu**2))
         Hv = np.zeros((ns * r, ns * r))
         gv = np.zeros(ns * r)
@@ -558,11 +565,13 @@ class ReducedOperator:
         if self.n_velocity:
             yv = yv - np.outer(self.v0, self._a["w"])
             cv = float(np.sum(yv**2))
-            for m in range(len(self.M)):
-                gv += ((self.M[m].T @ yv) @ self.vel_coef[m].T).T.ravel()
-                for m2 in range(len(self.M)):
+            G = Mv.T @ Mv
+            blocks = [Pv[:, m * r:(m + 1) * r] for m in range(len(self.M))]  # M_m = Mv P_m
+            for m, Pm in enumerate(blocks):
+                gv += ((Pm.T @ (Mv.T @ yv)) @ self.vel_coef[m].T).T.ravel()
+                for m2, Pm2 in enumerate(blocks):
                     cross = self.vel_coef[m] @ self.vel_coef[m2].T  # (ns, ns)
-                    Hv += np.kron(cross, self.M[m].T @ self.M[m2])
+                    Hv += np.kron(cross, Pm.T @ G @ Pm2)
         proj = (Hu, gu, cu, Hv, gv, cv, yu.size, yv.size)
         # both forms stacked for `sums_of_squares_batch`, and weighted forms by weights
         self._projection = (data, proj, (np.ascontiguousarray(np.stack([Hu, Hv])),
