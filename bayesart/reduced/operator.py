@@ -98,7 +98,7 @@ class ReducedOperator:
         self._eim_d2 = np.ascontiguousarray(self._eim_d2, dtype=float)
         self._gs_col = self.parameters.index("G_s") if "G_s" in self.parameters else -1
         self._alpha_col = self.parameters.index("alpha") if self._alpha_free else -1
-        # velocity = v0 w^T + [M_0 | M_1 | ...] [Z c_0; Z c_1; ...]: one product
+        # velocity = v0 w^T + [M_0 | M_1 | ...] [Z c_0; Z c_1; ...] (compressed in _output_maps)
         n_maps = len(self.M)
         self._M_stack = np.ascontiguousarray(
             np.concatenate(list(self.M), axis=1) if n_maps else np.zeros((0, 0)))
