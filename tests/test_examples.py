@@ -31,3 +31,12 @@ def test_crlb_vs_mse_example(rom):
     # the bound falls 10x per 10 dB, and the MSE approaches it from above as the SNR grows
     assert rows[1]["relative_crlb"][0] < 0.02 * rows[0]["relative_crlb"][0]
     assert all(0.6 < e < 1.6 for e in rows[1]["efficiency"])
+
+
+@pytest.mark.slow
+def test_calibration_example(rom, capsys):  # a few datasets of the coarse operator
+    s = runpy.run_path(str(EXAMPLES / "calibration.py"))["main"](n_datasets=4, coarse=True)
+    assert s["parameters"] == ("G_s", "alpha")
+    assert all(sum(col) == 4 for col in zip(*s["counts"], strict=True))
+    assert all(0 <= c <= 1 for c in s["coverage"])
+    assert "90 % coverage" in capsys.readouterr().out
