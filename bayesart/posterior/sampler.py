@@ -11,6 +11,13 @@ likelihood (emcee ``vectorize=True``). Three treatments of the noise:
   flat in the log (the same Jeffreys prior), named ``log_var_displacement``
   and ``log_var_velocity``.
 
+With ``likelihood = "interpolated"`` the misfit of the reduced operator is replaced,
+inside the operator's box, by its Chebyshev interpolant for this dataset
+(:func:`~bayesart.reduced.interpolant.interpolate_misfit`); it is used only when its
+error at random check points is below ``INTERPOLATION_NATS`` in log-likelihood,
+otherwise the run warns and evaluates the misfit exactly. Outside the box the misfit is
+always exact.
+
 A run goes in chunks of ``check_every`` steps. After each chunk the chain is
 written to the checkpoint (HDF5, through a temporary file and a rename, so a
 kill leaves the previous checkpoint whole) together with the random state,
@@ -43,6 +50,8 @@ from .results import ESS_MIN, RHAT_MAX, Posterior
 __all__ = ["NOISE_MODES", "LogPosterior", "sample_posterior"]
 
 NOISE_MODES = ("known", "marginal", "sample")
+LIKELIHOODS = ("exact", "interpolated")
+INTERPOLATION_NATS = 1e-6  # largest log-likelihood error of the interpolated misfit
 LOG_VAR_NAMES = ("log_var_displacement", "log_var_velocity")
 
 
@@ -56,11 +65,25 @@ class LogPosterior:
     priors : Priors
         In the order of ``operator.parameters``.
     noise : {"known", "marginal", "sample"}
+    likelihood : {"exact", "interpolated"}
+        The reduced operator's misfit, or its checked Chebyshev interpolant (see the
+        module notes).
+
+    Attributes
+    ----------
+    interpolant : MisfitInterpolant or None
+        The interpolant in use.
+    likelihood_info : dict
+        What the likelihood is: ``method`` (the one in use), and with interpolation its
+        ``terms``, ``error_nats`` (largest at the check points), ``build_s`` and
+        ``evaluations``, or why it was not used (``message``).
     """
 
-    def __init__(self, operator, data: Dataset, priors: Priors, noise: str = "known"):
+    def __init__(self, operator, data: Dataset, priors: Priors, noise: str = "known",
+                 likelihood: str = "exact"):
         if noise not in NOISE_MODES:
             raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
+        _check_likelihood(likelihood, operator)
         from ..estimation.estimators import check_matches
 
         check_matches(operator, data.measurements)
@@ -84,6 +107,48 @@ class LogPosterior:
         # the reduced operator's projected likelihood: both modalities in one form
         self._one_form = (noise == "known" and len(self.active) == len(MODALITIES)
                           and hasattr(operator, "log_likelihood_batch"))
+        self.interpolant = None
+        self.likelihood_info: dict = {"method": "exact"}
+        if likelihood == "interpolated":
+            self.interpolate()
+
+    def interpolate(self) -> None:
+        """Use the misfit's interpolant from now on, if its check passes (else warn).
+
+        The interpolant's error at its check points is converted to log-likelihood
+        units; above ``INTERPOLATION_NATS`` the misfit stays exact.
+        """
+        from ..reduced.interpolant import interpolate_misfit
+
+        _check_likelihood("interpolated", self.op)
+        try:
+            it = interpolate_misfit(self.op, self.data.measurements)
+        except ValueError as exc:
+            self._fall_back(str(exc))
+            return
+        w = np.zeros_like(it.check_values)  # |d loglik| per unit error of each sum
+        for j, m in enumerate(MODALITIES):
+            if self.n[m] == 0:
+                continue
+            if self.noise == "known":
+                w[:, j] = 0.5 / self.data.noise[m]
+            else:  # marginal: n/2 log S; sampled variances: the same near S/n
+                w[:, j] = 0.5 * self.n[m] / np.maximum(it.check_values[:, j],
+                                                       np.finfo(float).tiny)
+        nats = float(np.max(np.sum(w * it.check_error, axis=1)))
+        info = {"terms": list(it.degrees), "error_nats": nats, "build_s": it.build_s,
+                "evaluations": it.evaluations, "check_points": len(it.check_points)}
+        if not nats <= INTERPOLATION_NATS:
+            self._fall_back(f"its log-likelihood error at the check points is {nats:.2g}, "
+                            f"above {INTERPOLATION_NATS:g}", info)
+            return
+        self.interpolant = it
+        self.likelihood_info = {"method": "interpolated", **info, "outside_calls": 0}
+
+    def _fall_back(self, why: str, info: dict | None = None) -> None:
+        message = f"the misfit's interpolant is not used: {why}; the misfit is exact"
+        warnings.warn(message, stacklevel=4)
+        self.likelihood_info = {"method": "exact", **(info or {}), "message": message}
 
     @property
     def ndim(self) -> int:
@@ -117,12 +182,24 @@ class LogPosterior:
         if not np.any(ok):
             return out
         self.calls += int(np.sum(ok))
+        if self.interpolant is not None:
+            S = self.interpolant.evaluate(T[ok])
+            outside = np.flatnonzero(np.isnan(S[:, 0]))
+            if len(outside):  # the box's outside: exact
+                S[outside] = self._sums(T[ok][outside])
+                self.likelihood_info["outside_calls"] += len(outside)
+            out[ok] = lp[ok] + self._log_likelihood(S, X[ok])
+            return out
         if self._one_form:  # known noise: one weighted quadratic form per theta
             out[ok] = lp[ok] + self.op.log_likelihood_batch(T[ok], self.data.measurements,
                                                             self.data.noise)
             return out
-        S = self._sums(T[ok])
-        ll = np.zeros(int(np.sum(ok)))
+        out[ok] = lp[ok] + self._log_likelihood(self._sums(T[ok]), X[ok])
+        return out
+
+    def _log_likelihood(self, S: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Log-likelihood of rows ``X`` whose sums of squares are ``S`` (n, 2)."""
+        ll = np.zeros(len(S))
         for j, m in enumerate(MODALITIES):
             n = self.n[m]
             if n == 0:
@@ -133,10 +210,18 @@ class LogPosterior:
             elif self.noise == "marginal":
                 ll -= 0.5 * n * np.log(np.maximum(S[:, j], np.finfo(float).tiny))
             else:
-                lv = X[ok, self.k + self.active.index(m)]
+                lv = X[:, self.k + self.active.index(m)]
                 ll -= 0.5 * (S[:, j] * np.exp(-lv) + n * (lv + math.log(2 * math.pi)))
-        out[ok] = lp[ok] + ll
-        return out
+        return ll
+
+
+def _check_likelihood(likelihood: str, operator) -> None:
+    if likelihood not in LIKELIHOODS:
+        raise ValueError(f"`likelihood` must be one of {LIKELIHOODS}, but got {likelihood!r}")
+    if likelihood == "interpolated" and not (hasattr(operator, "sums_of_squares_batch")
+                                             and hasattr(operator, "box")):
+        raise ValueError("`likelihood` = 'interpolated' needs the reduced operator (its "
+                         f"batched misfit and box), but got a {type(operator).__name__}")
 
 
 def _diagnostics_pass(chain: np.ndarray) -> bool:
@@ -277,7 +362,8 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
                      n_walkers: int = 32, max_steps: int = 20000, check_every: int = 500,
                      tau_multiple: float = 50.0, burn_in_tau: float = 2.0,
                      checkpoint: str | Path | None = None, seed: int = 0, start=None,
-                     ball: float = 0.1, progress: bool = False) -> Posterior:
+                     ball: float = 0.1, progress: bool = False,
+                     likelihood: str = "exact") -> Posterior:
     """Sample the posterior of the free parameters of ``operator`` given ``data``.
 
     Parameters
@@ -313,6 +399,10 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         Start spread, in estimated standard deviations (or prior widths).
     progress : bool
         Show a progress bar.
+    likelihood : {"exact", "interpolated"}
+        The reduced operator's exact misfit, or its checked Chebyshev interpolant over
+        the operator's box (about 1 us per theta instead of ~70; see the module notes).
+        The run's ``likelihood`` entry says which was used and the interpolant's error.
 
     Returns
     -------
@@ -320,6 +410,7 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
     """
     if not isinstance(priors, Priors):
         priors = Priors(priors)
+    _check_likelihood(likelihood, operator)
     log_post = LogPosterior(operator, data, priors, noise)
     ndim = log_post.ndim
     for name, v, low in (("n_walkers", n_walkers, 2 * ndim), ("max_steps", max_steps, 1),
@@ -330,10 +421,12 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         raise ValueError(f"`tau_multiple` must be > 0 and `burn_in_tau` >= 2, but got "
                          f"{tau_multiple} and {burn_in_tau}")
     wall = time.perf_counter()
+    if likelihood == "interpolated":
+        log_post.interpolate()
     m = data.measurements
-    meta = {"run": _digest(np.asarray(m.displacement), np.asarray(m.velocity), log_post.names,
-                           noise, n_walkers, seed, repr(sorted(priors.as_dict().items())),
-                           start, ball, check_every)}
+    parts = (np.asarray(m.displacement), np.asarray(m.velocity), log_post.names, noise,
+             n_walkers, seed, repr(sorted(priors.as_dict().items())), start, ball, check_every)
+    meta = {"run": _digest(*parts, *(("interpolated",) if log_post.interpolant else ()))}
     path = Path(checkpoint) if checkpoint is not None else None
     resumed = _load_checkpoint(path, meta) if path is not None else None
     if resumed is not None:
@@ -399,7 +492,7 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
            "stopping": reason, "message": message,
            "acceptance": float(np.mean(backend.accepted) / max(steps, 1)),
            "wall_time_s": time.perf_counter() - wall, "likelihood_calls": log_post.calls,
-           "noise": noise, **start_info}
+           "noise": noise, "likelihood": log_post.likelihood_info, **start_info}
     return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
                      parameters=tuple(operator.parameters), run=run,
                      truth=data.truth, priors=log_post.priors)
