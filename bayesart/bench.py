@@ -275,6 +275,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     batch = thetas[:32] if len(thetas) >= 32 else np.resize(thetas, (32, 2))
     t_ll = med(lambda: rom.log_likelihood_batch(batch, data, noise), 50) / len(batch)
     t_ll1 = med(lambda: rom.log_likelihood(theta, data, noise), number)
+    interp = _bench_interpolated(rom, data, noise, batch, med)
     r = rom.report
     report.update({
         "rom_basis_size": rom.size, "rom_affine_terms": rom.n_terms,
@@ -288,6 +289,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         "predict_median_s": t_predict,
         "loglik_median_s": t_ll1,
         "loglik_batched_median_s_per_theta": t_ll,
+        **interp,
         "rom_speedup_vs_full_order": report["full_order_median_s"] / t_predict,
         "offline_build_s": r.get("offline_build_s"),
         "cached_load_s": r.get("cached_load_s"),
@@ -306,5 +308,43 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"median {report['error_bound_median_effectivity']:.1f}",
         f"  predict {t_predict * 1e6:.1f} us, log-likelihood {t_ll1 * 1e6:.1f} us, batched "
         f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster",
+        _interpolated_line(interp),
     ]
     return rom
+
+
+def _interpolated_line(f: dict) -> str:
+    us = {k: (f[k] * 1e6 if f[k] is not None else float("nan")) for k in (
+        "loglik_interpolated_batched_median_s_per_theta",
+        "logpost_exact_batched_median_s_per_theta",
+        "logpost_interpolated_batched_median_s_per_theta")}
+    return (f"  interpolated misfit ({f['interpolant_terms']} terms, built in "
+            f"{f['interpolant_build_s'] or float('nan'):.2f} s, error "
+            f"{f['interpolant_error_nats'] or float('nan'):.1e} nats): log-likelihood "
+            f"{us['loglik_interpolated_batched_median_s_per_theta']:.2f} us per theta batched; "
+            f"log-posterior {us['logpost_exact_batched_median_s_per_theta']:.2f} us exact, "
+            f"{us['logpost_interpolated_batched_median_s_per_theta']:.2f} us interpolated")
+
+
+def _bench_interpolated(rom, data, noise, batch, med) -> dict:
+    """The sampler's log-likelihood through the misfit's interpolant, against the exact one."""
+    from .estimation.data import Dataset
+    from .posterior import LogPosterior, Priors
+
+    priors = Priors({k: {"kind": "uniform", "low": lo, "high": hi}
+                     for k, (lo, hi) in rom.box.items()})
+    dataset = Dataset(data, dict(noise))
+    exact = LogPosterior(rom, dataset, priors, "known")
+    fast = LogPosterior(rom, dataset, priors, "known", likelihood="interpolated")
+    info = fast.likelihood_info
+    out = {"interpolant_terms": info.get("terms"), "interpolant_build_s": info.get("build_s"),
+           "interpolant_error_nats": info.get("error_nats"),
+           "logpost_exact_batched_median_s_per_theta": med(lambda: exact(batch), 50) / len(batch),
+           "logpost_interpolated_batched_median_s_per_theta":
+               med(lambda: fast(batch), 200) / len(batch),
+           "loglik_interpolated_batched_median_s_per_theta": None}
+    if fast.interpolant is not None:  # the likelihood alone: series and Gaussian terms
+        it = fast.interpolant
+        out["loglik_interpolated_batched_median_s_per_theta"] = med(
+            lambda: fast._log_likelihood(it.evaluate(batch), batch), 200) / len(batch)
+    return out

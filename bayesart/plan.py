@@ -50,6 +50,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "burn_in_tau": Field("float", 2.0, low=2.0),
         "ball": Field("float", 0.1, low=0.0, low_open=True),
         "seed": Field("int", 0, low=0),
+        "likelihood": Field("str", "exact", choices=("exact", "interpolated"),
+                            doc="the reduced operator's misfit, or its checked Chebyshev "
+                                "interpolant for the dataset"),
     },
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),

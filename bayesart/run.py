@@ -121,7 +121,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                             n_walkers=s["walkers"], max_steps=s["max_steps"],
                             check_every=s["check_every"], tau_multiple=s["tau_multiple"],
                             burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
-                            seed=s["seed"], ball=s["ball"])
+                            seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"])
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
     diag = post.diagnostics()

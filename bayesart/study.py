@@ -113,7 +113,8 @@ def run_trial(rom, point: StudyPoint, trial: int, spec: Mapping[str, Any]) -> li
     spec : mapping
         ``seed``, ``methods``, ``box``, ``grid``, ``truth`` (mapping), ``priors``,
         ``noise_treatment``, ``posterior_mean`` (bool), ``posterior_steps``,
-        ``posterior_walkers``, ``tau_multiple``, ``parameters``.
+        ``posterior_walkers``, ``tau_multiple``, ``parameters``, ``likelihood``
+        (optional, "exact" by default).
     """
     from .estimation import Dataset, estimate, goodness_of_fit
     from .estimation.data import add_noise
@@ -144,7 +145,8 @@ def run_trial(rom, point: StudyPoint, trial: int, spec: Mapping[str, Any]) -> li
                 op, data, spec["priors"], noise=spec["noise_treatment"],
                 n_walkers=spec["posterior_walkers"], max_steps=spec["posterior_steps"],
                 check_every=spec["posterior_steps"], tau_multiple=spec["tau_multiple"],
-                seed=int(rng.integers(2**31)), start=mle)
+                seed=int(rng.integers(2**31)), start=mle,
+                likelihood=spec.get("likelihood", "exact"))
         diag = post.diagnostics(warn=False)
         x = [post.mean[p] for p in spec["parameters"]]
         rhat = max(diag["r_hat"].values())
@@ -383,7 +385,8 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
             "priors": plan.priors, "noise_treatment": v["noise"]["treatment"],
             "posterior_mean": st["posterior_mean"], "posterior_steps": st["posterior_steps"],
             "posterior_walkers": st["posterior_walkers"],
-            "tau_multiple": v["sampler"]["tau_multiple"], "parameters": list(plan.parameters)}
+            "tau_multiple": v["sampler"]["tau_multiple"], "parameters": list(plan.parameters),
+            "likelihood": v["sampler"]["likelihood"]}
     done = _done(folder, len(points), st["trials"]) if resume else {}
     todo = [(i, k) for i in range(len(points)) for k in range(st["trials"]) if (i, k) not in done]
     say(f"study {plan.name}: {st['sweep']} over {st['values']}, {st['trials']} trials each, "

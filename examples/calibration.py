@@ -2,8 +2,8 @@
 
 Truths are drawn from the priors of ``inference/posterior.toml``, data from the reduced
 operator at 15 dB (fixed variances, those of the default truth), and each truth is ranked
-among its posterior's draws. Calibrated: uniform rank deciles, 90 % intervals holding the
-truth in 90 % of the datasets.
+among its posterior's draws (sampled with the misfit's checked interpolant). Calibrated:
+uniform rank deciles, 90 % intervals holding the truth in 90 % of the datasets.
 
 Run: python examples/calibration.py [N] [--coarse]   (N datasets, 400 by default; the
 default scene takes about 2.6 s per dataset with its cached reduced operator)
@@ -37,7 +37,8 @@ def main(n_datasets: int = 400, coarse: bool = False) -> dict:
                                 dict(noise))
 
     cal = simulation_based_calibration(rom, priors, simulate, n_datasets=n_datasets,
-                                       n_walkers=32, max_steps=500, check_every=500)
+                                       n_walkers=32, max_steps=500, check_every=500,
+                                       likelihood="interpolated")
     for i, p in enumerate(cal.parameters):
         print(f"{p:6s} rank deciles {cal.counts()[:, i].tolist()}  chi2 p "
               f"{cal.rank_pvalue[i]:.2f}  90 % coverage {cal.coverage[i]:.1%}")

@@ -82,9 +82,12 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     assert bench["refill_numba_median_s"] > 0 and bench["generic_assembly_median_s"] > 0
     for key in ("rom_max_relative_error", "error_bound_min_ratio", "error_bound_median_effectivity",
                 "predict_median_s", "loglik_batched_median_s_per_theta", "full_order_median_s",
-                "offline_build_s", "cached_load_s"):
+                "offline_build_s", "cached_load_s", "loglik_interpolated_batched_median_s_per_theta",
+                "logpost_exact_batched_median_s_per_theta",
+                "logpost_interpolated_batched_median_s_per_theta", "interpolant_build_s"):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
+    assert bench["interpolant_error_nats"] <= 1e-6
     out = capsys.readouterr().out
     assert "speed-up" in out and "reduced operator: basis" in out
     ladder = bench["ladder"]

@@ -339,9 +339,11 @@ def test_the_sampled_posterior_equals_a_dense_grid_on_the_reduced_operator(rom):
 def test_simulation_based_calibration_on_the_reduced_operator(rom):
     """Truths from the priors of inference/posterior.toml, data from the coarse reduced operator
     at 15 dB: rank deciles uniform and 90 % intervals covering 90 +- 4 % of 400 datasets
-    (binomial sd 1.5 %, so a calibrated posterior fails the band with probability < 1 %)."""
+    (binomial sd 1.5 %, so a calibrated posterior fails the band with probability < 1 %).
+    The misfit is interpolated (its chains equal the exact ones: test_interpolant)."""
     priors, simulate = _rom_problem(rom)
     cal = simulation_based_calibration(rom, priors, simulate, n_datasets=400, n_walkers=32,
-                                       max_steps=500, check_every=500)
+                                       max_steps=500, check_every=500,
+                                       likelihood="interpolated")
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
     assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -115,16 +116,16 @@ class MisfitInterpolant:
         k = len(self.parameters)
         if T.ndim != 2 or T.shape[1] != k:
             self.coordinates(T)  # raises the shape error
-        lo, hi = self._bounds
-        return _series_numba(self.coefficients, np.ascontiguousarray(T), lo, hi,
-                             np.array(self.log))
+        lo, hi, log = self._bounds
+        return _series_numba(self.coefficients, np.ascontiguousarray(T), lo, hi, log)
 
-    @property
-    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds of each coordinate (log bounds where ``log``)."""
+    @cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lower and upper bounds of each coordinate (log bounds where ``log``), and ``log``."""
+        log = np.array(self.log, dtype=bool)
         b = np.array([self.box[k] for k in self.parameters], dtype=float)
-        b[np.array(self.log)] = np.log(b[np.array(self.log)])
-        return np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1])
+        b[log] = np.log(b[log])
+        return np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]), log
 
 
 def _basis(x: np.ndarray, n: int) -> np.ndarray:
