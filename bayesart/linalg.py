@@ -38,13 +38,26 @@ class Factorized:
     ----------
     A : sparse matrix
         Square and nonsingular.
+    symmetric : bool
+        ``A`` is symmetric (possibly indefinite, e.g. a saddle point): PARDISO then
+        factorizes the upper triangle of the equilibrated ``D A D`` (:func:`equilibrate`)
+        as real symmetric indefinite, about half the work of the general LU. Without the
+        equilibration its pivoting fails on the solid's SI-scaled saddle point.
     """
 
-    def __init__(self, A: sp.spmatrix):
+    def __init__(self, A: sp.spmatrix, symmetric: bool = False):
         self.shape = A.shape
+        self._d = None
         if _pardiso is not None:
-            self._A = sp.csr_matrix(A)
-            self._solver = _pardiso.PyPardisoSolver()
+            if symmetric:
+                self._d = equilibrate(A)
+                self._A = _upper_with_diagonal(sp.diags(self._d) @ A @ sp.diags(self._d))
+                self._solver = _pardiso.PyPardisoSolver(mtype=-2)
+                self._solver.set_iparm(11, 1)  # scaling and weighted matching (indefinite)
+                self._solver.set_iparm(13, 1)
+            else:
+                self._A = sp.csr_matrix(A)
+                self._solver = _pardiso.PyPardisoSolver()
             self._solver.set_statistical_info_off()
             self._solver.factorize(self._A)
             self._lu = None
@@ -69,13 +82,32 @@ class Factorized:
         if self._lu is None and self._solver is None:
             raise RuntimeError("the factorization was freed")
         b = np.asarray(b, dtype=float)
-        if self._lu is None:
+        if self._lu is None and self._d is not None:  # x = D (D A D)^-1 D b
+            d = self._d if b.ndim == 1 else self._d[:, None]
+            x = d * self._solver.solve(self._A, np.ascontiguousarray(d * b))
+        elif self._lu is None:
             x = self._solver.solve(self._A, b)
         else:  # pragma: no cover
             x = self._lu.solve(b)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("the linear system is singular (non-finite solution)")
         return x
+
+
+def _upper_with_diagonal(A: sp.spmatrix) -> sp.csr_matrix:
+    """Upper triangle of ``A`` in CSR with every diagonal entry stored.
+
+    PARDISO's symmetric input: a zero diagonal entry, as in an incompressible pressure
+    block, must still be present.
+    """
+    U = sp.triu(A, k=1, format="coo")
+    n = A.shape[0]
+    diag = np.asarray(A.diagonal(), dtype=float)
+    M = sp.csr_matrix((np.concatenate([diag, U.data]),
+                       (np.concatenate([np.arange(n), U.row]),
+                        np.concatenate([np.arange(n), U.col]))), shape=A.shape)
+    M.sort_indices()
+    return M
 
 
 def equilibrate(A: sp.spmatrix, iterations: int = 20, tol: float = 1e-3) -> np.ndarray:

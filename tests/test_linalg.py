@@ -29,3 +29,25 @@ def test_equilibration_brings_blocks_of_any_size_to_one_scale(rng):
     np.testing.assert_allclose(np.abs(As).max(axis=1), 1.0, rtol=2e-3)
     np.testing.assert_allclose(As, As.T, rtol=0, atol=1e-15)
     assert np.linalg.cond(As) < 1e-10 * np.linalg.cond(A)
+
+
+def test_the_symmetric_factorization_solves_the_solids_saddle_point(models_dir, rng):
+    """Upper triangle of the equilibrated system, symmetric indefinite: the general LU's
+    solution, for the incompressible wall (zero pressure diagonal) at SI scale."""
+    from conftest import COARSE
+
+    from bayesart import load_scene
+    from bayesart.linalg import Factorized
+    from bayesart.physics import SolidModel
+
+    model = SolidModel.from_scene(load_scene(models_dir / "coronary.toml", COARSE))
+    A = sp.csr_matrix(model.system(model.shear_modulus(G_s=1.2e7, alpha=1e6)))
+    assert abs(A - A.T).max() <= 1e-14 * abs(A).max()
+    b = rng.standard_normal((A.shape[0], 3))
+    general, symmetric = Factorized(A), Factorized(A, symmetric=True)
+    x0, x1 = general.solve(b), symmetric.solve(b)
+    np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-9 * np.abs(x0).max())
+    np.testing.assert_allclose(symmetric.solve(b[:, 0]), x0[:, 0], rtol=0,
+                               atol=1e-9 * np.abs(x0).max())
+    general.free()
+    symmetric.free()

@@ -204,7 +204,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     Kq = [block(aff.base_data)] + [block(t) for t in aff.terms]
     X = Kq[0]
     reference = Factorized(sp.csr_matrix((aff.base_data, pattern.indices, pattern.indptr),
-                                         shape=pattern.shape))
+                                         shape=pattern.shape), symmetric=True)
 
     def riesz(R: np.ndarray) -> np.ndarray:
         rhs = np.zeros((pattern.shape[0], R.shape[1]))
@@ -255,7 +255,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
         A = solid.system(op.shear_modulus(full_theta))
-        fact = Factorized(A)
+        fact = Factorized(A, symmetric=True)  # the solid's saddle point is symmetric
 
         def solve(R, fact=fact):
             rhs = np.zeros((pattern.shape[0], R.shape[1]))
