@@ -50,7 +50,7 @@ class Factorized:
         self._d = None
         if _pardiso is not None:
             if symmetric:
-                self._d = equilibrate(A)
+                self._d = equilibrate(A, iterations=5)  # a rough scale is all pivoting needs
                 self._A = _upper_with_diagonal(sp.diags(self._d) @ A @ sp.diags(self._d))
                 self._solver = _pardiso.PyPardisoSolver(mtype=-2)
                 self._solver.set_iparm(11, 1)  # scaling and weighted matching (indefinite)
@@ -100,8 +100,18 @@ def _upper_with_diagonal(A: sp.spmatrix) -> sp.csr_matrix:
     PARDISO's symmetric input: a zero diagonal entry, as in an incompressible pressure
     block, must still be present.
     """
-    U = sp.triu(A, k=1, format="coo")
+    A = sp.csr_matrix(A)
+    A.sum_duplicates()  # sorted indices, no duplicates
     n = A.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    upper = A.indices >= rows
+    has_diagonal = np.zeros(n, dtype=bool)
+    has_diagonal[rows[A.indices == rows]] = True
+    if np.all(has_diagonal):  # the stored pattern holds the diagonal: slice it
+        counts = np.bincount(rows[upper], minlength=n)
+        indptr = np.concatenate([[0], np.cumsum(counts)])
+        return sp.csr_matrix((A.data[upper], A.indices[upper], indptr), shape=A.shape)
+    U = sp.triu(A, k=1, format="coo")
     diag = np.asarray(A.diagonal(), dtype=float)
     M = sp.csr_matrix((np.concatenate([diag, U.data]),
                        (np.concatenate([np.arange(n), U.row]),
@@ -122,11 +132,16 @@ def equilibrate(A: sp.spmatrix, iterations: int = 20, tol: float = 1e-3) -> np.n
     ndarray
         The diagonal of D (rows that are entirely zero keep 1).
     """
-    A = abs(sp.csr_matrix(A, dtype=float))
+    A = sp.csr_matrix(A, dtype=float)
+    A.sum_duplicates()
+    mag = np.abs(A.data)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    nonempty = np.diff(A.indptr) > 0
+    starts = A.indptr[:-1][nonempty]
     d = np.ones(A.shape[0])
-    for _ in range(iterations):
-        S = sp.diags(d) @ A @ sp.diags(d)
-        m = np.asarray(S.max(axis=1).todense()).ravel()
+    for _ in range(iterations):  # row maxima of |D A D| from the stored entries
+        m = np.ones(A.shape[0])
+        m[nonempty] = np.maximum.reduceat(mag * d[rows] * d[A.indices], starts)
         m[m == 0] = 1.0
         d /= np.sqrt(m)
         if np.max(np.abs(m - 1.0)) <= tol:

@@ -51,3 +51,15 @@ def test_the_symmetric_factorization_solves_the_solids_saddle_point(models_dir, 
                                atol=1e-9 * np.abs(x0).max())
     general.free()
     symmetric.free()
+
+
+def test_the_upper_triangle_stores_every_diagonal_entry():
+    from bayesart.linalg import _upper_with_diagonal
+
+    A = sp.csr_matrix(np.array([[2.0, 1.0, 0.0], [1.0, 0.0, 3.0], [0.0, 3.0, 4.0]]))
+    A.eliminate_zeros()  # the (1, 1) zero is not stored
+    U = _upper_with_diagonal(A)
+    np.testing.assert_array_equal(U.toarray(), np.triu(A.toarray()))
+    assert np.all(np.diff(U.indptr) > 0) and U.nnz == 5  # three diagonal entries, two above
+    full = sp.csr_matrix(np.array([[2.0, 1.0], [1.0, 5.0]]))
+    np.testing.assert_array_equal(_upper_with_diagonal(full).toarray(), [[2.0, 1.0], [0.0, 5.0]])
