@@ -12,9 +12,10 @@ J = 1  # t = T/2, the peak pressure
 
 
 def _operator(models_dir, amplitude, **kwargs):
+    # the coarse test mesh: the claims are orders in the load, not the mesh's accuracy
     scene = load_scene(models_dir / "coronary.toml",
-                       {"load.pressure_amplitude": amplitude,
-                        "measurements.velocity_points": 300,
+                       {"load.pressure_amplitude": amplitude, "mesh.size": 2.0,
+                        "mesh.refine_size": 0.7, "measurements.velocity_points": 300,
                         "measurements.displacement_points": 100})
     return FullOrderOperator(scene, **kwargs)
 
