@@ -11,7 +11,7 @@ def tube(tmp_path_factory):
     """The wall alone (no muscle), with the stiff spot, on a coarse mesh."""
     path = tmp_path_factory.mktemp("tube") / "tube.toml"
     path.write_text("[geometry]\nlength = 13.0\nlumen_radius = 1.25\nwall_outer_radius = 1.75\n"
-                    "[mesh]\nsize = 0.6\nrefine_radius = 0.0\n")
+                    "[mesh]\nsize = 0.8\nrefine_radius = 0.0\n")
     model = SolidModel.from_scene(load_scene(path))
     G = model.shear_modulus()
     u_linear, _ = model.solve(G)
