@@ -284,12 +284,22 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
     terms = [17] * len(names)
     evaluations = 0
     previous = [np.inf] * len(names)
+    values, doubled = None, []  # the last grid's sums, and the parameters refined since
     while True:
         axes = [to_theta(np.cos(np.pi * np.arange(n) / (n - 1)), i) for i, n in enumerate(terms)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
-        S = operator.sums_of_squares_batch(grid, data)
-        evaluations += len(grid)
-        F = np.moveaxis(S.reshape(tuple(terms) + (2,)), -1, 0)  # (2, n_1[, n_2])
+        known = np.zeros(tuple(terms), dtype=bool)
+        S = np.empty(tuple(terms) + (2,))
+        if values is not None:  # Chebyshev-Lobatto points nest: every other point is known
+            old = tuple(slice(None, None, 2) if i in doubled else slice(None)
+                        for i in range(len(names)))
+            known[old] = True
+            S[old] = values
+        new = ~known.ravel()
+        S.reshape(-1, 2)[new] = operator.sums_of_squares_batch(grid[new], data)
+        evaluations += int(new.sum())
+        values = S
+        F = np.moveaxis(S, -1, 0)  # (2, n_1[, n_2])
         scale = np.abs(F).reshape(2, -1).min(axis=1)  # relative accuracy at the minimum
         scale = np.where(scale > 0, scale, np.abs(F).reshape(2, -1).max(axis=1))
         scale = np.where(scale > 0, scale, 1.0)  # a modality with no values
@@ -308,8 +318,9 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
                 "(misfits far below ||y||^2), or it is not smooth here; raise `tol` or use "
                 "the exact misfit")
         previous = tails
+        doubled = unhappy
         for i in unhappy:
-            terms[i] = 2 * terms[i] - 1  # Chebyshev-Lobatto points nest
+            terms[i] = 2 * terms[i] - 1
     c = _chop(c, scale, tol)
     if c.ndim == 2:
         c = np.ascontiguousarray(c[:, :, None])
