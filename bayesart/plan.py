@@ -48,7 +48,11 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "check_every": Field("int", 500, low=1, high=10**7),
         "tau_multiple": Field("float", 50.0, low=0.0, low_open=True),
         "burn_in_tau": Field("float", 2.0, low=2.0),
-        "ball": Field("float", 0.1, low=0.0, low_open=True),
+        "ball": Field("float", 1.0, low=0.0, low_open=True,
+                      doc="start spread in estimated standard deviations"),
+        "coordinates": Field("str", "prior", choices=("prior", "natural"),
+                             doc="sample in each prior's own coordinate (log alpha for a "
+                                 "log-uniform prior), or in the parameters as they are"),
         "seed": Field("int", 0, low=0),
         "likelihood": Field("str", "exact", choices=("exact", "interpolated"),
                             doc="the reduced operator's misfit, or its checked Chebyshev "

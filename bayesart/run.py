@@ -121,26 +121,33 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                             n_walkers=s["walkers"], max_steps=s["max_steps"],
                             check_every=s["check_every"], tau_multiple=s["tau_multiple"],
                             burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
-                            seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"])
+                            seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"],
+                            coordinates=s["coordinates"])
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
     diag = post.diagnostics()
     hdi, eti = post.interval(0.95, "hdi"), post.interval(0.95, "eti")
-    noise_for_laplace = data.noise if v["noise"]["treatment"] == "known" else \
+    # one noise for the mode and the curvature: the dataset's when the posterior took it
+    # as known, else the maximum-likelihood variances
+    lap_noise = None if v["noise"]["treatment"] == "known" else \
         estimates.get("mle", {}).get("noise")
-    lap = {"message": "the Laplace approximation needs noise variances; there are none"}
-    if noise_for_laplace and all(x and x > 0 for k, x in noise_for_laplace.items()
-                                 if data.n_entries[k]):
-        try:
-            lap_fit = laplace(rom, data, priors, noise=noise_for_laplace,
-                              start=[post.map[p] for p in plan.parameters])
-            lap = {"mode": dict(zip(plan.parameters, lap_fit.mode.tolist(), strict=True)),
-                   "sd": dict(zip(plan.parameters, lap_fit.sd.tolist(), strict=True)),
-                   "difference": lap_fit.compare(post),
-                   "message": "the Laplace approximation at the posterior mode"}
-        except ValueError as exc:  # a mode on the prior's bound, or a flat direction
-            lap = {"message": str(exc)}
-        say(lap["message"])
+    try:
+        lap_fit = laplace(rom, data, priors, noise=lap_noise,
+                          start=[post.map[p] for p in plan.parameters],
+                          coordinates=s["coordinates"])
+        lap = {"mode": dict(zip(plan.parameters, lap_fit.mode.tolist(), strict=True)),
+               "sd": dict(zip(plan.parameters, lap_fit.sd.tolist(), strict=True)),
+               "coordinates": dict(zip(plan.parameters, lap_fit.transforms, strict=True)),
+               "sd_sampling": dict(zip(plan.parameters, lap_fit.sd_sampling.tolist(),
+                                       strict=True)),
+               "difference": lap_fit.compare(post),
+               "message": "the Laplace approximation at the posterior mode, in the sampling "
+                          "coordinates (" + ", ".join(
+                              f"{'log ' if t == 'log' else ''}{p}" for p, t in
+                              zip(plan.parameters, lap_fit.transforms, strict=True)) + ")"}
+    except ValueError as exc:  # a mode on the prior's bound, or a flat direction
+        lap = {"message": str(exc)}
+    say(lap["message"])
     post.to_netcdf(out / "posterior.nc")
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
     plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
@@ -204,6 +211,8 @@ def _report(s: dict, post) -> str:
     if "sd" in s["laplace"]:
         lines.append("| Laplace sd | " + " | ".join(_fmt(s["laplace"]["sd"][p]) for p in ps)
                      + " |")
+        lines.append("| Laplace sd / posterior sd (sampled coordinate) | " + " | ".join(
+            f"{s['laplace']['difference'][p]['sd_ratio']:.3f}" for p in ps) + " |")
     d = s["diagnostics"]
     lines.append("| r_hat | " + " | ".join(f"{d['r_hat'][p]:.4f}" for p in ps) + " |")
     lines.append("| ess_bulk | " + " | ".join(f"{d['ess_bulk'][p]:.0f}" for p in ps) + " |")

@@ -542,8 +542,10 @@ def _expected_fit(p: StudyPoint) -> float:
 
 
 def _label(what: str) -> str:
-    return {"snr_db_velocity": "velocity SNR (dB)", "snr_db_displacement":
-            "displacement SNR (dB)", "snr_db": "SNR of both modalities (dB)",
+    # per entry; the thesis's SNR (its eq. 5.1-5.4) is this + 10 log10(p)
+    return {"snr_db_velocity": "velocity SNR per entry (dB; thesis: + 10 log10 p)",
+            "snr_db_displacement": "displacement SNR per entry (dB; thesis: + 10 log10 p)",
+            "snr_db": "SNR of both modalities per entry (dB; thesis: + 10 log10 p)",
             "velocity_points": "velocity points n_v",
             "basis_size": "reduced basis size r",
             "displacement_points": "displacement points n_u"}[what]

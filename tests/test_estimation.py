@@ -104,12 +104,46 @@ def test_fisher_information_adds_over_modalities_and_reports_shares(toy):
     np.testing.assert_allclose(crb.share["displacement"] + crb.share["velocity"], 1.0)
     fd = cramer_rao(toy, TRUTH, NOISE, step=1e-3)
     np.testing.assert_allclose(fd.information, crb.information, rtol=1e-8)
-    # a flat prior adds nothing: Van Trees averages the (constant) Fisher information
-    vt = van_trees(toy, NOISE, np.array([TRUTH, 2 * TRUTH]))
-    np.testing.assert_allclose(vt.crlb, crb.crlb, rtol=1e-10)
-    prior = np.diag([1.0, 4.0])
-    vt = van_trees(toy, NOISE, np.array([TRUTH]), prior)
-    np.testing.assert_allclose(vt.crlb, np.linalg.inv(crb.information + prior), rtol=1e-10)
+    # normal priors of sd 1 and 1/2 add their Fisher information diag(1, 4) to the
+    # (constant) information of the linear model
+    normal = {"a": {"kind": "normal", "mean": 2.0, "sd": 1.0},
+              "b": {"kind": "normal", "mean": -1.0, "sd": 0.5}}
+    vt = van_trees(toy, NOISE, normal, np.array([TRUTH, 2 * TRUTH]))
+    np.testing.assert_allclose(vt.crlb, np.linalg.inv(crb.information + np.diag([1.0, 4.0])),
+                               rtol=1e-10)
+
+
+def test_van_trees_refuses_priors_whose_density_does_not_vanish_at_the_edge(toy):
+    flat = {"a": {"kind": "normal", "mean": 0.0, "sd": 1.0},
+            "b": {"kind": "uniform", "low": -10.0, "high": 10.0}}
+    with pytest.raises(ValueError, match=r"vanishes on the boundary.*prior of `b` is uniform"):
+        van_trees(toy, NOISE, flat, np.array([TRUTH]))
+
+
+def test_van_trees_bounds_the_bayes_risk_of_the_posterior_mean(toy, rng):
+    """Linear model, normal prior: the posterior mean attains the Van Trees bound exactly."""
+    prior = {"a": {"kind": "normal", "mean": 1.0, "sd": 0.3},
+             "b": {"kind": "normal", "mean": 0.0, "sd": 0.2}}
+    big = {"displacement": 4.0, "velocity": 25.0}  # noise comparable to the prior
+    vt = van_trees(toy, big, prior, np.array([TRUTH]))
+    H = vt.information  # Fisher of the data plus the prior's: the posterior precision
+    m0, P0 = np.array([1.0, 0.0]), np.diag([1 / 0.3**2, 1 / 0.2**2])
+    Gu, Gv = toy.Gu.reshape(-1, 2), toy.Gv.reshape(-1, 2)
+    err = []
+    for _ in range(4000):
+        theta = m0 + rng.standard_normal(2) * [0.3, 0.2]
+        pred = toy.predict(theta)
+        yu = pred.displacement.ravel() + 2.0 * rng.standard_normal(Gu.shape[0])
+        yv = pred.velocity.ravel() + 5.0 * rng.standard_normal(Gv.shape[0])
+        cu = toy.predict(np.zeros(2))
+        b = (Gu.T @ (yu - cu.displacement.ravel()) / 4.0
+             + Gv.T @ (yv - cu.velocity.ravel()) / 25.0 + P0 @ m0)
+        err.append(np.linalg.solve(H, b) - theta)
+    err = np.array(err)
+    mse = np.mean(err[:, :, None] * err[:, None, :], axis=0)
+    # 4000 draws: the variances to about sqrt(2 / 4000) = 2 %
+    np.testing.assert_allclose(np.diag(mse), np.diag(vt.crlb), rtol=0.1)
+    assert np.all(np.diag(mse) < 0.6 * np.array([0.3, 0.2]) ** 2)  # the data did inform
 
 
 def test_a_parameter_without_information_is_reported_not_inverted(toy):

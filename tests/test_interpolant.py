@@ -162,3 +162,25 @@ def test_the_interpolated_chain_is_the_exact_chain(rom, data):
             chains[lik] = post.chain
             assert post.run["likelihood"]["method"] == lik
     np.testing.assert_allclose(chains["interpolated"], chains["exact"], rtol=1e-12)
+
+
+def test_the_check_is_conservative_for_unknown_noise_at_40_db(rom, rng):
+    # near the mode S is smallest and the marginal likelihood n/2 log S most sensitive
+    data = _data(rom, snr=40.0)
+    priors = load_plan(ROOT / "inference" / "posterior.toml").priors
+    for noise in ("marginal", "sample"):
+        exact = LogPosterior(rom, data, priors, noise)
+        fast = LogPosterior(rom, data, priors, noise, likelihood="interpolated")
+        it = fast.interpolant
+        assert it is not None, fast.likelihood_info
+        n = [data.n_entries[m] for m in ("displacement", "velocity")]
+        # the stated error bounds the error where the mass is: a ball around the truth
+        X = np.array([8e6, 2.0]) * (1 + 0.01 * rng.standard_normal((200, 2)))
+        if noise == "sample":
+            S = rom.sums_of_squares_batch(X, data.measurements)
+            X = np.column_stack([X, np.log(S / n)])
+        err = np.max(np.abs(exact(X) - fast(X)))
+        assert err <= fast.likelihood_info["error_nats"] + 1e-9
+        # and it is stated with the smallest sums, larger than at the check points by S/S_min
+        ratio = it.check_values.min(axis=0) / it.minimum
+        assert np.all(ratio >= 1) and np.max(ratio) > 1.5

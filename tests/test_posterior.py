@@ -58,6 +58,30 @@ def test_priors_are_normalized_and_their_quantiles_invert_the_density(prior, rng
     assert prior.curvature(x0) == pytest.approx(float(fd), rel=1e-4, abs=1e-6)
 
 
+@pytest.mark.parametrize("prior", [Normal(1.0, 2.0), LogNormal(0.5, 0.4), LogNormal(-1.0, 1.3)])
+def test_the_prior_information_is_the_expected_squared_score(prior):
+    from scipy import integrate
+
+    lo, hi = (float(v) for v in prior.ppf(np.array([1e-14, 1 - 1e-14])))
+    log = prior.transform == "log"  # integrate over u = log x there (mass piles up near 0)
+
+    def score2(u):
+        x = math.exp(u) if log else u
+        h = 1e-6 * max(abs(x), 1e-3)
+        d = (prior.logpdf(x + h) - prior.logpdf(x - h)) / (2 * h)
+        return float(d) ** 2 * math.exp(prior.logpdf(x)) * (x if log else 1.0)
+
+    a, b = (math.log(lo), math.log(hi)) if log else (lo, hi)
+    value, _ = integrate.quad(score2, a, b, limit=400)
+    assert prior.information == pytest.approx(value, rel=1e-5)
+
+
+@pytest.mark.parametrize("prior", [Uniform(1.0, 3.0), LogUniform(0.2, 10.0),
+                                   TruncatedNormal(1.0, 2.0, 0.0, 4.0)])
+def test_priors_that_do_not_vanish_at_their_edge_have_no_van_trees_information(prior):
+    assert prior.information is None
+
+
 def test_plan_tables_become_priors_and_bad_ones_are_named():
     p = prior_from_dict("G_s", {"kind": "uniform", "low": 3e6, "high": 1.5e7})
     assert p == Uniform(3e6, 1.5e7)

@@ -243,3 +243,40 @@ def test_error_against_run_time_over_the_basis_size(rom, small_plan, models_dir,
         assert np.max(np.abs(est[16] - est[1000])) < 0.2 * sd[q]
     assert (tmp_path / "b" / "error_vs_time.png").stat().st_size > 0
     assert "| 16 |" in (tmp_path / "b" / "report.md").read_text()
+
+
+def test_a_freshly_built_operator_pickles_without_its_full_order(rom, rng):
+    import pickle
+
+    assert rom.full_order is not None  # a fresh build keeps one (unpicklable factorizations)
+    theta = [8e6, 2.0]
+    view = rom.observing(displacement=np.arange(0, rom.n_displacement, 2))
+    for op in (rom, view):
+        back = pickle.loads(pickle.dumps(op))
+        assert back._full_order is None
+        a, b = op.predict(theta), back.predict(theta)
+        np.testing.assert_array_equal(a.displacement, b.displacement)
+        np.testing.assert_array_equal(a.velocity, b.velocity)
+
+
+@pytest.mark.slow
+def test_a_study_on_a_cluster_with_an_operator_built_in_the_run(small_plan, models_dir,
+                                                                tmp_path, monkeypatch):
+    # an empty cache: run_study builds the operator in this process, then scatters it
+    from distributed import LocalCluster
+
+    monkeypatch.setenv("BAYESART_CACHE", str(tmp_path / "cache"))
+    scene = load_scene(models_dir / "coronary.toml", COARSE)
+    path = tmp_path / "one.toml"  # G_s alone: no EIM, the cheapest build
+    path.write_text("\n".join(line for line in SMALL.splitlines()
+                              if not line.startswith("alpha")))
+    plan = load_plan(path, {"study.trials": 2, "study.values": [20],
+                            "study.posterior_mean": False})
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        s = run_study(scene, plan, tmp_path / "there", scheduler=cluster.scheduler_address,
+                      progress=False)
+    assert len(list((tmp_path / "cache").glob("reduced/*.npz"))) == 1  # built in this run
+    rows = _table(tmp_path / "there" / "trials.csv")
+    assert len(rows) == 2 * 2 and all(r["success"] for r in rows)
+    assert s["points"][0]["crlb"]["identifiable"]

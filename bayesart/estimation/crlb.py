@@ -7,8 +7,11 @@ For independent Gaussian noise of per-entry variances sigma_u^2, sigma_v^2,
 with J the derivatives of all predicted entries (all points, directions and
 times) in the free parameters; CRLB = I^-1 bounds the covariance of any
 unbiased estimator. The Bayesian (Van Trees) bound with a prior pi is
-(E_pi[I(theta)] + I_prior)^-1, I_prior = E_pi[-d^2 log pi]; it bounds the mean
-squared error of any estimator averaged over the prior.
+(E_pi[I(theta)] + I_prior)^-1, I_prior = E_pi[(d log pi)(d log pi)^T] (the
+prior's own Fisher information, not its curvature at a point); it bounds the
+mean squared error of any estimator averaged over the prior, provided the prior
+density vanishes on the boundary of its support. A uniform or log-uniform prior
+on a box does not, and for it no Van Trees bound is given.
 
 At G_s = G_0 the stiffening field has no amplitude: alpha has no effect on any
 prediction and the Fisher matrix is singular. The result then says so
@@ -18,7 +21,7 @@ prediction and the Fisher matrix is singular. The result then says so
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,7 +150,7 @@ def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
             if "alpha" in dead and "G_s" in parameters:
                 message += "; at G_s = G_0 the stiffening has no amplitude, so alpha has no "
                 message += "effect"
-            message += "); fix it or add a prior (see `van_trees`)"
+            message += "); fix it or give it an informative prior"
         else:
             message = (f"not identifiable: the Fisher matrix is singular to working precision "
                        f"(condition number {cond:.3g}); weakest direction ({names})")
@@ -179,26 +182,32 @@ def cramer_rao(operator, theta, noise: Mapping[str, float], step: float | None =
     return _bounds(theta, operator.parameters, fisher_information(operator, theta, noise, step))
 
 
-def van_trees(operator, noise: Mapping[str, float], draws: np.ndarray,
-              prior_information: np.ndarray | Callable | None = None) -> CramerRao:
+def van_trees(operator, noise: Mapping[str, float], priors, draws: np.ndarray) -> CramerRao:
     """Bayesian (Van Trees) bound: (E_prior[I(theta)] + I_prior)^-1.
 
     Parameters
     ----------
     operator, noise
         As for :func:`cramer_rao`.
+    priors : Priors or mapping
+        The priors of the free parameters; each density must vanish on the
+        boundary of its support (normal, log-normal). A uniform, log-uniform or
+        truncated-normal prior is refused: the inequality does not hold for it.
     draws : ndarray, shape (n, k)
-        Draws from the prior; the expected Fisher information is their mean.
-    prior_information : ndarray (k, k), optional
-        E[-d^2 log pi] of the prior (e.g. diag(1/s^2) for independent normal
-        priors); zero when None (a flat prior adds no information; the bound
-        then averages the Fisher information only).
+        Draws from ``priors``; the expected Fisher information is their mean.
 
     Returns
     -------
     CramerRao
-        With ``theta`` the prior mean of the draws; ``crlb`` is the Van Trees bound.
+        With ``theta`` the mean of the draws; ``crlb`` is the Van Trees bound and
+        ``information_by_modality["prior"]`` the priors' Fisher information.
     """
+    from ..posterior.priors import Priors
+
+    if not isinstance(priors, Priors):
+        priors = Priors(priors)
+    priors = priors.ordered(operator.parameters)
+    P = priors.information()  # refuses a prior the bound does not hold for, before any work
     draws = np.atleast_2d(np.asarray(draws, dtype=float))
     k = len(operator.parameters)
     if draws.shape[1] != k or len(draws) == 0:
@@ -207,11 +216,7 @@ def van_trees(operator, noise: Mapping[str, float], draws: np.ndarray,
     for t in draws:
         for m, v in fisher_information(operator, t, noise).items():
             parts[m] += v / len(draws)
-    if prior_information is not None:
-        P = np.asarray(prior_information, dtype=float)
-        if P.shape != (k, k):
-            raise ValueError(f"`prior_information` must have shape ({k}, {k}), but got {P.shape}")
-        parts["prior"] = P
+    parts["prior"] = P
     return _bounds(draws.mean(axis=0), operator.parameters, parts)
 
 

@@ -5,9 +5,12 @@ Noise follows the per-entry signal-to-noise ratio of each modality,
     SNR = 10 log10(mean(y^2) / sigma^2),
 
 with the mean over all entries (points, directions, times) of the noise-free
-data. The thesis writes SNR = 10 log10(sum ||y||^2 / sigma^2), which grows
-with the number of points; the per-entry form does not, so studies that vary
-the number of points compare like with like. ``SNR = inf`` is noise-free data.
+data. The thesis writes SNR = 10 log10(sum ||y||^2 / sigma^2) (its eq. 5.3,
+5.4) with its sigma^2 the noise power of the whole vector at one time instant,
+(1/p) sum_j ||e_j||^2 (eq. 5.1, 4.34), that is 3 n times the per-entry
+variance. Its SNR is therefore the per-entry SNR plus 10 log10 p: +6 dB at the
+p = 4 time instants of the default scene, whatever the number of points.
+``SNR = inf`` is noise-free data.
 """
 
 from __future__ import annotations

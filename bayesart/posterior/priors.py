@@ -1,9 +1,13 @@
 """Priors on the free parameters: uniform, log-uniform, normal, log-normal, truncated normal.
 
 Each prior has a vectorized ``logpdf``, a ``support``, ``sample`` and
-``ppf`` (quantiles), and ``curvature`` (E[-d^2 log pi / dx^2], for the Van
-Trees bound and the Laplace approximation; 0 for the flat ones). A plan gives
-them as tables, e.g. ``G_s = {kind = "uniform", low = 3e6, high = 1.5e7}``.
+``ppf`` (quantiles), ``curvature`` (the pointwise -d^2 log pi / dx^2 at one
+value, for the Laplace approximation; 0 for the flat ones) and ``information``
+(the prior's Fisher information E[(d log pi / dx)^2], for the Van Trees bound).
+The Van Trees inequality integrates by parts over the support, so it holds only
+for a density that vanishes on the support's boundary: ``information`` is None
+for the uniform, log-uniform and truncated-normal priors, whose densities do not.
+A plan gives priors as tables, e.g. ``G_s = {kind = "uniform", low = 3e6, high = 1.5e7}``.
 """
 
 from __future__ import annotations
@@ -15,14 +19,23 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special, stats
 
-__all__ = ["KINDS", "LogNormal", "LogUniform", "Normal", "Prior", "Priors", "TruncatedNormal",
-           "Uniform", "prior_from_dict"]
+__all__ = ["KINDS", "TRANSFORMS", "LogNormal", "LogUniform", "Normal", "Prior", "Priors",
+           "TruncatedNormal", "Uniform", "prior_from_dict"]
+
+
+TRANSFORMS = ("identity", "log")
 
 
 class Prior:
-    """One parameter's prior; subclasses give ``_support``, ``_logpdf``, ``_ppf``, ``_curvature``."""
+    """One parameter's prior; subclasses give ``_support``, ``_logpdf``, ``_ppf``, ``_curvature``.
+
+    ``transform`` names the coordinate in which the prior is flat or normal and the
+    sampler works: ``"log"`` for the log-uniform and log-normal priors (in log x the
+    log-uniform prior is uniform), ``"identity"`` otherwise.
+    """
 
     kind: str = ""
+    transform: str = "identity"
 
     @property
     def support(self) -> tuple[float, float]:
@@ -42,8 +55,20 @@ class Prior:
         return self.ppf(rng.uniform(size=n))
 
     def curvature(self, x: float) -> float:
-        """-d^2 log pi / dx^2 at ``x`` (0 for flat priors)."""
+        """-d^2 log pi / dx^2 at ``x`` (0 for flat priors), a pointwise value."""
         return self._curvature(float(x))
+
+    @property
+    def information(self) -> float | None:
+        """E[(d log pi / dx)^2] under the prior, or None where the Van Trees bound fails.
+
+        None when the density does not vanish on the boundary of its support (the
+        Van Trees inequality needs it).
+        """
+        return self._information()
+
+    def _information(self) -> float | None:
+        return None
 
     def contains(self, x) -> np.ndarray:
         """True where ``x`` is finite and inside the support."""
@@ -94,6 +119,7 @@ class LogUniform(Prior):
     low: float
     high: float
     kind = "log-uniform"
+    transform = "log"
 
     def __post_init__(self):
         _check("log-uniform", math.isfinite(self.high) and 0 < self.low < self.high,
@@ -141,6 +167,9 @@ class Normal(Prior):
     def _curvature(self, x):
         return 1.0 / self.sd**2
 
+    def _information(self):
+        return 1.0 / self.sd**2
+
 
 @dataclass(frozen=True)
 class LogNormal(Prior):
@@ -149,6 +178,7 @@ class LogNormal(Prior):
     mu: float
     sigma: float
     kind = "log-normal"
+    transform = "log"
 
     def __post_init__(self):
         _check("log-normal", math.isfinite(self.mu) and math.isfinite(self.sigma)
@@ -171,6 +201,11 @@ class LogNormal(Prior):
     def _curvature(self, x):
         # log pi = -(log x - mu)^2 / (2 sigma^2) - log x + const
         return (1 - math.log(x) + self.mu) / (self.sigma**2 * x**2) - 1 / x**2
+
+    def _information(self):
+        # d log pi / dx = -(1 + z / sigma) / x with log x = mu + sigma z, z ~ N(0, 1):
+        # E[x^-2 (1 + z / sigma)^2] = exp(2 sigma^2 - 2 mu) (1 + 1 / sigma^2)
+        return math.exp(2 * self.sigma**2 - 2 * self.mu) * (1 + 1 / self.sigma**2)
 
 
 @dataclass(frozen=True)
@@ -291,6 +326,58 @@ class Priors:
         """Diagonal matrix of -d^2 log pi at ``theta`` (independent priors)."""
         return np.diag([self.priors[p].curvature(float(t))
                         for p, t in zip(self.parameters, np.atleast_1d(theta), strict=True)])
+
+    def information(self) -> np.ndarray:
+        """Diagonal matrix of the priors' Fisher information, for the Van Trees bound.
+
+        Raises a ValueError naming the first prior whose density does not vanish on
+        the boundary of its support (uniform, log-uniform, truncated normal): the
+        Van Trees inequality does not hold for it.
+        """
+        out = []
+        for p, pr in self.priors.items():
+            v = pr.information
+            if v is None:
+                raise ValueError(
+                    f"the Van Trees bound needs a prior density that vanishes on the boundary "
+                    f"of its support, but the prior of `{p}` is {pr.kind} on {pr.support}, "
+                    "whose density does not; give it a normal or log-normal prior for the "
+                    "bound, or compare with the Cramér-Rao bound at a point")
+            out.append(v)
+        return np.diag(out)
+
+    # --- sampling coordinates -----------------------------------------------------
+    def transforms(self, natural: bool = False) -> tuple[str, ...]:
+        """Each parameter's sampling coordinate (all ``"identity"`` when ``natural``)."""
+        return tuple("identity" if natural else self.priors[p].transform
+                     for p in self.parameters)
+
+    def to_sampling(self, T, transforms: tuple[str, ...] | None = None) -> np.ndarray:
+        """Rows of parameter values in sampling coordinates (log x for the log priors)."""
+        T = np.array(np.atleast_2d(T), dtype=float)
+        for i, t in enumerate(transforms or self.transforms()):
+            if t == "log":
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    T[:, i] = np.log(T[:, i])
+        return T
+
+    def from_sampling(self, U, transforms: tuple[str, ...] | None = None) -> np.ndarray:
+        """Parameter values of rows in sampling coordinates (the inverse of :meth:`to_sampling`)."""
+        U = np.array(np.atleast_2d(U), dtype=float)
+        for i, t in enumerate(transforms or self.transforms()):
+            if t == "log":
+                with np.errstate(over="ignore"):
+                    U[:, i] = np.exp(U[:, i])
+        return U
+
+    def log_jacobian(self, U, transforms: tuple[str, ...] | None = None) -> np.ndarray:
+        """Log |d theta / d u| of each row in sampling coordinates (the density's factor)."""
+        U = np.atleast_2d(np.asarray(U, dtype=float))
+        out = np.zeros(len(U))
+        for i, t in enumerate(transforms or self.transforms()):
+            if t == "log":  # theta = exp(u): d theta / du = exp(u)
+                out += U[:, i]
+        return out
 
     def check_start(self, x) -> None:
         """A clear error when ``x`` lies outside the support."""

@@ -213,74 +213,177 @@ def _save(fig, path: Path) -> Path:
 
 @dataclass(frozen=True)
 class Laplace:
-    """Gaussian approximation of the posterior at its mode.
+    """Gaussian approximation of the posterior at its mode, in the sampling coordinates.
+
+    The Gaussian is of u, each parameter in its prior's coordinate (log alpha for a
+    log-uniform prior, see :class:`~bayesart.posterior.sampler.SamplingCoordinates`),
+    where the prior is flat or normal and the posterior closest to a Gaussian; in a
+    log coordinate it implies a log-normal distribution of the parameter.
 
     Attributes
     ----------
     mode : ndarray
-        The maximum a posteriori point.
+        The mode of the posterior density of u, in the parameters' units.
     cov : ndarray
-        Inverse of the Fisher information plus the prior's curvature there.
+        Covariance of u: the inverse of the Fisher information plus the prior's
+        curvature, both in u, at the mode.
     parameters : tuple of str
+    transforms : tuple of str
+        Each parameter's coordinate (``"identity"`` or ``"log"``).
+    noise : dict
+        The noise variances used for the mode and the curvature alike.
     """
 
     mode: np.ndarray
     cov: np.ndarray
     parameters: tuple[str, ...]
+    transforms: tuple[str, ...] = ()
+    noise: dict = field(default_factory=dict)
+
+    def _logs(self) -> np.ndarray:
+        t = self.transforms or ("identity",) * len(self.parameters)
+        return np.array([x == "log" for x in t])
+
+    @property
+    def mode_sampling(self) -> np.ndarray:
+        """The mode in sampling coordinates (log of the log parameters)."""
+        return np.where(self._logs(), np.log(np.abs(self.mode)), self.mode)
+
+    @property
+    def sd_sampling(self) -> np.ndarray:
+        """Standard deviations in sampling coordinates."""
+        return np.sqrt(np.diag(self.cov))
 
     @property
     def sd(self) -> np.ndarray:
-        """Standard deviations."""
-        return np.sqrt(np.diag(self.cov))
+        """Standard deviations of the parameters themselves (log-normal where u is a log)."""
+        s = self.sd_sampling
+        lognormal = self.mode * np.sqrt(np.expm1(s**2)) * np.exp(s**2 / 2)
+        return np.where(self._logs(), lognormal, s)
 
     def compare(self, posterior: Posterior) -> dict[str, dict[str, float]]:
-        """Differences to the sampled posterior: mean and sd, in posterior standard deviations."""
+        """Differences to the sampled posterior, in the sampling coordinates.
+
+        ``mean_difference_in_sd``: (posterior mean - mode) over the posterior sd;
+        ``sd_ratio``: Laplace sd over posterior sd; ``sd_ratio_natural``: the same of
+        the parameters themselves.
+        """
         out = {}
+        logs = self._logs()
         for i, p in enumerate(self.parameters):
-            sd = posterior.sd[p]
-            out[p] = {"mean_difference_in_sd": (posterior.mean[p] - self.mode[i]) / sd,
-                      "sd_ratio": self.sd[i] / sd}
+            x = posterior.draws[:, posterior.names.index(p)]
+            u = np.log(x) if logs[i] else x
+            sd = float(np.std(u, ddof=1))
+            out[p] = {"mean_difference_in_sd": float((np.mean(u) - self.mode_sampling[i]) / sd),
+                      "sd_ratio": float(self.sd_sampling[i] / sd),
+                      "sd_ratio_natural": float(self.sd[i] / posterior.sd[p])}
         return out
 
 
 def laplace(operator, data, priors, noise: dict[str, float] | None = None,
-            start=None) -> Laplace:
-    """Laplace approximation: the MAP, and (I(theta) + prior curvature)^-1 there.
+            start=None, coordinates: str = "prior") -> Laplace:
+    """Laplace approximation in the sampling coordinates: the mode, and the inverse curvature.
 
-    ``noise`` defaults to the dataset's variances.
+    Parameters
+    ----------
+    operator : forward operator
+    data : Dataset
+    priors : Priors or mapping
+    noise : dict, optional
+        Noise variances, used both to find the mode and for the curvature. By
+        default the dataset's; when those are unknown (not positive), the variances
+        the maximum-likelihood estimate finds.
+    start : array_like, optional
+        Where the mode search starts (by default a least-squares estimate).
+    coordinates : {"prior", "natural"}
+        Approximate in each prior's own coordinate (log alpha for a log-uniform
+        prior; the default, as the sampler moves) or in the parameters as they are.
+
+    Returns
+    -------
+    Laplace
+
+    Raises
+    ------
+    ValueError
+        When the mode lies on the prior's bound, or the curvature scaled to unit
+        diagonal is not positive definite there.
     """
     import scipy.optimize as so
 
-    from ..estimation import cramer_rao
+    from ..estimation import Dataset, cramer_rao, estimate
+    from ..estimation.crlb import SINGULAR_COND
     from .priors import Priors
-    from .sampler import LogPosterior
+    from .sampler import COORDINATES, LogPosterior, SamplingCoordinates
 
+    if coordinates not in COORDINATES:
+        raise ValueError(f"`coordinates` must be one of {COORDINATES}, but got {coordinates!r}")
     if not isinstance(priors, Priors):
         priors = Priors(priors)
     priors = priors.ordered(operator.parameters)
-    noise = dict(data.noise if noise is None else noise)
-    log_post = LogPosterior(operator, data, priors, "known")
+    active = [m for m, n in data.n_entries.items() if n > 0]
+    if noise is None:
+        noise = dict(data.noise)
+        if not all(noise.get(m, math.nan) > 0 for m in active):  # unknown: the MLE's
+            noise = dict(estimate(operator, data, method="mle", box=priors.box()).noise)
+    noise = {m: float(v) for m, v in noise.items()}
+    bad = [m for m in active if not (noise.get(m, math.nan) > 0)]
+    if bad:
+        raise ValueError(f"`noise[{bad[0]!r}]` must be a positive variance for the Laplace "
+                         f"approximation, but got {noise.get(bad[0])}")
+    known = Dataset(data.measurements, noise, truth=data.truth)
+    coords = SamplingCoordinates(LogPosterior(operator, known, priors, "known"),
+                                 natural=coordinates == "natural")
     box = priors.box()
-    lo = np.array([box[p][0] for p in operator.parameters])
-    hi = np.array([box[p][1] for p in operator.parameters])
+    names = operator.parameters
+    lo = coords.sampling(np.array([[box[p][0] for p in names]]))[0]
+    hi = coords.sampling(np.array([[box[p][1] for p in names]]))[0]
     scale = hi - lo
     if start is None:
-        from ..estimation import estimate
-
-        start = estimate(operator, data, method="ls-trust-region", box=box).x
-    x0 = (np.asarray(start, dtype=float) - lo) / scale
-    res = so.minimize(lambda s: -float(log_post(lo + s * scale)[0]), x0, method="Nelder-Mead",
-                      bounds=[(0, 1)] * len(x0), options={"xatol": 1e-10, "fatol": 1e-12,
+        start = estimate(operator, known, method="ls-trust-region", box=box).x
+    u0 = coords.sampling(np.asarray(start, dtype=float)[None, :])[0]
+    res = so.minimize(lambda s: -float(coords(lo + s * scale)[0]),
+                      np.clip((u0 - lo) / scale, 0, 1), method="Nelder-Mead",
+                      bounds=[(0, 1)] * len(u0), options={"xatol": 1e-10, "fatol": 1e-12,
                                                           "maxfev": 4000})
-    mode = lo + res.x * scale
-    edge = [p for p, s in zip(operator.parameters, res.x, strict=True) if min(s, 1 - s) < 1e-6]
+    u = lo + res.x * scale
+    edge = [p for p, s in zip(names, res.x, strict=True) if min(s, 1 - s) < 1e-6]
     if edge:
         raise ValueError(f"the Laplace approximation is not defined: the posterior mode lies on "
                          f"the prior's bound in {', '.join(edge)}")
+    mode = coords.natural(u[None, :])[0]
     crb = cramer_rao(operator, mode, noise)
-    H = crb.information + priors.curvature(mode)
-    ev = np.linalg.eigvalsh(0.5 * (H + H.T))
-    if ev[0] <= 1e-12 * abs(ev[-1]):
+    # d theta / d u at the mode: the Fisher information in u is D I D
+    D = np.array([m if t == "log" else 1.0 for m, t in zip(mode, coords.transforms,
+                                                            strict=True)])
+    H = crb.information * np.outer(D, D) + np.diag(_prior_curvature(priors, coords, u))
+    d = np.sqrt(np.clip(np.diag(H), 0, None))
+    ev = np.linalg.eigvalsh(0.5 * (H + H.T) / np.outer(d, d)) if np.all(d > 0) else [0.0]
+    if not ev[0] > ev[-1] / SINGULAR_COND:
         raise ValueError("the Laplace approximation is not defined: the curvature of the "
-                         f"log-posterior at its mode is not positive definite ({crb.message})")
-    return Laplace(mode=mode, cov=np.linalg.inv(H), parameters=tuple(operator.parameters))
+                         "log-posterior at its mode, scaled to unit diagonal, is not positive "
+                         f"definite (smallest eigenvalue {ev[0]:.3g}; {crb.message})")
+    cov = np.linalg.inv(H / np.outer(d, d)) / np.outer(d, d)
+    return Laplace(mode=mode, cov=0.5 * (cov + cov.T), parameters=tuple(names),
+                   transforms=coords.transforms, noise=noise)
+
+
+def _prior_curvature(priors, coords, u: np.ndarray) -> np.ndarray:
+    """-d^2/du^2 of log pi(theta(u)) + log |d theta / du| per coordinate, at ``u``.
+
+    Zero for a prior flat in its coordinate (uniform; log-uniform in log); central
+    differences otherwise (the priors are smooth).
+    """
+    out = np.zeros(len(u))
+    for i, (p, t) in enumerate(zip(priors.parameters, coords.transforms, strict=True)):
+        prior = priors[p]
+        if t == "identity":
+            out[i] = prior.curvature(u[i])
+            continue
+
+        def g(x, prior=prior):
+            return float(prior.logpdf(math.exp(x))) + x
+
+        h = 1e-4 * max(1.0, abs(u[i]))
+        out[i] = -(g(u[i] + h) - 2 * g(u[i]) + g(u[i] - h)) / h**2
+    return out

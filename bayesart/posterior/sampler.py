@@ -25,8 +25,16 @@ and the integrated autocorrelation time tau is estimated; the run stops when
 the chain is at least ``tau_multiple`` tau long, tau has settled to 1 % and the
 draws after burn-in pass r_hat <= 1.01 and ess_bulk >= 400 (the walkers taken
 as chains), or when ``max_steps`` is reached. Burn-in of ``ceil(burn_in_tau * tau)`` steps is
-discarded. A killed run started again with the same arguments resumes from
-its checkpoint and gives the chain an uninterrupted run would have given.
+discarded.
+
+The walkers move in each prior's own coordinate (log alpha for a log-uniform
+prior, where the prior is flat; :class:`SamplingCoordinates`), with the Jacobian
+in the density; tau and the stopping rule are of that chain. They start in a
+ball of about one Cramér-Rao standard deviation around the estimate, so that
+r_hat across walkers is evidence against a walker stuck away from the mass.
+
+A killed run started again with the same arguments resumes from its checkpoint
+and gives the chain an uninterrupted run would have given.
 """
 
 from __future__ import annotations
@@ -47,10 +55,11 @@ from ..estimation.data import MODALITIES, Dataset
 from .priors import Priors
 from .results import ESS_MIN, RHAT_MAX, Posterior
 
-__all__ = ["NOISE_MODES", "LogPosterior", "sample_posterior"]
+__all__ = ["COORDINATES", "NOISE_MODES", "LogPosterior", "SamplingCoordinates", "sample_posterior"]
 
 NOISE_MODES = ("known", "marginal", "sample")
 LIKELIHOODS = ("exact", "interpolated")
+COORDINATES = ("prior", "natural")
 INTERPOLATION_NATS = 1e-6  # largest log-likelihood error of the interpolated misfit
 LOG_VAR_NAMES = ("log_var_displacement", "log_var_velocity")
 
@@ -132,9 +141,11 @@ class LogPosterior:
                 continue
             if self.noise == "known":
                 w[:, j] = 0.5 / self.data.noise[m]
-            else:  # marginal: n/2 log S; sampled variances: the same near S/n
-                w[:, j] = 0.5 * self.n[m] / np.maximum(it.check_values[:, j],
-                                                       np.finfo(float).tiny)
+            else:
+                # marginal: d(n/2 log S)/dS = n/(2 S); sampled variances: 1/(2 sigma^2),
+                # with sigma^2 near S/n where the posterior has its mass. Both are largest
+                # at the smallest S, not at the check points: take the smallest S seen
+                w[:, j] = 0.5 * self.n[m] / max(float(it.minimum[j]), np.finfo(float).tiny)
         nats = float(np.max(np.sum(w * it.check_error, axis=1)))
         info = {"terms": list(it.degrees), "error_nats": nats, "build_s": it.build_s,
                 "evaluations": it.evaluations, "check_points": len(it.check_points)}
@@ -213,6 +224,55 @@ class LogPosterior:
                 lv = X[:, self.k + self.active.index(m)]
                 ll -= 0.5 * (S[:, j] * np.exp(-lv) + n * (lv + math.log(2 * math.pi)))
         return ll
+
+
+class SamplingCoordinates:
+    """The log-posterior in the coordinates the walkers move in.
+
+    Each parameter is sampled in its prior's coordinate (``Prior.transform``: log x
+    for a log-uniform or log-normal prior, where the prior is flat or normal and a
+    posterior bounded below by 0 is less skewed), the log-variances as they are.
+    The density carries the Jacobian: log p(u) = log p(theta(u)) + log |d theta / du|.
+
+    Parameters
+    ----------
+    log_post : LogPosterior
+    natural : bool
+        Sample every parameter as it is (the identity transform).
+    """
+
+    def __init__(self, log_post: LogPosterior, natural: bool = False):
+        self.log_post = log_post
+        self.k = log_post.k
+        self.transforms = log_post.priors.transforms(natural)
+
+    def natural(self, U: np.ndarray) -> np.ndarray:
+        """Rows (or a chain, ``(..., ndim)``) in the parameters' own coordinates."""
+        U = np.asarray(U, dtype=float)
+        flat = U.reshape(-1, U.shape[-1]).copy()
+        flat[:, :self.k] = self.log_post.priors.from_sampling(flat[:, :self.k], self.transforms)
+        return flat.reshape(U.shape)
+
+    def sampling(self, X: np.ndarray) -> np.ndarray:
+        """Rows in sampling coordinates (the inverse of :meth:`natural`)."""
+        X = np.atleast_2d(np.asarray(X, dtype=float)).copy()
+        X[:, :self.k] = self.log_post.priors.to_sampling(X[:, :self.k], self.transforms)
+        return X
+
+    def log_jacobian(self, U: np.ndarray) -> np.ndarray:
+        """Log |d theta / d u| of rows (or a chain) in sampling coordinates."""
+        U = np.asarray(U, dtype=float)
+        flat = U.reshape(-1, U.shape[-1])
+        return self.log_post.priors.log_jacobian(flat[:, :self.k],
+                                                 self.transforms).reshape(U.shape[:-1])
+
+    def __call__(self, U) -> np.ndarray:
+        """Log-density (up to a constant) of each row of ``U`` in sampling coordinates."""
+        U = np.atleast_2d(np.asarray(U, dtype=float))
+        lp = self.log_post(self.natural(U))
+        ok = np.isfinite(lp)
+        lp[ok] += self.log_jacobian(U[ok])
+        return lp
 
 
 def _check_likelihood(likelihood: str, operator) -> None:
@@ -302,13 +362,19 @@ def _load_checkpoint(path: Path, meta: dict):
     return backend, state
 
 
-def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generator,
+def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Generator,
            ball: float) -> tuple[np.ndarray, dict]:
-    """Walkers in a small ball around ``start`` (by default the MLE) inside the priors."""
+    """Walkers (sampling coordinates) in a ball around ``start`` (by default the MLE).
+
+    The ball is ``ball`` estimated standard deviations wide in each sampling
+    coordinate (at most the prior's width there), so with ``ball = 1`` the walkers
+    start over the posterior's own size and r_hat across walkers can detect a walker
+    stuck away from the mass. Draws outside the prior are drawn again.
+    """
     from ..estimation import estimate
 
+    log_post = coords.log_post
     op, priors, data = log_post.op, log_post.priors, log_post.data
-    info = {}
     box = priors.box()
     if isinstance(start, str):
         if start != "prior":
@@ -317,7 +383,7 @@ def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generat
         if log_post.noise == "sample":
             raise ValueError("`start` = 'prior' needs the noise variances known or marginalized; "
                              "with noise = 'sample' start from an estimate (start=None)")
-        return priors.sample(rng, n_walkers), {"start": "prior"}
+        return coords.sampling(priors.sample(rng, n_walkers)), {"start": "prior"}
     if start is None:
         method = "mle" if hasattr(op, "jacobian") else "ls-nelder-mead"
         if log_post.noise == "known" and hasattr(op, "jacobian"):
@@ -335,15 +401,27 @@ def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generat
             raise ValueError(f"`start` must hold {log_post.k} values {op.parameters}, "
                              f"but got {x0}")
         info = {"start": "given", "x": x0.tolist()}
-        noise, sd = data.noise, None
+        noise, sd = data.noise, _crlb_sd(op, x0, data.noise)
     priors.check_start(x0)
-    width = np.array([hi - lo for lo, hi in (box[p] for p in op.parameters)])
-    spread = ball * (np.minimum(sd, width) if sd is not None else width)
-    lo = np.array([box[p][0] for p in op.parameters])
-    hi = np.array([box[p][1] for p in op.parameters])
-    X = x0 + spread * rng.standard_normal((n_walkers, log_post.k))
-    # fold into the support, keeping the ball's spread
-    X = np.clip(X, lo + 1e-9 * width, hi - 1e-9 * width)
+    k = log_post.k
+    lo = coords.sampling(np.array([[box[p][0] for p in op.parameters]]))[0, :k]
+    hi = coords.sampling(np.array([[box[p][1] for p in op.parameters]]))[0, :k]
+    width = hi - lo
+    u0 = coords.sampling(x0[None, :])[0, :k]
+    if sd is not None and np.all(np.isfinite(sd)):
+        # d u / d theta at x0: 1, or 1 / theta for a log coordinate
+        scale = np.array([1 / x if t == "log" else 1.0 for x, t in zip(x0, coords.transforms,
+                                                                         strict=True)])
+        spread = ball * np.minimum(sd * scale, width)
+    else:
+        spread = ball * width
+    U = u0 + spread * rng.standard_normal((n_walkers, k))
+    for _ in range(100):  # redraw the walkers outside the prior's box
+        out = np.any((U <= lo) | (U >= hi), axis=1)
+        if not np.any(out):
+            break
+        U[out] = u0 + spread * rng.standard_normal((int(out.sum()), k))
+    U = np.clip(U, lo + 1e-9 * width, hi - 1e-9 * width)
     if log_post.noise == "sample":
         lv = []
         for m in log_post.active:
@@ -354,16 +432,29 @@ def _start(log_post: LogPosterior, start, n_walkers: int, rng: np.random.Generat
                 y = np.asarray(getattr(data.measurements, m))
                 s2 = float(np.var(y)) * 1e-2
             lv.append(math.log(s2))
-        X = np.column_stack([X, np.array(lv) + 1e-3 * rng.standard_normal((n_walkers, len(lv)))])
-    return X, info
+        U = np.column_stack([U, np.array(lv) + 1e-3 * rng.standard_normal((n_walkers, len(lv)))])
+    return U, info
+
+
+def _crlb_sd(operator, x0: np.ndarray, noise: Mapping[str, float]) -> np.ndarray | None:
+    """Cramér-Rao sd at ``x0`` with known noise, or None (unknown noise, not identifiable)."""
+    from ..estimation import cramer_rao
+
+    if not all(v > 0 for v in noise.values()):
+        return None
+    try:
+        crb = cramer_rao(operator, x0, noise)
+    except ValueError:
+        return None
+    return crb.sd if crb.identifiable else None
 
 
 def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: str = "known",
                      n_walkers: int = 32, max_steps: int = 20000, check_every: int = 500,
                      tau_multiple: float = 50.0, burn_in_tau: float = 2.0,
                      checkpoint: str | Path | None = None, seed: int = 0, start=None,
-                     ball: float = 0.1, progress: bool = False,
-                     likelihood: str = "exact") -> Posterior:
+                     ball: float = 1.0, progress: bool = False,
+                     likelihood: str = "exact", coordinates: str = "prior") -> Posterior:
     """Sample the posterior of the free parameters of ``operator`` given ``data``.
 
     Parameters
@@ -396,13 +487,20 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         prior instead (over-dispersed: for posteriors with several modes or a
         ridge, e.g. alpha where G_s is near G_0).
     ball : float
-        Start spread, in estimated standard deviations (or prior widths).
+        Start spread, in estimated standard deviations of each sampling coordinate
+        (at most the prior's width); 1 starts the walkers over-dispersed, over the
+        posterior's own size.
     progress : bool
         Show a progress bar.
     likelihood : {"exact", "interpolated"}
         The reduced operator's exact misfit, or its checked Chebyshev interpolant over
         the operator's box (about 1 us per theta instead of ~70; see the module notes).
         The run's ``likelihood`` entry says which was used and the interpolant's error.
+    coordinates : {"prior", "natural"}
+        Where the walkers move: in each prior's own coordinate (log alpha for a
+        log-uniform prior; see :class:`SamplingCoordinates`), or in the parameters
+        as they are. The returned chain is in the parameters' units either way, and
+        its ``log_prob`` is the log-density of the parameters.
 
     Returns
     -------
@@ -411,7 +509,10 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
     if not isinstance(priors, Priors):
         priors = Priors(priors)
     _check_likelihood(likelihood, operator)
+    if coordinates not in COORDINATES:
+        raise ValueError(f"`coordinates` must be one of {COORDINATES}, but got {coordinates!r}")
     log_post = LogPosterior(operator, data, priors, noise)
+    coords = SamplingCoordinates(log_post, natural=coordinates == "natural")
     ndim = log_post.ndim
     for name, v, low in (("n_walkers", n_walkers, 2 * ndim), ("max_steps", max_steps, 1),
                          ("check_every", check_every, 1)):
@@ -425,7 +526,8 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         log_post.interpolate()
     m = data.measurements
     parts = (np.asarray(m.displacement), np.asarray(m.velocity), log_post.names, noise,
-             n_walkers, seed, repr(sorted(priors.as_dict().items())), start, ball, check_every)
+             n_walkers, seed, repr(sorted(priors.as_dict().items())), start, ball, check_every,
+             coords.transforms)
     meta = {"run": _digest(*parts, *(("interpolated",) if log_post.interpolant else ()))}
     path = Path(checkpoint) if checkpoint is not None else None
     resumed = _load_checkpoint(path, meta) if path is not None else None
@@ -434,11 +536,11 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         start_info = {"start": "checkpoint", "iteration": backend.iteration}
     else:
         rng = np.random.default_rng(seed)
-        X0, start_info = _start(log_post, start, n_walkers, rng, ball)
+        X0, start_info = _start(coords, start, n_walkers, rng, ball)
         backend = emcee.backends.Backend()
         rs = np.random.RandomState(np.random.SeedSequence(seed).generate_state(1)[0])
         state = emcee.State(X0, random_state=rs.get_state())
-    sampler = emcee.EnsembleSampler(n_walkers, ndim, log_post, vectorize=True, backend=backend)
+    sampler = emcee.EnsembleSampler(n_walkers, ndim, coords, vectorize=True, backend=backend)
     if resumed is None:
         sampler.random_state = state.random_state
 
@@ -477,8 +579,9 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
         tau = np.full(ndim, np.nan)
     tau_max = float(np.nanmax(tau)) if np.any(np.isfinite(tau)) else float(steps)
     burn = min(int(math.ceil(burn_in_tau * tau_max)), steps - 1)
-    chain = backend.get_chain(discard=burn)  # (steps, walkers, ndim)
-    log_prob = backend.get_log_prob(discard=burn)
+    sampled = backend.get_chain(discard=burn)  # (steps, walkers, ndim), sampling coordinates
+    chain = coords.natural(sampled)
+    log_prob = backend.get_log_prob(discard=burn) - coords.log_jacobian(sampled)
     taus = ", ".join(f"{n} {t:.1f}" for n, t in zip(log_post.names, tau, strict=True))
     why = (f"chain >= {tau_multiple:g} tau, tau settled, r_hat <= {RHAT_MAX}, ess_bulk >= "
            f"{ESS_MIN}" if reason == "converged"
@@ -492,7 +595,9 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
            "stopping": reason, "message": message,
            "acceptance": float(np.mean(backend.accepted) / max(steps, 1)),
            "wall_time_s": time.perf_counter() - wall, "likelihood_calls": log_post.calls,
-           "noise": noise, "likelihood": log_post.likelihood_info, **start_info}
+           "noise": noise, "likelihood": log_post.likelihood_info,
+           "coordinates": dict(zip(log_post.priors.parameters, coords.transforms, strict=True)),
+           **start_info}
     return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
                      parameters=tuple(operator.parameters), run=run,
                      truth=data.truth, priors=log_post.priors)

@@ -51,6 +51,10 @@ class MisfitInterpolant:
         The exact sums of squares there.
     check_error : ndarray, shape (m, 2)
         ``|interpolant - exact|`` there.
+    minimum : ndarray, shape (2,)
+        The smallest exact sum of squares of each modality over the interpolation
+        grid and the check points (where a likelihood that divides by the sum, the
+        marginal or sampled noise, is most sensitive to the interpolant's error).
     evaluations : int
         Exact misfit evaluations spent on building and checking.
     build_s : float
@@ -66,6 +70,7 @@ class MisfitInterpolant:
     check_points: np.ndarray
     check_values: np.ndarray
     check_error: np.ndarray
+    minimum: np.ndarray
     evaluations: int
     build_s: float
     backend: str = "numba"
@@ -331,7 +336,9 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
     exact = operator.sums_of_squares_batch(Tc, data)
     evaluations += n_check
     err = np.abs(_evaluate_numpy(c, xc) - exact)
+    minimum = np.minimum(values.reshape(-1, 2).min(axis=0), exact.min(axis=0))
     return MisfitInterpolant(parameters=names, box=box, log=log, coefficients=c,
                              check_points=Tc, check_values=exact, check_error=err,
+                             minimum=minimum,
                              evaluations=evaluations, build_s=time.perf_counter() - start,
                              backend=backend)

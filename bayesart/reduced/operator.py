@@ -187,6 +187,19 @@ class ReducedOperator:
         rom._full_order = op
         return rom
 
+    def __getstate__(self) -> dict:
+        """Pickled state: the arrays only (a process receiving it rebuilds nothing).
+
+        The full-order operator a fresh build keeps (its factorizations cannot be
+        pickled) and the projected data are left behind; the full-order operator is
+        set up again on first use of :attr:`full_order` in the receiving process.
+        The compressed output maps travel, so a view keeps its rows exactly.
+        """
+        state = self.__dict__.copy()
+        state["_full_order"] = None
+        state["_projection"] = None
+        return state
+
     @property
     def full_order(self) -> FullOrderOperator:
         """The full-order operator of the same scene (built on first use after a cached load)."""
