@@ -26,7 +26,8 @@ def median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return float(np.median(times)), times
 
 
-LADDER_MESH_FACTORS = (2.0, 1.5, 1.0)  # full-order rungs: element sizes x the scene's
+# full-order rungs: every element size x these (`mesh.refinement`), a constant ratio 4/3
+LADDER_MESH_FACTORS = (16 / 9, 4 / 3, 1.0)
 REFERENCE_FACTOR = 0.75  # the fine reference of the ladder (as the synthetic data's model)
 
 
@@ -100,6 +101,40 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     return report
 
 
+def _modality_errors(pred, ref) -> dict[str, float]:
+    """Relative error of each observed modality."""
+    out = {"displacement": float(np.linalg.norm(pred.displacement - ref.displacement)
+                                 / np.linalg.norm(ref.displacement))}
+    if ref.velocity.size:
+        out["velocity"] = float(np.linalg.norm(pred.velocity - ref.velocity)
+                                / np.linalg.norm(ref.velocity))
+    return out
+
+
+def convergence_order(factors, predictions) -> dict[str, float]:
+    """Observed order p of each modality from full-order predictions on refined meshes.
+
+    ``factors`` are the refinement factors of the rungs, coarse to fine, in a
+    constant ratio; ``predictions[k][i]`` the prediction of rung k at parameter i.
+    The differences of consecutive rungs, d_k = max_i ||y_k - y_(k+1)|| / ||y_(k+1)||,
+    fall as f_k^p; p is the least-squares slope of log d_k against log f_k (no
+    reference solution is needed).
+    """
+    f = np.asarray(factors, dtype=float)
+    out = {}
+    for m in ("displacement", "velocity"):
+        d = []
+        for k in range(len(f) - 1):
+            errs = [_modality_errors(a, b).get(m) for a, b in
+                    zip(predictions[k], predictions[k + 1], strict=True)]
+            if any(e is None for e in errs):
+                break
+            d.append(max(errs))
+        if len(d) >= 2 and all(x > 0 for x in d):
+            out[m] = float(np.polyfit(np.log(f[:len(d)]), np.log(d), 1)[0])
+    return out
+
+
 def _relative_errors(pred, ref) -> float:
     """Largest relative error of the displacement and (when observed) the velocity."""
     errs = [np.linalg.norm(pred.displacement - ref.displacement) / np.linalg.norm(ref.displacement)]
@@ -126,19 +161,25 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
     report["ladder_reference"] = {"mesh_factor": REFERENCE_FACTOR,
                                   "mesh_size": scene.values["mesh"]["size"] * REFERENCE_FACTOR,
                                   "dofs": int(fine.solid.n_unknowns),
+                                  "flow_dofs": int(fine.flow.n_unknowns) if fine.flow else 0,
                                   "time_s": (time.perf_counter() - start) / n_theta}
     del fine
     m = scene.values["mesh"]
-    rungs = []
+    rungs, all_preds = [], []
     for factor in LADDER_MESH_FACTORS:
         fom = op if factor == 1.0 else FullOrderOperator(finer_scene(scene, factor))
         t0 = time.perf_counter()
         preds = [fom.predict(t) for t in thetas]
+        all_preds.append(preds)
+        per = [_modality_errors(p, r) for p, r in zip(preds, refs, strict=True)]
         rungs.append({"model": "full-order", "mesh_size": m["size"] * factor,
-                      "basis_size": None, "eim_terms": None,
+                      "mesh_factor": factor, "basis_size": None, "eim_terms": None,
                       "dofs": int(fom.solid.n_unknowns),
-                      "error": max(_relative_errors(p, r) for p, r in zip(preds, refs, strict=True)),
+                      "error": max(max(e.values()) for e in per),
+                      "error_by_modality": {k: max(e[k] for e in per) for k in per[0]},
                       "time_s": (time.perf_counter() - t0) / n_theta})
+    order = convergence_order(LADDER_MESH_FACTORS + (REFERENCE_FACTOR,), all_preds + [refs])
+    report["ladder_convergence_order"] = order
     R, Q = rom.size, rom.n_terms
     sizes = sorted({max(2, R // 8), max(2, R // 4), max(2, R // 2), R})
     terms = sorted({max(1, Q // 4), max(1, Q // 2), Q}) if "alpha" in rom.parameters else [Q]
@@ -154,7 +195,8 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
                           "eim_terms": q, "dofs": r, "error": err, "time_s": t})
     report["ladder"] = rungs
     report["lines"].append(f"fidelity ladder against the full-order model at {REFERENCE_FACTOR} x "
-                           f"the element size ({n_theta} theta):")
+                           f"every element size ({n_theta} theta); observed order "
+                           + ", ".join(f"{k} {v:.2f}" for k, v in order.items()) + ":")
     for g in rungs:
         what = (f"full order, mesh {g['mesh_size']:.2f}" if g["model"] == "full-order" else
                 f"reduced, r = {g['basis_size']:3d}, EIM {g['eim_terms']:2d}")
@@ -240,6 +282,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
 
     from .reduced import ReducedOperator
     from .reduced.offline import DEFAULT_BOX
+    from .reduced.operator import ErrorBound
 
     rom = ReducedOperator.build(scene, tol=tol)
     rng = np.random.default_rng(seed)
@@ -286,6 +329,10 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         "rom_max_relative_error_velocity": float(errors[:, 1].max()) if errors.shape[1] > 1 else None,
         "error_bound_min_ratio": float(np.min(bounds / errors)),
         "error_bound_median_effectivity": float(np.median(bounds / errors)),
+        # the output "bounds" are estimators (see ErrorBound): checked here, not certified
+        "error_bound_kind": "estimator of the output error (rigorous for the energy of the "
+                            "unit-load state only); estimated ingredients: "
+                            + ", ".join(ErrorBound.estimated),
         "predict_median_s": t_predict,
         "loglik_median_s": t_ll1,
         "loglik_batched_median_s_per_theta": t_ll,
@@ -303,7 +350,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"offline {report['offline_build_s'] or float('nan'):.0f} s, "
         f"cached load {report['cached_load_s']:.2f} s",
         f"  max relative error vs full order ({n_test} random theta): "
-        f"{report['rom_max_relative_error']:.2e}; bound/error min "
+        f"{report['rom_max_relative_error']:.2e}; estimator/error min "
         f"{report['error_bound_min_ratio']:.2f}, "
         f"median {report['error_bound_median_effectivity']:.1f}",
         f"  predict {t_predict * 1e6:.1f} us, log-likelihood {t_ll1 * 1e6:.1f} us, batched "

@@ -12,6 +12,10 @@ case runs one part of the package at an extreme value and is judged:
   parameter);
 - ``refused``: the package stopped it before computing, with a ``ValueError``
   (or a ``RuntimeError`` from a solver that did not converge) naming why;
+- ``not judged``: the case finished, but no estimate in the prior box could be
+  outside the tolerance (the Cramér-Rao sd is so large that "within the
+  tolerance" holds for every value of the box): a verdict that cannot fail is
+  not given, and the message says why;
 - ``wrong``: none of these: an error beyond tolerance that nothing flagged;
 - ``fault``: an unexpected exception or a non-finite number.
 
@@ -42,8 +46,8 @@ from .scene import Scene
 
 __all__ = ["CASE_STATUSES", "STABILITY_GROUPS", "MEASUREMENT_CASES", "run_stability"]
 
-STABILITY_VERSION = "1"
-CASE_STATUSES = ("right", "warned", "refused", "wrong", "fault")
+STABILITY_VERSION = "2"  # 2: "not judged" for verdicts that cannot fail
+CASE_STATUSES = ("right", "warned", "refused", "not judged", "wrong", "fault")
 COLUMNS = ["group", "case", "status", "error", "tolerance", "reference", "condition",
            "condition_scaled", "residual", "iterations", "warnings", "message", "wall_time_s"]
 
@@ -234,10 +238,27 @@ def _estimate_case(ctx: _Context, rom, data, row: dict, bound: bool = True) -> N
     row["reference"] = "truth, in Cramér-Rao standard deviations"
     row["tolerance"] = ctx.st["sd_tolerance"]
     row["error"] = float(np.max(np.abs(est.x - truth) / sd))
+    # the largest error any estimate in the box could have, in sd: at most the tolerance
+    # means the verdict cannot fail for that parameter
+    lo = np.array([box[k][0] for k in rom.parameters])
+    hi = np.array([box[k][1] for k in rom.parameters])
+    reach = np.maximum(np.abs(lo - truth), np.abs(hi - truth)) / sd
+    blind = [k for k, x in zip(rom.parameters, reach, strict=True) if x <= row["tolerance"]]
+    if len(blind) == len(rom.parameters):
+        row["not_judged"] = True
+        row["note"] = ("not judged: every estimate in the prior box lies within "
+                       f"{row['tolerance']:g} Cramér-Rao sd of the truth (the box spans at most "
+                       + ", ".join(f"{k} {x:.2g} sd" for k, x in zip(rom.parameters, reach,
+                                                                    strict=True))
+                       + "), so the verdict could not fail")
+    elif blind:
+        row["note"] = (f"judged by {', '.join(k for k in rom.parameters if k not in blind)}: the "
+                       f"prior box of {', '.join(blind)} lies within the tolerance")
     wide = [k for k, s, w in zip(rom.parameters, sd, width, strict=True) if s > w]
     if wide:
-        row["note"] = (f"the Cramér-Rao sd of {', '.join(wide)} exceeds its prior box: the "
-                       "data cannot locate it here")
+        row["note"] = ((row.get("note", "") + "; ") if row.get("note") else "") + (
+            f"the Cramér-Rao sd of {', '.join(wide)} exceeds its prior box: the data cannot "
+            "locate it here")
 
 
 def _case_snr_db(ctx, snr, row):
@@ -363,6 +384,8 @@ def run_case(ctx: _Context, group: str, value, name: str) -> dict[str, Any]:
         elif range_warnings:
             status = "warned"
             row["message"] = row["message"] or range_warnings[0]
+        elif row.pop("not_judged", False):
+            status = "not judged"
         elif row["error"] is not None and row["error"] <= row["tolerance"]:
             status = "right"
         else:
@@ -426,7 +449,8 @@ def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     write_json(out / "summary.json", summary)
     atomic_write_bytes(out / "report.md", _report(scene, plan, summary).encode())
     say(f"stability: {counts['right']} right, {counts['warned']} warned, {counts['refused']} "
-        f"refused, {counts['wrong']} wrong, {counts['fault']} faults")
+        f"refused, {counts['not judged']} not judged, {counts['wrong']} wrong, "
+        f"{counts['fault']} faults")
     say(f"report: {out / 'report.md'}")
     return summary
 
@@ -457,8 +481,9 @@ def _report(scene: Scene, plan: Plan, s: dict) -> str:
         "",
         f"{len(s['cases'])} cases: {c['right']} right within tolerance, {c['warned']} finished "
         f"with a warning that says why the result is out of range, {c['refused']} refused with "
-        f"a message, {c['wrong']} wrong, {c['fault']} faults. "
-        + ("Every case is right or clearly stopped." if s["ok"] else
+        f"a message, {c['not judged']} not judged (no estimate in the prior box could fail "
+        f"the tolerance), {c['wrong']} wrong, {c['fault']} faults. "
+        + ("Every judged case is right or clearly stopped." if s["ok"] else
            "**Some cases are wrong or at fault.**"),
         "",
         "References: the layered Lamé tube (analytic) for homogeneous walls, Poiseuille flow for "

@@ -50,6 +50,7 @@ def test_small_strain_limit():
         assert not check_small_strain(0.2)
 
 
+@pytest.mark.slow
 def test_a_soft_wall_is_out_of_the_linear_range(models_dir):
     """Strain scales as 1/G: 16 kPa strains a G = 6e6 wall by ~1e-3, a G = 1e4 wall by ~0.5."""
     stiff = load_scene(models_dir / "homogeneous.toml", COARSE)
@@ -74,6 +75,7 @@ def test_the_full_order_operator_says_when_the_scene_is_under_resolved(models_di
     assert not op.resolution.resolved
 
 
+@pytest.mark.slow
 def test_navier_stokes_at_a_high_cell_reynolds_number_says_it_is_under_resolved(models_dir):
     """Straight lumen, Poiseuille exact: at Re ~240 the default lumen mesh is 1 % off."""
     import math

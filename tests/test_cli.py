@@ -9,6 +9,7 @@ from bayesart.cli import main
 COARSE = ["--set", "mesh.size=1.5", "--set", "mesh.refine_radius=0"]
 
 
+@pytest.mark.slow
 def test_forward_writes_json_and_vtu(models_dir, tmp_path, capsys):
     rc = main(["forward", str(models_dir / "coronary.toml"), "--out", str(tmp_path), *COARSE])
     assert rc == 0
@@ -95,6 +96,10 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     full = sorted((g for g in ladder if g["model"] == "full-order"), key=lambda g: -g["mesh_size"])
     errors = [g["error"] for g in full]
     assert len(full) == 3 and errors == sorted(errors, reverse=True)  # finer mesh, smaller error
+    # every region is refined: the rungs converge with a positive observed order (P2
+    # displacement; a ladder that left the wall alone gave an order near 0)
+    print("observed order", bench["ladder_convergence_order"])
+    assert bench["ladder_convergence_order"]["displacement"] > 1.0
     reduced = sorted((g for g in ladder if g["model"] == "reduced"), key=lambda g: g["basis_size"])
     assert reduced[-1]["error"] <= reduced[0]["error"]
     assert reduced[-1]["time_s"] < full[-1]["time_s"]

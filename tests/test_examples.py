@@ -6,6 +6,7 @@ import pytest
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+@pytest.mark.slow
 def test_forward_operator_example(capsys):
     summary = runpy.run_path(str(EXAMPLES / "forward_operator.py"))["main"]()
     # a stiff spot makes the wall move less and so the lumen widen less: slower blood

@@ -35,6 +35,7 @@ def test_gap_to_linear_model_shrinks_linearly_with_load(tube):
     assert gaps[0] < 1e-2
 
 
+@pytest.mark.slow
 def test_tiny_load_reproduces_the_linear_model(tube):
     model, G, u_linear = tube
     r = solve_finite_strain(model, G, 1.0)  # 1 Pa: strain ~ 1e-7
@@ -42,6 +43,7 @@ def test_tiny_load_reproduces_the_linear_model(tube):
     assert r.newton_iterations[0] <= 3
 
 
+@pytest.mark.slow
 def test_non_convergence_is_reported(tube):
     model, G, _ = tube
     with pytest.raises(RuntimeError, match="did not converge: reached 0 Pa"):

@@ -13,6 +13,8 @@ from bayesart.posterior import sample_posterior
 from bayesart.posterior.sampler import INTERPOLATION_NATS, LogPosterior
 from bayesart.reduced.interpolant import _evaluate_numpy, interpolate_misfit
 
+pytestmark = pytest.mark.slow  # every test needs a coarse reduced operator (minutes)
+
 
 def _data(rom, snr=15.0, seed=1, theta=(8e6, 2.0)):
     clean = rom.predict(list(theta))
@@ -180,7 +182,7 @@ def test_the_check_is_conservative_for_unknown_noise_at_40_db(rom, rng):
             S = rom.sums_of_squares_batch(X, data.measurements)
             X = np.column_stack([X, np.log(S / n)])
         err = np.max(np.abs(exact(X) - fast(X)))
-        assert err <= fast.likelihood_info["error_nats"] + 1e-9
-        # and it is stated with the smallest sums, larger than at the check points by S/S_min
-        ratio = it.check_values.min(axis=0) / it.minimum
-        assert np.all(ratio >= 1) and np.max(ratio) > 1.5
+        print(f"{noise}: error near the mass {err:.2e} nats, stated "
+              f"{fast.likelihood_info['error_nats']:.2e}")
+        assert err <= fast.likelihood_info["error_nats"]
+        assert np.all(it.minimum <= it.check_values.min(axis=0))

@@ -134,3 +134,19 @@ def test_stenosis_narrows_the_lumen(models_dir):
 
 def test_surface_names_are_known():
     assert "lumen_surface" in SURFACES and "inlet" in SURFACES
+
+
+def test_the_finer_data_model_refines_every_region(models_dir):
+    """Element counts grow as f^-3 in the blood, the wall and the muscle (f = FINER_FACTOR)."""
+    from bayesart.estimation.data import FINER_FACTOR, finer_scene
+    from bayesart.mesh.generate import VOLUMES
+
+    scene = load_scene(models_dir / "coronary.toml")
+    base, fine = generate_mesh(scene), generate_mesh(finer_scene(scene))
+    expected = FINER_FACTOR**-3
+    for name in ("blood", "wall", "muscle"):
+        k = VOLUMES.index(name)
+        ratio = np.sum(fine.tet_volume == k) / np.sum(base.tet_volume == k)
+        print(f"{name}: {np.sum(base.tet_volume == k)} -> {np.sum(fine.tet_volume == k)} "
+              f"elements, x{ratio:.2f} (f^-3 = {expected:.2f})")
+        assert ratio == pytest.approx(expected, rel=0.3), name

@@ -15,6 +15,7 @@ def homogeneous(models_dir):
     return FullOrderOperator(scene)
 
 
+@pytest.mark.slow
 def test_shapes_and_points_are_reproducible(homogeneous, models_dir):
     op = homogeneous
     m = op.predict({"G_s": 6e6, "alpha": 2.0})
@@ -62,6 +63,7 @@ def test_compliance_matches_layered_lame(homogeneous):
     assert dA_dp == pytest.approx(exact, rel=1e-2)
 
 
+@pytest.mark.slow
 def test_velocity_follows_the_lumen_radius(homogeneous):
     """First order, straight vessel, uniform wall (alpha = 0: G = G_s everywhere).
 
@@ -105,6 +107,7 @@ def test_no_flow_is_solved_without_velocity_points(models_dir, monkeypatch):
     assert op.flow is None
 
 
+@pytest.mark.slow
 def test_displacement_without_observing_it(models_dir):
     scene = load_scene(models_dir / "coronary.toml",
                        {"measurements.displacement_points": 0, "measurements.velocity_points": 50,
@@ -157,6 +160,7 @@ def test_bad_point_files_are_named(models_dir, tmp_path):
         FullOrderOperator(scene)
 
 
+@pytest.mark.slow
 def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
     # the flow's change at fixed points, wall moved by d, is linear in d up to the central
     # difference's O(step^2) term: the reduced operator's sum of responses to basis modes

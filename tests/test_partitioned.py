@@ -8,7 +8,7 @@ from bayesart.operators import FullOrderOperator
 from bayesart.operators.partitioned import partitioned_fsi
 
 THETA = {"G_s": 8e6, "alpha": 2.0}
-J = 1  # t = T/2, the peak pressure
+PEAK = 1  # t = T/2, the peak pressure; at T/4 and 3T/4 (indices 0, 2) the wall moves
 
 
 def _operator(models_dir, amplitude, **kwargs):
@@ -20,36 +20,44 @@ def _operator(models_dir, amplitude, **kwargs):
     return FullOrderOperator(scene, **kwargs)
 
 
-def _gap(reduced, full):
-    return (np.linalg.norm(reduced.displacement[:, :, J] - full.displacement),
-            np.linalg.norm(reduced.velocity[:, :, J] - full.velocity))
+def _gap(reduced, full, j):
+    return (np.linalg.norm(reduced.displacement[:, :, j] - full.displacement),
+            np.linalg.norm(reduced.velocity[:, :, j] - full.velocity))
 
 
 @pytest.mark.slow
 def test_reduced_fsi_relative_gap_is_small_and_second_order_in_the_load(models_dir):
-    gaps, norms = [], []
+    times = (0, PEAK, 2)
+    gaps, norms = {j: [] for j in times}, {j: [] for j in times}
     for amplitude in (8000.0, 4000.0):  # the wall load halves, the flow stays
         op = _operator(models_dir, amplitude)
-        full = partitioned_fsi(op, THETA, J)
-        assert full.iterations <= 8 and full.residuals[-1] <= 1e-10
-        gaps.append(_gap(op.predict(THETA), full))
-        norms.append((np.linalg.norm(full.displacement), np.linalg.norm(full.velocity)))
-        if amplitude == 8000.0:
-            # the flow perturbation carries the wall's effect: the base flow alone is far off
-            base = (op.C_v @ op._base.velocity[J]).reshape(-1, 3)
-            assert np.linalg.norm(base - full.velocity) > 10 * gaps[0][1]
-            transpiration = FullOrderOperator(op.scene, flow_perturbation="transpiration")
-            t_gap = _gap(transpiration.predict(THETA), full)
-            assert t_gap[0] / norms[0][0] < 1e-3 and t_gap[1] / norms[0][1] < 1e-3
-    (gu, gv), (gu2, gv2) = gaps
-    assert gu / norms[0][0] < 1e-3 and gv / norms[0][1] < 1e-3
-    # relative gaps, each against its own solution: the displacement scales with the load
-    # (its absolute gap is third order), the velocity is driven by the axial drop and stays
-    rel_u = (gu / norms[0][0]) / (gu2 / norms[1][0])
-    rel_v = (gv / norms[0][1]) / (gv2 / norms[1][1])
-    assert rel_u == pytest.approx(4.0, abs=0.6)
-    assert rel_v == pytest.approx(4.0, abs=0.6)
-    assert norms[0][0] / norms[1][0] == pytest.approx(2.0, rel=0.01)
+        assert abs(op._dw[0]) > 1 and abs(op._dw[2]) > 1 and abs(op._dw[PEAK]) < 1e-12
+        pred = op.predict(THETA)
+        for j in times:
+            full = partitioned_fsi(op, THETA, j)
+            assert full.iterations <= 8 and full.residuals[-1] <= 1e-10
+            gaps[j].append(_gap(pred, full, j))
+            norms[j].append((np.linalg.norm(full.displacement), np.linalg.norm(full.velocity)))
+            if amplitude == 8000.0 and j == PEAK:
+                # the flow perturbation carries the wall's effect: the base flow alone is far off
+                base = (op.C_v @ op._base.velocity[j]).reshape(-1, 3)
+                assert np.linalg.norm(base - full.velocity) > 10 * gaps[j][0][1]
+                transpiration = FullOrderOperator(op.scene, flow_perturbation="transpiration")
+                t_gap = _gap(transpiration.predict(THETA), full, j)
+                assert t_gap[0] / norms[j][0][0] < 1e-3 and t_gap[1] / norms[j][0][1] < 1e-3
+    for j in times:
+        (gu, gv), (gu2, gv2) = gaps[j]
+        n, n2 = norms[j]
+        assert gu / n[0] < 1e-3 and gv / n[1] < 1e-3
+        # relative gaps, each against its own solution: the displacement scales with the load
+        # (its absolute gap is third order), the velocity is driven by the axial drop and stays
+        rel_u = (gu / n[0]) / (gu2 / n2[0])
+        rel_v = (gv / n[1]) / (gv2 / n2[1])
+        print(f"t index {j}: relative gap falls x{rel_u:.3f} (displacement), x{rel_v:.3f} "
+              f"(velocity) when the load halves")
+        assert rel_u == pytest.approx(4.0, abs=0.6), j
+        assert rel_v == pytest.approx(4.0, abs=0.6), j
+        assert n[0] / n2[0] == pytest.approx(2.0, rel=0.01)
 
 
 def test_navier_stokes_rejects_the_mesh_derivative(models_dir):

@@ -231,3 +231,14 @@ def test_other_displacement_points_reuse_the_basis(rom, rng, tmp_path):
     assert _relative(other.predict(theta).displacement, full) < 1e-4
     with pytest.raises(ValueError, match="not certified"):
         other.error_bound(theta)
+
+
+@pytest.mark.slow
+def test_the_error_bound_refuses_alpha_outside_the_eim_range(rom):
+    lo, hi = rom.box["alpha"]
+    rom.error_bound([8e6, hi])  # the range's edges are inside
+    for alpha in (0.5 * lo, 2 * hi):
+        with pytest.raises(ValueError, match=r"`theta\['alpha'\]` = .* outside .* the EIM"):
+            rom.error_bound([8e6, alpha])
+    b = rom.error_bound([8e6, 2.0])
+    assert "sigma_u (Lanczos)" in b.estimated  # the output bounds are named estimators

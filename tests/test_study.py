@@ -98,6 +98,7 @@ def test_a_points_sweep_beyond_the_scene_is_refused_before_any_work(small_plan, 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_subsets_of_points_predict_the_same_values(rom, rng):
     du = np.sort(rng.choice(rom.n_displacement, 17, replace=False))
     dv = np.sort(rng.choice(rom.n_velocity, 23, replace=False))
@@ -122,6 +123,7 @@ def test_subsets_of_points_predict_the_same_values(rom, rng):
         rom.observing(velocity=[0, 60])
 
 
+@pytest.mark.slow
 def test_one_time_instant_predicts_that_column(rom):
     theta = [8e6, 1.5]
     whole = rom.predict(theta)
@@ -245,6 +247,7 @@ def test_error_against_run_time_over_the_basis_size(rom, small_plan, models_dir,
     assert "| 16 |" in (tmp_path / "b" / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_a_freshly_built_operator_pickles_without_its_full_order(rom, rng):
     import pickle
 

@@ -199,10 +199,12 @@ def add_noise(clean: Measurements, noise: Mapping[str, float],
 
 
 def finer_scene(scene: Scene, factor: float = FINER_FACTOR) -> Scene:
-    """The scene with every element size multiplied by ``factor`` (same points, same truth)."""
-    m = scene.values["mesh"]
-    return scene.with_values({"mesh.size": m["size"] * factor,
-                              "mesh.refine_size": m["refine_size"] * factor})
+    """The scene with every element size multiplied by ``factor`` (same points, same truth).
+
+    Every region is refined (``mesh.refinement``): the lumen, the wall, the muscle and
+    the ball around the stiff spot; element counts grow about as ``factor``^-3.
+    """
+    return scene.with_values({"mesh.refinement": scene.values["mesh"]["refinement"] * factor})
 
 
 def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,

@@ -216,35 +216,36 @@ def _size_fields(scene: Scene, a: float, b: float) -> None:
 
     m = scene.values["mesh"]
     u = scene.unit
-    size, fine = m["size"] * u, m["refine_size"] * u
-    wall_h = min(size, (b - a) / m["wall_layers"])
-    f = gmsh.model.mesh.field
-    ball = f.add("Ball")
+    f = m["refinement"]  # scales every size below, the wall's and the lumen's too
+    size, fine = m["size"] * u * f, m["refine_size"] * u * f
+    wall_h = min(m["size"] * u, (b - a) / m["wall_layers"]) * f
+    field = gmsh.model.mesh.field
+    ball = field.add("Ball")
     cx, cy, cz = (v * u for v in m["refine_center"])
     for k, v in dict(XCenter=cx, YCenter=cy, ZCenter=cz, Radius=m["refine_radius"] * u,
                      Thickness=m["refine_radius"] * u, VIn=fine, VOut=size).items():
-        f.setNumber(ball, k, v)
-    cyl = f.add("Cylinder")
+        field.setNumber(ball, k, v)
+    cyl = field.add("Cylinder")
     for k, v in dict(Radius=b * (1 + 1e-3), VIn=wall_h, VOut=size, XAxis=0, YAxis=0,
                      ZAxis=2 * scene.length("length"), ZCenter=0).items():
-        f.setNumber(cyl, k, v)
+        field.setNumber(cyl, k, v)
     fields = [ball, cyl]
     if scene.has_muscle:
         # grade the muscle from the wall's size at the interface to `size` at the outside
         interface = [t for d, t in gmsh.model.getPhysicalGroups(2)
                      if gmsh.model.getPhysicalName(d, t) == "interface"]
         surfaces = list(gmsh.model.getEntitiesForPhysicalGroup(2, interface[0])) if interface else []
-        dist = f.add("Distance")
-        f.setNumbers(dist, "SurfacesList", surfaces)
-        grade = f.add("Threshold")
+        dist = field.add("Distance")
+        field.setNumbers(dist, "SurfacesList", surfaces)
+        grade = field.add("Threshold")
         c = scene.length("muscle_outer_radius")
         for k, v in dict(InField=dist, SizeMin=wall_h, SizeMax=size, DistMin=0.0,
                          DistMax=c - b).items():
-            f.setNumber(grade, k, v)
+            field.setNumber(grade, k, v)
         fields.append(grade)
-    both = f.add("Min")
-    f.setNumbers(both, "FieldsList", fields)
-    f.setAsBackgroundMesh(both)
+    both = field.add("Min")
+    field.setNumbers(both, "FieldsList", fields)
+    field.setAsBackgroundMesh(both)
 
 
 def _extract() -> RawMesh:

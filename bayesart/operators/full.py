@@ -52,6 +52,12 @@ def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 1.5 - 0.5 * np.cos(2 * np.pi * t / T), (np.pi / T) * np.sin(2 * np.pi * t / T)
 
 
+def waveform_second_derivative(scene: Scene, t: np.ndarray) -> np.ndarray:
+    """d^2 w / dt^2 of the waveform of :func:`_waveform`."""
+    T = scene.values["load"]["period"]
+    return 2 * (np.pi / T) ** 2 * np.cos(2 * np.pi * np.asarray(t) / T)
+
+
 @dataclass(frozen=True)
 class _BaseFlow:
     """What the perturbation needs of the base flow at each time."""
@@ -331,22 +337,46 @@ class FullOrderOperator:
         velocity = (self.C_v @ dv).reshape(-1, 3) - np.einsum("nab,nb->na", grad, m)
         return velocity, (forces[0] - forces[1]) / (2 * MESH_STEP)
 
+    def wall_velocity_force(self, rate: np.ndarray) -> np.ndarray:
+        """Force (solid free dofs) of the Stokes flow driven by the wall velocity ``rate``.
+
+        The viscous traction of the transpiration v1 = rate on the reference lumen;
+        linear in ``rate`` and independent of the end pressures (Stokes).
+        """
+        from ..physics.flow import FlowSolution
+
+        v, p = self.perturbation_solution(0, np.zeros_like(rate), rate)
+        return self.interface.to_solid(self.flow.wall_force(FlowSolution(v, p, 0.0, 0.0))
+                                       )[self.solid.free]
+
     def _predict_mesh_derivative(self, theta) -> Measurements:
-        """Prediction with the discrete moved-lumen derivative for both flow and wall force."""
+        """Prediction with the discrete moved-lumen derivative for both flow and wall force.
+
+        Stokes: every load is w(t) times one, so the unit-load solution a gives
+        u0_j = w_j a and its rate dw_j a. The wall moved by u0_j at the pressure w_j
+        changes the force by w_j^2 S(a) (S the mesh derivative at unit pressure), and
+        the wall's velocity adds the viscous force dw_j V(a). The first-order
+        correction of the displacement is therefore A^-1 (w^2 S(a) + dw V(a)) and its
+        rate A^-1 (2 w dw S(a) + d2w V(a)).
+        """
         A, rhs, x = self._solid_solves(theta)
-        u0, du0 = self._dofs(x)
+        u0, _ = self._dofs(x)
         lumen = self.moving_lumen()
         nf, p = self.solid._n[0], len(self.times)
+        d2w = waveform_second_derivative(self.scene, self.times)
         corr = np.zeros_like(rhs)
         vel = np.zeros((self.n_velocity, 3, p))
         for j in range(p):
+            p_in, p_out, w, dw = self.end_pressures(j)
+            a = u0[:, j] / w  # the unit-load solution
             d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
-            dd = lumen.wall_only(self.interface.to_flow(du0[:, j]))
-            p_in, p_out, w, _ = self.end_pressures(j)
-            dv, df = self.mesh_derivative(d, dd, p_in, p_out, self._base.velocity[j])
-            corr[:nf, j] = df  # the force's change, wall moved by u0
-            corr[:nf, p + j] = (self._dw[j] / w) * df
-            vel[:, :, j] = (self.C_v @ self._base.velocity[j]).reshape(-1, 3) + dv
+            dv, df = self.mesh_derivative(d, None, p_in, p_out, self._base.velocity[j])
+            viscous = self.wall_velocity_force(a)
+            corr[:nf, j] = df + dw * viscous
+            corr[:nf, p + j] = (2 * dw / w) * df + d2w[j] * viscous
+            # the base flow, its change on the moved lumen, and the flow of the wall velocity
+            vel[:, :, j] = (self.C_v @ (self._base.velocity[j] + self.perturbation(
+                j, np.zeros_like(a), dw * a))).reshape(-1, 3) + dv
         dx = solve_sparse(A, corr)
         u, _ = self._dofs(x + dx)
         # the velocity's derivative was taken about u0; the small rest u - u0 (|delta| / R of

@@ -188,20 +188,17 @@ class FlowModel:
         u, p = self._solve_linear(self.A, self._load(p_in, p_out), np.zeros(self.p.N))
         return FlowSolution(u, p, p_in, p_out)
 
-    def solve_navier_stokes(self, p_in: float, p_out: float, tol: float = 1e-10,
-                            max_iterations: int = 30) -> FlowSolution:
-        """Steady Navier-Stokes by Newton's method from the Stokes flow.
+    def _newton(self, p_in: float, p_out: float, u: np.ndarray, p: np.ndarray, tol: float,
+                max_iterations: int) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """Newton for the steady Navier-Stokes equations from (u, p).
 
-        Raises
-        ------
-        RuntimeError
-            When Newton does not converge in ``max_iterations``; the message
-            gives the Reynolds number and the last update.
+        Returns (u, p, iterations, last relative update); the update is above ``tol``
+        when Newton diverged or stalled (six steps without halving the best update:
+        no steady solution nearby, not slow convergence).
         """
-        sol = self.solve_stokes(p_in, p_out)
-        u, p = sol.velocity, sol.pressure
         load = self._load(p_in, p_out)
         update, best, stalled = np.inf, np.inf, 0
+        it = 0
         for it in range(1, max_iterations + 1):
             uk = self.u.interpolate(u)
             J = self.A + asm(_convection_jacobian, self.u, uk=uk, rho=self.density)
@@ -209,23 +206,69 @@ class FlowModel:
                                                           rho=self.density) - load
             residual_p = self.B @ u
             du, dp = self._solve_linear(J, -residual_u, -residual_p)
-            u, p = u + du, p + dp
-            update = np.linalg.norm(du) / max(np.linalg.norm(u), 1e-300)
+            u_new, p_new = u + du, p + dp
+            update = np.linalg.norm(du) / max(np.linalg.norm(u_new), 1e-300)
             if not np.isfinite(update):
                 break
+            u, p = u_new, p_new
             if update <= tol:
-                sol = FlowSolution(u, p, p_in, p_out, iterations=it)
-                self.check_resolution(sol, stacklevel=3)
-                return sol
-            # Newton near a solution at least halves the update each step; six steps
-            # without that is a stall (no steady solution nearby), not slow convergence
+                break
             best, stalled = (update, 0) if update < 0.5 * best else (best, stalled + 1)
             if stalled >= STALL_ITERATIONS:
                 break
+        return u, p, it, update
+
+    def solve_navier_stokes(self, p_in: float, p_out: float, tol: float = 1e-10,
+                            max_iterations: int = 30, max_steps: int = 40) -> FlowSolution:
+        """Steady Navier-Stokes by Newton's method, with continuation in the pressure drop.
+
+        Newton starts from the Stokes flow. When it does not converge, the drop
+        p_in - p_out is raised in steps from zero (the uniform part of the end
+        pressures drives no flow), each step's Newton starting from the last
+        converged flow; a failed step is halved, a converged one lengthened.
+
+        Raises
+        ------
+        RuntimeError
+            When Newton does not converge in ``max_iterations`` at a step, the step has
+            been halved below 1/256 of the drop, or ``max_steps`` steps did not reach
+            the drop; the message gives the Reynolds number and the last update.
+        """
+        sol = self.solve_stokes(p_in, p_out)
+        u, p, it, update = self._newton(p_in, p_out, sol.velocity, sol.pressure, tol,
+                                        max_iterations)
+        total = it
+        if not update <= tol and max_iterations > 1:  # continuation in the drop
+            drop = p_in - p_out
+            s, ds, steps = 0.0, 0.25, 0
+            u, p = 0.0 * sol.velocity, sol.pressure * 0.0 + p_out
+            while s < 1.0 and steps < max_steps and ds >= 1 / 256:
+                steps += 1
+                t = min(1.0, s + ds)
+                if s == 0.0:  # from the Stokes flow of this drop
+                    start = self.solve_stokes(p_out + t * drop, p_out)
+                    u0, p0 = start.velocity, start.pressure
+                else:  # extrapolate the last converged flow to the new drop
+                    u0, p0 = u * (t / s), p_out + (p - p_out) * (t / s)
+                un, pn, it, update = self._newton(p_out + t * drop, p_out, u0, p0, tol,
+                                                  max_iterations)
+                total += it
+                if update <= tol:
+                    s, u, p = t, un, pn
+                    ds = min(2 * ds, 1.0)
+                else:
+                    ds /= 2
+            if s < 1.0:
+                update = max(update, np.inf if not np.isfinite(update) else update)
+        if update <= tol:
+            sol = FlowSolution(u, p, p_in, p_out, iterations=total)
+            self.check_resolution(sol, stacklevel=3)
+            return sol
         raise RuntimeError(
-            f"steady Navier-Stokes did not converge in {it} Newton iterations "
+            f"steady Navier-Stokes did not converge in {total} Newton iterations "
             f"(Reynolds number {self.reynolds_number(sol):.0f}, last relative update "
-            f"{update:.2e}); lower `load.axial_pressure_drop` or use `blood.model = 'stokes'`")
+            f"{update:.2e}), continuation in the pressure drop included; lower "
+            "`load.axial_pressure_drop` or use `blood.model = 'stokes'`")
 
     def solve(self, p_in: float, p_out: float) -> FlowSolution:
         """The scene's flow model (``blood.model``) at the given end pressures."""

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..linalg import Factorized
-from ..operators.full import FullOrderOperator
+from ..operators.full import FullOrderOperator, waveform_second_derivative
 from .affine import AffineSolid, stiffening_eim
 
 __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "training_grid"]
@@ -77,7 +77,8 @@ class _Structure:
         else:
             self.D1 = op._load_stiffness[0] / w[0]  # pressure part, for the norm estimate
             self.n_corrections = 2
-            self.disp_coef = np.array([w, w**2, w * dw])  # states a, b_p, b_r
+            # states a, b_p (the moved wall at pressure w: w^2), b_r (the wall's velocity: dw)
+            self.disp_coef = np.array([w, w**2, dw])
         self.maps: list[str] = []
         self.vel_coef = np.zeros((0, self.n_corrections + 1, len(w)))
         if self.kind == "transpiration":
@@ -89,9 +90,12 @@ class _Structure:
         elif self.kind == "mesh-derivative":
             self.maps = ["mesh", "rate", "gradient"]
             c = np.zeros((3, 3, len(w)))
+            d2w = waveform_second_derivative(op.scene, op.times)
             c[0, 0] = w**2
-            c[1, 0], c[1, 1], c[1, 2] = dw, w * dw, dw**2
-            c[2, 1], c[2, 2] = w**3, w**2 * dw
+            # the wall's velocity: d/dt of the states' coefficients (w, w^2, dw)
+            c[1, 0], c[1, 1], c[1, 2] = dw, 2 * w * dw, d2w
+            # the base flow's gradient (it scales with w) times the correction u - w a
+            c[2, 1], c[2, 2] = w**3, w * dw
             self.vel_coef = c
         if op.flow is not None:
             sc = op.scene.values["load"]

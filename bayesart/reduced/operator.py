@@ -26,7 +26,7 @@ from .offline import DEFAULT_BOX, build_offline
 
 __all__ = ["ErrorBound", "ReducedOperator"]
 
-ROM_VERSION = "2"  # 2: mesh derivative at fixed points (linear in the wall motion)
+ROM_VERSION = "3"  # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates
 # velocity map compression: truncation over the wall-driven velocity ||M W|| on the training
 # set (the base flow v0 is exact and much larger; the parameters act only through M W)
 OUTPUT_TOL = 1e-7
@@ -35,24 +35,45 @@ CANCELLATION = 1e-8  # misfits below this fraction of ||y||^2 are summed over th
 
 @dataclass(frozen=True)
 class ErrorBound:
-    """A-posteriori bounds of one reduced evaluation against the full-order operator.
+    """A-posteriori error bound (energy) and estimates (outputs) of one reduced evaluation.
+
+    What is rigorous and what is estimated:
+
+    - the energy error of the unit-load state ``a`` is bounded rigorously: the
+      residual's dual norm (exact, from the Gram matrix of its affine pieces), the
+      EIM error of the field (its largest value over the trained range of alpha;
+      outside that range :meth:`ReducedOperator.error_bound` refuses) and the
+      coercivity lower bound min(1, G_s / G_0);
+    - the correction states add gamma times that error, with gamma from 15 power
+      iterations (a Ritz value: it converges from below), an estimate;
+    - the output errors multiply by the norms of the output maps: sigma_u from a
+      Lanczos Ritz value (from below), the mesh-derivative velocity map's norm from
+      the largest ratio seen on the basis vectors, the viscous correction's norm ten
+      times the largest value seen. So ``displacement`` and ``velocity`` are error
+      *estimators*, checked against the full-order operator (``bayesart bench``:
+      ``error_bound_min_ratio``), not certificates.
 
     Attributes
     ----------
     displacement, velocity : float
-        Bounds on ||y_full - y_reduced|| / ||y_reduced|| of the displacement and
+        Estimates of ||y_full - y_reduced|| / ||y_reduced|| of the displacement and
         the velocity at the points (all times; velocity 0 without points).
     energy : float
-        Bound on the energy-norm error of the unit-load displacement ``a``,
+        Rigorous bound on the energy-norm error of the unit-load displacement ``a``,
         relative to its norm.
     coercivity : float
         The coercivity lower bound min_x G(x; theta) / G_ref(x) used.
+    estimated : tuple of str
+        The ingredients that are estimates, not bounds.
     """
 
     displacement: float
     velocity: float
     energy: float
     coercivity: float
+    estimated: tuple[str, ...] = ("sigma_u (Lanczos)", "gamma (power iteration)",
+                                  "sigma_v of the mesh derivative (ratio on the basis)",
+                                  "viscous correction norm (10 x largest seen)")
 
 
 class ReducedOperator:
@@ -492,7 +513,7 @@ class ReducedOperator:
 
     # --- certification -------------------------------------------------------------
     def error_bound(self, theta) -> ErrorBound:
-        """A-posteriori bounds of the reduced prediction at ``theta`` (see :class:`ErrorBound`).
+        """A-posteriori bound and estimates of the reduced prediction (see :class:`ErrorBound`).
 
         The energy error of each state is bounded by its residual's dual norm
         (from the precomputed Gram matrix of the residual's affine pieces),
@@ -507,6 +528,14 @@ class ReducedOperator:
         if not np.isfinite(float(self._a["eim_error"])):
             raise ValueError("this operator keeps fewer EIM terms than were built "
                              "(`truncated`): its error bound is not certified")
+        if self._alpha_free:  # the EIM error is known over the trained range only
+            lo, hi = self.box["alpha"]
+            a = float(np.atleast_1d(np.asarray(
+                [theta[k] for k in self.parameters] if isinstance(theta, Mapping) else theta,
+                dtype=float))[self._alpha_col])
+            if not lo * (1 - 1e-12) <= a <= hi * (1 + 1e-12):
+                raise ValueError(f"`theta['alpha']` = {a} lies outside [{lo}, {hi}], the range "
+                                 "the EIM of this operator was trained on: no error bound there")
         c, G_s = self._coefficients(theta)
         Z = self.states(theta)
         r, ns = Z.shape

@@ -96,6 +96,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "wall_layers": Field("int", 1, low=1, high=50,
                              doc="elements across the wall thickness, at least"),
         "order": Field("int", 2, low=1, high=2, doc="geometric order of the tetrahedra"),
+        "refinement": Field("float", 1.0, low=0.05, high=10.0,
+                            doc="every element size (lumen, wall, muscle, refinement ball) "
+                                "times this; element counts grow about as its inverse cubed"),
     },
     "blood": {
         "density": Field("float", 1060.0, **POS),
