@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import platform
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -167,7 +168,9 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
     m = scene.values["mesh"]
     rungs, all_preds = [], []
     for factor in LADDER_MESH_FACTORS:
-        fom = op if factor == 1.0 else FullOrderOperator(finer_scene(scene, factor))
+        with warnings.catch_warnings(record=True) as caught:  # a coarse rung may be
+            warnings.simplefilter("always")                 # under-resolved: say so
+            fom = op if factor == 1.0 else FullOrderOperator(finer_scene(scene, factor))
         t0 = time.perf_counter()
         preds = [fom.predict(t) for t in thetas]
         all_preds.append(preds)
@@ -177,6 +180,7 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
                       "dofs": int(fom.solid.n_unknowns),
                       "error": max(max(e.values()) for e in per),
                       "error_by_modality": {k: max(e[k] for e in per) for k in per[0]},
+                      "warnings": sorted({str(w.message)[:200] for w in caught}),
                       "time_s": (time.perf_counter() - t0) / n_theta})
     order = convergence_order(LADDER_MESH_FACTORS + (REFERENCE_FACTOR,), all_preds + [refs])
     report["ladder_convergence_order"] = order

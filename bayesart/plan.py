@@ -95,6 +95,9 @@ PLAN_SCHEMA["stability"] = {  # kind = "stability" only: the matrix of extreme c
                                  doc="relative error allowed against the finer model"),
     "sd_tolerance": Field("float", 4.0, low=0.0, low_open=True,
                           doc="estimate error allowed, in Cramér-Rao standard deviations"),
+    "measurements_snr_db": Field("float", 40.0,
+                                 doc="SNR of the missing-modality cases, dB (high enough that "
+                                     "the prior box spans more than the tolerance in sd)"),
     "seed": Field("int", 0, low=0),
 }
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",

@@ -291,7 +291,9 @@ def _case_measurements(ctx, which, row):
             "one-time": {"times": [int(np.argmax(rom.times == rom.times.max()))]}}[which]
     sub = rom.observing(**keep)
     clean, truth = ctx.clean
-    data = simulate(ctx.scene, truth, seed=ctx.st["seed"], clean=clean.subset(**keep))
+    snr = ctx.st["measurements_snr_db"]
+    data = simulate(ctx.scene, truth, seed=ctx.st["seed"], clean=clean.subset(**keep),
+                    snr_db={"displacement": snr, "velocity": snr})
     _estimate_case(ctx, sub, data, row)
 
 

@@ -21,8 +21,13 @@ def test_forward_operator_example(capsys):
 def test_quickstart_example(rom, capsys):  # `rom`: the same coarse operator, built once
     s = runpy.run_path(str(EXAMPLES / "quickstart.py"))["main"]()
     for p in ("G_s", "alpha"):
-        assert s["hdi"][p][0] < s["mean"][p] < s["hdi"][p][1]
+        lo, hi = s["hdi"][p]
+        assert lo <= s["truth"][p] <= hi  # seeded data: the truth inside the 95 % interval
         assert s["diagnostics"]["r_hat"][p] <= 1.01
+    # 60 + 60 points at 30 dB: G_s lies on a ridge with alpha, and its 95 % interval is
+    # wider than the local bound's (measured 1.8 x); a sampler stuck near the mode is not
+    lo, hi = s["hdi"]["G_s"]
+    assert hi - lo > 2 * 1.959964 * s["crlb_sd"]["G_s"]
     assert "95 % HDI" in capsys.readouterr().out
 
 
@@ -36,8 +41,9 @@ def test_crlb_vs_mse_example(rom):
 
 @pytest.mark.slow
 def test_calibration_example(rom, capsys):  # a few datasets of the coarse operator
+    # the example runs and prints what it computed; calibration itself (400 datasets) is
+    # checked by test_posterior's SBC tests, which a handful of datasets cannot be
     s = runpy.run_path(str(EXAMPLES / "calibration.py"))["main"](n_datasets=4, coarse=True)
-    assert s["parameters"] == ("G_s", "alpha")
-    assert all(sum(col) == 4 for col in zip(*s["counts"], strict=True))
-    assert all(0 <= c <= 1 for c in s["coverage"])
-    assert "90 % coverage" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    for p, c in zip(s["parameters"], s["coverage"], strict=True):
+        assert f"{p:6s} rank deciles" in out and f"90 % coverage {c:.1%}" in out

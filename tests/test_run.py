@@ -62,7 +62,8 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
     args = ["run", str(ROOT / "models" / "coronary.toml"), str(PLAN), "--out", str(tmp_path),
             *sets, "--set", "reduced.tol=1e-4", "--set", "data.source=same",
-            "--set", "sampler.walkers=16"]
+            "--set", "sampler.walkers=16", "--set", "data.snr_db_velocity=50",
+            "--set", "data.snr_db_displacement=50"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert f"report: {tmp_path / 'report.md'}" in out
@@ -70,10 +71,18 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     for key in ("truth", "estimates", "credible_intervals", "posterior_mean", "crlb",
                 "diagnostics", "timing"):
         assert key in s, key
+    lap = s["laplace"]
+    assert lap["coordinates"] == {"G_s": "identity", "alpha": "log"}, lap["message"]
     for p in ("G_s", "alpha"):
         lo, hi = s["credible_intervals"][p]["hdi95"]
-        assert lo < s["posterior_mean"][p] < hi
+        assert lo <= s["truth"][p] <= hi  # seeded data: the truth inside the 95 % interval
         assert s["diagnostics"]["r_hat"][p] <= 1.01 and s["diagnostics"]["ess_bulk"][p] >= 400
+        # at 50 dB the coarse scene's 60 + 60 points make the posterior near Gaussian (its
+        # MSE meets the Cramér-Rao bound there): the Laplace sd is the posterior's within
+        # 15 % (the sample sd's Monte-Carlo error at ess >= 400 is about 3.5 %)
+        ratio = lap["difference"][p]["sd_ratio"]
+        print(f"{p}: Laplace sd / posterior sd {ratio:.3f}")
+        assert ratio == pytest.approx(1.0, abs=0.15), p
         assert s["crlb"]["variance"][p] > 0
     assert set(s["estimates"]) == {"ls-nelder-mead", "ls-trust-region", "mle"}
     assert all(e["wall_time_s"] > 0 and e["evaluations"] > 0 for e in s["estimates"].values())

@@ -18,15 +18,20 @@ SMALL = {  # each kind of outcome, on the coarse test scene (the range checks th
     "stability.groups": ["poisson_ratio", "shear_modulus", "navier_stokes", "identifiability",
                          "snr_db", "measurements"],
     "stability.poisson_ratio": [0.4999], "stability.shear_modulus": [1e3],
-    "stability.pressure_drop": [50.0], "stability.snr_db": [15.0],
+    "stability.pressure_drop": [50.0], "stability.snr_db": [15.0, 40.0],
     "stability.noise_free": False, "reduced.tol": 1e-4,
+    # data from the inverting model: on this coarse mesh the gap to a finer one biases the
+    # 40 dB estimate by more than 4 Cramér-Rao sd (measured 4.4), which the default scene's
+    # table shows where it happens
+    "data.source": "same",
 }
 EXPECTED = {  # a-priori outcome of each case and a phrase its message must hold
     "poisson_ratio=0.4999": ("right", ""),
     "shear_modulus=1000": ("warned", "finite-strain solver"),
     "navier_stokes=50": ("right", ""),
     "identifiability=G_s = G_0": ("warned", "not identifiable"),
-    "snr_db=15": ("right", ""),
+    "snr_db=15": ("not judged", "the verdict could not fail"),  # box within 4 sd
+    "snr_db=40": ("right", ""),
     "measurements=no-velocity": ("right", ""),
     "measurements=no-displacement": ("right", ""),
     "measurements=none": ("refused", "cannot both be 0"),

@@ -226,7 +226,10 @@ def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
         free = {k: truth[k] for k in operator.parameters}
         return operator.predict(free), truth
     model_scene = finer_scene(scene) if source == "finer" else scene
-    key = model_scene.digest(extra=["noise_free", truth, "2"])
+    # the noise-free values do not depend on the SNRs: one cache entry for every SNR
+    key = model_scene.with_values({"measurements.snr_db_velocity": 0.0,
+                                   "measurements.snr_db_displacement": 0.0}
+                                  ).digest(extra=["noise_free", truth, "3"])
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
     from ..operators import FullOrderOperator
 

@@ -199,7 +199,7 @@ class FlowModel:
         load = self._load(p_in, p_out)
         update, best, stalled = np.inf, np.inf, 0
         it = 0
-        for it in range(1, max_iterations + 1):
+        for it in range(1, max_iterations + 1):  # noqa: B007 (returned)
             uk = self.u.interpolate(u)
             J = self.A + asm(_convection_jacobian, self.u, uk=uk, rho=self.density)
             residual_u = self.A @ u + self.B.T @ p + asm(_convection, self.u, uk=uk,

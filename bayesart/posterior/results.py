@@ -225,8 +225,8 @@ class Laplace:
     mode : ndarray
         The mode of the posterior density of u, in the parameters' units.
     cov : ndarray
-        Covariance of u: the inverse of the Fisher information plus the prior's
-        curvature, both in u, at the mode.
+        Covariance of u: the inverse of the Hessian of -log p(u | data) at the mode
+        (central differences, steps a twentieth of the Fisher-information sd).
     parameters : tuple of str
     transforms : tuple of str
         Each parameter's coordinate (``"identity"`` or ``"log"``).
@@ -257,9 +257,11 @@ class Laplace:
     @property
     def sd(self) -> np.ndarray:
         """Standard deviations of the parameters themselves (log-normal where u is a log)."""
-        s = self.sd_sampling
-        lognormal = self.mode * np.sqrt(np.expm1(s**2)) * np.exp(s**2 / 2)
-        return np.where(self._logs(), lognormal, s)
+        s = self.sd_sampling.copy()
+        logs = self._logs()
+        # log-normal of median exp(u): sd = exp(u) sqrt(exp(s^2) - 1) exp(s^2 / 2)
+        s[logs] = self.mode[logs] * np.sqrt(np.expm1(s[logs] ** 2)) * np.exp(s[logs] ** 2 / 2)
+        return s
 
     def compare(self, posterior: Posterior) -> dict[str, dict[str, float]]:
         """Differences to the sampled posterior, in the sampling coordinates.
@@ -282,7 +284,7 @@ class Laplace:
 
 def laplace(operator, data, priors, noise: dict[str, float] | None = None,
             start=None, coordinates: str = "prior") -> Laplace:
-    """Laplace approximation in the sampling coordinates: the mode, and the inverse curvature.
+    """Laplace approximation in the sampling coordinates: the mode, and the inverse Hessian.
 
     Parameters
     ----------
@@ -353,10 +355,21 @@ def laplace(operator, data, priors, noise: dict[str, float] | None = None,
                          f"the prior's bound in {', '.join(edge)}")
     mode = coords.natural(u[None, :])[0]
     crb = cramer_rao(operator, mode, noise)
-    # d theta / d u at the mode: the Fisher information in u is D I D
+    # d theta / d u at the mode: the Fisher information in u is D I D; its scale sets the
+    # steps of the Hessian of the log-posterior (the observed curvature, which the
+    # Laplace approximation is: with misfitting data or a skewed posterior it is not the
+    # expected one)
     D = np.array([m if t == "log" else 1.0 for m, t in zip(mode, coords.transforms,
                                                             strict=True)])
-    H = crb.information * np.outer(D, D) + np.diag(_prior_curvature(priors, coords, u))
+    H_fisher = crb.information * np.outer(D, D) + np.diag(_prior_curvature(priors, coords, u))
+    scale_u = np.sqrt(np.clip(np.diag(H_fisher), 0, None))
+    if not np.all(scale_u > 0):
+        raise ValueError("the Laplace approximation is not defined: the data carry no "
+                         f"information on a parameter at the mode ({crb.message})")
+    H = _hessian(coords, u, 0.05 / scale_u)
+    if not np.all(np.isfinite(H)):
+        raise ValueError("the Laplace approximation is not defined: the posterior mode lies "
+                         "within a twentieth of a standard deviation of the prior's bound")
     d = np.sqrt(np.clip(np.diag(H), 0, None))
     ev = np.linalg.eigvalsh(0.5 * (H + H.T) / np.outer(d, d)) if np.all(d > 0) else [0.0]
     if not ev[0] > ev[-1] / SINGULAR_COND:
@@ -366,6 +379,29 @@ def laplace(operator, data, priors, noise: dict[str, float] | None = None,
     cov = np.linalg.inv(H / np.outer(d, d)) / np.outer(d, d)
     return Laplace(mode=mode, cov=0.5 * (cov + cov.T), parameters=tuple(names),
                    transforms=coords.transforms, noise=noise)
+
+
+def _hessian(f, u: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """-d^2 f / du^2 at ``u`` by central differences with steps ``h``, in one batched call."""
+    k = len(u)
+    E = np.diag(h)
+    rows = [u]
+    for i in range(k):
+        rows += [u + E[i], u - E[i]]
+    for i in range(k):
+        for j in range(i + 1, k):
+            rows += [u + E[i] + E[j], u + E[i] - E[j], u - E[i] + E[j], u - E[i] - E[j]]
+    v = f(np.array(rows))
+    H = np.zeros((k, k))
+    for i in range(k):
+        H[i, i] = -(v[1 + 2 * i] - 2 * v[0] + v[2 + 2 * i]) / h[i] ** 2
+    n = 1 + 2 * k
+    for i in range(k):
+        for j in range(i + 1, k):
+            pp, pm, mp, mm = v[n:n + 4]
+            n += 4
+            H[i, j] = H[j, i] = -(pp - pm - mp + mm) / (4 * h[i] * h[j])
+    return H
 
 
 def _prior_curvature(priors, coords, u: np.ndarray) -> np.ndarray:
