@@ -130,3 +130,46 @@ def test_gradient_observation_is_exact_for_linear_fields(flow, scene, rng):
         fd = ((observation_matrix(flow.u, inner + e) - observation_matrix(flow.u, inner - e))
               @ sol.velocity).reshape(-1, 3) / (2 * h)
         np.testing.assert_allclose(G[:, :, b], fd, rtol=0, atol=1e-5 * np.abs(G).max())
+
+
+@pytest.mark.slow
+def test_navier_stokes_converges_at_reynolds_1000_by_continuation(scene, flow):
+    """Newton from the Stokes flow fails at this drop; continuation in the drop reaches it.
+
+    Poiseuille flow is exact for Navier-Stokes in the straight lumen. On this lumen mesh
+    (cell Reynolds number about 300) the unstabilized Galerkin flow is off it by a few
+    per cent of v_max (measured 3.4 % at Re 941), and the run warns that it is
+    under-resolved.
+    """
+    from bayesart.physics.flow import FlowResolutionWarning
+
+    dp, R, L, mu = _poiseuille(scene)
+    drop = 600.0
+    with pytest.warns(FlowResolutionWarning, match="cell Reynolds number"):
+        sol = flow.solve_navier_stokes(8000.0 + drop, 8000.0)
+    re = flow.reynolds_number(sol)
+    z = np.linspace(0.1 * L, 0.9 * L, 9)
+    r = np.linspace(0.0, 0.9 * R, 5)
+    pts = np.array([[ri, 0.0, zi] for zi in z for ri in r]).T
+    v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)
+    exact = drop / (4 * mu * L) * (R**2 - pts[0] ** 2)
+    err = np.max(np.abs(v[:, 2] - exact)) / exact.max()
+    print(f"Re {re:.0f}: {sol.iterations} Newton iterations, largest gap to Poiseuille "
+          f"{err:.2%} of v_max")
+    assert 900 < re < 1000 and err < 0.05
+    assert flow.flow_rate(sol, "outlet") == pytest.approx(-flow.flow_rate(sol, "inlet"),
+                                                          rel=1e-9)
+
+
+@pytest.mark.slow
+def test_navier_stokes_converges_in_the_stenosis_at_reynolds_500(models_dir):
+    # the drop that drives Re 500 through the unobstructed lumen (about 80 per 50 Pa)
+    sc = load_scene(models_dir / "coronary_stenosis.toml",
+                    {"blood.model": "navier-stokes", "load.axial_pressure_drop": 315.0})
+    flow = FlowModel.from_scene(sc)
+    from bayesart.physics.flow import FlowResolutionWarning
+
+    with pytest.warns(FlowResolutionWarning, match="cell Reynolds number"):  # the throat
+        sol = flow.solve_navier_stokes(8000.0 + 315.0, 8000.0)
+    q_in, q_out = -flow.flow_rate(sol, "inlet"), flow.flow_rate(sol, "outlet")
+    assert q_out == pytest.approx(q_in, rel=1e-9) and q_out > 0

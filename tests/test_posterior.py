@@ -293,8 +293,24 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
     cal = simulation_based_calibration(toy, priors, simulate, n_datasets=200, n_walkers=32,
                                        max_steps=500, check_every=500)
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
-    # 90 % intervals over 200 datasets: binomial sd 2.1 %
-    assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
+    # the exact (conjugate) 90 % intervals of the same datasets: their coverage differs from
+    # 90 % by the binomial spread of these 200 truths (sd 2.1 %), the sampler's must not
+    # differ from theirs by more than a few datasets whose truth lies near an end
+    mu, sd = np.array([1.0, 0.0]), np.array([1.5, 2.0])
+    Gu, Gv = toy.Gu.reshape(-1, 2), toy.Gv.reshape(-1, 2)
+    cov = np.linalg.inv(Gu.T @ Gu / NOISE["displacement"] + Gv.T @ Gv / NOISE["velocity"]
+                        + np.diag(1 / sd**2))
+    half = 1.644854 * np.sqrt(np.diag(cov))
+    exact = []
+    for i, truth in enumerate(cal.truths):
+        m = simulate(truth, i).measurements
+        g = (Gu.T @ m.displacement.ravel() / NOISE["displacement"]
+             + Gv.T @ m.velocity.ravel() / NOISE["velocity"] + mu / sd**2)
+        exact.append(np.abs(truth - cov @ g) <= half)
+    exact = np.mean(exact, axis=0)
+    print("coverage: sampled", cal.coverage, "exact intervals", exact)
+    assert np.all(np.abs(cal.coverage - exact) <= 0.02), (cal.coverage, exact)
+    assert np.all(np.abs(exact - 0.9) <= 0.065)  # 3 binomial sd: the truths are the prior's
 
 
 @pytest.mark.slow

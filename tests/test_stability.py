@@ -33,7 +33,8 @@ EXPECTED = {  # a-priori outcome of each case and a phrase its message must hold
     "snr_db=15": ("not judged", "the verdict could not fail"),  # box within 4 sd
     "snr_db=40": ("right", ""),
     "measurements=no-velocity": ("right", ""),
-    "measurements=no-displacement": ("right", ""),
+    # the velocity alone (60 points) cannot place the estimate outside 4 sd, even at 40 dB
+    "measurements=no-displacement": ("not judged", "could not fail"),
     "measurements=none": ("refused", "cannot both be 0"),
     "measurements=one-time": ("right", ""),
 }
