@@ -87,6 +87,7 @@ def test_every_case_is_right_or_clearly_stopped_and_a_rerun_resumes(rom, tmp_pat
                            resume=True)
 
 
+@pytest.mark.slow  # the coarse reduced operator (minutes on an empty cache)
 def test_the_misfit_ratio_is_one_with_the_right_model_and_warns_without(rom):
     from bayesart.estimation import ModelMisfitWarning, misfit_ratio, simulate
 
