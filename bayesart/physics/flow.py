@@ -219,7 +219,8 @@ class FlowModel:
         return u, p, it, update
 
     def solve_navier_stokes(self, p_in: float, p_out: float, tol: float = 1e-10,
-                            max_iterations: int = 30, max_steps: int = 40) -> FlowSolution:
+                            max_iterations: int = 30, max_steps: int = 40,
+                            max_total: int = 200) -> FlowSolution:
         """Steady Navier-Stokes by Newton's method, with continuation in the pressure drop.
 
         Newton starts from the Stokes flow. When it does not converge, the drop
@@ -230,9 +231,9 @@ class FlowModel:
         Raises
         ------
         RuntimeError
-            When Newton does not converge in ``max_iterations`` at a step, the step has
-            been halved below 1/256 of the drop, or ``max_steps`` steps did not reach
-            the drop; the message gives the Reynolds number and the last update.
+            When continuation does not reach the drop: a step halved below 1/64 of the
+            drop, ``max_steps`` steps or ``max_total`` Newton iterations in all; the message
+            gives the Reynolds number and the last update.
         """
         sol = self.solve_stokes(p_in, p_out)
         u, p, it, update = self._newton(p_in, p_out, sol.velocity, sol.pressure, tol,
@@ -242,7 +243,7 @@ class FlowModel:
             drop = p_in - p_out
             s, ds, steps = 0.0, 0.25, 0
             u, p = 0.0 * sol.velocity, sol.pressure * 0.0 + p_out
-            while s < 1.0 and steps < max_steps and ds >= 1 / 256:
+            while s < 1.0 and steps < max_steps and ds >= 1 / 64 and total < max_total:
                 steps += 1
                 t = min(1.0, s + ds)
                 if s == 0.0:  # from the Stokes flow of this drop
@@ -258,8 +259,8 @@ class FlowModel:
                     ds = min(2 * ds, 1.0)
                 else:
                     ds /= 2
-            if s < 1.0:
-                update = max(update, np.inf if not np.isfinite(update) else update)
+            if s < 1.0 and update <= tol:  # the last step converged, the drop not reached
+                update = np.inf
         if update <= tol:
             sol = FlowSolution(u, p, p_in, p_out, iterations=total)
             self.check_resolution(sol, stacklevel=3)
