@@ -246,7 +246,7 @@ def _estimate_case(ctx: _Context, rom, data, row: dict, bound: bool = True) -> N
     blind = [k for k, x in zip(rom.parameters, reach, strict=True) if x <= row["tolerance"]]
     if len(blind) == len(rom.parameters):
         row["not_judged"] = True
-        row["note"] = ("not judged: every estimate in the prior box lies within "
+        row["note"] = ("every estimate in the prior box lies within "
                        f"{row['tolerance']:g} Cramér-Rao sd of the truth (the box spans at most "
                        + ", ".join(f"{k} {x:.2g} sd" for k, x in zip(rom.parameters, reach,
                                                                     strict=True))
