@@ -138,10 +138,7 @@ def convergence_order(factors, predictions) -> dict[str, float]:
 
 def _relative_errors(pred, ref) -> float:
     """Largest relative error of the displacement and (when observed) the velocity."""
-    errs = [np.linalg.norm(pred.displacement - ref.displacement) / np.linalg.norm(ref.displacement)]
-    if ref.velocity.size:
-        errs.append(np.linalg.norm(pred.velocity - ref.velocity) / np.linalg.norm(ref.velocity))
-    return float(max(errs))
+    return max(_modality_errors(pred, ref).values())
 
 
 def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeats: int,

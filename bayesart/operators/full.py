@@ -366,17 +366,20 @@ class FullOrderOperator:
         d2w = waveform_second_derivative(self.scene, self.times)
         corr = np.zeros_like(rhs)
         vel = np.zeros((self.n_velocity, 3, p))
+        # Stokes: the flow of the wall velocity is linear and pressure-free, so the unit-load
+        # state a gives it for every time as dw_j times one response
+        a = u0[:, 0] / self._w[0]
+        viscous = self.wall_velocity_force(a)
+        rate_velocity = (self.C_v @ self.perturbation(0, np.zeros_like(a), a)).reshape(-1, 3)
         for j in range(p):
             p_in, p_out, w, dw = self.end_pressures(j)
-            a = u0[:, j] / w  # the unit-load solution
             d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
             dv, df = self.mesh_derivative(d, None, p_in, p_out, self._base.velocity[j])
-            viscous = self.wall_velocity_force(a)
             corr[:nf, j] = df + dw * viscous
             corr[:nf, p + j] = (2 * dw / w) * df + d2w[j] * viscous
             # the base flow, its change on the moved lumen, and the flow of the wall velocity
-            vel[:, :, j] = (self.C_v @ (self._base.velocity[j] + self.perturbation(
-                j, np.zeros_like(a), dw * a))).reshape(-1, 3) + dv
+            vel[:, :, j] = ((self.C_v @ self._base.velocity[j]).reshape(-1, 3) + dv
+                            + dw * rate_velocity)
         dx = solve_sparse(A, corr)
         u, _ = self._dofs(x + dx)
         # the velocity's derivative was taken about u0; the small rest u - u0 (|delta| / R of

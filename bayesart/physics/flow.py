@@ -242,7 +242,6 @@ class FlowModel:
         if not update <= tol and max_iterations > 1:  # continuation in the drop
             drop = p_in - p_out
             s, ds, steps = 0.0, 0.25, 0
-            u, p = 0.0 * sol.velocity, sol.pressure * 0.0 + p_out
             while s < 1.0 and steps < max_steps and ds >= 1 / 64 and total < max_total:
                 steps += 1
                 t = min(1.0, s + ds)
