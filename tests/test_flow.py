@@ -53,6 +53,24 @@ def test_velocity_profile_is_parabolic(scene, flow, rng):
     assert np.max(np.abs(v - exact)) < 1e-2 * exact.max()
 
 
+def test_a_tiny_drop_under_a_large_pressure_converges_to_stokes(flow):
+    """Re 0.016 under 8 kPa: the velocity is 1e-9 of the pressure's scale.
+
+    The solvers work in the gauge p - p_out (a uniform pressure drives no flow), so
+    Newton is not held above its tolerance by the roundoff of the uniform load.
+    """
+    assert np.linalg.norm((flow.B.T @ np.ones(flow.p.N) - flow.end_load["inlet"]
+                           - flow.end_load["outlet"])[flow.free]) \
+        < 1e-12 * np.linalg.norm(flow.end_load["inlet"][flow.free])
+    stokes = flow.solve_stokes(8000.01, 8000.0)
+    sol = flow.solve_navier_stokes(8000.01, 8000.0)
+    assert sol.iterations <= 3
+    np.testing.assert_allclose(sol.velocity, stokes.velocity, rtol=0,
+                               atol=1e-6 * np.abs(stokes.velocity).max())
+    np.testing.assert_allclose(sol.pressure, stokes.pressure, rtol=1e-12)
+    assert stokes.pressure.mean() == pytest.approx(8000.005, abs=0.01)  # the gauge added back
+
+
 def test_navier_stokes_reports_reynolds_and_iterations(scene, flow):
     dp = scene.values["load"]["axial_pressure_drop"]
     sol = flow.solve_navier_stokes(8000.0 + dp, 8000.0)

@@ -166,7 +166,14 @@ class FlowModel:
         return self.u.N + self.p.N
 
     def _load(self, p_in: float, p_out: float) -> np.ndarray:
-        return p_in * self.end_load["inlet"] + p_out * self.end_load["outlet"]
+        """The end-pressure load in the gauge p - p_out.
+
+        A uniform pressure drives no flow (B^T 1 equals the two end loads to
+        roundoff), so the solvers work with the pressure less p_out and add it back:
+        a tiny drop under a large uniform pressure would otherwise put the
+        velocity below the roundoff of the pressure's load.
+        """
+        return (p_in - p_out) * self.end_load["inlet"]
 
     def _solve_linear(self, A: sp.spmatrix, rhs_u: np.ndarray, rhs_p: np.ndarray,
                       wall_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +193,7 @@ class FlowModel:
     def solve_stokes(self, p_in: float, p_out: float) -> FlowSolution:
         """Stokes flow driven by the end pressures p_in, p_out (Pa)."""
         u, p = self._solve_linear(self.A, self._load(p_in, p_out), np.zeros(self.p.N))
-        return FlowSolution(u, p, p_in, p_out)
+        return FlowSolution(u, p + p_out, p_in, p_out)
 
     def _newton(self, p_in: float, p_out: float, u: np.ndarray, p: np.ndarray, tol: float,
                 max_iterations: int) -> tuple[np.ndarray, np.ndarray, int, float]:
@@ -197,6 +204,7 @@ class FlowModel:
         no steady solution nearby, not slow convergence).
         """
         load = self._load(p_in, p_out)
+        p = p - p_out  # the gauge of _load
         update, best, stalled = np.inf, np.inf, 0
         it = 0
         for it in range(1, max_iterations + 1):  # noqa: B007 (returned)
@@ -216,7 +224,7 @@ class FlowModel:
             best, stalled = (update, 0) if update < 0.5 * best else (best, stalled + 1)
             if stalled >= STALL_ITERATIONS:
                 break
-        return u, p, it, update
+        return u, p + p_out, it, update
 
     def solve_navier_stokes(self, p_in: float, p_out: float, tol: float = 1e-10,
                             max_iterations: int = 30, max_steps: int = 40,
@@ -352,7 +360,8 @@ class FlowModel:
         exerts on the blood; the blood pushes back with its negative.
         """
         r = self.A @ sol.velocity + self.B.T @ sol.pressure \
-            - self._load(sol.inlet_pressure, sol.outlet_pressure)
+            - sol.inlet_pressure * self.end_load["inlet"] \
+            - sol.outlet_pressure * self.end_load["outlet"]
         if self.scene.values["blood"]["model"] == "navier-stokes":
             r = r + asm(_convection, self.u, uk=self.u.interpolate(sol.velocity),
                         rho=self.density)
