@@ -282,8 +282,8 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     import timeit
 
     from .reduced import ReducedOperator
+    from .reduced.bound import ErrorBound
     from .reduced.offline import DEFAULT_BOX
-    from .reduced.operator import ErrorBound
 
     rom = ReducedOperator.build(scene, tol=tol)
     rng = np.random.default_rng(seed)
@@ -311,14 +311,16 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
 
     t_predict = med(lambda: rom.predict(theta), number)
     from .estimation.data import add_noise, noise_variances
+    from .likelihood import GaussianMisfit
 
     clean = rom.predict(theta)  # noisy data: a misfit near 0 would time the exact fallback
     noise = noise_variances(clean, {"displacement": 15.0, "velocity": 15.0})
     data = add_noise(clean, noise, rng)
     noise = {k: v if v > 0 else 1.0 for k, v in noise.items()}
     batch = thetas[:32] if len(thetas) >= 32 else np.resize(thetas, (32, 2))
-    t_ll = med(lambda: rom.log_likelihood_batch(batch, data, noise), 50) / len(batch)
-    t_ll1 = med(lambda: rom.log_likelihood(theta, data, noise), number)
+    misfit = GaussianMisfit(rom, data)
+    t_ll = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
+    t_ll1 = med(lambda: misfit.log_likelihood(theta[None], noise), number)
     interp = _bench_interpolated(rom, data, noise, batch, med)
     r = rom.report
     report.update({
@@ -394,5 +396,5 @@ def _bench_interpolated(rom, data, noise, batch, med) -> dict:
     if fast.interpolant is not None:  # the likelihood alone: series and Gaussian terms
         it = fast.interpolant
         out["loglik_interpolated_batched_median_s_per_theta"] = med(
-            lambda: fast._log_likelihood(it.evaluate(batch), batch), 200) / len(batch)
+            lambda: fast.log_likelihood(it.evaluate(batch), batch), 200) / len(batch)
     return out

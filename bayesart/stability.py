@@ -137,7 +137,7 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
 
 
 def _lame_error(scene: Scene, model, u: np.ndarray) -> float:
-    from .analytic import lame_layered_displacement
+    from .verification.lame import lame_layered_displacement
 
     g = scene.values["wall.shear_modulus"]
     G_wall = g["G_s"] if g["alpha"] == 0 else g["G_0"]

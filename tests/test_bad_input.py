@@ -199,7 +199,7 @@ def test_a_truncated_or_garbled_dataset_file_is_refused(tmp_path_factory, cut, j
 
 def test_data_from_other_points_or_times_are_refused_before_any_numerics(rng):
     from bayesart.estimation import estimate
-    from bayesart.estimation.linear import LinearOperator
+    from bayesart.verification.linear import LinearOperator
 
     op = LinearOperator(0.3 * rng.standard_normal((6, 3, 2, 2)),
                         0.2 * rng.standard_normal((8, 3, 2, 2)), parameters=("a", "b"),

@@ -15,8 +15,9 @@ from bayesart.estimation import (
     van_trees,
 )
 from bayesart.estimation.data import add_noise
-from bayesart.estimation.linear import LinearOperator
+from bayesart.likelihood import GaussianMisfit
 from bayesart.operators import Measurements
+from bayesart.verification.linear import LinearOperator
 
 NOISE = {"displacement": 0.04, "velocity": 0.25}
 TRUTH = np.array([2.0, -1.0])
@@ -292,6 +293,7 @@ def test_tiny_misfits_keep_their_digits(rom):
         pred = rom.predict(theta)
         direct = [float(np.sum((getattr(data, k) - getattr(pred, k)) ** 2))
                   for k in ("displacement", "velocity")]
-        np.testing.assert_allclose(rom.sum_of_squares(theta, data), direct, rtol=1e-6)
-        batch = rom.weighted_sum_of_squares_batch(theta[None], data, (2.0, 3.0))
+        misfit = GaussianMisfit(rom, data)
+        np.testing.assert_allclose(misfit.sum(theta), direct, rtol=1e-6)
+        batch = misfit.weighted(theta[None], (2.0, 3.0))
         np.testing.assert_allclose(batch, 2 * direct[0] + 3 * direct[1], rtol=1e-6)

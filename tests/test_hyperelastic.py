@@ -3,7 +3,7 @@ import pytest
 
 from bayesart import load_scene
 from bayesart.physics import SolidModel
-from bayesart.physics.hyperelastic import solve_finite_strain
+from bayesart.verification.finite_strain import solve_finite_strain
 
 
 @pytest.fixture(scope="module")

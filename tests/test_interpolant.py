@@ -8,9 +8,10 @@ from conftest import ROOT
 
 from bayesart.estimation import Dataset
 from bayesart.estimation.data import add_noise, noise_variances
+from bayesart.likelihood import GaussianMisfit
 from bayesart.plan import load_plan
 from bayesart.posterior import sample_posterior
-from bayesart.posterior.sampler import INTERPOLATION_NATS, LogPosterior
+from bayesart.posterior.density import INTERPOLATION_NATS, LogPosterior
 from bayesart.reduced.interpolant import _evaluate_numpy, interpolate_misfit
 
 pytestmark = pytest.mark.slow  # every test needs a coarse reduced operator (minutes)
@@ -35,18 +36,18 @@ def data(rom):
 def test_the_interpolant_equals_the_exact_misfit_over_the_box(rom, data, rng):
     it = interpolate_misfit(rom, data.measurements)
     T = _inside(rom, rng, 300)  # not the check points
-    exact = rom.sums_of_squares_batch(T, data.measurements)
+    exact = GaussianMisfit(rom, data.measurements).sums(T)
     rel = np.abs(it.evaluate(T) - exact) / exact
     # tol = 1e-10 of the smallest sum on the grid; its sums are within a factor ~3 of it
     assert rel.max() <= 1e-9, rel.max(axis=0)
     assert np.all(it.max_relative_error <= 1e-9) and len(it.check_points) == 256
     np.testing.assert_allclose(it.check_values,
-                               rom.sums_of_squares_batch(it.check_points, data.measurements))
+                               GaussianMisfit(rom, data.measurements).sums(it.check_points))
 
 
 def test_the_series_converges_geometrically_with_its_tolerance(rom, data, rng):
     T = _inside(rom, rng, 200)
-    exact = rom.sums_of_squares_batch(T, data.measurements)
+    exact = GaussianMisfit(rom, data.measurements).sums(T)
     errors, terms = [], []
     for tol in (1e-3, 1e-6, 1e-9):
         it = interpolate_misfit(rom, data.measurements, tol=tol)
@@ -78,7 +79,7 @@ def test_the_one_parameter_interpolant(rom_gs_1d):
     it = interpolate_misfit(rom, data.measurements)
     assert it.coefficients.shape[2] == 1 and len(it.degrees) == 1
     G = np.linspace(*rom.box["G_s"], 101)[:, None]
-    exact = rom.sums_of_squares_batch(G, data.measurements)
+    exact = GaussianMisfit(rom, data.measurements).sums(G)
     np.testing.assert_allclose(it.evaluate(G), exact, rtol=1e-9)
 
 
@@ -179,7 +180,7 @@ def test_the_check_is_conservative_for_unknown_noise_at_40_db(rom, rng):
         # the stated error bounds the error where the mass is: a ball around the truth
         X = np.array([8e6, 2.0]) * (1 + 0.01 * rng.standard_normal((200, 2)))
         if noise == "sample":
-            S = rom.sums_of_squares_batch(X, data.measurements)
+            S = GaussianMisfit(rom, data.measurements).sums(X)
             X = np.column_stack([X, np.log(S / n)])
         err = np.max(np.abs(exact(X) - fast(X)))
         print(f"{noise}: error near the mass {err:.2e} nats, stated "

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from bayesart import load_scene
-from bayesart.analytic import lame_layered_displacement
 from bayesart.measure.points import displacement_points, velocity_points
 from bayesart.operators import FullOrderOperator
 from bayesart.physics.flow import FlowModel
+from bayesart.verification.lame import lame_layered_displacement
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import pytest
 
 from bayesart import load_scene
 from bayesart.operators import FullOrderOperator
-from bayesart.operators.partitioned import partitioned_fsi
+from bayesart.verification.partitioned import partitioned_fsi
 
 THETA = {"G_s": 8e6, "alpha": 2.0}
 PEAK = 1  # t = T/2, the peak pressure; at T/4 and 3T/4 (indices 0, 2) the wall moves

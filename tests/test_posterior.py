@@ -8,7 +8,6 @@ import pytest
 
 from bayesart.estimation import Dataset
 from bayesart.estimation.data import add_noise
-from bayesart.estimation.linear import LinearOperator
 from bayesart.posterior import (
     LogNormal,
     LogUniform,
@@ -22,6 +21,7 @@ from bayesart.posterior import (
     simulation_based_calibration,
 )
 from bayesart.posterior.priors import prior_from_dict
+from bayesart.verification.linear import LinearOperator
 
 NOISE = {"displacement": 0.04, "velocity": 0.25}
 TRUTH = np.array([2.0, -1.0])
@@ -211,23 +211,42 @@ class _Killed(Exception):
 
 
 class _Dies:
-    """The toy operator, killed after a number of predictions (a SIGKILL stand-in)."""
+    """The toy operator, killed after a number of misfit evaluations (a SIGKILL stand-in)."""
 
     def __init__(self, op, after):
         self.op, self.after, self.calls = op, after, 0
-        self.parameters = op.parameters
+        self.parameters, self.times, self.box = op.parameters, op.times, op.box
+        self.displacement_points, self.velocity_points = (op.displacement_points,
+                                                          op.velocity_points)
 
     def predict(self, theta):
         return self.op.predict(theta)
 
-    def weighted_sum_of_squares_batch(self, thetas, data, weights):
-        self.calls += len(np.atleast_2d(thetas))
-        if self.calls > self.after:
-            raise _Killed
-        return self.op.weighted_sum_of_squares_batch(thetas, data, weights)
-
     def jacobian(self, theta):
         return self.op.jacobian(theta)
+
+    def project(self, data):
+        projection, dies = self.op.project(data), self
+
+        class Dying:
+            def _count(self, thetas):
+                dies.calls += len(np.atleast_2d(thetas))
+                if dies.calls > dies.after:
+                    raise _Killed
+
+            def sum(self, theta):
+                self._count(theta)
+                return projection.sum(theta)
+
+            def sums(self, thetas):
+                self._count(thetas)
+                return projection.sums(thetas)
+
+            def weighted(self, thetas, weights):
+                self._count(thetas)
+                return projection.weighted(thetas, weights)
+
+        return Dying()
 
 
 @pytest.mark.filterwarnings("ignore:the chain did not reach")
@@ -237,8 +256,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_chain(toy, rng, tmp_path):
     whole = sample_posterior(toy, data, priors, **kw)
     ck = tmp_path / "chain.h5"
     with pytest.raises(_Killed):  # dies in the fourth chunk, after three checkpoints
-        # (two batched sums per step of 8 walkers, one per modality)
-        sample_posterior(_Dies(toy, after=2 * 8 * 1500), data, priors, checkpoint=ck, **kw)
+        # (one batched misfit of 8 walkers per step)
+        sample_posterior(_Dies(toy, after=8 * 1500), data, priors, checkpoint=ck, **kw)
     resumed = sample_posterior(toy, data, priors, checkpoint=ck, **kw)
     assert resumed.run["start"] == "checkpoint" and resumed.run["iteration"] == 1200
     np.testing.assert_array_equal(resumed.chain, whole.chain)
@@ -319,7 +338,7 @@ def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
 
     from bayesart.estimation import simulate
     from bayesart.plan import load_plan
-    from bayesart.posterior.sampler import LogPosterior
+    from bayesart.posterior import LogPosterior
 
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors
     data = simulate(rom.scene, source="same", operator=rom, seed=3)

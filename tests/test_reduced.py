@@ -77,39 +77,3 @@ def test_compressible_solid_is_not_affine(models_dir):
                        {"mesh.size": 1.5, "mesh.refine_radius": 0.0, "wall.poisson_ratio": 0.45})
     with pytest.raises(ValueError, match="`poisson_ratio` = 0.5"):
         AffineSolid(SolidModel.from_scene(scene))
-
-
-@pytest.mark.slow
-def test_reduced_solid_is_pressure_free_spd_and_reproduces_its_snapshots(models_dir):
-    from skfem import asm
-
-    from bayesart.operators import FullOrderOperator
-    from bayesart.physics.solid import _divergence
-    from bayesart.reduced.solid import ReducedSolid, pod_basis
-
-    scene = load_scene(models_dir / "coronary.toml", {"mesh.size": 1.5, "mesh.refine_radius": 0.0,
-                                                      "measurements.velocity_points": 0})
-    op = FullOrderOperator(scene)
-    solid = op.solid
-    affine = AffineSolid(solid, stiffening_eim(solid, (0.2e6, 10e6), tol=1e-11))
-    train = [(G_s, a) for G_s in (4e6, 8e6, 1.4e7) for a in (0.3, 2.0, 8.0)]
-    # snapshots of what the full-order operator predicts (load stiffness included)
-    snaps = [np.hstack(op.solve_displacement({"G_s": G_s, "alpha": a}))[solid.free]
-             for G_s, a in train]
-    V, _ = pod_basis(np.hstack(snaps), tol=1e-10)
-    reduced = ReducedSolid(op, affine, V)
-    # snapshots are discretely divergence-free, so the basis is: no pressure unknowns needed
-    B = asm(_divergence, solid.spaces.u, solid.spaces.p).tocsr()[:, solid.free]
-    scale = abs(B).sum(axis=1).max() * np.abs(V).max()
-    assert np.abs(B @ V).max() < 1e-9 * scale
-    K = reduced.matrix(8e6, 2e6)
-    assert np.abs(K - K.T).max() < 1e-12 * np.abs(K).max()
-    assert np.linalg.eigvalsh(K).min() > 0
-    # Galerkin on the span of the snapshots reproduces them (to the EIM and POD tolerances)
-    G_s, a = train[4]
-    u, _ = op.solve_displacement({"G_s": G_s, "alpha": a})
-    ur = reduced.solve(G_s, a * 1e6)
-    full = np.zeros_like(u)
-    full[solid.free] = V @ ur[:, : u.shape[1]]
-    y, yr = op.C_u @ u, op.C_u @ full
-    assert np.abs(yr - y).max() < 1e-7 * np.abs(y).max()

@@ -7,6 +7,7 @@ import pytest
 from conftest import BOX, COARSE
 
 from bayesart import load_scene
+from bayesart.likelihood import GaussianMisfit
 from bayesart.reduced import ReducedOperator
 
 
@@ -45,11 +46,11 @@ def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
     nf, npr, _ = solid._n
     A = solid.system(solid.shear_modulus(G_s=6e6))
     B = A[nf:nf + npr, :nf]
-    V = rom._a["V"]
+    V = rom.arrays["V"]
     assert np.linalg.norm(B @ V) <= 1e-10 * abs(B).max() * np.linalg.norm(V)
     for G_s in BOX["G_s"]:
         for alpha in BOX["alpha"]:
-            c, _ = rom._coefficients([G_s, alpha])
+            c, _ = rom.coefficients([G_s, alpha])
             Ar = rom.A_base + np.tensordot(c, rom.A_terms, 1)
             assert np.allclose(Ar, Ar.T, rtol=0, atol=1e-14 * np.abs(Ar).max())
             assert np.linalg.eigvalsh(Ar).min() > 0
@@ -57,26 +58,27 @@ def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
 
 @pytest.mark.slow
 def test_numba_kernels_equal_numpy(rom, rng):
-    twin = ReducedOperator(rom.scene, rom.parameters, rom._a, backend="numpy")
+    twin = ReducedOperator(rom.scene, rom.parameters, rom.arrays, backend="numpy")
     thetas = _random_theta(rng, 8)
     for theta in thetas:
         fast, plain = rom.states(theta), twin.states(theta)
         # each state to round-off of its norm (Cholesky sums in another order)
         assert np.all(np.linalg.norm(fast - plain, axis=0) <= 1e-12 * np.linalg.norm(plain, axis=0))
-        np.testing.assert_allclose(rom._coefficients(theta)[0], twin._coefficients(theta)[0],
+        np.testing.assert_allclose(rom.coefficients(theta)[0], twin.coefficients(theta)[0],
                                    rtol=1e-13, atol=1e-13 * rom.G_0)
-        for a, b in zip(rom._outputs(plain), twin._outputs(plain), strict=True):
+        for a, b in zip(rom.outputs(plain), twin.outputs(plain), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
         fused, reference = rom.predict(theta), twin.predict(theta)  # one numba call vs NumPy
         for k in ("displacement", "velocity"):
             a, b = getattr(fused, k), getattr(reference, k)
             assert np.linalg.norm(a - b) <= 1e-12 * np.linalg.norm(b), k
-    np.testing.assert_allclose(rom._coefficients_batch(thetas), twin._coefficients_batch(thetas),
+    np.testing.assert_allclose(rom.coefficients_batch(thetas), twin.coefficients_batch(thetas),
                                rtol=1e-13, atol=1e-13 * rom.G_0)
     data = rom.predict([9e6, 1.0])
     noise = {"displacement": (1e-7) ** 2, "velocity": 1e-6}
-    np.testing.assert_allclose(rom.log_likelihood_batch(thetas, data, noise),
-                               twin.log_likelihood_batch(thetas, data, noise), rtol=1e-11)
+    np.testing.assert_allclose(GaussianMisfit(rom, data).log_likelihood(thetas, noise),
+                               GaussianMisfit(twin, data).log_likelihood(thetas, noise),
+                               rtol=1e-11)
 
 
 @pytest.mark.slow
@@ -84,14 +86,14 @@ def test_compressed_output_maps_and_their_truncation(rom, rng):
     """(Q U_k)(U_k^T R) Y against the full map M Y (Cu with Y = Z d; the stacked velocity map
     with Y = W): the difference is the truncation ||(I - U_k U_k^T) R Y|| (Q orthonormal), at
     most OUTPUT_TOL of ||M Y|| at the training points."""
-    from bayesart.reduced.operator import OUTPUT_TOL
+    from bayesart.reduced.kernels import OUTPUT_TOL
 
-    maps = rom._output_maps()
-    full = [(rom.Cu, lambda Z: Z @ rom._disp_coef, 0.0),
-            (rom._M_stack, rom._stacked_states, rom._v0w)]
-    thetas = [(t, True) for t in rom._a["training_theta"][::37]] + \
+    maps = [(m.R, m.U) for m in rom.output_maps()]
+    full = [(rom.Cu, lambda Z: Z @ rom.disp_coef, 0.0),
+            (rom._M_stack, rom.stacked_states, rom._v0w)]
+    thetas = [(t, True) for t in rom.arrays["training_theta"][::37]] + \
         [(t, False) for t in _random_theta(rng, 6)]
-    for which, ((_, _, R, Uk), (M, inputs, offset)) in enumerate(zip(maps, full, strict=True)):
+    for which, ((R, Uk), (M, inputs, offset)) in enumerate(zip(maps, full, strict=True)):
         k = Uk.shape[1]
         assert 0 < k <= R.shape[0], which
         np.testing.assert_allclose(Uk.T @ Uk, np.eye(k), atol=1e-12)
@@ -99,7 +101,7 @@ def test_compressed_output_maps_and_their_truncation(rom, rng):
             Z = rom.states(theta)
             Y = inputs(Z)
             exact = offset + M @ Y
-            compressed = rom._outputs(Z)[which]
+            compressed = rom.outputs(Z)[which]
             RY = R @ Y
             truncation = np.linalg.norm(RY - Uk @ (Uk.T @ RY))
             assert np.linalg.norm(compressed - exact) == pytest.approx(
@@ -130,15 +132,18 @@ def test_projected_likelihood_equals_the_direct_sum(rom, rng):
                        truth.displacement + 2e-7 * rng.standard_normal(truth.displacement.shape),
                        truth.velocity + 1e-4 * rng.standard_normal(truth.velocity.shape),
                        truth.displacement_points, truth.velocity_points)
+    misfit = GaussianMisfit(rom, data)
     for theta in ([1.1e7, 0.7], [5e6, 4.0]):
-        r = rom.residual(theta, data)
+        r = misfit.residual(theta)
         nu = data.displacement.size
         direct = -0.5 * (np.sum(r[:nu] ** 2) / noise["displacement"]
                          + np.sum(r[nu:] ** 2) / noise["velocity"]
                          + nu * np.log(2 * np.pi * noise["displacement"])
                          + (r.size - nu) * np.log(2 * np.pi * noise["velocity"]))
-        assert rom.log_likelihood(theta, data, noise) == pytest.approx(direct, rel=1e-9)
-        assert rom.log_likelihood_batch([theta], data, noise)[0] == pytest.approx(direct, rel=1e-9)
+        assert misfit.log_likelihood([theta], noise)[0] == pytest.approx(direct, rel=1e-9)
+        su, sv = misfit.sum(theta)
+        assert su == pytest.approx(np.sum(r[:nu] ** 2), rel=1e-9)
+        assert sv == pytest.approx(np.sum(r[nu:] ** 2), rel=1e-9)
 
 
 @pytest.mark.slow

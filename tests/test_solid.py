@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from bayesart import load_scene
-from bayesart.analytic import lame_layered_displacement
 from bayesart.physics import SolidModel, solve_solid
 from bayesart.physics.assembly import refill_numba, refill_numpy
+from bayesart.verification.lame import lame_layered_displacement
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import pytest
 from conftest import COARSE
 
 from bayesart import load_scene
+from bayesart.likelihood import GaussianMisfit
 from bayesart.plan import load_plan
 from bayesart.study import TIMING_COLUMNS, read_table, run_study
 
@@ -116,8 +117,8 @@ def test_subsets_of_points_predict_the_same_values(rom, rng):
     np.testing.assert_allclose(Jv, Wv[dv], rtol=1e-10, atol=1e-12 * np.abs(Wv).max())
     # the projected likelihood of the subset equals the direct sum over its entries
     noisy = whole.subset(du, dv)
-    ss = sub.sums_of_squares_batch(np.array([[9e6, 1.0]]), noisy)[0]
-    direct = sub._direct_sums([9e6, 1.0], noisy)
+    ss = GaussianMisfit(sub, noisy).sums(np.array([[9e6, 1.0]]))[0]
+    direct = sub.project(noisy).direct([9e6, 1.0])
     np.testing.assert_allclose(ss, direct, rtol=1e-8)
     with pytest.raises(ValueError, match=r"`velocity` indices must lie in \[0, 59\]"):
         rom.observing(velocity=[0, 60])
@@ -134,8 +135,8 @@ def test_one_time_instant_predicts_that_column(rom):
         np.testing.assert_allclose(part.displacement, whole.displacement[..., keep], rtol=1e-12)
         np.testing.assert_allclose(part.velocity, whole.velocity[..., keep], rtol=1e-12)
         cut = whole.subset(times=keep)
-        ss = sub.sums_of_squares_batch(np.array([[9e6, 1.0]]), cut)[0]
-        np.testing.assert_allclose(ss, sub._direct_sums([9e6, 1.0], cut), rtol=1e-8)
+        ss = GaussianMisfit(sub, cut).sums(np.array([[9e6, 1.0]]))[0]
+        np.testing.assert_allclose(ss, sub.project(cut).direct([9e6, 1.0]), rtol=1e-8)
         # the bound's absolute size on fewer columns is at most that on all of them
         kept = sub.error_bound(theta).displacement * np.linalg.norm(part.displacement)
         whole_bound = rom.error_bound(theta).displacement * np.linalg.norm(whole.displacement)

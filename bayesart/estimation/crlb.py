@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..operators.protocol import ForwardOperator, HasJacobian
 from .data import MODALITIES
 
 __all__ = ["CramerRao", "cramer_rao", "fisher_information", "van_trees"]
@@ -82,8 +83,8 @@ class CramerRao:
         return None if self.crlb is None else np.sqrt(np.diag(self.crlb))
 
 
-def _jacobians(operator, theta: np.ndarray, step: float | None):
-    if step is None and hasattr(operator, "jacobian"):
+def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None):
+    if step is None and isinstance(operator, HasJacobian):
         Ju, Jv = operator.jacobian(theta)
         k = Ju.shape[-1]
         return Ju.reshape(-1, k), Jv.reshape(-1, k)
@@ -100,7 +101,8 @@ def _jacobians(operator, theta: np.ndarray, step: float | None):
     return np.column_stack(cols_u), np.column_stack(cols_v)
 
 
-def fisher_information(operator, theta, noise: Mapping[str, float], step: float | None = None
+def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, float],
+                       step: float | None = None
                        ) -> dict[str, np.ndarray]:
     """Fisher information of each modality at ``theta`` (``"displacement"``, ``"velocity"``).
 
@@ -160,13 +162,13 @@ def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
                      relative_crlb=relative)
 
 
-def cramer_rao(operator, theta, noise: Mapping[str, float], step: float | None = None
+def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float], step: float | None = None
                ) -> CramerRao:
     """Cramér-Rao bound of the free parameters of ``operator`` at ``theta``.
 
     Parameters
     ----------
-    operator : forward operator
+    operator : ForwardOperator
     theta : array_like or mapping
         Free parameter values, in the order of ``operator.parameters``.
     noise : mapping
@@ -182,7 +184,8 @@ def cramer_rao(operator, theta, noise: Mapping[str, float], step: float | None =
     return _bounds(theta, operator.parameters, fisher_information(operator, theta, noise, step))
 
 
-def van_trees(operator, noise: Mapping[str, float], priors, draws: np.ndarray) -> CramerRao:
+def van_trees(operator: ForwardOperator, noise: Mapping[str, float], priors,
+              draws: np.ndarray) -> CramerRao:
     """Bayesian (Van Trees) bound: (E_prior[I(theta)] + I_prior)^-1.
 
     Parameters
@@ -220,7 +223,7 @@ def van_trees(operator, noise: Mapping[str, float], priors, draws: np.ndarray) -
     return _bounds(draws.mean(axis=0), operator.parameters, parts)
 
 
-def _as_array(operator, theta) -> np.ndarray:
+def _as_array(operator: ForwardOperator, theta) -> np.ndarray:
     if isinstance(theta, Mapping):
         missing = [p for p in operator.parameters if p not in theta]
         if missing:

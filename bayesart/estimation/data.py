@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import build_lock, cache_dir, load_npz, save_npz
-from ..operators.full import PARAMETERS, parse_theta
 from ..operators.measurements import Measurements
+from ..operators.protocol import PARAMETERS, parse_theta
 from ..scene import Scene
 
 __all__ = ["SOURCES", "Dataset", "add_noise", "noise_free", "noise_variances", "simulate"]
@@ -218,7 +218,8 @@ def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
     """
     if source not in SOURCES:
         raise ValueError(f"`source` must be one of {SOURCES}, but got {source!r}")
-    truth = parse_theta({} if theta is None else theta, PARAMETERS, scene)
+    truth = parse_theta({} if theta is None else theta, PARAMETERS,
+                        scene.values["wall.shear_modulus"])
     if operator is not None:
         if source != "same":
             raise ValueError("an `operator` gives data of the model that inverts: pass "
@@ -287,7 +288,8 @@ def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "fine
     if clean is None:
         clean, truth = noise_free(scene, theta, source, operator)
     else:
-        truth = parse_theta({} if theta is None else theta, PARAMETERS, scene)
+        truth = parse_theta({} if theta is None else theta, PARAMETERS,
+                        scene.values["wall.shear_modulus"])
     noise = noise_variances(clean, snr)
     data = add_noise(clean, noise, np.random.default_rng(seed))
     return Dataset(data, noise, truth, snr, "operator" if operator is not None else source,

@@ -1,9 +1,10 @@
 r"""Classical estimators of the wall parameters: weighted least squares and maximum likelihood.
 
-All work on any forward operator with ``parameters`` and ``predict(theta)``;
-they use ``jacobian(theta)`` when the operator has one (the reduced operator)
-and the reduced operator's O(r^2) misfit (``weighted_sum_of_squares_batch``)
-for the start-point grid search and Nelder-Mead.
+All work on any :class:`~bayesart.operators.protocol.ForwardOperator`, through
+its :class:`~bayesart.likelihood.GaussianMisfit`; they use the Jacobian when the
+operator has one (:class:`~bayesart.operators.protocol.HasJacobian`, the reduced
+operator), and a projected operator's O(r^2) misfit makes the start-point grid
+search and Nelder-Mead cheap.
 
 Weighted least squares minimizes (thesis eq. 4.38)
 
@@ -30,7 +31,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize as so
 
+from ..likelihood import GaussianMisfit
 from ..operators.measurements import Measurements
+from ..operators.protocol import ForwardOperator, HasBox, HasJacobian
 from .data import MODALITIES, Dataset
 
 __all__ = ["METHODS", "Estimate", "estimate", "grid_start"]
@@ -82,87 +85,9 @@ class Estimate:
         return dict(zip(self.parameters, self.x.tolist(), strict=True))
 
 
-def check_matches(operator, data: Measurements) -> None:
-    """Refuse data whose points or times are not the operator's (before any numerics).
-
-    Raises
-    ------
-    ValueError
-        Naming the array that differs, with both shapes (or the largest gap).
-    """
-    def rows(points) -> np.ndarray:  # operators hold points as (3, n), data as (n, 3)
-        x = np.asarray(points, dtype=float)
-        return x.T if x.ndim == 2 and x.shape[0] == 3 else x.reshape(-1, 3)
-
-    pairs = []
-    for name in ("times", "displacement_points", "velocity_points"):
-        mine = getattr(operator, name, None)
-        if mine is None:  # an operator that does not say (a toy): nothing to check
-            continue
-        theirs = np.asarray(getattr(data, name), dtype=float)
-        pairs.append((name, np.asarray(mine, dtype=float) if name == "times" else rows(mine),
-                      theirs if name == "times" else theirs.reshape(-1, 3)))
-    for name, mine, theirs in pairs:
-        if mine.shape != theirs.shape:
-            raise ValueError(f"the data's `{name}` have shape {theirs.shape}, the operator's "
-                             f"{mine.shape}: build the operator for the data's points and times "
-                             "(`measurements.*_points_file`), or subset it (`observing`)")
-        scale = max(float(np.max(np.abs(mine))) if mine.size else 0.0, 1e-300)
-        gap = float(np.max(np.abs(mine - theirs))) if mine.size else 0.0
-        if not gap <= 1e-9 * scale:
-            raise ValueError(f"the data's `{name}` differ from the operator's (largest gap "
-                             f"{gap:.3g}, {gap / scale:.2g} of their size): build the operator "
-                             "for the data's points and times, or subset it (`observing`)")
-
-
-class _Problem:
-    """Residuals, weighted misfits and Jacobians of one operator and one dataset."""
-
-    def __init__(self, operator, data: Measurements):
-        check_matches(operator, data)
-        self.op = operator
-        self.data = data
-        self.yu = np.asarray(data.displacement, dtype=float).ravel()
-        self.yv = np.asarray(data.velocity, dtype=float).ravel()
-        self.n = {"displacement": self.yu.size, "velocity": self.yv.size}
-        self.evaluations = 0
-        self._fast = hasattr(operator, "weighted_sum_of_squares_batch")
-
-    def split(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        self.evaluations += 1
-        pred = self.op.predict(np.asarray(theta, dtype=float))
-        return self.yu - pred.displacement.ravel(), self.yv - pred.velocity.ravel()
-
-    def sums(self, theta) -> tuple[float, float]:
-        """||y_u - a_u||^2, ||y_v - a_v||^2."""
-        if hasattr(self.op, "sum_of_squares"):
-            self.evaluations += 1
-            return self.op.sum_of_squares(np.asarray(theta, dtype=float), self.data)
-        ru, rv = self.split(theta)
-        return float(ru @ ru), float(rv @ rv)
-
-    def cost_batch(self, T: np.ndarray, wu: float, wv: float) -> np.ndarray:
-        if self._fast:
-            self.evaluations += len(T)
-            return self.op.weighted_sum_of_squares_batch(T, self.data, (wu, wv))
-        out = []
-        for t in T:
-            su, sv = self.sums(t)
-            out.append(wu * su + wv * sv)
-        return np.array(out)
-
-    def jacobian(self, theta) -> np.ndarray | None:
-        """Derivatives of the prediction in theta, all entries (displacements first), shape (N, k)."""
-        if not hasattr(self.op, "jacobian"):
-            return None
-        Ju, Jv = self.op.jacobian(np.asarray(theta, dtype=float))
-        k = Ju.shape[-1]
-        return np.vstack([Ju.reshape(-1, k), Jv.reshape(-1, k)])
-
-
-def _box_of(operator, box) -> np.ndarray:
-    if box is None:
-        box = getattr(operator, "box", None)
+def _box_of(operator: ForwardOperator, box) -> np.ndarray:
+    if box is None and isinstance(operator, HasBox):
+        box = operator.box
     if box is None:
         raise ValueError("`box` (bounds of each free parameter) is needed: this operator "
                          "has none")
@@ -177,8 +102,8 @@ def _box_of(operator, box) -> np.ndarray:
     return np.array(out)
 
 
-def grid_start(operator, data: Measurements, weights: tuple[float, float], box=None,
-               n: int = 9, problem: _Problem | None = None) -> np.ndarray:
+def grid_start(operator: ForwardOperator, data: Measurements, weights: tuple[float, float],
+               box=None, n: int = 9, misfit: GaussianMisfit | None = None) -> np.ndarray:
     """The best point of an ``n``-per-parameter grid over ``box`` for the weighted misfit.
 
     G_s is spaced linearly, alpha geometrically. With the reduced operator
@@ -188,8 +113,7 @@ def grid_start(operator, data: Measurements, weights: tuple[float, float], box=N
     axes = [np.geomspace(lo, hi, n) if k == "alpha" and lo > 0 else np.linspace(lo, hi, n)
             for k, (lo, hi) in zip(operator.parameters, b, strict=True)]
     T = np.column_stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")])
-    prob = problem or _Problem(operator, data)
-    cost = prob.cost_batch(T, *weights)
+    cost = (misfit or GaussianMisfit(operator, data)).weighted(T, weights)
     return T[int(np.argmin(cost))]
 
 
@@ -215,16 +139,16 @@ def _weights(data: Dataset, weights) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def estimate(operator, data: Dataset | Measurements, method: str = "mle", x0=None,
+def estimate(operator: ForwardOperator, data: Dataset | Measurements, method: str = "mle", x0=None,
              weights: tuple[float, float] | None = None, box: Mapping | None = None,
              grid: int = 9, xtol: float = 1e-10, max_evaluations: int = 2000) -> Estimate:
     """Estimate the free parameters of ``operator`` from ``data``.
 
     Parameters
     ----------
-    operator : forward operator
-        ``parameters``, ``predict(theta)``; ``jacobian(theta)`` for the
-        trust-region method and MLE (the reduced operator has all).
+    operator : ForwardOperator
+        With a Jacobian (:class:`~bayesart.operators.protocol.HasJacobian`) for the
+        trust-region method and MLE (the reduced operator has one).
     data : Dataset or Measurements
     method : {"ls-nelder-mead", "ls-trust-region", "mle"}
     x0 : array_like, optional
@@ -257,11 +181,11 @@ def estimate(operator, data: Dataset | Measurements, method: str = "mle", x0=Non
     w = _weights(dataset, weights)
     b = _box_of(operator, box)
     k = len(operator.parameters)
-    prob = _Problem(operator, dataset.measurements)
+    prob = GaussianMisfit(operator, dataset.measurements)
     start = time.perf_counter()
     if x0 is None:
         x0 = grid_start(operator, dataset.measurements, w, box=dict(zip(
-            operator.parameters, b.tolist(), strict=True)), n=grid, problem=prob)
+            operator.parameters, b.tolist(), strict=True)), n=grid, misfit=prob)
     x0 = np.asarray(x0, dtype=float).ravel()
     if x0.shape != (k,) or not np.all(np.isfinite(x0)):
         raise ValueError(f"`x0` must hold {k} finite values {operator.parameters}, but got {x0}")
@@ -295,11 +219,11 @@ NM_XATOL = 1e-8  # ~sqrt(machine epsilon), in units of the box
 NM_FATOL = 1e-11  # of the cost at the start
 
 
-def _nelder_mead(prob, x0, w, b, scale, xtol, budget):
+def _nelder_mead(prob: GaussianMisfit, x0, w, b, scale, xtol, budget):
     lo = b[:, 0]
 
     def f(s):
-        return float(prob.cost_batch(np.atleast_2d(lo + s * scale), *w)[0])
+        return float(prob.weighted(np.atleast_2d(lo + s * scale), w)[0])
 
     s0 = (x0 - lo) / scale
     f0 = f(s0)
@@ -315,11 +239,11 @@ def _nelder_mead(prob, x0, w, b, scale, xtol, budget):
     return x, bool(res.success), str(res.message), float(res.fun * (f0 if f0 > 0 else 1.0))
 
 
-def _trust_region(prob, x0, w, b, scale, xtol, budget):
+def _trust_region(prob: GaussianMisfit, x0, w, b, scale, xtol, budget):
     su, sv = math.sqrt(w[0]), math.sqrt(w[1])
 
     def residual(x):
-        ru, rv = prob.split(x)
+        ru, rv = prob.residuals(x)
         return np.concatenate([su * ru, sv * rv])
 
     def jac(x):
@@ -329,7 +253,7 @@ def _trust_region(prob, x0, w, b, scale, xtol, budget):
         nu = prob.n["displacement"]
         return -np.vstack([su * J[:nu], sv * J[nu:]])
 
-    if not hasattr(prob.op, "jacobian"):
+    if not isinstance(prob.operator, HasJacobian):
         raise ValueError("methods 'ls-trust-region' and 'mle' need an operator with `jacobian`")
     res = so.least_squares(residual, x0, jac=jac, bounds=(b[:, 0], b[:, 1]), method="trf",
                            x_scale=scale, xtol=xtol, ftol=1e-15, gtol=1e-15,
@@ -338,7 +262,7 @@ def _trust_region(prob, x0, w, b, scale, xtol, budget):
     return res.x, ok, str(res.message), float(2 * res.cost)
 
 
-def _mle(prob, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
+def _mle(prob: GaussianMisfit, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
     """Least squares re-weighted by N / SS of each modality until the weights settle."""
     n = prob.n
     x = x0
@@ -346,7 +270,7 @@ def _mle(prob, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
     active = [k for k in MODALITIES if n[k] > 0]
     for _ in range(max_rounds):
         x, ok_ls, msg, _ = _trust_region(prob, x, w, b, scale, xtol, budget)
-        su, sv = prob.sums(x)
+        su, sv = prob.sum(x)
         ss = {"displacement": su, "velocity": sv}
         if any(ss[k] <= 0 for k in active):
             msg = "a modality fits exactly (zero residual): its variance estimate is 0"
@@ -361,7 +285,7 @@ def _mle(prob, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
             break
     else:
         msg = f"weights did not settle in {max_rounds} rounds"
-    su, sv = prob.sums(x)
+    su, sv = prob.sum(x)
     noise = {"displacement": su / n["displacement"] if n["displacement"] else math.nan,
              "velocity": sv / n["velocity"] if n["velocity"] else math.nan}
     cost = sum(n[k] * math.log(s) for k, s in zip(MODALITIES, (su, sv), strict=True)
@@ -369,7 +293,7 @@ def _mle(prob, x0, w, b, scale, xtol, budget, max_rounds: int = 50):
     return x, ok, msg, float(cost), noise
 
 
-def _covariance(prob, x, noise) -> np.ndarray | None:
+def _covariance(prob: GaussianMisfit, x, noise) -> np.ndarray | None:
     J = prob.jacobian(x)
     if J is None:
         return None

@@ -6,7 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..likelihood import MODALITIES, GaussianMisfit
 from ..operators.measurements import Measurements
+from ..operators.protocol import ForwardOperator
 
 __all__ = ["ModelMisfitWarning", "Performance", "goodness_of_fit", "misfit_ratio", "performance"]
 
@@ -85,7 +87,7 @@ class ModelMisfitWarning(UserWarning):
     """The fit leaves residuals well above the noise: the model's own error dominates."""
 
 
-def misfit_ratio(operator, dataset, theta, warn: bool = True, sigmas: float = 5.0
+def misfit_ratio(operator: ForwardOperator, dataset, theta, warn: bool = True, sigmas: float = 5.0
                  ) -> dict[str, float]:
     """Residual mean square over the noise variance, per modality, at ``theta``.
 
@@ -96,7 +98,7 @@ def misfit_ratio(operator, dataset, theta, warn: bool = True, sigmas: float = 5.
 
     Parameters
     ----------
-    operator : forward operator
+    operator : ForwardOperator
     dataset : Dataset
         Its ``noise`` holds the variances (modalities with 0, nan or no entries
         are left out).
@@ -113,13 +115,7 @@ def misfit_ratio(operator, dataset, theta, warn: bool = True, sigmas: float = 5.
     import warnings
 
     m = dataset.measurements
-    if hasattr(operator, "sum_of_squares"):
-        ss = dict(zip(("displacement", "velocity"), operator.sum_of_squares(theta, m),
-                      strict=True))
-    else:
-        pred = operator.predict(theta)
-        ss = {k: float(np.sum((getattr(m, k) - getattr(pred, k)) ** 2))
-              for k in ("displacement", "velocity")}
+    ss = dict(zip(MODALITIES, GaussianMisfit(operator, m).sum(theta), strict=True))
     out = {}
     for k, s in ss.items():
         n = getattr(m, k).size

@@ -21,7 +21,7 @@ and outlet pressures).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,10 +38,10 @@ from ..physics.flow import FlowModel, _convection_jacobian
 from ..physics.solid import SolidModel
 from ..scene import Scene
 from .measurements import Measurements
+from .protocol import PARAMETERS, parse_theta
 
-__all__ = ["FullOrderOperator", "PARAMETERS", "parse_theta"]
+__all__ = ["FullOrderOperator", "PARAMETERS"]
 
-PARAMETERS = ("G_s", "alpha")
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
 MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
 
@@ -116,6 +116,7 @@ class FullOrderOperator:
         self.scene = scene
         self.parameters = tuple(parameters)
         self.times = scene.times
+        self._wall_probe = None  # built on first use
         m = scene.values["measurements"]
         observes_velocity = m["velocity_points_file"] is not None or m["velocity_points"] > 0
         self.displacement_points = displacement_points(scene)
@@ -153,7 +154,7 @@ class FullOrderOperator:
 
     def _wall_pressure_stiffness(self, pressure: np.ndarray):
         """Load stiffness of the base-flow pressure field acting on the moving wall."""
-        if not hasattr(self, "_wall_probe"):
+        if self._wall_probe is None:
             fb = self.solid.lumen_facet_basis()
             x = fb.global_coordinates()
             xq = np.asarray(x).reshape(3, -1)
@@ -218,7 +219,7 @@ class FullOrderOperator:
         return amp * w, (amp - drop) * w, w, self._dw[j]
 
     def _theta(self, theta) -> dict[str, float]:
-        return parse_theta(theta, self.parameters, self.scene)
+        return parse_theta(theta, self.parameters, self.scene.values["wall.shear_modulus"])
 
     def shear_modulus(self, theta) -> np.ndarray:
         """G at the solid's quadrature points for ``theta``."""
@@ -422,30 +423,4 @@ def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
     from skfem import asm
 
     return asm(_convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
-
-
-def parse_theta(theta, parameters: tuple[str, ...], scene: Scene) -> dict[str, float]:
-    """``{"G_s": Pa, "alpha": per length_unit^2}`` from a mapping or an array of the free values.
-
-    The parameters that are not free keep the scene's values. Raises
-    ``ValueError`` naming the parameter for a wrong shape, name or value.
-    """
-    if isinstance(theta, Mapping):
-        values = {k: float(theta[k]) for k in theta}
-        extra = sorted(set(values) - set(parameters))
-        if extra:
-            raise ValueError(f"`theta` has {extra[0]!r}, which is not a free parameter "
-                             f"(free: {parameters})")
-    else:
-        arr = np.atleast_1d(np.asarray(theta, dtype=float))
-        if arr.shape != (len(parameters),):
-            raise ValueError(f"`theta` must hold {len(parameters)} values "
-                             f"{parameters}, but got shape {arr.shape}")
-        values = dict(zip(parameters, arr.tolist(), strict=True))
-    for k, v in values.items():
-        if not np.isfinite(v) or (k == "G_s" and v <= 0) or (k == "alpha" and v < 0):
-            allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
-            raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but got {v}")
-    g = scene.values["wall.shear_modulus"]
-    return {"G_s": values.get("G_s", g["G_s"]), "alpha": values.get("alpha", g["alpha"])}
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Measurements"]
+__all__ = ["Measurements", "point_indices", "time_indices"]
 
 
 @dataclass(frozen=True)
@@ -47,15 +47,15 @@ class Measurements:
         times : array_like of int, optional
             Indices of the time instants kept (all when None; at least one).
         """
-        du = _indices(displacement, len(self.displacement_points), "displacement")
-        dv = _indices(velocity, len(self.velocity_points), "velocity")
-        dt = _time_indices(times, len(self.times))
+        du = point_indices(displacement, len(self.displacement_points), "displacement")
+        dv = point_indices(velocity, len(self.velocity_points), "velocity")
+        dt = time_indices(times, len(self.times))
         return Measurements(self.times[dt], self.displacement[du][..., dt],
                             self.velocity[dv][..., dt], self.displacement_points[du],
                             self.velocity_points[dv])
 
 
-def _indices(idx, n: int, what: str) -> np.ndarray:
+def point_indices(idx, n: int, what: str) -> np.ndarray:
     """Checked point indices (all n when ``idx`` is None)."""
     if idx is None:
         return np.arange(n)
@@ -68,9 +68,9 @@ def _indices(idx, n: int, what: str) -> np.ndarray:
     return out.astype(np.int64)
 
 
-def _time_indices(idx, n: int) -> np.ndarray:
+def time_indices(idx, n: int) -> np.ndarray:
     """Checked time indices: all n when ``idx`` is None, never none."""
-    out = _indices(idx, n, "times")
+    out = point_indices(idx, n, "times")
     if out.size == 0:
         raise ValueError("`times` must keep at least one time instant, but got none")
     return out

@@ -41,7 +41,7 @@ def check_small_strain(strain: float, limit: float = SMALL_STRAIN_LIMIT,
             f"the wall strain reaches {strain:.3g} at the peak pressure, beyond the "
             f"{limit:g} up to which the small-strain (linear) model holds: the linear model "
             "is out of its range here; use the finite-strain solver "
-            "`bayesart.physics.hyperelastic.solve_finite_strain`",
+            "`bayesart.verification.finite_strain.solve_finite_strain`",
             SmallStrainWarning, stacklevel=stacklevel + 1)
         return False
     return True

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimation.data import Dataset
+from .density import LogPosterior
 from .priors import Priors
-from .sampler import LogPosterior
 
 __all__ = ["GridPosterior", "grid_posterior"]
 

@@ -1,22 +1,10 @@
 r"""Posterior sampling with emcee: vectorized likelihood, checkpoints, autocorrelation stopping.
 
-The log-posterior of all walkers is one call of the operator's batched
-likelihood (emcee ``vectorize=True``). Three treatments of the noise:
-
-- ``"known"``: the variances of the dataset;
-- ``"marginal"``: each variance integrated out under the Jeffreys prior
-  p(sigma^2) ~ 1/sigma^2, which leaves the Student-type marginal likelihood
-  -N/2 log ||y - a(theta)||^2 per modality;
-- ``"sample"``: log sigma_u^2 and log sigma_v^2 sampled with the parameters,
-  flat in the log (the same Jeffreys prior), named ``log_var_displacement``
-  and ``log_var_velocity``.
-
-With ``likelihood = "interpolated"`` the misfit of the reduced operator is replaced,
-inside the operator's box, by its Chebyshev interpolant for this dataset
-(:func:`~bayesart.reduced.interpolant.interpolate_misfit`); it is used only when its
-error at random check points is below ``INTERPOLATION_NATS`` in log-likelihood,
-otherwise the run warns and evaluates the misfit exactly. Outside the box the misfit is
-always exact.
+The log-posterior of all walkers is one call of the batched
+:class:`~bayesart.posterior.density.LogPosterior` (emcee ``vectorize=True``), with
+one of three treatments of the noise (:mod:`bayesart.likelihood.noise`): ``"known"``,
+``"marginal"`` (integrated out under the Jeffreys prior) or ``"sample"`` (the
+log-variances sampled with the parameters), and the exact or the interpolated misfit.
 
 A run goes in chunks of ``check_every`` steps. After each chunk the chain is
 written to the checkpoint (HDF5, through a temporary file and a rename, so a
@@ -51,237 +39,14 @@ from pathlib import Path
 import emcee
 import numpy as np
 
-from ..estimation.data import MODALITIES, Dataset
+from ..estimation import cramer_rao, estimate
+from ..estimation.data import Dataset
+from ..operators.protocol import ForwardOperator, HasJacobian
+from .density import COORDINATES, LogPosterior, SamplingCoordinates, check_likelihood
 from .priors import Priors
 from .results import ESS_MIN, RHAT_MAX, Posterior
 
-__all__ = ["COORDINATES", "NOISE_MODES", "LogPosterior", "SamplingCoordinates", "sample_posterior"]
-
-NOISE_MODES = ("known", "marginal", "sample")
-LIKELIHOODS = ("exact", "interpolated")
-COORDINATES = ("prior", "natural")
-INTERPOLATION_NATS = 1e-6  # largest log-likelihood error of the interpolated misfit
-LOG_VAR_NAMES = ("log_var_displacement", "log_var_velocity")
-
-
-class LogPosterior:
-    """Log-posterior of rows of parameters (and log-variances with ``noise = "sample"``).
-
-    Parameters
-    ----------
-    operator : forward operator
-    data : Dataset
-    priors : Priors
-        In the order of ``operator.parameters``.
-    noise : {"known", "marginal", "sample"}
-    likelihood : {"exact", "interpolated"}
-        The reduced operator's misfit, or its checked Chebyshev interpolant (see the
-        module notes).
-
-    Attributes
-    ----------
-    interpolant : MisfitInterpolant or None
-        The interpolant in use.
-    likelihood_info : dict
-        What the likelihood is: ``method`` (the one in use), and with interpolation its
-        ``terms``, ``error_nats`` (largest at the check points), ``build_s`` and
-        ``evaluations``, or why it was not used (``message``).
-    """
-
-    def __init__(self, operator, data: Dataset, priors: Priors, noise: str = "known",
-                 likelihood: str = "exact"):
-        if noise not in NOISE_MODES:
-            raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
-        _check_likelihood(likelihood, operator)
-        from ..estimation.estimators import check_matches
-
-        check_matches(operator, data.measurements)
-        self.op, self.data, self.noise = operator, data, noise
-        self.priors = priors.ordered(operator.parameters)
-        self.k = len(operator.parameters)
-        self.n = data.n_entries
-        self.active = [m for m in MODALITIES if self.n[m] > 0]
-        if not self.active:
-            raise ValueError("the dataset has no displacement and no velocity values")
-        if noise == "known":
-            bad = [m for m in self.active if not (data.noise.get(m, math.nan) > 0)]
-            if bad:
-                raise ValueError(f"`noise` = 'known' needs a positive variance of {bad[0]} in "
-                                 f"the dataset, but it has {data.noise.get(bad[0])}; use "
-                                 "'marginal' or 'sample' for unknown noise")
-        self.names = tuple(operator.parameters) + (
-            tuple(LOG_VAR_NAMES[MODALITIES.index(m)] for m in self.active)
-            if noise == "sample" else ())
-        self.calls = 0
-        # the reduced operator's projected likelihood: both modalities in one form
-        self._one_form = (noise == "known" and len(self.active) == len(MODALITIES)
-                          and hasattr(operator, "log_likelihood_batch"))
-        self.interpolant = None
-        self.likelihood_info: dict = {"method": "exact"}
-        if likelihood == "interpolated":
-            self.interpolate()
-
-    def interpolate(self) -> None:
-        """Use the misfit's interpolant from now on, if its check passes (else warn).
-
-        The interpolant's error at its check points is converted to log-likelihood
-        units; above ``INTERPOLATION_NATS`` the misfit stays exact.
-        """
-        from ..reduced.interpolant import interpolate_misfit
-
-        _check_likelihood("interpolated", self.op)
-        try:
-            it = interpolate_misfit(self.op, self.data.measurements)
-        except ValueError as exc:
-            self._fall_back(str(exc))
-            return
-        w = np.zeros_like(it.check_values)  # |d loglik| per unit error of each sum
-        for j, m in enumerate(MODALITIES):
-            if self.n[m] == 0:
-                continue
-            if self.noise == "known":
-                w[:, j] = 0.5 / self.data.noise[m]
-            else:
-                # marginal: d(n/2 log S)/dS = n/(2 S); sampled variances: 1/(2 sigma^2),
-                # with sigma^2 near S/n where the posterior has its mass. Both are largest
-                # at the smallest S, not at the check points: take the smallest S seen
-                w[:, j] = 0.5 * self.n[m] / max(float(it.minimum[j]), np.finfo(float).tiny)
-        nats = float(np.max(np.sum(w * it.check_error, axis=1)))
-        info = {"terms": list(it.degrees), "error_nats": nats, "build_s": it.build_s,
-                "evaluations": it.evaluations, "check_points": len(it.check_points)}
-        if not nats <= INTERPOLATION_NATS:
-            self._fall_back(f"its log-likelihood error at the check points is {nats:.2g}, "
-                            f"above {INTERPOLATION_NATS:g}", info)
-            return
-        self.interpolant = it
-        self.likelihood_info = {"method": "interpolated", **info, "outside_calls": 0}
-
-    def _fall_back(self, why: str, info: dict | None = None) -> None:
-        message = f"the misfit's interpolant is not used: {why}; the misfit is exact"
-        warnings.warn(message, stacklevel=4)
-        self.likelihood_info = {"method": "exact", **(info or {}), "message": message}
-
-    @property
-    def ndim(self) -> int:
-        """Number of sampled coordinates."""
-        return len(self.names)
-
-    def _sums(self, T: np.ndarray) -> np.ndarray:
-        """||y - a||^2 per modality for each row, shape (n, 2)."""
-        op, m = self.op, self.data.measurements
-        if hasattr(op, "sums_of_squares_batch"):
-            return op.sums_of_squares_batch(T, m)
-        if hasattr(op, "weighted_sum_of_squares_batch"):
-            return np.column_stack([op.weighted_sum_of_squares_batch(T, m, w)
-                                    for w in ((1.0, 0.0), (0.0, 1.0))])
-        out = np.empty((len(T), 2))
-        for i, t in enumerate(T):
-            pred = op.predict(t)
-            out[i] = [np.sum((np.asarray(getattr(m, k)) - getattr(pred, k)) ** 2)
-                      for k in MODALITIES]
-        return out
-
-    def __call__(self, X) -> np.ndarray:
-        """Log-posterior (up to a constant) of each row of ``X``."""
-        X = np.atleast_2d(np.asarray(X, dtype=float))
-        T = X[:, :self.k]
-        lp = self.priors.logpdf(T)
-        ok = np.isfinite(lp)
-        if self.noise == "sample":
-            ok &= np.all(np.isfinite(X[:, self.k:]), axis=1)
-        out = np.full(len(X), -np.inf)
-        if not np.any(ok):
-            return out
-        self.calls += int(np.sum(ok))
-        if self.interpolant is not None:
-            S = self.interpolant.evaluate(T[ok])
-            outside = np.flatnonzero(np.isnan(S[:, 0]))
-            if len(outside):  # the box's outside: exact
-                S[outside] = self._sums(T[ok][outside])
-                self.likelihood_info["outside_calls"] += len(outside)
-            out[ok] = lp[ok] + self._log_likelihood(S, X[ok])
-            return out
-        if self._one_form:  # known noise: one weighted quadratic form per theta
-            out[ok] = lp[ok] + self.op.log_likelihood_batch(T[ok], self.data.measurements,
-                                                            self.data.noise)
-            return out
-        out[ok] = lp[ok] + self._log_likelihood(self._sums(T[ok]), X[ok])
-        return out
-
-    def _log_likelihood(self, S: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """Log-likelihood of rows ``X`` whose sums of squares are ``S`` (n, 2)."""
-        ll = np.zeros(len(S))
-        for j, m in enumerate(MODALITIES):
-            n = self.n[m]
-            if n == 0:
-                continue
-            if self.noise == "known":
-                s2 = self.data.noise[m]
-                ll -= 0.5 * (S[:, j] / s2 + n * math.log(2 * math.pi * s2))
-            elif self.noise == "marginal":
-                ll -= 0.5 * n * np.log(np.maximum(S[:, j], np.finfo(float).tiny))
-            else:
-                lv = X[:, self.k + self.active.index(m)]
-                ll -= 0.5 * (S[:, j] * np.exp(-lv) + n * (lv + math.log(2 * math.pi)))
-        return ll
-
-
-class SamplingCoordinates:
-    """The log-posterior in the coordinates the walkers move in.
-
-    Each parameter is sampled in its prior's coordinate (``Prior.transform``: log x
-    for a log-uniform or log-normal prior, where the prior is flat or normal and a
-    posterior bounded below by 0 is less skewed), the log-variances as they are.
-    The density carries the Jacobian: log p(u) = log p(theta(u)) + log |d theta / du|.
-
-    Parameters
-    ----------
-    log_post : LogPosterior
-    natural : bool
-        Sample every parameter as it is (the identity transform).
-    """
-
-    def __init__(self, log_post: LogPosterior, natural: bool = False):
-        self.log_post = log_post
-        self.k = log_post.k
-        self.transforms = log_post.priors.transforms(natural)
-
-    def natural(self, U: np.ndarray) -> np.ndarray:
-        """Rows (or a chain, ``(..., ndim)``) in the parameters' own coordinates."""
-        U = np.asarray(U, dtype=float)
-        flat = U.reshape(-1, U.shape[-1]).copy()
-        flat[:, :self.k] = self.log_post.priors.from_sampling(flat[:, :self.k], self.transforms)
-        return flat.reshape(U.shape)
-
-    def sampling(self, X: np.ndarray) -> np.ndarray:
-        """Rows in sampling coordinates (the inverse of :meth:`natural`)."""
-        X = np.atleast_2d(np.asarray(X, dtype=float)).copy()
-        X[:, :self.k] = self.log_post.priors.to_sampling(X[:, :self.k], self.transforms)
-        return X
-
-    def log_jacobian(self, U: np.ndarray) -> np.ndarray:
-        """Log |d theta / d u| of rows (or a chain) in sampling coordinates."""
-        U = np.asarray(U, dtype=float)
-        flat = U.reshape(-1, U.shape[-1])
-        return self.log_post.priors.log_jacobian(flat[:, :self.k],
-                                                 self.transforms).reshape(U.shape[:-1])
-
-    def __call__(self, U) -> np.ndarray:
-        """Log-density (up to a constant) of each row of ``U`` in sampling coordinates."""
-        U = np.atleast_2d(np.asarray(U, dtype=float))
-        lp = self.log_post(self.natural(U))
-        ok = np.isfinite(lp)
-        lp[ok] += self.log_jacobian(U[ok])
-        return lp
-
-
-def _check_likelihood(likelihood: str, operator) -> None:
-    if likelihood not in LIKELIHOODS:
-        raise ValueError(f"`likelihood` must be one of {LIKELIHOODS}, but got {likelihood!r}")
-    if likelihood == "interpolated" and not (hasattr(operator, "sums_of_squares_batch")
-                                             and hasattr(operator, "box")):
-        raise ValueError("`likelihood` = 'interpolated' needs the reduced operator (its "
-                         f"batched misfit and box), but got a {type(operator).__name__}")
+__all__ = ["sample_posterior"]
 
 
 def _diagnostics_pass(chain: np.ndarray) -> bool:
@@ -371,8 +136,6 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
     start over the posterior's own size and r_hat across walkers can detect a walker
     stuck away from the mass. Draws outside the prior are drawn again.
     """
-    from ..estimation import estimate
-
     log_post = coords.log_post
     op, priors, data = log_post.op, log_post.priors, log_post.data
     box = priors.box()
@@ -385,8 +148,8 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
                              "with noise = 'sample' start from an estimate (start=None)")
         return coords.sampling(priors.sample(rng, n_walkers)), {"start": "prior"}
     if start is None:
-        method = "mle" if hasattr(op, "jacobian") else "ls-nelder-mead"
-        if log_post.noise == "known" and hasattr(op, "jacobian"):
+        method = "mle" if isinstance(op, HasJacobian) else "ls-nelder-mead"
+        if log_post.noise == "known" and isinstance(op, HasJacobian):
             method = "ls-trust-region"
         est = estimate(op, data, method=method, box=box)
         x0 = est.x
@@ -436,10 +199,8 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
     return U, info
 
 
-def _crlb_sd(operator, x0: np.ndarray, noise: Mapping[str, float]) -> np.ndarray | None:
+def _crlb_sd(operator: ForwardOperator, x0: np.ndarray, noise: Mapping[str, float]) -> np.ndarray | None:
     """Cramér-Rao sd at ``x0`` with known noise, or None (unknown noise, not identifiable)."""
-    from ..estimation import cramer_rao
-
     if not all(v > 0 for v in noise.values()):
         return None
     try:
@@ -449,7 +210,8 @@ def _crlb_sd(operator, x0: np.ndarray, noise: Mapping[str, float]) -> np.ndarray
     return crb.sd if crb.identifiable else None
 
 
-def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: str = "known",
+def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | Mapping,
+                     noise: str = "known",
                      n_walkers: int = 32, max_steps: int = 20000, check_every: int = 500,
                      tau_multiple: float = 50.0, burn_in_tau: float = 2.0,
                      checkpoint: str | Path | None = None, seed: int = 0, start=None,
@@ -508,7 +270,7 @@ def sample_posterior(operator, data: Dataset, priors: Priors | Mapping, noise: s
     """
     if not isinstance(priors, Priors):
         priors = Priors(priors)
-    _check_likelihood(likelihood, operator)
+    check_likelihood(likelihood, operator)
     if coordinates not in COORDINATES:
         raise ValueError(f"`coordinates` must be one of {COORDINATES}, but got {coordinates!r}")
     log_post = LogPosterior(operator, data, priors, noise)

@@ -25,6 +25,10 @@ import numba
 import numpy as np
 from scipy.fft import dct
 
+from ..likelihood import GaussianMisfit
+from ..operators.measurements import Measurements
+from ..operators.protocol import ForwardOperator, HasBox
+
 __all__ = ["MisfitInterpolant", "interpolate_misfit"]
 
 LOG_COORDINATE = ("alpha",)  # parameters interpolated in log (decay constants span decades)
@@ -229,15 +233,18 @@ def _chop(c: np.ndarray, scale: np.ndarray, tol: float) -> np.ndarray:
     return np.ascontiguousarray(c[(slice(None),) + tuple(slice(0, k) for k in keep)])
 
 
-def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
+def interpolate_misfit(operator: ForwardOperator, data: Measurements, tol: float = 1e-10,
+                       max_terms: int = 257,
                        n_check: int = 256, seed: int = 0, backend: str = "numba"
                        ) -> MisfitInterpolant:
     """Build the Chebyshev interpolant of ``data``'s sums of squares over ``operator.box``.
 
     Parameters
     ----------
-    operator : ReducedOperator
-        Anything with ``parameters``, ``box`` and ``sums_of_squares_batch``.
+    operator : ForwardOperator
+        With a box (:class:`~bayesart.operators.protocol.HasBox`); its
+        :class:`~bayesart.likelihood.GaussianMisfit` gives the sums (batched when the
+        operator projects them, as the reduced operator does).
     data : Measurements
     tol : float
         The series is refined (the number of terms doubled, per parameter) until its last
@@ -269,6 +276,10 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
         raise ValueError(f"`backend` must be 'numba' or 'numpy', but got {backend!r}")
     if not (isinstance(n_check, int) and n_check >= 1):
         raise ValueError(f"`n_check` must be a positive integer, but got {n_check!r}")
+    if not isinstance(operator, HasBox):
+        raise ValueError("the misfit is interpolated over the operator's box, but a "
+                         f"{type(operator).__name__} has none")
+    misfit = GaussianMisfit(operator, data)
     start = time.perf_counter()
     names = tuple(operator.parameters)
     if not 1 <= len(names) <= 2:
@@ -301,7 +312,7 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
             known[old] = True
             S[old] = values
         new = ~known.ravel()
-        S.reshape(-1, 2)[new] = operator.sums_of_squares_batch(grid[new], data)
+        S.reshape(-1, 2)[new] = misfit.sums(grid[new])
         evaluations += int(new.sum())
         values = S
         F = np.moveaxis(S, -1, 0)  # (2, n_1[, n_2])
@@ -333,7 +344,7 @@ def interpolate_misfit(operator, data, tol: float = 1e-10, max_terms: int = 257,
     xc = np.zeros((n_check, 2))
     xc[:, :len(names)] = rng.uniform(-1.0, 1.0, size=(n_check, len(names)))
     Tc = np.column_stack([to_theta(xc[:, i], i) for i in range(len(names))])
-    exact = operator.sums_of_squares_batch(Tc, data)
+    exact = misfit.sums(Tc)
     evaluations += n_check
     err = np.abs(_evaluate_numpy(c, xc) - exact)
     minimum = np.minimum(values.reshape(-1, 2).min(axis=0), exact.min(axis=0))

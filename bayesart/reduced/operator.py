@@ -12,76 +12,33 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from ..cache import build_lock, cache_dir, load_npz, save_npz
-from ..operators.full import PARAMETERS, FullOrderOperator, parse_theta
-from ..operators.measurements import Measurements
+from ..operators.full import FullOrderOperator
+from ..operators.measurements import Measurements, point_indices, time_indices
+from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
 from ..scene import Scene
+from .bound import ErrorBound, error_bound
+from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import DEFAULT_BOX, build_offline
+from .projection import ReducedProjection
 
 __all__ = ["ErrorBound", "ReducedOperator"]
 
 ROM_VERSION = "3"  # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates
-# velocity map compression: truncation over the wall-driven velocity ||M W|| on the training
-# set (the base flow v0 is exact and much larger; the parameters act only through M W)
-OUTPUT_TOL = 1e-7
-CANCELLATION = 1e-8  # misfits below this fraction of ||y||^2 are summed over the entries
-
-
-@dataclass(frozen=True)
-class ErrorBound:
-    """A-posteriori error bound (energy) and estimates (outputs) of one reduced evaluation.
-
-    What is rigorous and what is estimated:
-
-    - the energy error of the unit-load state ``a`` is bounded rigorously: the
-      residual's dual norm (exact, from the Gram matrix of its affine pieces), the
-      EIM error of the field (its largest value over the trained range of alpha;
-      outside that range :meth:`ReducedOperator.error_bound` refuses) and the
-      coercivity lower bound min(1, G_s / G_0);
-    - the correction states add gamma times that error, with gamma from 15 power
-      iterations (a Ritz value: it converges from below), an estimate;
-    - the output errors multiply by the norms of the output maps: sigma_u from a
-      Lanczos Ritz value (from below), the mesh-derivative velocity map's norm from
-      the largest ratio seen on the basis vectors, the viscous correction's norm ten
-      times the largest value seen. So ``displacement`` and ``velocity`` are error
-      *estimators*, checked against the full-order operator (``bayesart bench``:
-      ``error_bound_min_ratio``), not certificates.
-
-    Attributes
-    ----------
-    displacement, velocity : float
-        Estimates of ||y_full - y_reduced|| / ||y_reduced|| of the displacement and
-        the velocity at the points (all times; velocity 0 without points).
-    energy : float
-        Rigorous bound on the energy-norm error of the unit-load displacement ``a``,
-        relative to its norm.
-    coercivity : float
-        The coercivity lower bound min_x G(x; theta) / G_ref(x) used.
-    estimated : tuple of str
-        The ingredients that are estimates, not bounds.
-    """
-
-    displacement: float
-    velocity: float
-    energy: float
-    coercivity: float
-    estimated: tuple[str, ...] = ("sigma_u (Lanczos)", "gamma (power iteration)",
-                                  "sigma_v of the mesh derivative (ratio on the basis)",
-                                  "viscous correction norm (10 x largest seen)")
 
 
 class ReducedOperator:
     """Predicted measurements by the reduced-order model; build with :meth:`build`.
 
-    Same interface as :class:`~bayesart.operators.FullOrderOperator` (``predict``,
-    ``parameters``, ``times``, the points), plus :meth:`jacobian`,
-    :meth:`error_bound`, :meth:`log_likelihood` and :meth:`residual`.
+    A :class:`~bayesart.operators.protocol.ForwardOperator` (``predict``, ``parameters``,
+    ``times``, the points) that also has a Jacobian, a box, an error bound and the
+    projected misfit of a dataset (:meth:`project`, used through
+    :class:`~bayesart.likelihood.GaussianMisfit`). ``backend`` picks the online
+    kernels: ``"numba"`` or their NumPy reference, ``"numpy"``.
     """
 
     def __init__(self, scene: Scene, parameters: Sequence[str], arrays: Mapping[str, np.ndarray],
@@ -104,7 +61,6 @@ class ReducedOperator:
         self._alpha_free = "alpha" in self.parameters
         self.A_base = np.ascontiguousarray(a["A_base"])
         self.A_terms = np.ascontiguousarray(a["A_terms"])
-        self._A_packed = _pack_lower(self.A_terms)  # the numba kernels' form of the terms
         self.f = np.ascontiguousarray(a["f"])
         self.P = np.ascontiguousarray(a["P"])
         self.Cu = np.ascontiguousarray(a["Cu"])
@@ -128,8 +84,12 @@ class ReducedOperator:
         self._v0w = np.ascontiguousarray(np.outer(self.v0, a["w"])) if self.n_velocity else \
             np.zeros((0, len(self.times)))
         self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
-        self._projection: tuple | None = None
-        self._maps: tuple | None = None
+        self.kernels = KERNELS[backend](self.G_0, self._eim_d2, self._eim_B, self.A_base,
+                                        self.A_terms, self.f, self.P, self._disp_coef,
+                                        self._vel_coef, self._v0w)
+        self._full_order: FullOrderOperator | None = None
+        self._projection: ReducedProjection | None = None
+        self._maps: tuple[OutputMaps, OutputMaps] | None = None
 
     # --- construction --------------------------------------------------------------
     @classmethod
@@ -162,7 +122,7 @@ class ReducedOperator:
         if unknown or not parameters or len(set(parameters)) != len(parameters):
             raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
                              f"but got {parameters}")
-        box = _check_box(parameters, box)
+        box = check_box(parameters, DEFAULT_BOX if box is None else box)
         if not 0 < tol < 1:
             raise ValueError(f"`tol` must be in (0, 1), but got {tol}")
         bad = sorted(set(options) - {"max_size", "n_train"})
@@ -224,7 +184,7 @@ class ReducedOperator:
     @property
     def full_order(self) -> FullOrderOperator:
         """The full-order operator of the same scene (built on first use after a cached load)."""
-        if getattr(self, "_full_order", None) is None:
+        if self._full_order is None:
             self._full_order = FullOrderOperator(self.scene, self.parameters)
         return self._full_order
 
@@ -306,12 +266,10 @@ class ReducedOperator:
         error bound stays certified: the norm of a map's rows is at most the
         norm of the whole map.
         """
-        from ..operators.measurements import _indices, _time_indices
-
         a = dict(self._a)
-        du = _indices(displacement, self.n_displacement, "displacement")
-        dv = _indices(velocity, self.n_velocity, "velocity")
-        dt = _time_indices(times, len(self.times))
+        du = point_indices(displacement, self.n_displacement, "displacement")
+        dv = point_indices(velocity, self.n_velocity, "velocity")
+        dt = time_indices(times, len(self.times))
         a["times"] = a["times"][dt]
         if "w" in a:
             a["w"] = a["w"][dt]
@@ -327,12 +285,14 @@ class ReducedOperator:
             if "M" in a:
                 a["M"] = a["M"][:, rows_v]
         rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
-        rom._full_order = getattr(self, "_full_order", None)
+        rom._full_order = self._full_order
         # the rows of the compressed maps: the same values as this operator's; its truncation
         # (computed in the bound from R and U_k) bounds the rows' truncation
-        (Mu, Pu, Ru, Uu), (Mv, Pv, Rv, Uv) = self._output_maps()
-        rom._maps = ((np.ascontiguousarray(Mu[rows_u]), Pu, Ru, Uu),
-                     (np.ascontiguousarray(Mv[rows_v]) if len(Mv) else Mv, Pv, Rv, Uv))
+        disp, vel = self.output_maps()
+        rom._maps = (OutputMaps(np.ascontiguousarray(disp.left[rows_u]), disp.right, disp.R,
+                                disp.U),
+                     OutputMaps(np.ascontiguousarray(vel.left[rows_v]) if len(vel.left)
+                                else vel.left, vel.right, vel.R, vel.U))
         return rom
 
     # --- sizes ---------------------------------------------------------------------
@@ -349,13 +309,23 @@ class ReducedOperator:
                 for i, k in enumerate(self.parameters)}
 
     @property
+    def arrays(self) -> Mapping[str, np.ndarray]:
+        """The offline arrays the operator was made from (read them, do not change them)."""
+        return self._a
+
+    @property
+    def alpha_free(self) -> bool:
+        """Whether alpha is a free parameter (else the field is fixed and one term remains)."""
+        return self._alpha_free
+
+    @property
     def n_terms(self) -> int:
         """Number of theta-dependent affine terms (EIM terms, or 1 with alpha fixed)."""
         return len(self.A_terms)
 
     # --- the parameters ------------------------------------------------------------
-    def _values(self, theta) -> tuple[float, float]:
-        p = parse_theta(theta, self.parameters, self.scene)
+    def _values(self, theta: Theta) -> tuple[float, float]:
+        p = parse_theta(theta, self.parameters, self._fixed)
         return p["G_s"], p["alpha"]
 
     def _eim(self, alpha: float) -> tuple[np.ndarray, np.ndarray]:
@@ -380,98 +350,70 @@ class ReducedOperator:
                 return float(G_s), float(alpha)
         return self._values(theta)
 
-    def _coefficients(self, theta) -> tuple[np.ndarray, float]:
+    def coefficients(self, theta: Theta) -> tuple[np.ndarray, float]:
+        """The affine coefficients of the reduced system at ``theta``, and its G_s (Pa)."""
         G_s, alpha = self._fast_values(theta)
-        c = np.empty(len(self._eim_d2))
-        if self.backend == "numba":
-            _eim_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2, self._eim_B, c)
-        else:
-            c[:] = _eim_numpy(G_s, alpha / self.unit2, self.G_0, self._eim_d2, self._eim_B)
-        return c, G_s
+        return self.kernels.coefficients(G_s, alpha / self.unit2), G_s
 
-    def _columns(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def columns(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """G_s (Pa) and alpha (per m^2) of the rows of ``T``, checked."""
+        T = theta_rows(T, self.parameters)
         n = len(T)
         cols = {k: T[:, i] for i, k in enumerate(self.parameters)}
-        for k, v in cols.items():
-            bad = ~np.isfinite(v) | ((v <= 0) if k == "G_s" else (v < 0))
-            if np.any(bad):
-                allowed = "(0, inf)" if k == "G_s" else "[0, inf)"
-                raise ValueError(f"`theta[{k!r}]` must be finite and in {allowed}, but row "
-                                 f"{int(np.argmax(bad))} has {v[bad][0]}")
         G_s = np.ascontiguousarray(cols.get("G_s", np.full(n, self._fixed["G_s"])), dtype=float)
         alpha = np.ascontiguousarray(cols.get("alpha", np.full(n, self._fixed["alpha"])),
                                      dtype=float) / self.unit2
         return G_s, alpha
 
-    def _coefficients_batch(self, T: np.ndarray) -> np.ndarray:
+    def coefficients_batch(self, T: np.ndarray) -> np.ndarray:
         """Affine coefficients for the rows of ``T`` (free values), shape (n, n_terms)."""
-        G_s, alpha = self._columns(T)
-        n = len(T)
-        if self.backend == "numba":
-            return _eim_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B)
-        return np.array([_eim_numpy(gs, al, self.G_0, self._eim_d2, self._eim_B)
-                         for gs, al in zip(G_s, alpha, strict=True)]).reshape(n, -1)
+        return self.kernels.coefficients_batch(*self.columns(T))
 
     # --- online evaluation ---------------------------------------------------------
     def states(self, theta) -> np.ndarray:
         """Reduced states (a, b_1, ...) as columns, shape (r, n_states)."""
-        c, _ = self._coefficients(theta)
-        if self.backend == "numba":
-            return _states_numba(self.A_base, self._A_packed, self.f, self.P, c)
-        return _states_numpy(self.A_base, self.A_terms, self.f, self.P, c)
+        return self.kernels.states(self.coefficients(theta)[0])
 
-    def _stacked_states(self, Z: np.ndarray) -> np.ndarray:
+    def stacked_states(self, Z: np.ndarray) -> np.ndarray:
         """W = [Z c_0; Z c_1; ...], the input of the stacked velocity map, shape (n_maps r, p)."""
         return np.concatenate([Z @ c for c in self._vel_coef], axis=0)
 
-    def _output_maps(self) -> tuple[tuple, tuple]:
+    def output_maps(self) -> tuple[OutputMaps, OutputMaps]:
         """The displacement and velocity maps compressed to the outputs they reach.
 
-        Built on first use, by :func:`_compress` of ``Cu`` with inputs ``Z d`` and of the
-        stacked velocity map ``M`` with inputs ``W`` over the training set: each map
-        becomes ``(Q U_k)(U_k^T R)``, with ``k`` the smallest for which the truncation
-        ``||(I - U_k U_k^T) R Y||`` is at most ``OUTPUT_TOL`` of ``||M Y|| = ||R Y||`` at
-        every training point (for the velocity, of the wall-driven part; the base flow
-        ``v0`` is exact). :meth:`error_bound` adds that truncation exactly, and
-        :meth:`jacobian` differentiates the same compressed maps.
+        Built on first use, by :func:`~bayesart.reduced.kernels.compress` of ``Cu`` with
+        inputs ``Z d`` and of the stacked velocity map ``M`` with inputs ``W`` over the
+        training set: each map becomes ``(Q U_k)(U_k^T R)``, with ``k`` the smallest for
+        which the truncation ``||(I - U_k U_k^T) R Y||`` is at most ``kernels.OUTPUT_TOL``
+        of ``||M Y|| = ||R Y||`` at every training point (for the velocity, of the
+        wall-driven part; the base flow ``v0`` is exact). :meth:`error_bound` adds that
+        truncation exactly, and :meth:`jacobian` differentiates the same compressed maps.
 
         Returns
         -------
-        displacement, velocity : tuple
-            ``(Mk, Pk, R, Uk)`` of each map.
+        displacement, velocity : OutputMaps
         """
         if self._maps is None:
             Zs = [self.states(t) for t in self._a["training_theta"]]
             p = len(self.times)
-            disp = _compress(self.Cu, [Z @ self._disp_coef for Z in Zs], p)
+            disp = compress(self.Cu, [Z @ self._disp_coef for Z in Zs], p)
             if self.n_velocity and self._M_stack.size:
-                vel = _compress(self._M_stack, [self._stacked_states(Z) for Z in Zs], p)
+                vel = compress(self._M_stack, [self.stacked_states(Z) for Z in Zs], p)
             else:
                 n_in = self._M_stack.shape[1] if self._M_stack.size else 0
-                vel = (np.zeros((3 * self.n_velocity, 0)), np.zeros((0, n_in)),
-                       np.zeros((0, 0)), np.zeros((0, 0)))
+                vel = OutputMaps(np.zeros((3 * self.n_velocity, 0)), np.zeros((0, n_in)),
+                                 np.zeros((0, 0)), np.zeros((0, 0)))
             self._maps = (disp, vel)
         return self._maps
 
-    def _outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
-        if self.backend == "numba":
-            return _outputs_numba(np.ascontiguousarray(Z), Mu, Pu, self._disp_coef, Mk, Pk,
-                                  self._vel_coef, self._v0w)
-        return _outputs_numpy(Z, Mu, Pu, self._disp_coef, Mk, Pk, self._vel_coef, self._v0w)
+    def outputs(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement (3 n_u, p) and velocity (3 n_v, p) of the reduced states ``Z``."""
+        return self.kernels.outputs(Z, *self.output_maps())
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points (SI)."""
-        if self.backend == "numba":  # one compiled call: coefficients, system, states, outputs
-            G_s, alpha = self._fast_values(theta)
-            (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
-            disp, vel = _predict_numba(G_s, alpha / self.unit2, self.G_0, self._eim_d2,
-                                       self._eim_B, self.A_base, self._A_packed, self.f, self.P,
-                                       Mu, Pu, self._disp_coef, Mk, Pk, self._vel_coef,
-                                       self._v0w)
-        else:
-            disp, vel = self._outputs(self.states(theta))
+        G_s, alpha = self._fast_values(theta)  # numba: one compiled call for all of it
+        disp, vel = self.kernels.predict(G_s, alpha / self.unit2, *self.output_maps())
         p = len(self.times)
         return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
                             velocity=vel.reshape(-1, 3, p),
@@ -493,260 +435,39 @@ class ReducedOperator:
         c = (G_s - self.G_0) * e
         A = self.A_base + np.tensordot(c, self.A_terms, 1)
         L = np.linalg.cholesky(A)
-        Z = _cho(L, np.column_stack([self.f] + [Pi @ _cho(L, self.f) for Pi in self.P]))
+        Z = cho(L, np.column_stack([self.f] + [Pi @ cho(L, self.f) for Pi in self.P]))
         a, b = Z[:, 0], Z[:, 1:]
         dc = {"G_s": e, "alpha": (G_s - self.G_0) * de}
         p = len(self.times)
-        (Mu, Pu, _, _), (Mk, Pk, _, _) = self._output_maps()
+        disp, vel = self.output_maps()
         out_u, out_v = [], []
         for name in self.parameters:
             dA = np.tensordot(dc[name], self.A_terms, 1)
-            da = -_cho(L, dA @ a)
-            dZ = [da] + [_cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
-            du = Mu @ (Pu @ (np.column_stack(dZ) @ self.disp_coef))
+            da = -cho(L, dA @ a)
+            dZ = [da] + [cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
+            du = disp.left @ (disp.right @ (np.column_stack(dZ) @ self.disp_coef))
             dv = np.zeros((3 * self.n_velocity, p))
-            if len(Pk):  # the compressed velocity map of `predict`
-                dv = Mk @ (Pk @ self._stacked_states(np.column_stack(dZ)))
+            if len(vel.right):  # the compressed velocity map of `predict`
+                dv = vel.left @ (vel.right @ self.stacked_states(np.column_stack(dZ)))
             out_u.append(du.reshape(-1, 3, p))
             out_v.append(dv.reshape(-1, 3, p))
         return np.stack(out_u, axis=-1), np.stack(out_v, axis=-1)
 
-    # --- certification -------------------------------------------------------------
-    def error_bound(self, theta) -> ErrorBound:
-        """A-posteriori bound and estimates of the reduced prediction (see :class:`ErrorBound`).
+    # --- certification ------------------------------------------------------------
+    def error_bound(self, theta: Theta) -> ErrorBound:
+        """A-posteriori bound and estimates of the reduced prediction (see :class:`ErrorBound`)."""
+        return error_bound(self, theta)
 
-        The energy error of each state is bounded by its residual's dual norm
-        (from the precomputed Gram matrix of the residual's affine pieces),
-        plus the EIM error of the field, over the coercivity lower bound
-        min(1, G_s / G_0); errors of the correction states add the propagated
-        error of ``a``. The output bounds multiply by the norms of the output
-        maps.
+    # --- the misfit ---------------------------------------------------------------
+    def project(self, data: Measurements) -> ReducedProjection:
+        """The Gaussian misfit of ``data`` as quadratic forms in the reduced states.
+
+        The projection of the last dataset is kept, so repeated calls with the
+        same ``data`` object cost nothing.
         """
-        if not np.isfinite(float(self._a["sigma_u"])):
-            raise ValueError("this operator observes displacement points it was not built for "
-                             "(`at_displacement_points`): its error bound is not certified")
-        if not np.isfinite(float(self._a["eim_error"])):
-            raise ValueError("this operator keeps fewer EIM terms than were built "
-                             "(`truncated`): its error bound is not certified")
-        if self._alpha_free:  # the EIM error is known over the trained range only
-            lo, hi = self.box["alpha"]
-            a = float(np.atleast_1d(np.asarray(
-                [theta[k] for k in self.parameters] if isinstance(theta, Mapping) else theta,
-                dtype=float))[self._alpha_col])
-            if not lo * (1 - 1e-12) <= a <= hi * (1 + 1e-12):
-                raise ValueError(f"`theta['alpha']` = {a} lies outside [{lo}, {hi}], the range "
-                                 "the EIM of this operator was trained on: no error bound there")
-        c, G_s = self._coefficients(theta)
-        Z = self.states(theta)
-        r, ns = Z.shape
-        gram = self._a["gram"]
-        Q = 1 + len(c)
-        cq = np.concatenate([[1.0], c])
-        beta = min(1.0, G_s / self.G_0)
-        eim = abs(G_s - self.G_0) / self.G_0 * float(self._a["eim_error"])
-        gamma = self._a["gamma"]
-
-        def residual_norm(wvec):
-            return np.sqrt(max(float(wvec @ gram @ wvec), 0.0))
-
-        n = gram.shape[0]
-        w = np.zeros(n)
-        w[0] = 1.0
-        w[1:1 + Q * r] = -np.outer(cq, Z[:, 0]).ravel()
-        delta = [(residual_norm(w) + eim * np.linalg.norm(Z[:, 0])) / beta]
-        for i in range(ns - 1):
-            w = np.zeros(n)
-            w[1:1 + Q * r] = -np.outer(cq, Z[:, i + 1]).ravel()
-            start = 1 + Q * r + i * r
-            w[start:start + r] = Z[:, 0]
-            delta.append((residual_norm(w) + eim * np.linalg.norm(Z[:, i + 1])
-                          + gamma[i] * delta[0]) / beta)
-        delta = np.array(delta)
-        disp, vel = self._outputs(Z)
-        (_, _, Ru, Uu), (_, _, R, Uk) = self._output_maps()
-        eu = float(self._a["sigma_u"]) * np.abs(self.disp_coef).T @ delta  # per time
-        RY = Ru @ (Z @ self._disp_coef)  # plus the compression's truncation, exactly
-        eu = eu + np.linalg.norm(RY - Uu @ (Uu.T @ RY), axis=0)
-        rel_u = float(np.linalg.norm(eu) / np.linalg.norm(disp)) if disp.size else 0.0
-        rel_v = 0.0
-        if self.n_velocity:
-            sig = self._a["sigma_v"]
-            ev = sum(sig[m] * np.abs(self.vel_coef[m]).T @ delta for m in range(len(self.M)))
-            if len(R):  # plus the compression's truncation, exactly
-                RW = R @ self._stacked_states(Z)
-                ev = ev + np.linalg.norm(RW - Uk @ (Uk.T @ RW), axis=0)
-            rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
-        return ErrorBound(displacement=rel_u, velocity=rel_v,
-                          energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
-
-    # --- likelihood ----------------------------------------------------------------
-    def _project(self, data: Measurements) -> tuple:
-        """Data-dependent pieces of the quadratic misfit (cached for the last data)."""
-        if self._projection is not None and self._projection[0] is data:
-            return self._projection[1]
-        p = len(self.times)
-        yu = np.asarray(data.displacement, dtype=float).reshape(-1, p)
-        yv = np.asarray(data.velocity, dtype=float).reshape(-1, p)
-        if yu.shape != (3 * self.n_displacement, p) or yv.shape != (3 * self.n_velocity, p):
-            raise ValueError(
-                f"`data` must hold displacement ({self.n_displacement}, 3, {p}) and velocity "
-                f"({self.n_velocity}, 3, {p}), but got {np.shape(data.displacement)} and "
-                f"{np.shape(data.velocity)}")
-        ns = self.disp_coef.shape[0]
-        r = self.size
-        # the compressed maps of `predict` (C = Mk Pk), so that the misfit is predict's
-        (Mu, Pu, _, _), (Mv, Pv, _, _) = self._output_maps()
-        # displacement: y_j ~ sum_s coef[s, j] C z_s
-        CtC = Pu.T @ (Mu.T @ Mu) @ Pu
-        Hu = np.kron(self.disp_coef @ self.disp_coef.T, CtC)
-        gu = ((Pu.T @ (Mu.T @ yu)) @ self.disp_coef.T).T.ravel()  # state-major
-        cu = float(np.sum(yu**2))
-        Hv = np.zeros((ns * r, ns * r))
-        gv = np.zeros(ns * r)
-        cv = 0.0
-        if self.n_velocity:
-            yv = yv - np.outer(self.v0, self._a["w"])
-            cv = float(np.sum(yv**2))
-            G = Mv.T @ Mv
-            blocks = [Pv[:, m * r:(m + 1) * r] for m in range(len(self.M))]  # M_m = Mv P_m
-            for m, Pm in enumerate(blocks):
-                gv += ((Pm.T @ (Mv.T @ yv)) @ self.vel_coef[m].T).T.ravel()
-                for m2, Pm2 in enumerate(blocks):
-                    cross = self.vel_coef[m] @ self.vel_coef[m2].T  # (ns, ns)
-                    Hv += np.kron(cross, Pm.T @ G @ Pm2)
-        proj = (Hu, gu, cu, Hv, gv, cv, yu.size, yv.size)
-        # both forms stacked for `sums_of_squares_batch`, and weighted forms by weights
-        self._projection = (data, proj, (np.ascontiguousarray(np.stack([Hu, Hv])),
-                                         np.ascontiguousarray(np.stack([gu, gv]))), {})
-        return proj
-
-    def _weighted_form(self, data: Measurements, wu: float, wv: float):
-        """w_u H_u + w_v H_v and w_u g_u + w_v g_v for ``data`` (cached by the weights)."""
-        Hu, gu, _, Hv, gv, _, _, _ = self._project(data)
-        cache = self._projection[3]
-        key = (wu, wv)
-        if key not in cache:
-            if len(cache) > 8:
-                cache.clear()
-            cache[key] = (np.ascontiguousarray(wu * Hu + wv * Hv),
-                          np.ascontiguousarray(wu * gu + wv * gv))
-        return cache[key]
-
-    def _noise(self, noise) -> tuple[float, float]:
-        if not isinstance(noise, Mapping) or set(noise) != {"displacement", "velocity"}:
-            raise ValueError("`noise` must map 'displacement' and 'velocity' to variances "
-                             f"(m^2, m^2/s^2), but got {noise!r}")
-        s2u, s2v = float(noise["displacement"]), float(noise["velocity"])
-        for k, v in (("displacement", s2u), ("velocity", s2v)):
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"`noise[{k!r}]` must be a positive finite variance, but got {v}")
-        return s2u, s2v
-
-    def sum_of_squares(self, theta, data: Measurements) -> tuple[float, float]:
-        """||y - prediction||^2 of the displacement and of the velocity, in O(r^2).
-
-        The projected form ||y||^2 - 2 g.z + z.H z loses digits to cancellation
-        when the misfit is far below ||y||^2 (near noise-free data); below
-        ``CANCELLATION`` ||y||^2 the sum is taken over the predicted entries instead.
-        """
-        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
-        z = self.states(theta).T.ravel()
-        su = cu - 2 * gu @ z + z @ Hu @ z
-        sv = cv - 2 * gv @ z + z @ Hv @ z
-        if su < CANCELLATION * cu or sv < CANCELLATION * cv:
-            return self._direct_sums(theta, data)
-        return float(su), float(sv)
-
-    def _direct_sums(self, theta, data: Measurements) -> tuple[float, float]:
-        pred = self.predict(np.asarray(theta, dtype=float))
-        ru = np.asarray(data.displacement) - pred.displacement
-        rv = np.asarray(data.velocity) - pred.velocity
-        return float(np.sum(ru**2)), float(np.sum(rv**2))
-
-    def log_likelihood(self, theta, data: Measurements, noise: Mapping[str, float]) -> float:
-        """Gaussian log-likelihood of ``data`` with per-entry noise variances ``noise``."""
-        s2u, s2v = self._noise(noise)
-        su, sv = self.sum_of_squares(theta, data)
-        *_, nu, nv = self._project(data)
-        return -0.5 * (su / s2u + sv / s2v + nu * np.log(2 * np.pi * s2u)
-                       + nv * np.log(2 * np.pi * s2v))
-
-    def log_likelihood_batch(self, thetas, data: Measurements, noise: Mapping[str, float]
-                             ) -> np.ndarray:
-        """:meth:`log_likelihood` for many theta at once (rows), one numba call."""
-        s2u, s2v = self._noise(noise)
-        Hu, gu, cu, Hv, gv, cv, nu, nv = self._project(data)
-        T = self._rows(thetas)
-        H, g = self._weighted_form(data, 1.0 / s2u, 1.0 / s2v)
-        const = -0.5 * (cu / s2u + cv / s2v + nu * np.log(2 * np.pi * s2u)
-                        + nv * np.log(2 * np.pi * s2v))
-        return const - 0.5 * self._quadratic_batch(T, H, g)
-
-    def weighted_sum_of_squares_batch(self, thetas, data: Measurements,
-                                      weights: tuple[float, float]) -> np.ndarray:
-        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for the rows of ``thetas``, one numba call."""
-        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
-        wu, wv = (float(w) for w in weights)
-        T = self._rows(thetas)
-        total = wu * cu + wv * cv
-        out = self._quadratic_batch(T, *self._weighted_form(data, wu, wv)) + total
-        for i in np.flatnonzero(out < CANCELLATION * total):  # see `sum_of_squares`
-            su, sv = self._direct_sums(T[i], data)
-            out[i] = wu * su + wv * sv
-        return out
-
-    def _rows(self, thetas) -> np.ndarray:
-        T = np.atleast_2d(np.asarray(thetas, dtype=float))
-        if T.ndim != 2 or T.shape[1] != len(self.parameters):
-            raise ValueError(f"`thetas` must have shape (n, {len(self.parameters)}), "
-                             f"but got {np.shape(thetas)}")
-        return T
-
-    def _quadratic_batch(self, T, H, g) -> np.ndarray:
-        """z^T H z - 2 g^T z for the states z of each row of T (H, g: one form, or stacked)."""
-        single = np.ndim(g) == 1
-        H = np.ascontiguousarray(H[None] if single else H)
-        g = np.ascontiguousarray(g[None] if single else g)
-        if self.backend == "numpy":
-            C = self._coefficients_batch(T)
-            out = _quadratic_batch_numpy(self.A_base, self.A_terms, self.f, self.P, C, H, g)
-        else:
-            G_s, alpha = self._columns(T)
-            out = _quadratic_batch_numba(G_s, alpha, self.G_0, self._eim_d2, self._eim_B,
-                                         self.A_base, self._A_packed, self.f, self.P, H, g)
-        return out[:, 0] if single else out
-
-    def sums_of_squares_batch(self, thetas, data: Measurements) -> np.ndarray:
-        """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``: shape (n, 2).
-
-        One states computation per row serves both (one numba call).
-        """
-        Hu, gu, cu, Hv, gv, cv, _, _ = self._project(data)
-        T = self._rows(thetas)
-        out = self._quadratic_batch(T, *self._projection[2]) + [cu, cv]
-        small = np.flatnonzero((out[:, 0] < CANCELLATION * cu) | (out[:, 1] < CANCELLATION * cv))
-        for i in small:  # see `sum_of_squares`
-            out[i] = self._direct_sums(T[i], data)
-        return out
-
-    def residual(self, theta, data: Measurements) -> np.ndarray:
-        """Data minus prediction, all entries (displacements first), for least squares."""
-        pred = self.predict(theta)
-        return np.concatenate([(np.asarray(data.displacement) - pred.displacement).ravel(),
-                               (np.asarray(data.velocity) - pred.velocity).ravel()])
-
-
-def _check_box(parameters, box) -> dict[str, tuple[float, float]]:
-    box = dict(DEFAULT_BOX if box is None else box)
-    out = {}
-    for k in parameters:
-        if k not in box:
-            raise ValueError(f"`box` needs bounds for {k!r}, but has {sorted(box)}")
-        lo, hi = (float(x) for x in box[k])
-        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-            raise ValueError(f"`box[{k!r}]` must be 0 < low < high < inf, but got {box[k]}")
-        out[k] = (lo, hi)
-    return out
+        if self._projection is None or self._projection.data is not data:
+            self._projection = ReducedProjection(self, data)
+        return self._projection
 
 
 def _cache_key(scene: Scene, parameters, box, tol, options) -> str:
@@ -774,185 +495,3 @@ def _file_digest(path) -> str | None:
     from pathlib import Path
 
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
-def _cho(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    from scipy.linalg import solve_triangular
-
-    y = solve_triangular(L, b, lower=True, check_finite=False)
-    return solve_triangular(L.T, y, lower=False, check_finite=False)
-
-
-# --- kernels: NumPy reference and numba twins ------------------------------------------
-def _eim_numpy(G_s, alpha, G_0, d2, B):
-    """Affine coefficients (G_s - G_0) B^-1 exp(-alpha d2) (alpha per m^2; B lower triangular)."""
-    from scipy.linalg import solve_triangular
-
-    return (G_s - G_0) * solve_triangular(B, np.exp(-alpha * d2), lower=True, check_finite=False)
-
-
-@numba.njit(cache=True)
-def _eim_numba(G_s, alpha, G_0, d2, B, out):
-    Q = d2.shape[0]
-    for i in range(Q):
-        s = np.exp(-alpha * d2[i])
-        for k in range(i):
-            s -= B[i, k] * out[k]
-        out[i] = s / B[i, i]
-    for i in range(Q):
-        out[i] *= G_s - G_0
-
-
-@numba.njit(cache=True)
-def _eim_batch_numba(G_s, alpha, G_0, d2, B):
-    C = np.empty((G_s.shape[0], d2.shape[0]))
-    for n in range(G_s.shape[0]):
-        _eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
-    return C
-
-
-def _compress(M: np.ndarray, Ys: list[np.ndarray], p: int) -> tuple:
-    """A map ``M`` compressed to the outputs it reaches from the inputs ``Ys``.
-
-    ``M = Q R``, and ``U`` holds the left singular vectors of ``[R Y_1, R Y_2, ...]``;
-    the map ``(Q U_k)(U_k^T R)`` keeps the smallest ``k`` whose truncation is at most
-    ``OUTPUT_TOL`` of ``||R Y_i||`` for every ``i`` (``Y_i`` of ``p`` columns).
-    Returns ``(Q U_k, U_k^T R, R, U_k)``.
-    """
-    Q, R = np.linalg.qr(M)
-    RY = np.concatenate([R @ Y for Y in Ys], axis=1)
-    U, _, _ = np.linalg.svd(RY, full_matrices=False)  # R Y = U U^T R Y over the training set
-    C2 = (U.T @ RY) ** 2
-    # squared truncation of each training point for k = 0, 1, ...: the trailing
-    # coefficients' sum (no cancellation)
-    tail = np.vstack([np.cumsum(C2[::-1], axis=0)[::-1], np.zeros(RY.shape[1])])
-    tail = tail.reshape(len(tail), -1, p).sum(axis=2)
-    ok = np.all(tail <= OUTPUT_TOL**2 * tail[0], axis=1)
-    k = int(np.argmax(ok)) if np.any(ok) else U.shape[1]
-    Uk = np.ascontiguousarray(U[:, :k])
-    return np.ascontiguousarray(Q @ Uk), np.ascontiguousarray(Uk.T @ R), R, Uk
-
-
-def _outputs_numpy(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w):
-    disp = Mu @ (Pu @ (Z @ disp_coef))
-    if len(v0w) == 0 or Mk.shape[1] == 0:
-        return disp, v0w.copy()
-    W = np.concatenate([Z @ c for c in vel_coef], axis=0)
-    return disp, v0w + Mk @ (Pk @ W)
-
-
-@numba.njit(cache=True)
-def _outputs_numba(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w):
-    disp = Mu @ (Pu @ (Z @ disp_coef))
-    vel = v0w.copy()
-    if v0w.shape[0] == 0 or Mk.shape[1] == 0:
-        return disp, vel
-    r = Z.shape[0]
-    n_maps = vel_coef.shape[0]
-    W = np.empty((n_maps * r, v0w.shape[1]))
-    for m in range(n_maps):
-        W[m * r:(m + 1) * r] = Z @ vel_coef[m]
-    vel += Mk @ (Pk @ W)
-    return disp, vel
-
-
-def _states_numpy(A_base, A_terms, f, P, c):
-    A = A_base + np.tensordot(c, A_terms, 1)
-    L = np.linalg.cholesky(A)
-    a = _cho(L, f)
-    if len(P) == 0:
-        return a[:, None]
-    return np.column_stack([a, _cho(L, np.column_stack([Pi @ a for Pi in P]))])
-
-
-def _pack_lower(A_terms: np.ndarray) -> np.ndarray:
-    """The lower triangles of symmetric terms, row by row: shape (n_terms, r (r + 1) / 2)."""
-    i, j = np.tril_indices(A_terms.shape[1])
-    return np.ascontiguousarray(A_terms[:, i, j])
-
-
-@numba.njit(cache=True)
-def _unpack_symmetric(A_base, v):
-    """A_base + the symmetric matrix whose lower triangle is ``v`` (row by row)."""
-    r = A_base.shape[0]
-    A = np.empty((r, r))
-    k = 0
-    for i in range(r):
-        for j in range(i + 1):
-            x = A_base[i, j] + v[k]
-            A[i, j] = x
-            A[j, i] = x
-            k += 1
-    return A
-
-
-@numba.njit(cache=True)
-def _states_numba(A_base, A_packed, f, P, c):
-    # one matrix-vector product over the packed terms reads half the data of a full sum
-    return _states_from_matrix(_unpack_symmetric(A_base, c @ A_packed), f, P)
-
-
-@numba.njit(cache=True)
-def _states_from_matrix(A, f, P):
-    r = f.shape[0]
-    L = np.ascontiguousarray(np.linalg.cholesky(A))  # LAPACK; raises if not positive definite
-    ns = P.shape[0] + 1
-    Z = np.empty((r, ns))
-    Z[:, 0] = _cho_numba(L, f)
-    for s in range(1, ns):
-        Z[:, s] = _cho_numba(L, P[s - 1] @ np.ascontiguousarray(Z[:, 0]))
-    return Z
-
-
-@numba.njit(cache=True)
-def _cho_numba(L, b):
-    n = b.shape[0]
-    y = np.empty(n)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    x = np.empty(n)
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x
-
-
-@numba.njit(cache=True)
-def _predict_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, Mu, Pu, disp_coef, Mk, Pk,
-                   vel_coef, v0w):
-    c = np.empty(d2.shape[0])
-    _eim_numba(G_s, alpha, G_0, d2, B, c)
-    Z = _states_numba(A_base, A_packed, f, P, c)
-    return _outputs_numba(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w)
-
-
-def _quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
-    """z^T H_m z - 2 g_m^T z for each row of C (states z) and each form m: shape (n, m)."""
-    out = np.empty((len(C), len(H)))
-    for n, c in enumerate(C):
-        z = _states_numpy(A_base, A_terms, f, P, c).T.ravel()
-        for m in range(len(H)):
-            out[n, m] = z @ H[m] @ z - 2 * g[m] @ z
-    return out
-
-
-@numba.njit(cache=True)
-def _quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, H, g):
-    n_theta = G_s.shape[0]
-    n_forms = H.shape[0]
-    out = np.empty((n_theta, n_forms))
-    C = np.empty((n_theta, d2.shape[0]))
-    for n in range(n_theta):
-        _eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
-    V = C @ A_packed  # all the systems in one matrix product
-    for n in range(n_theta):
-        Z = _states_from_matrix(_unpack_symmetric(A_base, np.ascontiguousarray(V[n])), f, P)
-        z = Z.T.copy().ravel()
-        for m in range(n_forms):
-            out[n, m] = z @ (H[m] @ z) - 2.0 * (g[m] @ z)
-    return out

@@ -7,8 +7,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ..operators.measurements import Measurements
+from ..operators.protocol import Theta, theta_array
 
-__all__ = ["LinearOperator"]
+__all__ = ["LinearOperator", "LinearProjection"]
 
 
 class LinearOperator:
@@ -58,18 +59,9 @@ class LinearOperator:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
-    def weighted_sum_of_squares_batch(self, thetas, data: Measurements,
-                                      weights: tuple[float, float]) -> np.ndarray:
-        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for each row of ``thetas``."""
-        T = np.atleast_2d(np.asarray(thetas, dtype=float))
-        k = len(self.parameters)
-        out = np.zeros(len(T))
-        for w, G, b, y in ((weights[0], self.Gu, self.bu, data.displacement),
-                           (weights[1], self.Gv, self.bv, data.velocity)):
-            if w and G.size:
-                R = (np.asarray(y) - b).reshape(-1, 1) - G.reshape(-1, k) @ T.T
-                out += w * np.einsum("ij,ij->j", R, R)
-        return out
+    def project(self, data: Measurements) -> LinearProjection:
+        """The misfit of ``data``, evaluated for many theta in one matrix product."""
+        return LinearProjection(self, data)
 
     def generalized_least_squares(self, data: Measurements, weights: tuple[float, float]
                                   ) -> np.ndarray:
@@ -80,3 +72,34 @@ class LinearOperator:
         rv = (np.asarray(data.velocity) - self.bv).ravel()
         H = weights[0] * Gu.T @ Gu + weights[1] * Gv.T @ Gv
         return np.linalg.solve(H, weights[0] * Gu.T @ ru + weights[1] * Gv.T @ rv)
+
+
+class LinearProjection:
+    """The sums of squares of one dataset under a :class:`LinearOperator`, batched."""
+
+    def __init__(self, op: LinearOperator, data: Measurements):
+        k = len(op.parameters)
+        self.op = op
+        self.parts = [((np.asarray(y) - b).reshape(-1, 1), G.reshape(-1, k))
+                      for G, b, y in ((op.Gu, op.bu, data.displacement),
+                                      (op.Gv, op.bv, data.velocity))]
+
+    def sums(self, thetas) -> np.ndarray:
+        """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""
+        T = np.atleast_2d(np.asarray(thetas, dtype=float))
+        out = np.zeros((len(T), 2))
+        for j, (y, G) in enumerate(self.parts):
+            if G.size:
+                R = y - G @ T.T
+                out[:, j] = np.einsum("ij,ij->j", R, R)
+        return out
+
+    def sum(self, theta: Theta) -> tuple[float, float]:
+        """Both sums at one theta."""
+        su, sv = self.sums(theta_array(theta, self.op.parameters)[None, :])[0]
+        return float(su), float(sv)
+
+    def weighted(self, thetas, weights: tuple[float, float]) -> np.ndarray:
+        """w_u S_u + w_v S_v for each row of ``thetas``."""
+        S = self.sums(thetas)
+        return weights[0] * S[:, 0] + weights[1] * S[:, 1]

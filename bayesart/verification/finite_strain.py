@@ -24,7 +24,7 @@ from skfem import BilinearForm, FacetBasis, LinearForm, asm
 from skfem.helpers import ddot, det, grad, inv, mul, transpose
 
 from ..linalg import solve_sparse
-from .solid import SolidModel
+from ..physics.solid import SolidModel
 
 __all__ = ["FiniteStrainResult", "solve_finite_strain"]
 

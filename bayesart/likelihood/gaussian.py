@@ -1,0 +1,166 @@
+r"""The Gaussian misfit of one dataset under one forward operator.
+
+Every estimator, the sampler, the misfit's interpolant, the Cramér-Rao code and
+``misfit_ratio`` compute the data's fit through this one class: the residuals
+y - a(theta) per modality, their sums of squares S_u, S_v, weighted combinations
+w_u S_u + w_v S_v, and the Gaussian log-likelihood with known per-entry variances
+
+    log L = -1/2 sum_m (S_m / sigma_m^2 + n_m log(2 pi sigma_m^2)).
+
+An operator that projects the misfit into its own coordinates (the reduced
+operator, :class:`~bayesart.operators.protocol.Projecting`) supplies the sums in
+O(r^2) each; any other operator is evaluated entry by entry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..operators.measurements import Measurements
+from ..operators.protocol import ForwardOperator, HasJacobian, Projecting, Projection, Theta, theta_array
+
+__all__ = ["MODALITIES", "GaussianMisfit", "check_matches"]
+
+MODALITIES = ("displacement", "velocity")
+
+
+def check_matches(operator: ForwardOperator, data: Measurements) -> None:
+    """Refuse data whose points or times are not the operator's (before any numerics).
+
+    Raises
+    ------
+    ValueError
+        Naming the array that differs, with both shapes (or the largest gap).
+    """
+    def rows(points) -> np.ndarray:  # operators hold points as (3, n), data as (n, 3)
+        x = np.asarray(points, dtype=float)
+        return x.T if x.ndim == 2 and x.shape[0] == 3 else x.reshape(-1, 3)
+
+    for name in ("times", "displacement_points", "velocity_points"):
+        mine = np.asarray(getattr(operator, name), dtype=float)
+        theirs = np.asarray(getattr(data, name), dtype=float)
+        if name != "times":
+            mine, theirs = rows(mine), theirs.reshape(-1, 3)
+        if mine.shape != theirs.shape:
+            raise ValueError(f"the data's `{name}` have shape {theirs.shape}, the operator's "
+                             f"{mine.shape}: build the operator for the data's points and times "
+                             "(`measurements.*_points_file`), or subset it (`observing`)")
+        scale = max(float(np.max(np.abs(mine))) if mine.size else 0.0, 1e-300)
+        gap = float(np.max(np.abs(mine - theirs))) if mine.size else 0.0
+        if not gap <= 1e-9 * scale:
+            raise ValueError(f"the data's `{name}` differ from the operator's (largest gap "
+                             f"{gap:.3g}, {gap / scale:.2g} of their size): build the operator "
+                             "for the data's points and times, or subset it (`observing`)")
+
+
+class GaussianMisfit:
+    """Residuals, sums of squares and the Gaussian log-likelihood of ``data`` under ``operator``.
+
+    Parameters
+    ----------
+    operator : ForwardOperator
+        Checked against the data's points and times.
+    data : Measurements
+
+    Attributes
+    ----------
+    n : dict
+        Number of entries per modality.
+    projection : Projection or None
+        The operator's projected misfit, when it has one.
+    evaluations : int
+        Sums of squares (or predictions) computed so far, one per theta.
+    """
+
+    def __init__(self, operator: ForwardOperator, data: Measurements):
+        check_matches(operator, data)
+        self.operator, self.data = operator, data
+        self.yu = np.asarray(data.displacement, dtype=float).ravel()
+        self.yv = np.asarray(data.velocity, dtype=float).ravel()
+        self.n = {"displacement": self.yu.size, "velocity": self.yv.size}
+        self.projection: Projection | None = (operator.project(data)
+                                              if isinstance(operator, Projecting) else None)
+        self.evaluations = 0
+
+    @property
+    def k(self) -> int:
+        """Number of free parameters."""
+        return len(self.operator.parameters)
+
+    def residuals(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
+        """Y - a(theta) of the displacement and of the velocity, flat."""
+        self.evaluations += 1
+        pred = self.operator.predict(theta_array(theta, self.operator.parameters))
+        return self.yu - pred.displacement.ravel(), self.yv - pred.velocity.ravel()
+
+    def residual(self, theta: Theta) -> np.ndarray:
+        """All residuals in one vector, displacements first (for least squares)."""
+        return np.concatenate(self.residuals(theta))
+
+    def sum(self, theta: Theta) -> tuple[float, float]:
+        """||y_u - a_u||^2 and ||y_v - a_v||^2 at one theta."""
+        if self.projection is not None:
+            self.evaluations += 1
+            return self.projection.sum(theta_array(theta, self.operator.parameters))
+        ru, rv = self.residuals(theta)
+        return float(ru @ ru), float(rv @ rv)
+
+    def sums(self, thetas: ArrayLike) -> np.ndarray:
+        """Both sums of squares for each row of ``thetas``, shape (n, 2)."""
+        T = np.atleast_2d(np.asarray(thetas, dtype=float))
+        if self.projection is not None:
+            self.evaluations += len(T)
+            return self.projection.sums(T)
+        return np.array([self.sum(t) for t in T]).reshape(len(T), 2)
+
+    def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
+        """w_u S_u + w_v S_v for each row of ``thetas``, shape (n,)."""
+        T = np.atleast_2d(np.asarray(thetas, dtype=float))
+        if self.projection is not None:
+            self.evaluations += len(T)
+            return self.projection.weighted(T, weights)
+        S = self.sums(T)
+        return weights[0] * S[:, 0] + weights[1] * S[:, 1]
+
+    def log_likelihood(self, thetas: ArrayLike, variances: Mapping[str, float]) -> np.ndarray:
+        """Gaussian log-likelihood of each row of ``thetas`` with per-entry ``variances``.
+
+        Parameters
+        ----------
+        thetas : array_like, shape (n, k)
+        variances : mapping
+            ``{"displacement": m^2, "velocity": m^2/s^2}``; each modality with entries
+            needs a positive finite variance.
+        """
+        s2 = self.variances(variances)
+        w = tuple(1.0 / s2[m] if self.n[m] else 0.0 for m in MODALITIES)
+        const = sum(self.n[m] * math.log(2 * math.pi * s2[m]) for m in MODALITIES if self.n[m])
+        return -0.5 * (self.weighted(thetas, w) + const)
+
+    def variances(self, variances: Mapping[str, float]) -> dict[str, float]:
+        """The variances of the modalities with entries, checked (positive, finite)."""
+        if not isinstance(variances, Mapping):
+            raise ValueError("the noise must map 'displacement' and 'velocity' to variances "
+                             f"(m^2, m^2/s^2), but got {variances!r}")
+        out = {}
+        for m in MODALITIES:
+            if self.n[m] == 0:
+                continue
+            v = float(variances.get(m, math.nan))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"`noise[{m!r}]` must be a positive finite variance, but got "
+                                 f"{variances.get(m)}")
+            out[m] = v
+        return out
+
+    def jacobian(self, theta: Theta) -> np.ndarray | None:
+        """D a / d theta, all entries (displacements first), shape (N, k); None without one."""
+        if not isinstance(self.operator, HasJacobian):
+            return None
+        Ju, Jv = self.operator.jacobian(theta_array(theta, self.operator.parameters))
+        k = Ju.shape[-1]
+        return np.vstack([Ju.reshape(-1, k), Jv.reshape(-1, k)])

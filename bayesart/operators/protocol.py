@@ -1,0 +1,190 @@
+"""What a forward operator is: the protocol, its capabilities, and one rule for theta.
+
+Every forward operator (the full-order FSI model, the reduced operator, the linear
+operator of the verification code) maps the free parameters theta to predicted
+:class:`~bayesart.operators.Measurements`. What varies between them is expressed
+as small protocols that code checks with ``isinstance``:
+
+- :class:`ForwardOperator`: ``parameters``, ``times``, the points, ``predict``;
+- :class:`HasJacobian`: ``jacobian(theta)``, the derivatives of the predictions;
+- :class:`HasBox`: ``box``, the bounds an operator was built (and checked) for;
+- :class:`Projecting`: ``project(data)``, the Gaussian misfit of one dataset in
+  the operator's own coordinates (:class:`Projection`), so that a misfit costs
+  less than a prediction.
+
+Theta is one thing everywhere: the free values in the order of ``parameters``
+(an array), or a mapping of them; G_s in Pa and alpha per length_unit^2 (the
+scene's unit; per mm^2 for the default scenes). :func:`parse_theta` and
+:func:`theta_rows` hold the one validation rule.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .measurements import Measurements
+
+__all__ = ["PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian", "Projecting",
+           "Projection", "Theta", "check_box", "parse_theta", "theta_array", "theta_rows"]
+
+PARAMETERS = ("G_s", "alpha")
+type Theta = ArrayLike | Mapping[str, float]
+"""The free parameters: values in the order of ``parameters``, or a mapping of them."""
+
+_ALLOWED = {"G_s": "(0, inf)", "alpha": "[0, inf)"}
+
+
+@runtime_checkable
+class ForwardOperator(Protocol):
+    """Free parameters -> predicted displacement and velocity at the measurement points.
+
+    Attributes
+    ----------
+    parameters : tuple of str
+        The free parameters, a subset of :data:`PARAMETERS`, in theta's order.
+    times : ndarray, shape (p,)
+        The time instants predicted, s.
+    displacement_points, velocity_points : ndarray, shape (3, n)
+        The measurement points, m.
+    """
+
+    parameters: tuple[str, ...]
+    times: np.ndarray
+    displacement_points: np.ndarray
+    velocity_points: np.ndarray
+
+    def predict(self, theta: Theta) -> Measurements:
+        """Predicted measurements at ``theta`` (SI)."""
+
+
+@runtime_checkable
+class HasJacobian(Protocol):
+    """An operator that differentiates its predictions."""
+
+    def jacobian(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of displacement (n_u, 3, p, k) and velocity (n_v, 3, p, k) in theta."""
+
+
+@runtime_checkable
+class HasBox(Protocol):
+    """An operator built for (and checked over) a box of the free parameters."""
+
+    box: Mapping[str, tuple[float, float]]
+
+
+@runtime_checkable
+class Projection(Protocol):
+    """The Gaussian misfit of one dataset, in an operator's own coordinates.
+
+    ``sums`` returns ||y_u - a_u(theta)||^2 and ||y_v - a_v(theta)||^2 for each row of
+    theta, ``weighted`` their combination w_u S_u + w_v S_v, ``sum`` the pair at one
+    theta. The arithmetic may differ from summing the residuals (a quadratic form in
+    reduced states, say); it must agree with it to rounding.
+    """
+
+    def sum(self, theta: Theta) -> tuple[float, float]:
+        """The two sums of squares at one theta."""
+
+    def sums(self, thetas: ArrayLike) -> np.ndarray:
+        """The two sums for each row of ``thetas``, shape (n, 2)."""
+
+    def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
+        """w_u S_u + w_v S_v for each row of ``thetas``, shape (n,)."""
+
+
+@runtime_checkable
+class Projecting(Protocol):
+    """An operator that projects a dataset's misfit into its own coordinates."""
+
+    def project(self, data: Measurements) -> Projection:
+        """The :class:`Projection` of ``data``'s misfit."""
+
+
+def _check_value(name: str, v: float, where: str = "") -> None:
+    if not np.isfinite(v) or (name == "G_s" and v <= 0) or (name == "alpha" and v < 0):
+        raise ValueError(f"`theta[{name!r}]` must be finite and in {_ALLOWED.get(name)}, "
+                         f"but {where}got {v}")
+
+
+def parse_theta(theta: Theta, parameters: Sequence[str], fixed: Mapping[str, float]
+                ) -> dict[str, float]:
+    """``{"G_s": Pa, "alpha": per length_unit^2}`` from a mapping or an array of free values.
+
+    Parameters
+    ----------
+    theta : array_like or mapping
+        The free values in the order of ``parameters``, or a mapping of some of them.
+    parameters : sequence of str
+        The free parameters.
+    fixed : mapping
+        The values of the parameters that are not given (the scene's).
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter, for a wrong shape, name or value.
+    """
+    parameters = tuple(parameters)
+    if isinstance(theta, Mapping):
+        values = {k: float(theta[k]) for k in theta}
+        extra = sorted(set(values) - set(parameters))
+        if extra:
+            raise ValueError(f"`theta` has {extra[0]!r}, which is not a free parameter "
+                             f"(free: {parameters})")
+    else:
+        arr = np.atleast_1d(np.asarray(theta, dtype=float))
+        if arr.shape != (len(parameters),):
+            raise ValueError(f"`theta` must hold {len(parameters)} values "
+                             f"{parameters}, but got shape {arr.shape}")
+        values = dict(zip(parameters, arr.tolist(), strict=True))
+    for k, v in values.items():
+        _check_value(k, v)
+    return {p: values.get(p, fixed[p]) for p in PARAMETERS}
+
+
+def theta_array(theta: Theta, parameters: Sequence[str]) -> np.ndarray:
+    """The free values of ``theta`` as an array in the order of ``parameters``.
+
+    A mapping must give every free parameter (and nothing else); values are not
+    checked here (:func:`parse_theta` does that where theta is used).
+    """
+    if isinstance(theta, Mapping):
+        missing = [p for p in parameters if p not in theta]
+        extra = sorted(set(theta) - set(parameters))
+        if missing or extra:
+            raise ValueError(f"`theta` must give the free parameters {tuple(parameters)}, but "
+                             f"got {sorted(theta)}")
+        return np.array([float(theta[p]) for p in parameters])
+    return np.asarray(theta, dtype=float)
+
+
+def theta_rows(thetas: ArrayLike, parameters: Sequence[str]) -> np.ndarray:
+    """Rows of free values, shape (n, k), checked by the rule of :func:`parse_theta`."""
+    T = np.atleast_2d(np.asarray(thetas, dtype=float))
+    k = len(parameters)
+    if T.ndim != 2 or T.shape[1] != k:
+        raise ValueError(f"`thetas` must have shape (n, {k}), but got {np.shape(thetas)}")
+    for i, name in enumerate(parameters):
+        v = T[:, i]
+        bad = ~np.isfinite(v) | ((v <= 0) if name == "G_s" else (v < 0))
+        if np.any(bad):
+            _check_value(name, float(v[bad][0]), f"row {int(np.argmax(bad))} ")
+    return T
+
+
+def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]
+              ) -> dict[str, tuple[float, float]]:
+    """Bounds 0 < low < high < inf for each of ``parameters``, as floats."""
+    out = {}
+    for k in parameters:
+        if k not in box:
+            raise ValueError(f"`box` needs bounds for {k!r}, but has {sorted(box)}")
+        lo, hi = (float(x) for x in box[k])
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"`box[{k!r}]` must be 0 < low < high < inf, but got {box[k]}")
+        out[k] = (lo, hi)
+    return out

@@ -1,0 +1,128 @@
+"""The a-posteriori error bound (energy) and error estimators (outputs) of the reduced operator."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..operators.protocol import Theta
+
+if TYPE_CHECKING:
+    from .operator import ReducedOperator
+
+__all__ = ["ErrorBound", "error_bound"]
+
+
+@dataclass(frozen=True)
+class ErrorBound:
+    """A-posteriori error bound (energy) and estimates (outputs) of one reduced evaluation.
+
+    What is rigorous and what is estimated:
+
+    - the energy error of the unit-load state ``a`` is bounded rigorously: the
+      residual's dual norm (exact, from the Gram matrix of its affine pieces), the
+      EIM error of the field (its largest value over the trained range of alpha;
+      outside that range :meth:`ReducedOperator.error_bound` refuses) and the
+      coercivity lower bound min(1, G_s / G_0);
+    - the correction states add gamma times that error, with gamma from 15 power
+      iterations (a Ritz value: it converges from below), an estimate;
+    - the output errors multiply by the norms of the output maps: sigma_u from a
+      Lanczos Ritz value (from below), the mesh-derivative velocity map's norm from
+      the largest ratio seen on the basis vectors, the viscous correction's norm ten
+      times the largest value seen. So ``displacement`` and ``velocity`` are error
+      *estimators*, checked against the full-order operator (``bayesart bench``:
+      ``error_bound_min_ratio``), not certificates.
+
+    Attributes
+    ----------
+    displacement, velocity : float
+        Estimates of ||y_full - y_reduced|| / ||y_reduced|| of the displacement and
+        the velocity at the points (all times; velocity 0 without points).
+    energy : float
+        Rigorous bound on the energy-norm error of the unit-load displacement ``a``,
+        relative to its norm.
+    coercivity : float
+        The coercivity lower bound min_x G(x; theta) / G_ref(x) used.
+    estimated : tuple of str
+        The ingredients that are estimates, not bounds.
+    """
+
+    displacement: float
+    velocity: float
+    energy: float
+    coercivity: float
+    estimated: tuple[str, ...] = ("sigma_u (Lanczos)", "gamma (power iteration)",
+                                  "sigma_v of the mesh derivative (ratio on the basis)",
+                                  "viscous correction norm (10 x largest seen)")
+
+
+def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
+    """A-posteriori bound and estimates of the reduced prediction (see :class:`ErrorBound`).
+
+    The energy error of each state is bounded by its residual's dual norm
+    (from the precomputed Gram matrix of the residual's affine pieces),
+    plus the EIM error of the field, over the coercivity lower bound
+    min(1, G_s / G_0); errors of the correction states add the propagated
+    error of ``a``. The output bounds multiply by the norms of the output
+    maps.
+    """
+    if not np.isfinite(float(op.arrays["sigma_u"])):
+        raise ValueError("this operator observes displacement points it was not built for "
+                         "(`at_displacement_points`): its error bound is not certified")
+    if not np.isfinite(float(op.arrays["eim_error"])):
+        raise ValueError("this operator keeps fewer EIM terms than were built "
+                         "(`truncated`): its error bound is not certified")
+    if op.alpha_free:  # the EIM error is known over the trained range only
+        lo, hi = op.box["alpha"]
+        a = float(np.atleast_1d(np.asarray(
+            [theta[k] for k in op.parameters] if isinstance(theta, Mapping) else theta,
+            dtype=float))[op.parameters.index("alpha")])
+        if not lo * (1 - 1e-12) <= a <= hi * (1 + 1e-12):
+            raise ValueError(f"`theta['alpha']` = {a} lies outside [{lo}, {hi}], the range "
+                             "the EIM of this operator was trained on: no error bound there")
+    c, G_s = op.coefficients(theta)
+    Z = op.states(theta)
+    r, ns = Z.shape
+    gram = op.arrays["gram"]
+    Q = 1 + len(c)
+    cq = np.concatenate([[1.0], c])
+    beta = min(1.0, G_s / op.G_0)
+    eim = abs(G_s - op.G_0) / op.G_0 * float(op.arrays["eim_error"])
+    gamma = op.arrays["gamma"]
+
+    def residual_norm(wvec):
+        return np.sqrt(max(float(wvec @ gram @ wvec), 0.0))
+
+    n = gram.shape[0]
+    w = np.zeros(n)
+    w[0] = 1.0
+    w[1:1 + Q * r] = -np.outer(cq, Z[:, 0]).ravel()
+    delta = [(residual_norm(w) + eim * np.linalg.norm(Z[:, 0])) / beta]
+    for i in range(ns - 1):
+        w = np.zeros(n)
+        w[1:1 + Q * r] = -np.outer(cq, Z[:, i + 1]).ravel()
+        start = 1 + Q * r + i * r
+        w[start:start + r] = Z[:, 0]
+        delta.append((residual_norm(w) + eim * np.linalg.norm(Z[:, i + 1])
+                      + gamma[i] * delta[0]) / beta)
+    delta = np.array(delta)
+    disp, vel = op.outputs(Z)
+    disp_map, vel_map = op.output_maps()
+    Ru, Uu, R, Uk = disp_map.R, disp_map.U, vel_map.R, vel_map.U
+    eu = float(op.arrays["sigma_u"]) * np.abs(op.disp_coef).T @ delta  # per time
+    RY = Ru @ (Z @ op.disp_coef)  # plus the compression's truncation, exactly
+    eu = eu + np.linalg.norm(RY - Uu @ (Uu.T @ RY), axis=0)
+    rel_u = float(np.linalg.norm(eu) / np.linalg.norm(disp)) if disp.size else 0.0
+    rel_v = 0.0
+    if op.n_velocity:
+        sig = op.arrays["sigma_v"]
+        ev = sum(sig[m] * np.abs(op.vel_coef[m]).T @ delta for m in range(len(op.M)))
+        if len(R):  # plus the compression's truncation, exactly
+            RW = R @ op.stacked_states(Z)
+            ev = ev + np.linalg.norm(RW - Uk @ (Uk.T @ RW), axis=0)
+        rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
+    return ErrorBound(displacement=rel_u, velocity=rel_v,
+                      energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
