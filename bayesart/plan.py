@@ -15,7 +15,7 @@ from typing import Any
 from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
 from .scene.scene import read_toml
-from .scene.schema import Field, _check_value
+from .scene.schema import Field, check_value
 
 __all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan"]
 
@@ -177,7 +177,7 @@ def _validate(data: dict[str, Any]) -> Plan:
         out = {}
         for key, spec in fields.items():
             if key in given and given[key] is not None:
-                out[key] = _check_value(f"{section}.{key}", spec, given[key], what="plan")
+                out[key] = check_value(f"{section}.{key}", spec, given[key], what="plan")
             else:
                 out[key] = spec.default
         if section == "estimators":

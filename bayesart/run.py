@@ -30,6 +30,7 @@ import numpy as np
 from .cache import atomic_write_bytes
 from .io import write_json
 from .plan import Plan
+from .reports.run import run_report
 from .scene import Scene
 
 __all__ = ["run_plan"]
@@ -172,57 +173,6 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                         + [p.name for p in plots]),
     }
     write_json(out / "summary.json", summary)
-    atomic_write_bytes(out / "report.md", _report(summary, post).encode())
+    atomic_write_bytes(out / "report.md", run_report(summary).encode())
     say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
     return summary
-
-
-def _fmt(x) -> str:
-    return "—" if x is None else f"{x:.4g}"
-
-
-def _report(s: dict, post) -> str:
-    ps = list(s["truth"])
-    lines = [f"# Posterior of {', '.join(ps)}: scene `{s['scene']}`, plan "
-             f"`{s['plan']['plan']['name']}`", "",
-             f"Data: {s['plan']['data']['source']} model, SNR {s['snr_db']['velocity']:g} dB "
-             f"(velocity, {s['n_entries']['velocity']} values), {s['snr_db']['displacement']:g} "
-             f"dB (displacement, {s['n_entries']['displacement']} values); noise "
-             f"{s['plan']['noise']['treatment']}. Reduced operator: basis "
-             f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
-             "affine terms.", "",
-             "| | " + " | ".join(ps) + " |", "|---|" + "---|" * len(ps),
-             "| truth | " + " | ".join(_fmt(s["truth"][p]) for p in ps) + " |"]
-    for m, e in s["estimates"].items():
-        lines.append(f"| {m} ({e['wall_time_s'] * 1e3:.0f} ms) | "
-                     + " | ".join(_fmt(e["value"][p]) for p in ps) + " |")
-    lines.append("| posterior mean | " + " | ".join(_fmt(s["posterior_mean"][p]) for p in ps)
-                 + " |")
-    lines.append("| posterior sd | " + " | ".join(_fmt(s["posterior_sd"][p]) for p in ps) + " |")
-    lines.append("| 95 % HDI | " + " | ".join(
-        f"[{_fmt(s['credible_intervals'][p]['hdi95'][0])}, "
-        f"{_fmt(s['credible_intervals'][p]['hdi95'][1])}]" for p in ps) + " |")
-    lines.append("| 95 % equal-tailed | " + " | ".join(
-        f"[{_fmt(s['credible_intervals'][p]['eti95'][0])}, "
-        f"{_fmt(s['credible_intervals'][p]['eti95'][1])}]" for p in ps) + " |")
-    var = s["crlb"]["variance"]
-    lines.append("| Cramér-Rao sd at the truth | " + " | ".join(
-        _fmt(math.sqrt(var[p]) if var else None) for p in ps) + " |")
-    if "sd" in s["laplace"]:
-        lines.append("| Laplace sd | " + " | ".join(_fmt(s["laplace"]["sd"][p]) for p in ps)
-                     + " |")
-        lines.append("| Laplace sd / posterior sd (sampled coordinate) | " + " | ".join(
-            f"{s['laplace']['difference'][p]['sd_ratio']:.3f}" for p in ps) + " |")
-    d = s["diagnostics"]
-    lines.append("| r_hat | " + " | ".join(f"{d['r_hat'][p]:.4f}" for p in ps) + " |")
-    lines.append("| ess_bulk | " + " | ".join(f"{d['ess_bulk'][p]:.0f}" for p in ps) + " |")
-    inside = s["truth_inside_95"]
-    lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
-        f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
-        f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + ".",
-        f"Identifiability: {s['crlb']['message']}.",
-        f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
-        f"Sampler: {s['sampler']['message']}; acceptance {s['sampler']['acceptance']:.2f}.",
-        "", "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".", "",
-        "![marginals](marginals.png)", "", "![pair](pair.png)", "", "![trace](trace.png)", ""]
-    return "\n".join(lines)

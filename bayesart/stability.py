@@ -41,7 +41,9 @@ import scipy.sparse as sp
 
 from .cache import atomic_write_bytes
 from .io import write_json
+from .outputs import csv_text, prepare_output, run_identity
 from .plan import MEASUREMENT_CASES, STABILITY_GROUPS, Plan
+from .reports.stability import stability_report
 from .scene import Scene
 
 __all__ = ["CASE_STATUSES", "STABILITY_GROUPS", "MEASUREMENT_CASES", "run_stability"]
@@ -413,13 +415,11 @@ def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
         The summary (also ``out/summary.json``): every case row, the count of
         each status and ``ok`` (no case wrong or at fault).
     """
-    from .study import _csv, _identity, prepare_output
-
     start = time.perf_counter()
     out = Path(out)
     folder = out / "cases"
-    prepare_output(out, folder, _identity(scene, plan, "stability", STABILITY_VERSION), resume,
-                   "stability")
+    prepare_output(out, folder, run_identity(scene, plan, "stability", STABILITY_VERSION),
+                   resume, "stability")
     ctx = _Context(scene, plan, say)
     cases = _cases(plan.values["stability"])
     rows = []
@@ -443,62 +443,15 @@ def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     columns = COLUMNS + sorted({k for r in rows for k in r} - set(COLUMNS) - {"traceback"})
     table = [{**r, "estimate": json.dumps(r["estimate"]) if r.get("estimate") else None}
              for r in rows]
-    atomic_write_bytes(out / "cases.csv", _csv(table, columns).encode())
+    atomic_write_bytes(out / "cases.csv", csv_text(table, columns).encode())
     summary = {"scene": scene.name, "plan": plan.name, "cases": rows, "counts": counts,
                "ok": counts["wrong"] == 0 and counts["fault"] == 0,
                "timing": {"total_s": time.perf_counter() - start},
                "files": ["stability.json", "cases.csv", "summary.json", "report.md", "cases/"]}
     write_json(out / "summary.json", summary)
-    atomic_write_bytes(out / "report.md", _report(scene, plan, summary).encode())
+    atomic_write_bytes(out / "report.md", stability_report(scene, plan, summary).encode())
     say(f"stability: {counts['right']} right, {counts['warned']} warned, {counts['refused']} "
         f"refused, {counts['not judged']} not judged, {counts['wrong']} wrong, "
         f"{counts['fault']} faults")
     say(f"report: {out / 'report.md'}")
     return summary
-
-
-def _fmt(x, spec: str = ".2g") -> str:
-    return "" if x is None else format(x, spec)
-
-
-def markdown_table(rows: list[dict]) -> str:
-    """The cases as a Markdown table (also shown in the README)."""
-    lines = ["| case | status | error | tolerance | cond. | cond. scaled | warnings / message |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        msg = (r["message"] or r.get("warnings") or "").replace("|", "/")
-        if len(msg) > 220:
-            msg = msg[:217] + "..."
-        lines.append(f"| {r['case']} | {r['status']} | {_fmt(r['error'])} | "
-                     f"{_fmt(r['tolerance'], 'g')} | {_fmt(r['condition'])} | "
-                     f"{_fmt(r['condition_scaled'])} | {msg} |")
-    return "\n".join(lines)
-
-
-def _report(scene: Scene, plan: Plan, s: dict) -> str:
-    c = s["counts"]
-    st = plan.values["stability"]
-    text = [
-        f"# Stability on scene `{scene.name}`",
-        "",
-        f"{len(s['cases'])} cases: {c['right']} right within tolerance, {c['warned']} finished "
-        f"with a warning that says why the result is out of range, {c['refused']} refused with "
-        f"a message, {c['not judged']} not judged (no estimate in the prior box could fail "
-        f"the tolerance), {c['wrong']} wrong, {c['fault']} faults. "
-        + ("Every judged case is right or clearly stopped." if s["ok"] else
-           "**Some cases are wrong or at fault.**"),
-        "",
-        "References: the layered Lamé tube (analytic) for homogeneous walls, Poiseuille flow for "
-        f"the straight lumen, a full-order model with element sizes x {st['refinement']:g} "
-        "otherwise; estimates (maximum likelihood on the reduced operator) are judged in "
-        "Cramér-Rao standard deviations from the truth. `cond.` is the 1-norm condition "
-        "estimate of the solid's saddle-point matrix in SI units (or of the Fisher matrix), "
-        "`cond. scaled` after symmetric equilibration (or of the Fisher matrix in relative "
-        "units, as the estimators see it).",
-        "",
-        markdown_table(s["cases"]),
-        "",
-        f"Run time: {s['timing']['total_s']:.0f} s.",
-        "",
-    ]
-    return "\n".join(text)

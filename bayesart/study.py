@@ -25,10 +25,7 @@ uninterrupted one. A study writes, in ``out``:
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
-import io
 import json
 import math
 import os
@@ -43,7 +40,9 @@ import numpy as np
 
 from .cache import atomic_write_bytes
 from .io import write_json
+from .outputs import csv_text, prepare_output, read_table, run_identity
 from .plan import Plan
+from .reports.study import study_findings, study_plots, study_report
 from .scene import Scene
 
 __all__ = ["POSTERIOR_MEAN", "StudyPoint", "run_study", "run_trial", "read_table"]
@@ -214,36 +213,6 @@ def _check_sweep(scene: Scene, plan: Plan) -> None:
                              f"{key}={max(st['values'])})")
 
 
-def _identity(scene: Scene, plan: Plan, kind: str = "study",
-              version: str = STUDY_VERSION) -> dict[str, Any]:
-    """What makes two runs the same (scene values, plan values, code version)."""
-    ident = {"scene": scene.digest(extra=[kind]), "plan": plan.as_dict(), "version": version}
-    text = json.dumps(ident, sort_keys=True, default=str)
-    return {**ident, "digest": hashlib.sha256(text.encode()).hexdigest()[:16]}
-
-
-def prepare_output(out: Path, folder: Path, ident: dict[str, Any], resume: bool,
-                   what: str) -> None:
-    """Write ``out/<what>.json``; keep ``folder``'s finished parts only when resuming the same run.
-
-    Raises
-    ------
-    ValueError
-        With ``resume``, when ``out`` holds another run (scene, plan or version differ).
-    """
-    marker = out / f"{what}.json"
-    if resume and marker.exists():
-        old = json.loads(marker.read_text())
-        if old.get("digest") != ident["digest"]:
-            raise ValueError(f"--resume: {out} holds another {what} run (scene or plan "
-                             "differ); run without --resume or choose another --out")
-    elif folder.exists():
-        for f in folder.glob("*.json"):
-            f.unlink()
-    folder.mkdir(parents=True, exist_ok=True)
-    write_json(marker, ident)
-
-
 def _trial_path(folder: Path, index: int, trial: int) -> Path:
     return folder / f"p{index:03d}-t{trial:05d}.json"
 
@@ -357,7 +326,8 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     start = time.perf_counter()
     out = Path(out)
     folder = out / "trials"
-    prepare_output(out, folder, _identity(scene, plan), resume, "study")
+    prepare_output(out, folder, run_identity(scene, plan, "study", STUDY_VERSION), resume,
+                   "study")
     v, st = plan.values, plan.values["study"]
     box = plan.priors.box()
     t = time.perf_counter()
@@ -399,7 +369,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     timing["trials_s"] = time.perf_counter() - t
     rows = [r for key in sorted(done) for r in done[key]]
     columns = _columns(plan.parameters, rows)
-    atomic_write_bytes(out / "trials.csv", _csv(rows, columns).encode())
+    atomic_write_bytes(out / "trials.csv", csv_text(rows, columns).encode())
     summary = _summarize(scene, plan, points, bounds, rows, truth, methods)
     if fidelity is not None:
         for entry, f in zip(summary["points"], fidelity, strict=True):
@@ -409,11 +379,11 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     summary["timing"] = timing
     summary["reduced_operator"] = {"basis_size": rom.size, "affine_terms": rom.n_terms,
                                    "training_bound": rom.report.get("training_bound")}
-    plots = _plots(summary, out)
+    plots = study_plots(summary, out)
     summary["files"] = sorted(["study.json", "trials.csv", "summary.json", "report.md"]
                               + [p.name for p in plots])
     write_json(out / "summary.json", summary)
-    atomic_write_bytes(out / "report.md", _report(summary).encode())
+    atomic_write_bytes(out / "report.md", study_report(summary).encode())
     for line in summary["findings"]:
         say(line)
     say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
@@ -455,36 +425,6 @@ def _columns(parameters, rows) -> list[str]:
             "wall_time_s", "fit", "noise_displacement", "noise_velocity"]
     extra = sorted({k for r in rows for k in r} - set(base))
     return base + extra
-
-
-def _csv(rows: list[dict], columns: list[str]) -> str:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({c: ("" if r.get(c) is None else (repr(r[c]) if isinstance(r[c], float)
-                                                     else r[c])) for c in columns})
-    return buf.getvalue()
-
-
-def read_table(path: str | Path) -> list[dict[str, Any]]:
-    """The rows of a study's ``trials.csv`` (numbers parsed; empty cells None)."""
-    rows = []
-    with open(path, newline="") as fh:
-        for r in csv.DictReader(fh):
-            row: dict[str, Any] = {}
-            for k, x in r.items():
-                if x == "":
-                    row[k] = None
-                elif x in ("True", "False"):
-                    row[k] = x == "True"
-                else:
-                    try:
-                        row[k] = int(x) if x.lstrip("-").isdigit() else float(x)
-                    except ValueError:
-                        row[k] = x
-            rows.append(row)
-    return rows
 
 
 # --- what the trials say -------------------------------------------------------------------
@@ -531,7 +471,7 @@ def _summarize(scene, plan, points, bounds, rows, truth, methods) -> dict[str, A
     summary = {"scene": scene.name, "plan": plan.as_dict(), "truth": truth,
                "sweep": {"what": st["sweep"], "values": st["values"], "trials": st["trials"]},
                "methods": methods, "points": sweep}
-    summary["findings"] = _findings(summary)
+    summary["findings"] = study_findings(summary)
     return summary
 
 
@@ -539,229 +479,3 @@ def _expected_fit(p: StudyPoint) -> float:
     """Mean of the goodness of fit (eq. 5.6) at the truth: the noise floor of the fit."""
     nu, nv = len(p.clean.displacement_points), len(p.clean.velocity_points)
     return 3 * (nu * p.noise["displacement"] + nv * p.noise["velocity"]) / max(nu + nv, 1)
-
-
-def _label(what: str) -> str:
-    # per entry; the thesis's SNR (its eq. 5.1-5.4) is this + 10 log10(p)
-    return {"snr_db_velocity": "velocity SNR per entry (dB; thesis: + 10 log10 p)",
-            "snr_db_displacement": "displacement SNR per entry (dB; thesis: + 10 log10 p)",
-            "snr_db": "SNR of both modalities per entry (dB; thesis: + 10 log10 p)",
-            "velocity_points": "velocity points n_v",
-            "basis_size": "reduced basis size r",
-            "displacement_points": "displacement points n_u"}[what]
-
-
-def _findings(s: dict) -> list[str]:
-    """The study's results in sentences with numbers."""
-    ps = list(s["truth"])
-    pts = s["points"]
-    x = [p["value"] for p in pts]
-    what = _label(s["sweep"]["what"])
-    lines = []
-    for m in s["methods"]:
-        have = [p for p in pts if m in p["methods"]]
-        if not have:
-            continue
-        for q in ps:
-            mse = [p["methods"][m]["relative_mse"][q] for p in have]
-            falls = sum(b < a for a, b in zip(mse, mse[1:], strict=False))
-            lines.append(f"{m}: relative MSE of {q} goes from {mse[0]:.3g} at {what} = "
-                         f"{have[0]['value']:g} to {mse[-1]:.3g} at {have[-1]['value']:g} "
-                         f"(falls at {falls} of {len(mse) - 1} steps).")
-        conv = min(p["methods"][m]["converged"] for p in have)
-        wall = np.median([p["methods"][m]["median_wall_time_s"] for p in have])
-        lines.append(f"{m}: converged in at least {100 * conv:.1f} % of trials at every value; "
-                     f"median run time {wall * 1e3:.0f} ms.")
-        ratios = [p["methods"][m]["mse_over_crlb"] for p in have]
-        if all(r is not None for r in ratios):
-            under = sum(all(p["methods"][m]["relative_mse"][q] + 2 * p["methods"][m][
-                "relative_mse_se"][q] >= p["crlb"]["relative"][q] for q in ps) for p in have)
-            lines.append(f"{m}: the Cramér-Rao bound lies under the MSE (within 2 standard "
-                         f"errors) at {under} of {len(have)} values.")
-            # at the bound: MSE / CRLB = 1 within 2 Monte-Carlo standard errors plus 10 %
-            at = [all(abs(r[q] - 1) <= 2 * p["methods"][m]["relative_mse_se"][q]
-                      / p["crlb"]["relative"][q] + 0.1 for q in ps)
-                  for p, r in zip(have, ratios, strict=True)]
-            first = next((i for i in range(len(at)) if all(at[i:])), None)
-            span = ", ".join(f"{q} {min(r[q] for r in ratios):.2f}-{max(r[q] for r in ratios):.2f}"
-                             for q in ps)
-            lines.append(
-                f"{m}: MSE / CRLB ranges over {span}; it equals 1 (within 2 standard errors "
-                "+ 10 %) for every parameter "
-                + (f"from {what} = {have[first]['value']:g} on." if first is not None else
-                   f"at no value up to {have[-1]['value']:g}."))
-    if all("forward" in p for p in pts):
-        for m in s["methods"]:
-            have = [p for p in pts if m in p["methods"]]
-            ref = have[-1]["methods"][m]
-            ok = next((p for p in have if all(
-                abs(p["methods"][m]["relative_mse"][q] - ref["relative_mse"][q])
-                <= 2 * ref["relative_mse_se"][q] + 0.05 * ref["relative_mse"][q] for q in ps)), None)
-            if ok is not None:
-                lines.append(f"{m}: from basis size {ok['forward']['basis_size']} on (forward error "
-                             f"{ok['forward']['max_relative_error']:.1e}) the MSE equals that of the "
-                             f"full basis within its standard error; median estimate "
-                             f"{ok['methods'][m]['median_wall_time_s'] * 1e3:.0f} ms vs "
-                             f"{ref['median_wall_time_s'] * 1e3:.0f} ms with all "
-                             f"{have[-1]['forward']['basis_size']} vectors.")
-    if x and all(p["crlb"]["identifiable"] for p in pts):
-        lines.append("Cramér-Rao relative bound: " + "; ".join(
-            f"{q} from {pts[0]['crlb']['relative'][q]:.3g} to {pts[-1]['crlb']['relative'][q]:.3g}"
-            for q in ps) + ".")
-    return lines
-
-
-def _plots(s: dict, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ps = list(s["truth"])
-    pts = s["points"]
-    x = np.array([p["value"] for p in pts])
-    xlabel = _label(s["sweep"]["what"])
-    logx = s["sweep"]["what"].endswith("_points")
-    files = []
-
-    def style(ax, ylabel):
-        ax.set_yscale("log")
-        if logx:
-            ax.set_xscale("log")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-
-    def save(fig, name):
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        plt.close(fig)
-        atomic_write_bytes(out / name, buf.getvalue())
-        files.append(out / name)
-
-    fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 4), squeeze=False)
-    for ax, q in zip(axes[0], ps, strict=True):
-        for m in s["methods"]:
-            have = [p for p in pts if m in p["methods"]]
-            y = np.array([p["methods"][m]["relative_mse"][q] for p in have])
-            e = np.array([p["methods"][m]["relative_mse_se"][q] for p in have])
-            ax.errorbar([p["value"] for p in have], y, yerr=2 * e, marker="o", ms=3,
-                        capsize=2, label=m)
-        if all(p["crlb"]["identifiable"] for p in pts):
-            ax.plot(x, [p["crlb"]["relative"][q] for p in pts], "k--", label="Cramér-Rao")
-        style(ax, f"relative MSE of {q}")
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    save(fig, "mse.png")
-    if all(p["crlb"]["identifiable"] for p in pts):
-        fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 3.6), squeeze=False)
-        for ax, q in zip(axes[0], ps, strict=True):
-            for m in s["methods"]:
-                have = [p for p in pts if m in p["methods"]]
-                ax.plot([p["value"] for p in have],
-                        [p["methods"][m]["mse_over_crlb"][q] for p in have], marker="o", ms=3,
-                        label=m)
-            ax.axhline(1.0, color="k", ls="--", lw=1)
-            style(ax, f"MSE / CRLB of {q}")
-        axes[0][0].legend(fontsize=8)
-        fig.tight_layout()
-        save(fig, "efficiency.png")
-    if all("forward" in p for p in pts):
-        save(_error_vs_time(plt, s), "error_vs_time.png")
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
-    for m in s["methods"]:
-        have = [p for p in pts if m in p["methods"]]
-        ax.plot([p["value"] for p in have], [p["methods"][m]["fit"] for p in have], marker="o",
-                ms=3, label=m)
-    ax.plot(x, [p["fit_at_truth"] for p in pts], "k--", label="at the truth (noise floor)")
-    style(ax, "goodness of fit (eq. 5.6)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save(fig, "fit.png")
-    return files
-
-
-def _error_vs_time(plt, s: dict):
-    """Estimator error against its run time, and forward error against time, per fidelity."""
-    ps = list(s["truth"])
-    pts = s["points"]
-    fig, axes = plt.subplots(1, len(ps) + 1, figsize=(5.0 * (len(ps) + 1), 4), squeeze=False)
-    for ax, q in zip(axes[0], ps, strict=False):
-        for m in s["methods"]:
-            have = [p for p in pts if m in p["methods"]]
-            t = [p["methods"][m]["median_wall_time_s"] for p in have]
-            y = [p["methods"][m]["relative_mse"][q] for p in have]
-            ax.plot(t, y, marker="o", ms=3, label=m)
-            for p, ti, yi in zip(have, t, y, strict=True):
-                ax.annotate(f"r={p['forward']['basis_size']}", (ti, yi), fontsize=6)
-        if all(p["crlb"]["identifiable"] for p in pts):
-            ax.axhline(pts[-1]["crlb"]["relative"][q], color="k", ls="--", lw=1,
-                       label="Cramér-Rao")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("median wall time per estimate (s)")
-        ax.set_ylabel(f"relative MSE of {q}")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    ax = axes[0][-1]
-    f = [p["forward"] for p in pts]
-    for k in ("displacement", "velocity"):  # the whole operator (error 0) is left off
-        keep = [x for x in f if x[f"max_relative_error_{k}"] > 0]
-        ax.plot([x["predict_s"] for x in keep], [x[f"max_relative_error_{k}"] for x in keep],
-                "o-", ms=3, label=k)
-        for x in keep:
-            ax.annotate(f"r={x['basis_size']}", (x["predict_s"], x[f"max_relative_error_{k}"]),
-                        fontsize=6)
-    ax.legend(fontsize=8)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("time per prediction (s)")
-    ax.set_ylabel("forward error vs the full reduced operator")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
-
-
-def _report(s: dict) -> str:
-    ps = list(s["truth"])
-    st = s["plan"]["study"]
-    what = _label(st["sweep"])
-    lines = [f"# Study `{s['plan']['plan']['name']}` on scene `{s['scene']}`", "",
-             s["plan"]["plan"]["description"], "",
-             f"{what} over {st['values']}; {st['trials']} trials per value; truth "
-             + ", ".join(f"{q} = {s['truth'][q]:.4g}" for q in ps)
-             + f"; data from the {s['plan']['data']['source']} model. Reduced operator: basis "
-             f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
-             "affine terms.", "", "## Findings", ""]
-    lines += [f"- {line}" for line in s["findings"]]
-    lines += ["", "![MSE](mse.png)", ""]
-    if "error_vs_time.png" in s.get("files", []):
-        lines += ["![error against run time](error_vs_time.png)", "",
-                  "| basis size | displacement error | velocity error | time per prediction |",
-                  "|---|---|---|---|"]
-        lines += [f"| {p['forward']['basis_size']} | "
-                  f"{p['forward']['max_relative_error_displacement']:.2e} | "
-                  f"{p['forward']['max_relative_error_velocity']:.2e} | "
-                  f"{p['forward']['predict_s'] * 1e6:.0f} µs |" for p in s["points"]]
-        lines.append("")
-    if "efficiency.png" in s.get("files", []):
-        lines += ["![MSE / CRLB](efficiency.png)", ""]
-    lines += ["![fit](fit.png)", "", "## Table", "",
-              "Relative MSE (MSE / truth²) per parameter, MSE / CRLB, converged share and "
-              "median run time.", ""]
-    head = "| value | estimator | " + " | ".join(f"rel. MSE {q} | MSE/CRLB {q}" for q in ps) \
-        + " | converged | median ms |"
-    lines += [head, "|" + "---|" * (4 + 2 * len(ps))]
-    for p in s["points"]:
-        crb = p["crlb"]
-        lines.append(f"| {p['value']:g} | Cramér-Rao | " + " | ".join(
-            (f"{crb['relative'][q]:.3g} | 1" if crb["identifiable"] else "— | —") for q in ps)
-            + " | | |")
-        for m, e in p["methods"].items():
-            lines.append(f"| {p['value']:g} | {m} | " + " | ".join(
-                f"{e['relative_mse'][q]:.3g} | "
-                + (f"{e['mse_over_crlb'][q]:.2f}" if e["mse_over_crlb"] else "—") for q in ps)
-                + f" | {100 * e['converged']:.1f} % | {e['median_wall_time_s'] * 1e3:.0f} |")
-    lines += ["", "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".",
-              ""]
-    return "\n".join(lines)

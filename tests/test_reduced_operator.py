@@ -40,6 +40,16 @@ def test_reduced_matches_full_order_within_its_bound(rom, rng):
 
 
 @pytest.mark.slow
+def test_the_reduced_operator_keeps_the_protocol(rom):
+    from bayesart.operators.protocol import ForwardOperator, HasBox, HasJacobian, Projecting
+
+    for proto in (ForwardOperator, HasJacobian, HasBox, Projecting):
+        assert isinstance(rom, proto), proto.__name__
+        assert isinstance(rom.full_order, ForwardOperator)
+    assert not isinstance(rom.full_order, Projecting)  # it is evaluated entry by entry
+
+
+@pytest.mark.slow
 def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
     fom = rom.full_order
     solid = fom.solid

@@ -34,7 +34,7 @@ from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh
 from ..physics.checks import check_small_strain
 from ..physics.coupling import LumenInterface
-from ..physics.flow import FlowModel, _convection_jacobian
+from ..physics.flow import FlowModel, convection_jacobian
 from ..physics.solid import SolidModel
 from ..scene import Scene
 from .measurements import Measurements
@@ -422,5 +422,5 @@ def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
     """The convection Jacobian rho [(du . grad) v0 + (v0 . grad) du] about a base flow."""
     from skfem import asm
 
-    return asm(_convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
+    return asm(convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
 

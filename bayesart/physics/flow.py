@@ -76,7 +76,7 @@ def _divergence(u, q, w):
 
 
 @BilinearForm
-def _convection_jacobian(du, v, w):
+def convection_jacobian(du, v, w):
     """Rho [(du . grad) u_k + (u_k . grad) du] . v."""
     uk = w["uk"]
     return w["rho"] * dot(np.einsum("ij...,j...->i...", uk.grad, du)
@@ -209,7 +209,7 @@ class FlowModel:
         it = 0
         for it in range(1, max_iterations + 1):  # noqa: B007 (returned)
             uk = self.u.interpolate(u)
-            J = self.A + asm(_convection_jacobian, self.u, uk=uk, rho=self.density)
+            J = self.A + asm(convection_jacobian, self.u, uk=uk, rho=self.density)
             residual_u = self.A @ u + self.B.T @ p + asm(_convection, self.u, uk=uk,
                                                           rho=self.density) - load
             residual_p = self.B @ u

@@ -142,7 +142,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
 }
 
 
-def _check_value(key: str, spec: Field, value: Any, what: str = "scene") -> Any:
+def check_value(key: str, spec: Field, value: Any, what: str = "scene") -> Any:
     """Check one value against its field; return it normalized (errors say ``what`` key)."""
 
     def fail(extra: str = "") -> ValueError:
@@ -231,7 +231,7 @@ def validate(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
         for key, spec in fields.items():
             full = f"{name}.{key}"
             if key in given:
-                section[key] = _check_value(full, spec, given[key])
+                section[key] = check_value(full, spec, given[key])
             elif spec.default is _MISSING:  # pragma: no cover - no required keys yet
                 raise ValueError(f"scene key `{full}` is required ({spec.allowed()})")
             else:

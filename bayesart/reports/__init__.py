@@ -1,0 +1,1 @@
+"""Reports: Markdown and figures rendered from the workflows' results (one table writer)."""
