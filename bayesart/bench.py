@@ -6,13 +6,16 @@ import platform
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .io import write_json
 from .operators import FullOrderOperator
 from .scene import Scene
+
+if TYPE_CHECKING:
+    from .reduced import ReducedOperator
 
 __all__ = ["median_time", "run_bench"]
 
@@ -205,7 +208,7 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
     _plot_ladder(rungs, out / "ladder.png")
 
 
-def _bench_mle_bias(scene: Scene, rom, report: dict, snr_db: float = 40.0,
+def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: float = 40.0,
                     n_displacement: int = 1000) -> None:
     """Bias the reduced operator's error puts into the MLE, in Cramér-Rao standard deviations.
 
@@ -376,7 +379,7 @@ def _interpolated_line(f: dict) -> str:
             f"{us['logpost_interpolated_batched_median_s_per_theta']:.2f} us interpolated")
 
 
-def _bench_interpolated(rom, data, noise, batch, med) -> dict:
+def _bench_interpolated(rom: ReducedOperator, data, noise, batch, med) -> dict:
     """The sampler's log-likelihood through the misfit's interpolant, against the exact one."""
     from .estimation.data import Dataset
     from .posterior import LogPosterior, Priors

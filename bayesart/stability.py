@@ -34,7 +34,7 @@ import traceback
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,6 +45,9 @@ from .outputs import csv_text, prepare_output, run_identity
 from .plan import MEASUREMENT_CASES, STABILITY_GROUPS, Plan
 from .reports.stability import stability_report
 from .scene import Scene
+
+if TYPE_CHECKING:
+    from .reduced import ReducedOperator
 
 __all__ = ["CASE_STATUSES", "STABILITY_GROUPS", "MEASUREMENT_CASES", "run_stability"]
 
@@ -212,7 +215,7 @@ def _case_alpha(ctx, alpha, row):
 
 
 # --- estimation on the reduced operator --------------------------------------------------------
-def _estimate_case(ctx: _Context, rom, data, row: dict, bound: bool = True) -> None:
+def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: bool = True) -> None:
     from .estimation import cramer_rao, estimate, misfit_ratio
 
     truth = np.array([data.truth[k] for k in rom.parameters])

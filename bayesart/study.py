@@ -34,7 +34,7 @@ import warnings
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +44,9 @@ from .outputs import csv_text, prepare_output, read_table, run_identity
 from .plan import Plan
 from .reports.study import study_findings, study_plots, study_report
 from .scene import Scene
+
+if TYPE_CHECKING:
+    from .reduced import ReducedOperator
 
 __all__ = ["POSTERIOR_MEAN", "StudyPoint", "run_study", "run_trial", "read_table"]
 
@@ -86,7 +89,7 @@ class StudyPoint:
     basis_size: int | None = None
     noise_stream: int | None = None  # trials of points with the same stream share their noise
 
-    def operator(self, rom):
+    def operator(self, rom: ReducedOperator) -> ReducedOperator:
         """The reduced operator this point's trials use."""
         if self.basis_size is not None and self.basis_size < rom.size:
             rom = rom.truncated(self.basis_size)
@@ -99,7 +102,8 @@ def _trial_seed(seed: int, index: int, trial: int) -> list[int]:
     return [int(seed), int(index), int(trial)]
 
 
-def run_trial(rom, point: StudyPoint, trial: int, spec: Mapping[str, Any]) -> list[dict]:
+def run_trial(rom: ReducedOperator, point: StudyPoint, trial: int, spec: Mapping[str, Any]
+              ) -> list[dict]:
     """One trial of a study: draw the noise, run each estimator; one table row per estimator.
 
     Parameters
@@ -166,7 +170,7 @@ def _finite(x) -> float | None:
 
 
 # --- the study -----------------------------------------------------------------------------
-def _points(scene: Scene, plan: Plan, rom, clean) -> list[StudyPoint]:
+def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[StudyPoint]:
     """The study points of the sweep (noise levels, or subsets of the points)."""
     from .estimation.data import noise_variances
 
@@ -247,7 +251,7 @@ def _executor(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
-def _run_trials(rom, points: list[StudyPoint], todo: list[tuple[int, int]], spec: dict,
+def _run_trials(rom: ReducedOperator, points: list[StudyPoint], todo: list[tuple[int, int]], spec: dict,
                 folder: Path, scheduler: str | None, workers: int | None,
                 progress: bool) -> Iterable[tuple[tuple[int, int], list[dict]]]:
     """Run the trials ``todo``; yield each one as it finishes (written to disk first)."""
@@ -390,7 +394,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     return summary
 
 
-def _fidelity(rom, points: list[StudyPoint], plan: Plan, n_theta: int = 20,
+def _fidelity(rom: ReducedOperator, points: list[StudyPoint], plan: Plan, n_theta: int = 20,
               seed: int = 0) -> list[dict[str, float]]:
     """Forward error and time per prediction of each truncated reduced operator.
 

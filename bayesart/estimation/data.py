@@ -24,7 +24,7 @@ import numpy as np
 
 from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..operators.measurements import Measurements
-from ..operators.protocol import PARAMETERS, parse_theta
+from ..operators.protocol import PARAMETERS, ForwardOperator, parse_theta
 from ..scene import Scene
 
 __all__ = ["SOURCES", "Dataset", "add_noise", "noise_free", "noise_variances", "simulate"]
@@ -207,7 +207,8 @@ def finer_scene(scene: Scene, factor: float = FINER_FACTOR) -> Scene:
     return scene.with_values({"mesh.refinement": scene.values["mesh"]["refinement"] * factor})
 
 
-def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
+def noise_free(scene: Scene, theta=None, source: str = "finer",
+               operator: ForwardOperator | None = None,
                cache: bool = True) -> tuple[Measurements, dict[str, float]]:
     """Noise-free measurements at ``theta`` (the scene's values by default) and the truth.
 
@@ -251,7 +252,7 @@ def noise_free(scene: Scene, theta=None, source: str = "finer", operator=None,
 
 
 def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "finer",
-             operator=None, snr_db: Mapping[str, float] | None = None,
+             operator: ForwardOperator | None = None, snr_db: Mapping[str, float] | None = None,
              clean: Measurements | None = None) -> Dataset:
     """Synthetic noisy data of ``scene`` at ``theta``.
 
@@ -265,7 +266,7 @@ def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "fine
         Seed of the noise (``numpy.random.default_rng``).
     source : {"finer", "same"}
         The data-generating model (see :func:`noise_free`).
-    operator : forward operator, optional
+    operator : ForwardOperator, optional
         With ``source = "same"``, the operator that predicts the data.
     snr_db : mapping, optional
         ``{"displacement": dB, "velocity": dB}``; the scene's

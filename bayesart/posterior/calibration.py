@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..operators.protocol import ForwardOperator
 from .priors import Priors
 from .sampler import sample_posterior
 
@@ -45,14 +46,15 @@ class Calibration:
                          for i in range(self.rank_deciles.shape[1])], axis=1)
 
 
-def simulation_based_calibration(operator, priors: Priors, simulate: Callable, n_datasets: int = 200,
-                                 n_draws: int = 99, prob: float = 0.9, seed: int = 7,
+def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simulate: Callable,
+                                 n_datasets: int = 200, n_draws: int = 99, prob: float = 0.9,
+                                 seed: int = 7,
                                  **sampler) -> Calibration:
     """Draw truths from the prior, data from ``simulate(truth, seed)``, and rank each truth.
 
     Parameters
     ----------
-    operator : forward operator
+    operator : ForwardOperator
     priors : Priors
     simulate : callable
         ``simulate(theta, seed) -> Dataset`` for free values ``theta``.

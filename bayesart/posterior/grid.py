@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..estimation.data import Dataset
+from ..operators.protocol import ForwardOperator
 from .density import LogPosterior
 from .priors import Priors
 
@@ -95,13 +96,14 @@ class GridPosterior:
         return self.parameters.index(name)
 
 
-def grid_posterior(operator, data: Dataset, priors: Priors, noise: str = "known", n: int = 201,
-                   zoom: int = 2, tail: float = 1e-10) -> GridPosterior:
+def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
+                   noise: str = "known", n: int = 201, zoom: int = 2, tail: float = 1e-10
+                   ) -> GridPosterior:
     """The posterior of the free parameters of ``operator`` on a midpoint grid in prior quantile.
 
     Parameters
     ----------
-    operator : forward operator
+    operator : ForwardOperator
         With one or two free parameters.
     data : Dataset
     priors : Priors or mapping

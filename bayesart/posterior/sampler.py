@@ -221,7 +221,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
 
     Parameters
     ----------
-    operator : forward operator
+    operator : ForwardOperator
         The reduced operator (batched likelihood) or any operator with ``predict``.
     data : Dataset
     priors : Priors or mapping

@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..linalg import solve_sparse
 from ..measure import observation_matrix
+
+if TYPE_CHECKING:
+    from ..operators.full import FullOrderOperator
 
 __all__ = ["PartitionedResult", "partitioned_fsi"]
 
@@ -49,8 +53,8 @@ class PartitionedResult:
     wall_time_s: float
 
 
-def _fixed_point(operator, A, scale: float, rate: np.ndarray | None, d: np.ndarray, tol: float,
-                 max_iterations: int, time_index: int):
+def _fixed_point(operator: FullOrderOperator, A, scale: float, rate: np.ndarray | None,
+                 d: np.ndarray, tol: float, max_iterations: int, time_index: int):
     """Coupled wall displacement at the end pressures times ``scale``, by Aitken iteration.
 
     ``rate`` is the wall velocity on the flow dofs, or None for (dw/w) times the iterate.
@@ -85,7 +89,7 @@ def _fixed_point(operator, A, scale: float, rate: np.ndarray | None, d: np.ndarr
                        f"(last residual {residuals[-1]:.2e})")
 
 
-def partitioned_fsi(operator, theta, time_index: int, tol: float = 1e-10,
+def partitioned_fsi(operator: FullOrderOperator, theta, time_index: int, tol: float = 1e-10,
                     max_iterations: int = 30, rate_step: float = 1e-3) -> PartitionedResult:
     """Solve the coupled problem at ``operator.times[time_index]`` by partitioned iteration.
 
