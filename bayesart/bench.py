@@ -219,7 +219,7 @@ def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: fl
     reduced operator; the full-order fit of its own noise-free data is the truth.
     """
     from .estimation import Dataset, cramer_rao, estimate
-    from .estimation.data import noise_variances
+    from .measure.dataset import noise_variances
 
     start = time.perf_counter()
     demanding = scene.with_values({"measurements.displacement_points": n_displacement})
@@ -228,7 +228,7 @@ def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: fl
     truth = np.array([g[p] for p in rom.parameters])
     clean = fom.predict(truth)
     noise = noise_variances(clean, {"displacement": snr_db, "velocity": snr_db})
-    red = rom.at_displacement_points(fom.displacement_points.T)
+    red = rom.at_displacement_points(fom.displacement_points)
     est = estimate(red, Dataset(clean, noise), method="ls-trust-region", x0=truth)
     crb = cramer_rao(red, truth, noise)
     if not crb.identifiable:
@@ -313,8 +313,8 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         return float(np.median(timeit.repeat(fn, number=n, repeat=max(3, repeats)))) / n
 
     t_predict = med(lambda: rom.predict(theta), number)
-    from .estimation.data import add_noise, noise_variances
     from .likelihood import GaussianMisfit
+    from .measure.dataset import add_noise, noise_variances
 
     clean = rom.predict(theta)  # noisy data: a misfit near 0 would time the exact fallback
     noise = noise_variances(clean, {"displacement": 15.0, "velocity": 15.0})
@@ -381,7 +381,7 @@ def _interpolated_line(f: dict) -> str:
 
 def _bench_interpolated(rom: ReducedOperator, data, noise, batch, med) -> dict:
     """The sampler's log-likelihood through the misfit's interpolant, against the exact one."""
-    from .estimation.data import Dataset
+    from .measure.dataset import Dataset
     from .posterior import LogPosterior, Priors
 
     priors = Priors({k: {"kind": "uniform", "low": lo, "high": hi}

@@ -120,7 +120,7 @@ def run_trial(rom: ReducedOperator, point: StudyPoint, trial: int, spec: Mapping
         (optional, "exact" by default).
     """
     from .estimation import Dataset, estimate, goodness_of_fit
-    from .estimation.data import add_noise
+    from .measure.dataset import add_noise
     from .posterior import sample_posterior
 
     op = point.operator(rom)
@@ -172,7 +172,7 @@ def _finite(x) -> float | None:
 # --- the study -----------------------------------------------------------------------------
 def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[StudyPoint]:
     """The study points of the sweep (noise levels, or subsets of the points)."""
-    from .estimation.data import noise_variances
+    from .measure.dataset import noise_variances
 
     st, d = plan.values["study"], plan.values["data"]
     m = scene.values["measurements"]

@@ -14,8 +14,8 @@ from bayesart.estimation import (
     simulate,
     van_trees,
 )
-from bayesart.estimation.data import add_noise
 from bayesart.likelihood import GaussianMisfit
+from bayesart.measure.dataset import add_noise
 from bayesart.operators import Measurements
 from bayesart.verification.linear import LinearOperator
 

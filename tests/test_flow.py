@@ -35,7 +35,7 @@ def test_poiseuille_flow_rate_and_centreline(scene, flow, solver):
     assert flow.flow_rate(sol, "outlet") == pytest.approx(Q, rel=1e-2)
     assert flow.flow_rate(sol, "inlet") == pytest.approx(-Q, rel=1e-2)  # mass is conserved
     z = np.linspace(0.1 * L, 0.9 * L, 9)
-    axis = np.vstack([0 * z, 0 * z, z])
+    axis = np.column_stack([0 * z, 0 * z, z])
     v = (observation_matrix(flow.u, axis) @ sol.velocity).reshape(-1, 3)
     assert v[:, 2] == pytest.approx(dp * R**2 / (4 * mu * L), rel=1e-2)
     assert np.abs(v[:, :2]).max() < 1e-3 * v[:, 2].max()
@@ -47,7 +47,7 @@ def test_velocity_profile_is_parabolic(scene, flow, rng):
     n = 500
     r = R * np.sqrt(rng.uniform(0, 0.98, n))
     th = rng.uniform(0, 2 * np.pi, n)
-    pts = np.vstack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
+    pts = np.column_stack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
     v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)[:, 2]
     exact = dp / (4 * mu * L) * (R**2 - r**2)
     assert np.max(np.abs(v - exact)) < 1e-2 * exact.max()
@@ -119,7 +119,7 @@ def test_flowing_blood_adds_the_axial_pressure_gradient_and_shear(scene, flow):
 
 
 def test_point_outside_is_named(flow):
-    pts = np.array([[0.0, 0.0, 1e-3], [2e-3, 0.0, 6e-3]]).T  # the second is in the wall
+    pts = np.array([[0.0, 0.0, 1e-3], [2e-3, 0.0, 6e-3]])  # the second is in the wall
     with pytest.raises(ValueError, match=r"velocity point 1 at \[0.002, 0, 0.006\] m lies outside"):
         observation_matrix(flow.u, pts, what="velocity point")
 
@@ -134,17 +134,17 @@ def test_gradient_observation_is_exact_for_linear_fields(flow, scene, rng):
     n = 200
     r = R * np.sqrt(rng.uniform(0, 1.0, n))
     th = rng.uniform(0, 2 * np.pi, n)
-    pts = np.vstack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
+    pts = np.column_stack([r * np.cos(th), r * np.sin(th), rng.uniform(0, L, n)])
     G = (gradient_observation_matrix(flow.u, pts) @ field).reshape(n, 3, 3)
     np.testing.assert_allclose(G, np.broadcast_to(M, G.shape), rtol=0, atol=1e-9 * np.abs(M).max())
     # and it is the gradient of what observation_matrix samples (central differences)
     h = 1e-6 * R
     sol = flow.solve_stokes(8000.0 + 100.0, 8000.0)
-    inner = pts[:, r < 0.9 * R][:, :20]
+    inner = pts[r < 0.9 * R][:20]
     G = (gradient_observation_matrix(flow.u, inner) @ sol.velocity).reshape(-1, 3, 3)
     for b in range(3):
-        e = np.zeros((3, 1))
-        e[b] = h
+        e = np.zeros((1, 3))
+        e[0, b] = h
         fd = ((observation_matrix(flow.u, inner + e) - observation_matrix(flow.u, inner - e))
               @ sol.velocity).reshape(-1, 3) / (2 * h)
         np.testing.assert_allclose(G[:, :, b], fd, rtol=0, atol=1e-5 * np.abs(G).max())
@@ -168,9 +168,9 @@ def test_navier_stokes_converges_at_reynolds_1000_by_continuation(scene, flow):
     re = flow.reynolds_number(sol)
     z = np.linspace(0.1 * L, 0.9 * L, 9)
     r = np.linspace(0.0, 0.9 * R, 5)
-    pts = np.array([[ri, 0.0, zi] for zi in z for ri in r]).T
+    pts = np.array([[ri, 0.0, zi] for zi in z for ri in r])
     v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)
-    exact = drop / (4 * mu * L) * (R**2 - pts[0] ** 2)
+    exact = drop / (4 * mu * L) * (R**2 - pts[:, 0] ** 2)
     err = np.max(np.abs(v[:, 2] - exact)) / exact.max()
     print(f"Re {re:.0f}: {sol.iterations} Newton iterations, largest gap to Poiseuille "
           f"{err:.2%} of v_max")

@@ -7,8 +7,8 @@ import pytest
 from conftest import ROOT
 
 from bayesart.estimation import Dataset
-from bayesart.estimation.data import add_noise, noise_variances
 from bayesart.likelihood import GaussianMisfit
+from bayesart.measure.dataset import add_noise, noise_variances
 from bayesart.plan import load_plan
 from bayesart.posterior import sample_posterior
 from bayesart.posterior.density import INTERPOLATION_NATS, LogPosterior

@@ -96,8 +96,7 @@ def test_no_hasattr_probe_in_the_package():
               for n in ast.walk(ast.parse(p.read_text()))
               if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)
               and n.func.id == "hasattr"]
-    # one probe remains, on a scikit-fem basis (its tensor order), not on an operator
-    assert probes == ["measure/locate.py:114"], probes
+    assert not probes, probes
 
 
 def test_the_cycle_check_finds_a_cycle(tmp_path, monkeypatch):

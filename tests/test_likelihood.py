@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from bayesart.estimation import Dataset, estimate, misfit_ratio
-from bayesart.estimation.data import add_noise
 from bayesart.likelihood import GaussianMisfit
 from bayesart.likelihood.noise import KnownNoise, MarginalNoise, SampledNoise, noise_model
+from bayesart.measure.dataset import add_noise
 from bayesart.posterior import LogPosterior, Priors
 from bayesart.reduced.interpolant import interpolate_misfit
 from bayesart.verification.linear import LinearOperator

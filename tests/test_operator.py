@@ -20,8 +20,8 @@ def test_shapes_and_points_are_reproducible(homogeneous, models_dir):
     op = homogeneous
     m = op.predict({"G_s": 6e6, "alpha": 2.0})
     assert m.displacement.shape == (100, 3, 4) and m.velocity.shape == (300, 3, 4)
-    np.testing.assert_array_equal(m.velocity_points, velocity_points(op.scene).T)
-    np.testing.assert_array_equal(m.displacement_points, displacement_points(op.scene).T)
+    np.testing.assert_array_equal(m.velocity_points, velocity_points(op.scene))
+    np.testing.assert_array_equal(m.displacement_points, displacement_points(op.scene))
     # points sit in their subdomains: velocity inside the lumen, displacement in the solid
     r_v = np.hypot(*m.velocity_points[:, :2].T)
     r_u = np.hypot(*m.displacement_points[:, :2].T)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bayesart.estimation import Dataset
-from bayesart.estimation.data import add_noise
+from bayesart.measure.dataset import add_noise
 from bayesart.posterior import (
     LogNormal,
     LogUniform,
@@ -356,7 +356,7 @@ def _rom_problem(rom):
     """Priors of inference/posterior.toml, and data of the reduced operator at 15 dB."""
     from conftest import ROOT
 
-    from bayesart.estimation.data import noise_variances
+    from bayesart.measure.dataset import noise_variances
     from bayesart.plan import load_plan
 
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors

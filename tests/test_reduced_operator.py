@@ -234,10 +234,10 @@ def test_other_displacement_points_reuse_the_basis(rom, rng, tmp_path):
 
     theta = _random_theta(rng, 1)[0]
     ref = rom.predict(theta).displacement
-    same = rom.at_displacement_points(rom.displacement_points.T)
+    same = rom.at_displacement_points(rom.displacement_points)
     np.testing.assert_allclose(same.predict(theta).displacement, ref, rtol=1e-12,
                                atol=1e-12 * np.abs(ref).max())
-    pts = rom.displacement_points.T[:12] * np.array([1.0, 1.0, 0.97])  # moved along the axis
+    pts = rom.displacement_points[:12] * np.array([1.0, 1.0, 0.97])  # moved along the axis
     np.savetxt(tmp_path / "u.csv", pts / rom.scene.unit, delimiter=",")
     fom = FullOrderOperator(rom.scene.with_values(
         {"measurements.displacement_points_file": str(tmp_path / "u.csv")}))

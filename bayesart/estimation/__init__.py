@@ -1,7 +1,8 @@
 """Classical estimation: synthetic data, least squares, maximum likelihood, Cramér-Rao bounds."""
 
+from ..measure.dataset import Dataset, add_noise, noise_variances
 from .crlb import CramerRao, cramer_rao, fisher_information, van_trees
-from .data import Dataset, add_noise, noise_free, noise_variances, simulate
+from .data import noise_free, simulate
 from .estimators import METHODS, Estimate, estimate, grid_start
 from .metrics import ModelMisfitWarning, Performance, goodness_of_fit, misfit_ratio, performance
 

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..measure.dataset import MODALITIES
 from ..operators.protocol import ForwardOperator, HasJacobian
-from .data import MODALITIES
 
 __all__ = ["CramerRao", "cramer_rao", "fisher_information", "van_trees"]
 

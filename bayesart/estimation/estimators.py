@@ -32,9 +32,9 @@ import numpy as np
 import scipy.optimize as so
 
 from ..likelihood import GaussianMisfit
-from ..operators.measurements import Measurements
+from ..measure.dataset import MODALITIES, Dataset
+from ..measure.measurements import Measurements
 from ..operators.protocol import ForwardOperator, HasBox, HasJacobian
-from .data import MODALITIES, Dataset
 
 __all__ = ["METHODS", "Estimate", "estimate", "grid_start"]
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..likelihood import MODALITIES, GaussianMisfit
-from ..operators.measurements import Measurements
+from ..measure.measurements import Measurements
 from ..operators.protocol import ForwardOperator
 
 __all__ = ["ModelMisfitWarning", "Performance", "goodness_of_fit", "misfit_ratio", "performance"]

@@ -20,12 +20,11 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..operators.measurements import Measurements
+from ..measure.dataset import MODALITIES
+from ..measure.measurements import Measurements
 from ..operators.protocol import ForwardOperator, HasJacobian, Projecting, Projection, Theta, theta_array
 
 __all__ = ["MODALITIES", "GaussianMisfit", "check_matches"]
-
-MODALITIES = ("displacement", "velocity")
 
 
 def check_matches(operator: ForwardOperator, data: Measurements) -> None:
@@ -36,15 +35,11 @@ def check_matches(operator: ForwardOperator, data: Measurements) -> None:
     ValueError
         Naming the array that differs, with both shapes (or the largest gap).
     """
-    def rows(points) -> np.ndarray:  # operators hold points as (3, n), data as (n, 3)
-        x = np.asarray(points, dtype=float)
-        return x.T if x.ndim == 2 and x.shape[0] == 3 else x.reshape(-1, 3)
-
     for name in ("times", "displacement_points", "velocity_points"):
         mine = np.asarray(getattr(operator, name), dtype=float)
         theirs = np.asarray(getattr(data, name), dtype=float)
-        if name != "times":
-            mine, theirs = rows(mine), theirs.reshape(-1, 3)
+        if name != "times":  # points are rows (n, 3) on both sides
+            mine, theirs = mine.reshape(-1, 3), theirs.reshape(-1, 3)
         if mine.shape != theirs.shape:
             raise ValueError(f"the data's `{name}` have shape {theirs.shape}, the operator's "
                              f"{mine.shape}: build the operator for the data's points and times "

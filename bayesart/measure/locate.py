@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
+from skfem.element import ElementVector
 
 __all__ = ["gradient_observation_matrix", "locate_points", "observation_matrix"]
 
@@ -43,7 +44,7 @@ def locate_points(mesh, mapping, x: np.ndarray, what: str = "point",
     ----------
     mesh : skfem.MeshTet1 or MeshTet2
     mapping : skfem mapping of ``mesh``
-    x : ndarray, shape (3, n)
+    x : ndarray, shape (n, 3)
         Points, m.
     what : str
         How to name the points in an error ("velocity point", ...).
@@ -62,8 +63,9 @@ def locate_points(mesh, mapping, x: np.ndarray, what: str = "point",
         For a point outside the mesh, naming its index and coordinates.
     """
     x = np.asarray(x, dtype=float)
-    if x.ndim != 2 or x.shape[0] != 3:
-        raise ValueError(f"points must have shape (3, n), but got {x.shape}")
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), but got {x.shape}")
+    x = x.T  # skfem's convention inside: (3, n)
     if not np.all(np.isfinite(x)):
         bad = int(np.argwhere(~np.isfinite(x).all(axis=0))[0, 0])
         raise ValueError(f"{what} {bad} is not finite: {x[:, bad].tolist()}")
@@ -103,7 +105,7 @@ def locate_points(mesh, mapping, x: np.ndarray, what: str = "point",
 
 
 def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matrix:
-    """Sparse matrix that evaluates a field of ``basis`` at the points ``x``.
+    """Sparse matrix that evaluates a field of ``basis`` at the points ``x`` (n, 3), m.
 
     For a vector basis the rows are ordered point-major: row ``3 i + a`` is
     component ``a`` at point ``i``; for a scalar basis row ``i`` is point ``i``.
@@ -111,7 +113,7 @@ def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matr
     cells, X = locate_points(basis.mesh, basis.mapping, x, what)
     n = len(cells)
     Xq = X[:, :, None]
-    comp = int(np.prod(basis._base_tensor_order)) if hasattr(basis, "_base_tensor_order") else 1
+    comp = basis.elem.dim if isinstance(basis.elem, ElementVector) else 1
     rows, cols, vals = [], [], []
     for k in range(basis.Nbfun):
         phi = np.asarray(basis.elem.gbasis(basis.mapping, Xq, k, tind=cells)[0])
@@ -127,7 +129,7 @@ def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matr
 
 
 def gradient_observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matrix:
-    """Sparse matrix that evaluates the gradient of a vector field of ``basis`` at ``x``.
+    """Sparse matrix that evaluates the gradient of a vector field of ``basis`` at ``x`` (n, 3).
 
     Row ``9 i + 3 a + b`` is d(component a)/d(x_b) at point ``i``, taken in the
     element that contains the point (the one :func:`observation_matrix` uses).

@@ -46,7 +46,7 @@ def _annulus(rng, n: int, r_in: np.ndarray | float, r_out: float, z: np.ndarray)
 def load_points(path: str | Path, unit: float, key: str) -> np.ndarray:
     """Points from a ``.npy`` (n, 3) or ``.csv`` (x, y, z columns, optional header) file.
 
-    Coordinates are in the scene's length unit; returns shape (3, n) in m.
+    Coordinates are in the scene's length unit; returns shape (n, 3) in m.
 
     Raises
     ------
@@ -71,7 +71,7 @@ def load_points(path: str | Path, unit: float, key: str) -> np.ndarray:
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(f"scene key `{key}`: row {i} of {path} is not finite: {data[i].tolist()}")
-    return data.T * unit
+    return data * unit
 
 
 def _has_header(path: Path) -> bool:
@@ -91,7 +91,7 @@ def _given_points(scene: Scene, kind: str) -> np.ndarray | None:
     if path is not None:
         return load_points(path, scene.unit, f"measurements.{key}")
     if scene.values["measurements"][f"{kind}_points"] == 0:
-        return np.zeros((3, 0))
+        return np.zeros((0, 3))
     if scene.values["geometry"]["kind"] == "mesh":
         raise ValueError(f"scene key `measurements.{key}` is required when "
                          "`geometry.kind` = 'mesh' (points cannot be drawn in a user mesh)")
@@ -99,7 +99,7 @@ def _given_points(scene: Scene, kind: str) -> np.ndarray | None:
 
 
 def velocity_points(scene: Scene) -> np.ndarray:
-    """The ``measurements.velocity_points`` sample volumes in the lumen, shape (3, n_v), m.
+    """The ``measurements.velocity_points`` sample volumes in the lumen, shape (n_v, 3), m.
 
     Read from ``measurements.velocity_points_file`` when it is given.
     """
@@ -114,11 +114,11 @@ def velocity_points(scene: Scene) -> np.ndarray:
     rmax = (1 - WALL_CLEARANCE) * lumen_radius_at(scene, z)
     r = rmax * np.sqrt(rng.uniform(0.0, 1.0, n))
     th = rng.uniform(0.0, 2 * np.pi, n)
-    return np.vstack([r * np.cos(th), r * np.sin(th), z])
+    return np.column_stack([r * np.cos(th), r * np.sin(th), z])
 
 
 def displacement_points(scene: Scene) -> np.ndarray:
-    """The ``measurements.displacement_points`` in wall and muscle, shape (3, n_u), m.
+    """The ``measurements.displacement_points`` in wall and muscle, shape (n_u, 3), m.
 
     Read from ``measurements.displacement_points_file`` when it is given.
     """
@@ -140,4 +140,4 @@ def displacement_points(scene: Scene) -> np.ndarray:
         r_in = lumen_radius_at(scene, z) * (1 + 1e-3)  # tags sit just off the surfaces
         candidates = _annulus(rng, pool, r_in, outer * (1 - 1e-3), z)
         out.append(candidates[:, : share[k]])
-    return np.hstack(out) if out else np.zeros((3, 0))
+    return np.hstack(out).T if out else np.zeros((0, 3))

@@ -1,6 +1,6 @@
 """Forward operators: parameters theta -> predicted measurements."""
 
+from ..measure.measurements import Measurements
 from .full import PARAMETERS, FullOrderOperator
-from .measurements import Measurements
 
 __all__ = ["PARAMETERS", "FullOrderOperator", "Measurements"]

@@ -1,6 +1,6 @@
 r"""The full-order forward operator: reduced (linearized) FSI on the reference configuration.
 
-DESIGN.md §3. For the wall-stiffness parameters theta:
+See docs/model.md §2. For the wall-stiffness parameters theta:
 
 1. base flow (v0, p0)(t_j) on the reference lumen: independent of theta,
    computed once at set-up;
@@ -30,6 +30,7 @@ import scipy.sparse.linalg as spla
 
 from ..linalg import solve_sparse
 from ..measure import gradient_observation_matrix, observation_matrix
+from ..measure.measurements import Measurements
 from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh
 from ..physics.checks import check_small_strain
@@ -37,7 +38,6 @@ from ..physics.coupling import LumenInterface
 from ..physics.flow import FlowModel, convection_jacobian
 from ..physics.solid import SolidModel
 from ..scene import Scene
-from .measurements import Measurements
 from .protocol import PARAMETERS, parse_theta
 
 __all__ = ["FullOrderOperator", "PARAMETERS"]
@@ -120,9 +120,9 @@ class FullOrderOperator:
         m = scene.values["measurements"]
         observes_velocity = m["velocity_points_file"] is not None or m["velocity_points"] > 0
         self.displacement_points = displacement_points(scene)
-        self.velocity_points = velocity_points(scene) if observes_velocity else np.zeros((3, 0))
-        self.n_velocity = self.velocity_points.shape[1]
-        self.n_displacement = self.displacement_points.shape[1]
+        self.velocity_points = velocity_points(scene) if observes_velocity else np.zeros((0, 3))
+        self.n_velocity = len(self.velocity_points)
+        self.n_displacement = len(self.displacement_points)
         raw = generate_mesh(scene)
         volumes = ("wall", "muscle") if scene.has_muscle else ("wall",)
         self.solid = SolidModel.from_scene(scene, region=region_mesh(raw, volumes))
@@ -158,7 +158,7 @@ class FullOrderOperator:
             fb = self.solid.lumen_facet_basis()
             x = fb.global_coordinates()
             xq = np.asarray(x).reshape(3, -1)
-            self._wall_probe = (observation_matrix(self.flow.p, xq, what="lumen quadrature point"),
+            self._wall_probe = (observation_matrix(self.flow.p, xq.T, what="lumen quadrature point"),
                                 fb.dx.shape)
         probe, shape = self._wall_probe
         return self.solid.load_stiffness((probe @ pressure).reshape(shape))
@@ -391,8 +391,8 @@ class FullOrderOperator:
                              ).reshape(-1, 3)
         disp = (self.C_u @ u).reshape(-1, 3, p)
         return Measurements(times=self.times, displacement=disp, velocity=vel,
-                            displacement_points=self.displacement_points.T,
-                            velocity_points=self.velocity_points.T)
+                            displacement_points=self.displacement_points,
+                            velocity_points=self.velocity_points)
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points.
@@ -414,8 +414,8 @@ class FullOrderOperator:
                 v = self._base.velocity[j] + self.perturbation(j, u[:, j], du[:, j])
                 vel[:, :, j] = (self.C_v @ v).reshape(-1, 3)
         return Measurements(times=self.times, displacement=disp, velocity=vel,
-                            displacement_points=self.displacement_points.T,
-                            velocity_points=self.velocity_points.T)
+                            displacement_points=self.displacement_points,
+                            velocity_points=self.velocity_points)
 
 
 def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:

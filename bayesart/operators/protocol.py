@@ -26,7 +26,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .measurements import Measurements
+from ..measure.measurements import Measurements
 
 __all__ = ["PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian", "Projecting",
            "Projection", "Theta", "check_box", "parse_theta", "theta_array", "theta_rows"]
@@ -48,7 +48,7 @@ class ForwardOperator(Protocol):
         The free parameters, a subset of :data:`PARAMETERS`, in theta's order.
     times : ndarray, shape (p,)
         The time instants predicted, s.
-    displacement_points, velocity_points : ndarray, shape (3, n)
+    displacement_points, velocity_points : ndarray, shape (n, 3)
         The measurement points, m.
     """
 

@@ -1,7 +1,7 @@
 r"""Full-order solid (wall + muscle): quasi-static, mixed displacement-pressure.
 
 Small-strain linearization of the neo-Hookean wall about the reference state
-(DESIGN.md §3): find (u, p) with
+(docs/model.md §2): find (u, p) with
 
     int 2 G eps(u):eps(v) - int p div v = - int_lumen p_l n.v      for all v
     - int q div u - int q p / lambda     = 0                        for all q
@@ -179,7 +179,7 @@ class SolidModel:
     def shear_modulus(self, G_s: float | None = None, alpha: float | None = None) -> np.ndarray:
         """G at every quadrature point, shape (E, Q), Pa.
 
-        The wall takes the field of DESIGN.md §2 at (``G_s``, ``alpha`` in m^-2;
+        The wall takes the field of docs/model.md §1 at (``G_s``, ``alpha`` in m^-2;
         the scene's values by default); the muscle its constant modulus.
         """
         x = self.spaces.quadrature_points

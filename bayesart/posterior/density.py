@@ -23,9 +23,9 @@ import warnings
 
 import numpy as np
 
-from ..estimation.data import Dataset
 from ..likelihood import MODALITIES, GaussianMisfit
 from ..likelihood.noise import NOISE_MODES, NoiseModel, noise_model
+from ..measure.dataset import Dataset
 from ..operators.protocol import ForwardOperator, HasBox, Projecting
 from ..reduced.interpolant import MisfitInterpolant, interpolate_misfit
 from .priors import Priors

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.data import Dataset
+from ..measure.dataset import Dataset
 from ..operators.protocol import ForwardOperator
 from .density import LogPosterior
 from .priors import Priors

@@ -40,7 +40,7 @@ import emcee
 import numpy as np
 
 from ..estimation import cramer_rao, estimate
-from ..estimation.data import Dataset
+from ..measure.dataset import Dataset
 from ..operators.protocol import ForwardOperator, HasJacobian
 from .density import COORDINATES, LogPosterior, SamplingCoordinates, check_likelihood
 from .priors import Priors

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.fft import dct
 
 from ..likelihood import GaussianMisfit
-from ..operators.measurements import Measurements
+from ..measure.measurements import Measurements
 from ..operators.protocol import ForwardOperator, HasBox
 
 __all__ = ["MisfitInterpolant", "interpolate_misfit"]

@@ -321,7 +321,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     arrays.update({
         "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
         "G_0": np.array(G_0), "w": op._w, "dw": op._dw, "times": op.times,
-        "displacement_points": op.displacement_points.T, "velocity_points": op.velocity_points.T,
+        "displacement_points": op.displacement_points, "velocity_points": op.velocity_points,
         "disp_coef": st.disp_coef, "vel_coef": st.vel_coef,
         "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
         "v0": st.v0 if op.flow is not None else np.zeros(0),

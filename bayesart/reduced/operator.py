@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import build_lock, cache_dir, load_npz, save_npz
+from ..measure.measurements import Measurements, point_indices, time_indices
 from ..operators.full import FullOrderOperator
-from ..operators.measurements import Measurements, point_indices, time_indices
 from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
 from ..scene import Scene
 from .bound import ErrorBound, error_bound
@@ -50,10 +50,10 @@ class ReducedOperator:
         a = {k: np.asarray(v) for k, v in arrays.items()}
         self._a = a
         self.times = a["times"]
-        self.displacement_points = a["displacement_points"].T
-        self.velocity_points = a["velocity_points"].T
-        self.n_displacement = self.displacement_points.shape[1]
-        self.n_velocity = self.velocity_points.shape[1]
+        self.displacement_points = a["displacement_points"]
+        self.velocity_points = a["velocity_points"]
+        self.n_displacement = len(self.displacement_points)
+        self.n_velocity = len(self.velocity_points)
         self.unit2 = scene.unit**2
         self.G_0 = float(a["G_0"])
         g = scene.values["wall.shear_modulus"]
@@ -243,7 +243,7 @@ class ReducedOperator:
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
             raise ValueError(f"`points` must be finite with shape (n, 3), but got {pts.shape}")
         solid = self.full_order.solid
-        C = observation_matrix(solid.spaces.u, pts.T, what="displacement point")
+        C = observation_matrix(solid.spaces.u, pts, what="displacement point")
         a = dict(self._a)
         a["Cu"] = np.ascontiguousarray(C.tocsr()[:, solid.free] @ a["V"])
         a["displacement_points"] = pts
@@ -417,8 +417,8 @@ class ReducedOperator:
         p = len(self.times)
         return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
                             velocity=vel.reshape(-1, 3, p),
-                            displacement_points=self.displacement_points.T,
-                            velocity_points=self.velocity_points.T)
+                            displacement_points=self.displacement_points,
+                            velocity_points=self.velocity_points)
 
     def jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """Derivatives of the predictions in the free parameters.

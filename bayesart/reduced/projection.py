@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..operators.measurements import Measurements
+from ..measure.measurements import Measurements
 from ..operators.protocol import Theta, theta_rows
 
 if TYPE_CHECKING:

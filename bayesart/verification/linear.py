@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from ..operators.measurements import Measurements
+from ..measure.measurements import Measurements
 from ..operators.protocol import Theta, theta_array
 
 __all__ = ["LinearOperator", "LinearProjection"]
