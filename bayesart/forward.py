@@ -85,7 +85,7 @@ def run_forward(scene: Scene, out: str | Path) -> dict[str, Any]:
     write_solid_vtu(out / "solid.vtu", model, result.peak_pressure * result.unit_displacement, G)
     if op.flow is not None:
         j = int(np.argmax(result.lumen_pressure))
-        v0 = op._base.velocity[j]
+        v0 = op.base_flow.velocity[j]
         v1 = op.perturbation(j, u[:, j], du[:, j])
         write_flow_vtu(out / "flow.vtu", op.flow, {"base_velocity": v0, "perturbation": v1,
                                                    "velocity": v0 + v1})

@@ -112,7 +112,7 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
     model = SolidModel.from_scene(scene, region=ctx.region(scene, ctx.solid_volumes(scene)))
     model.resolution()
     A = model.system(model.shear_modulus())
-    nf = model._n[0]
+    nf = model.sizes[0]
     peak = 2.0 * scene.values["load"]["pressure_amplitude"]
     b = np.zeros(A.shape[0])
     b[:nf] = peak * model.unit_load[model.free]

@@ -170,7 +170,7 @@ def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
     w, _ = op.solve_displacement({"G_s": 4e6, "alpha": 0.5})
     lumen = op.moving_lumen()
     p_in, p_out, _, _ = op.end_pressures(1)
-    base = op._base.velocity[1]
+    base = op.base_flow.velocity[1]
     d1 = lumen.wall_only(op.interface.to_flow(u[:, 1]))
     d2 = lumen.wall_only(op.interface.to_flow(w[:, 3]))
 

@@ -40,7 +40,7 @@ def test_reduced_fsi_relative_gap_is_small_and_second_order_in_the_load(models_d
             norms[j].append((np.linalg.norm(full.displacement), np.linalg.norm(full.velocity)))
             if amplitude == 8000.0 and j == PEAK:
                 # the flow perturbation carries the wall's effect: the base flow alone is far off
-                base = (op.C_v @ op._base.velocity[j]).reshape(-1, 3)
+                base = (op.C_v @ op.base_flow.velocity[j]).reshape(-1, 3)
                 assert np.linalg.norm(base - full.velocity) > 10 * gaps[j][0][1]
                 transpiration = FullOrderOperator(op.scene, flow_perturbation="transpiration")
                 t_gap = _gap(transpiration.predict(THETA), full, j)

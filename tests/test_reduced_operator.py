@@ -53,7 +53,7 @@ def test_the_reduced_operator_keeps_the_protocol(rom):
 def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
     fom = rom.full_order
     solid = fom.solid
-    nf, npr, _ = solid._n
+    nf, npr, _ = solid.sizes
     A = solid.system(solid.shear_modulus(G_s=6e6))
     B = A[nf:nf + npr, :nf]
     V = rom.arrays["V"]

@@ -120,13 +120,13 @@ def coarse_model(models_dir):
 def test_numba_refill_equals_numpy_and_generic_assembly(coarse_model, rng):
     m = coarse_model
     G = m.shear_modulus(G_s=1.1e7, alpha=5e6) * rng.uniform(0.5, 1.5, size=m.spaces.p.dx.shape)
-    d_numba = np.zeros(m._pattern.nnz)
-    d_numpy = np.zeros(m._pattern.nnz)
+    d_numba = np.zeros(m.pattern.nnz)
+    d_numpy = np.zeros(m.pattern.nnz)
     refill_numba(m.elasticity, G, d_numba)
     refill_numpy(m.elasticity, G, d_numpy)
     scale = np.abs(d_numpy).max()
     assert np.max(np.abs(d_numba - d_numpy)) <= 1e-12 * scale
-    K = m._pattern.copy()
+    K = m.pattern.copy()
     K.data = d_numba
     nf = len(m.free)
     generic = m.generic_stiffness(G)

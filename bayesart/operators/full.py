@@ -40,7 +40,7 @@ from ..physics.solid import SolidModel
 from ..scene import Scene
 from .protocol import PARAMETERS, parse_theta
 
-__all__ = ["FullOrderOperator", "PARAMETERS"]
+__all__ = ["PARAMETERS", "BaseFlow", "FullOrderOperator"]
 
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
 MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
@@ -59,7 +59,7 @@ def waveform_second_derivative(scene: Scene, t: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _BaseFlow:
+class BaseFlow:
     """What the perturbation needs of the base flow at each time."""
 
     velocity: list[np.ndarray]  # v0_j, flow dofs
@@ -135,6 +135,7 @@ class FullOrderOperator:
         ld = scene.values["load"]
         amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
         self._w, self._dw = w, dw
+        self._base: BaseFlow | None = None
         if self.n_velocity == 0:
             self._loads = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * w)
             self._load_rates = np.outer(self.solid.unit_load[self.solid.free], (amp - drop / 2) * dw)
@@ -197,7 +198,7 @@ class FullOrderOperator:
         self._load_rates = np.array(rates).T
         self._load_stiffness = stiffness
         grads = [flow.nodal_gradient(v, self.wall_nodes) for v in velocities]
-        self._base = _BaseFlow(velocities, grads, solvers)
+        self._base = BaseFlow(velocities, grads, solvers)
 
     def _perturbation_matrix(self, v0: np.ndarray | None):
         """Factorized linearized flow (Stokes, or Oseen about v0) with Dirichlet wall dofs."""
@@ -211,6 +212,27 @@ class FullOrderOperator:
         return lu, lift, keep
 
     # --- evaluation ----------------------------------------------------------------
+    # --- the structure the offline stage builds on ------------------------------
+    @property
+    def waveform(self) -> tuple[np.ndarray, np.ndarray]:
+        """The load's time factor w(t_j) and its rate dw/dt(t_j) at the times."""
+        return self._w, self._dw
+
+    @property
+    def loads(self) -> np.ndarray:
+        """The solid's load at each time, free dofs (n_free, p), N."""
+        return self._loads
+
+    @property
+    def load_stiffness(self) -> list:
+        """The change of the wall load as the wall moves, one matrix per time (free dofs)."""
+        return self._load_stiffness
+
+    @property
+    def base_flow(self) -> BaseFlow | None:
+        """The base flow on the reference lumen (None when no velocity is observed)."""
+        return self._base
+
     def end_pressures(self, j: int) -> tuple[float, float, float, float]:
         """Inlet and outlet pressure (Pa) at time index ``j``, and w(t_j), dw/dt(t_j)."""
         ld = self.scene.values["load"]
@@ -229,13 +251,13 @@ class FullOrderOperator:
     def _solid_solves(self, theta):
         """The solid matrix and its solution for the reference loads and their rates."""
         A = self.solid.system(self.shear_modulus(theta))
-        nf = self.solid._n[0]
+        nf = self.solid.sizes[0]
         rhs = np.zeros((A.shape[0], 2 * len(self.times)))
         rhs[:nf] = np.hstack([self._loads, self._load_rates])
         return A, rhs, solve_sparse(A, rhs)
 
     def _dofs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        nf, p = self.solid._n[0], len(self.times)
+        nf, p = self.solid.sizes[0], len(self.times)
         u = np.zeros((self.solid.spaces.n_displacement, x.shape[1]))
         u[self.solid.free] = x[:nf]
         return u[:, :p], u[:, p:]
@@ -243,7 +265,7 @@ class FullOrderOperator:
     def solve_displacement(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """Solid displacement dofs at each time and their time derivatives, (n_dofs, p) each."""
         A, rhs, x = self._solid_solves(theta)
-        nf, p = self.solid._n[0], len(self.times)
+        nf, p = self.solid.sizes[0], len(self.times)
         # the blood's pressure acts on the moved wall: (K + D_j) u_j = f_j, to first order
         # in D (|D u| / |f| ~ |delta| / R) with one more solve on the same factorization
         ratio = np.divide(self._dw, self._w)
@@ -363,7 +385,7 @@ class FullOrderOperator:
         A, rhs, x = self._solid_solves(theta)
         u0, _ = self._dofs(x)
         lumen = self.moving_lumen()
-        nf, p = self.solid._n[0], len(self.times)
+        nf, p = self.solid.sizes[0], len(self.times)
         d2w = waveform_second_derivative(self.scene, self.times)
         corr = np.zeros_like(rhs)
         vel = np.zeros((self.n_velocity, 3, p))

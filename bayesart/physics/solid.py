@@ -192,6 +192,16 @@ class SolidModel:
 
     # --- the system ---------------------------------------------------------------
     @property
+    def sizes(self) -> tuple[int, int, int]:
+        """Free displacement dofs, pressure dofs and constraints of the saddle-point system."""
+        return self._n
+
+    @property
+    def pattern(self) -> sp.csr_matrix:
+        """The system's sparsity pattern (every entry any parameter can fill), ones as values."""
+        return self._pattern
+
+    @property
     def n_unknowns(self) -> int:
         """Size of the saddle-point system."""
         return self._pattern.shape[0]

@@ -64,7 +64,7 @@ class AffineSolid:
         sc = solid.scene
         self.G_0 = sc.values["wall.shear_modulus"]["G_0"]
         wall, d2 = _wall_distance2(solid)
-        self._wall, self._d2 = wall, d2
+        self._wall, self.d2 = wall, d2  # d2: squared distances to the spot's centre, m^2
         shape = solid.spaces.p.dx.shape
         base = solid.shear_modulus(G_s=self.G_0)  # G_0 in the wall, the muscle's own G
         self.base_data = solid.stiffness_data(base)
@@ -88,7 +88,7 @@ class AffineSolid:
         """Coefficients (G_s - G_0) c_m(alpha) of the terms; alpha in m^-2."""
         if self.eim is None:
             return np.array([G_s - self.G_0])
-        g_at_points = np.exp(-alpha * self._d2.ravel()[self.eim.points])
+        g_at_points = np.exp(-alpha * self.d2.ravel()[self.eim.points])
         return (G_s - self.G_0) * self.eim.coefficients(g_at_points)
 
     def system_data(self, G_s: float, alpha: float) -> np.ndarray:

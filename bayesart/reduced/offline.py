@@ -63,19 +63,19 @@ class _Structure:
     def __init__(self, op: FullOrderOperator):
         self.op = op
         solid = op.solid
-        self.nf = solid._n[0]
-        w, dw = op._w, op._dw
-        self.f1 = op._loads[:, 0] / w[0]
-        if not np.allclose(op._loads, np.outer(self.f1, w), rtol=1e-12, atol=0):
+        self.nf = solid.sizes[0]
+        w, dw = op.waveform
+        self.f1 = op.loads[:, 0] / w[0]
+        if not np.allclose(op.loads, np.outer(self.f1, w), rtol=1e-12, atol=0):
             raise ValueError("the reduced operator needs wall loads proportional to the "
                              "waveform (`blood.model` = 'stokes' or no velocity points)")
         self.kind = "none" if op.flow is None else op.flow_perturbation
         if self.kind in ("none", "transpiration"):
-            self.D1 = op._load_stiffness[0] / w[0]
+            self.D1 = op.load_stiffness[0] / w[0]
             self.n_corrections = 1
             self.disp_coef = np.array([w, w**2])  # states a, b1
         else:
-            self.D1 = op._load_stiffness[0] / w[0]  # pressure part, for the norm estimate
+            self.D1 = op.load_stiffness[0] / w[0]  # pressure part, for the norm estimate
             self.n_corrections = 2
             # states a, b_p (the moved wall at pressure w: w^2), b_r (the wall's velocity: dw)
             self.disp_coef = np.array([w, w**2, dw])
@@ -101,7 +101,7 @@ class _Structure:
             sc = op.scene.values["load"]
             self.p_unit = (sc["pressure_amplitude"], sc["pressure_amplitude"]
                            - sc["axial_pressure_drop"])
-            self.base_unit = op._base.velocity[0] / w[0]  # the base flow at p_unit
+            self.base_unit = op.base_flow.velocity[0] / w[0]  # the base flow at p_unit
             self.v0 = op.C_v @ self.base_unit
             self.grad_scale = w[0]
 
@@ -189,7 +189,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         eim = stiffening_eim(solid, (lo / unit2, hi / unit2), tol=EIM_TOL)
         aff = AffineSolid(solid, eim)
         check = np.geomspace(lo, hi, 2001) / unit2
-        d2 = aff._d2.ravel()
+        d2 = aff.d2.ravel()
         g = np.exp(-np.outer(d2, check))
         approx = eim.approximate(g[eim.points])
         eim_error = float(np.max(np.abs(g - approx)))
@@ -199,7 +199,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         aff = AffineSolid(solid, None)
         magic_d2, eim_B = np.zeros(0), np.ones((1, 1))
     say(f"affine solid: {aff.n_terms} term(s), EIM error {eim_error:.1e}")
-    pattern = solid._pattern
+    pattern = solid.pattern
 
     def block(data):
         A = sp.csr_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
@@ -320,7 +320,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         arrays["sigma_v"][i] = arrays["sigma_v"][g] * ratio
     arrays.update({
         "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
-        "G_0": np.array(G_0), "w": op._w, "dw": op._dw, "times": op.times,
+        "G_0": np.array(G_0), "w": op.waveform[0], "dw": op.waveform[1], "times": op.times,
         "displacement_points": op.displacement_points, "velocity_points": op.velocity_points,
         "disp_coef": st.disp_coef, "vel_coef": st.vel_coef,
         "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
@@ -417,10 +417,10 @@ def _output_norms(op: FullOrderOperator, st: _Structure, reference: Factorized, 
 def _transpiration_maps(op: FullOrderOperator, name: str, grad_scale: float):
     """Free solid dofs -> velocity at the points, and its adjoint, for one transpiration map."""
     flow, it = op.flow, op.interface
-    lu, lift, keep = op._base.solvers[0]
+    lu, lift, keep = op.base_flow.solvers[0]
     nodes = op.wall_nodes
     nfree = len(flow.free)
-    grad = op._base.wall_gradient[0] / grad_scale  # (n_wall, 3, 3)
+    grad = op.base_flow.wall_gradient[0] / grad_scale  # (n_wall, 3, 3)
     free_s = op.solid.free
 
     def wall_values(v):

@@ -7,8 +7,10 @@ import hashlib
 import json
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -49,14 +51,19 @@ class Scene:
     """A validated scene, all quantities in SI units.
 
     Build one with :func:`load_scene`. ``values`` holds the validated file
-    values (in the file's ``length_unit``); the attributes hold SI values.
+    values (in the file's ``length_unit``); the attributes hold SI values. A scene
+    is immutable: ``values`` is a read-only mapping of read-only sections (lists
+    become tuples); :meth:`with_values` makes a changed copy.
     """
 
-    values: dict[str, dict[str, Any]]
+    values: Mapping[str, Mapping[str, Any]]
     source: str | None = None
     unit: float = field(init=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "values", MappingProxyType(
+            {s: MappingProxyType({k: _frozen(v) for k, v in t.items()})
+             for s, t in self.values.items()}))
         object.__setattr__(self, "unit", LENGTH_UNITS[self.values["scene"]["length_unit"]])
 
     # --- convenience accessors, SI -------------------------------------------------
@@ -119,7 +126,7 @@ class Scene:
 
     def digest(self, sections: tuple[str, ...] | None = None, extra: Any = None) -> str:
         """Hash of the values of some sections (all by default), for cache keys."""
-        chosen = {k: v for k, v in self.values.items() if sections is None or k in sections}
+        chosen = {k: dict(v) for k, v in self.values.items() if sections is None or k in sections}
         if "scene" in chosen:  # the name and description change no computed result
             chosen["scene"] = {"length_unit": chosen["scene"]["length_unit"]}
         blob = json.dumps([chosen, extra], sort_keys=True, default=str)
@@ -134,6 +141,19 @@ class Scene:
         return _nested(self.values)
 
 
+def _frozen(v: Any) -> Any:
+    """Lists as tuples (recursively): a scene's values cannot be changed in place."""
+    if isinstance(v, list | tuple):
+        return tuple(_frozen(x) for x in v)
+    return v
+
+
+def _thawed(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_thawed(x) for x in v]
+    return copy.deepcopy(v)
+
+
 def _split(dotted: str) -> tuple[str, str]:
     section, _, key = dotted.rpartition(".")
     if section not in SCHEMA or key not in SCHEMA[section]:
@@ -142,13 +162,13 @@ def _split(dotted: str) -> tuple[str, str]:
     return section, key
 
 
-def _nested(values: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def _nested(values: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for section, table in values.items():
         node = out
         for part in section.split("."):
             node = node.setdefault(part, {})
-        node.update({k: copy.deepcopy(v) for k, v in table.items() if v is not None})
+        node.update({k: _thawed(v) for k, v in table.items() if v is not None})
     return out
 
 
@@ -217,13 +237,14 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
     path = Path(path)
     data = read_toml(path, "scene")
     scene = _build(data, overrides, str(path))
+    resolved = {}
     for section, key in (("geometry", "mesh_file"), ("measurements", "velocity_points_file"),
                          ("measurements", "displacement_points_file")):
         name = scene.values[section][key]
         if name is not None and not Path(name).is_absolute():
             name = str((path.parent / name).resolve())
-            scene.values[section][key] = name
+            resolved[f"{section}.{key}"] = name
         if name is not None and not Path(name).is_file():
             raise ValueError(f"scene key `{section}.{key}` must name an existing file, "
                              f"but got {name!r}")
-    return scene
+    return scene.with_values(resolved) if resolved else scene

@@ -62,7 +62,7 @@ def _fixed_point(operator: FullOrderOperator, A, scale: float, rate: np.ndarray 
     solid, interface = operator.solid, operator.interface
     p_in, p_out, w, dw = operator.end_pressures(time_index)
     lumen = operator.moving_lumen()
-    nf = solid._n[0]
+    nf = solid.sizes[0]
     residuals: list[float] = []
     r_prev, omega = None, 1.0
     u_solid = None
