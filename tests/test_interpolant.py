@@ -115,9 +115,9 @@ def test_a_series_that_cannot_reach_its_tolerance_is_refused_and_the_sampler_fal
     with pytest.raises(ValueError, match="Chebyshev series"):
         interpolate_misfit(rom, data.measurements, tol=1e-17, max_terms=65)
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors
-    from bayesart.posterior import sampler
+    from bayesart.posterior import density
 
-    monkeypatch.setattr(sampler, "INTERPOLATION_NATS", 1e-30)  # no interpolant passes this
+    monkeypatch.setattr(density, "INTERPOLATION_NATS", 1e-30)  # no interpolant passes this
     with pytest.warns(UserWarning, match="interpolant is not used"):
         lp = LogPosterior(rom, data, priors, likelihood="interpolated")
     assert lp.interpolant is None and lp.likelihood_info["method"] == "exact"

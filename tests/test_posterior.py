@@ -333,7 +333,7 @@ def test_simulation_based_calibration_of_the_conjugate_posterior(toy):
 
 
 @pytest.mark.slow
-def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
+def test_the_known_noise_density_is_the_prior_plus_the_gaussian_of_the_residuals(rom):
     from conftest import ROOT
 
     from bayesart.estimation import simulate
@@ -342,14 +342,18 @@ def test_the_one_form_likelihood_equals_the_sum_over_modalities(rom):
 
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors
     data = simulate(rom.scene, source="same", operator=rom, seed=3)
-    fast = LogPosterior(rom, data, priors, "known")
-    slow = LogPosterior(rom, data, priors, "known")
-    slow._one_form = False
-    assert fast._one_form
+    density = LogPosterior(rom, data, priors, "known")
     X = priors.sample(np.random.default_rng(1), 40)
-    X[0, 0] = 1.0  # outside the prior: -inf in both
-    np.testing.assert_allclose(fast(X)[1:], slow(X)[1:], rtol=1e-10)
-    assert fast(X)[0] == slow(X)[0] == -np.inf
+    X[0, 0] = 1.0  # outside the prior: -inf
+    out = density(X)
+    assert out[0] == -np.inf
+    m, s2 = data.measurements, data.noise
+    for x, value in zip(X[1:], out[1:], strict=True):
+        pred = rom.predict(x)
+        ll = sum(-0.5 * (np.sum((getattr(m, k) - getattr(pred, k)) ** 2) / s2[k]
+                         + getattr(m, k).size * np.log(2 * np.pi * s2[k]))
+                 for k in ("displacement", "velocity"))
+        assert value == pytest.approx(float(priors.logpdf(x[None])[0]) + ll, rel=1e-9)
 
 
 def _rom_problem(rom):

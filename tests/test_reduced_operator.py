@@ -56,7 +56,7 @@ def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
     nf, npr, _ = solid.sizes
     A = solid.system(solid.shear_modulus(G_s=6e6))
     B = A[nf:nf + npr, :nf]
-    V = rom.arrays["V"]
+    V = rom.basis.V
     assert np.linalg.norm(B @ V) <= 1e-10 * abs(B).max() * np.linalg.norm(V)
     for G_s in BOX["G_s"]:
         for alpha in BOX["alpha"]:
@@ -68,7 +68,7 @@ def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
 
 @pytest.mark.slow
 def test_numba_kernels_equal_numpy(rom, rng):
-    twin = ReducedOperator(rom.scene, rom.parameters, rom.arrays, backend="numpy")
+    twin = ReducedOperator(rom.scene, rom.parameters, rom.basis, backend="numpy")
     thetas = _random_theta(rng, 8)
     for theta in thetas:
         fast, plain = rom.states(theta), twin.states(theta)
@@ -101,7 +101,7 @@ def test_compressed_output_maps_and_their_truncation(rom, rng):
     maps = [(m.R, m.U) for m in rom.output_maps()]
     full = [(rom.Cu, lambda Z: Z @ rom.disp_coef, 0.0),
             (rom._M_stack, rom.stacked_states, rom._v0w)]
-    thetas = [(t, True) for t in rom.arrays["training_theta"][::37]] + \
+    thetas = [(t, True) for t in rom.basis.training_theta[::37]] + \
         [(t, False) for t in _random_theta(rng, 6)]
     for which, ((R, Uk), (M, inputs, offset)) in enumerate(zip(maps, full, strict=True)):
         k = Uk.shape[1]

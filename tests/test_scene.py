@@ -127,3 +127,21 @@ def test_digest_ignores_name_but_not_values(models_dir):
     b = a.with_values({"scene.name": "other"})
     c = a.with_values({"mesh.size": 0.9})
     assert a.digest() == b.digest() != c.digest()
+
+
+def test_a_scene_cannot_be_changed_in_place_and_pickles_whole(models_dir):
+    import pickle
+
+    sc = load_scene(models_dir / "coronary.toml")
+    with pytest.raises(TypeError):
+        sc.values["load"]["period"] = 2.0
+    with pytest.raises(TypeError):
+        sc.values["load"] = {}
+    times = sc.values["measurements"]["times"]
+    assert isinstance(times, tuple)  # a list would be changeable in place
+    changed = sc.with_values({"load.period": 2.0})
+    assert changed.values["load"]["period"] == 2.0 and sc.values["load"]["period"] == 1.0
+    back = pickle.loads(pickle.dumps(sc))
+    assert back.digest() == sc.digest() and back.source == sc.source
+    with pytest.raises(TypeError):
+        back.values["load"]["period"] = 2.0

@@ -69,10 +69,10 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
     error of ``a``. The output bounds multiply by the norms of the output
     maps.
     """
-    if not np.isfinite(float(op.arrays["sigma_u"])):
+    if not np.isfinite(op.basis.sigma_u):
         raise ValueError("this operator observes displacement points it was not built for "
                          "(`at_displacement_points`): its error bound is not certified")
-    if not np.isfinite(float(op.arrays["eim_error"])):
+    if not np.isfinite(op.basis.eim_error):
         raise ValueError("this operator keeps fewer EIM terms than were built "
                          "(`truncated`): its error bound is not certified")
     if op.alpha_free:  # the EIM error is known over the trained range only
@@ -86,12 +86,12 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
     c, G_s = op.coefficients(theta)
     Z = op.states(theta)
     r, ns = Z.shape
-    gram = op.arrays["gram"]
+    gram = op.basis.gram
     Q = 1 + len(c)
     cq = np.concatenate([[1.0], c])
     beta = min(1.0, G_s / op.G_0)
-    eim = abs(G_s - op.G_0) / op.G_0 * float(op.arrays["eim_error"])
-    gamma = op.arrays["gamma"]
+    eim = abs(G_s - op.G_0) / op.G_0 * op.basis.eim_error
+    gamma = op.basis.gamma
 
     def residual_norm(wvec):
         return np.sqrt(max(float(wvec @ gram @ wvec), 0.0))
@@ -112,13 +112,13 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
     disp, vel = op.outputs(Z)
     disp_map, vel_map = op.output_maps()
     Ru, Uu, R, Uk = disp_map.R, disp_map.U, vel_map.R, vel_map.U
-    eu = float(op.arrays["sigma_u"]) * np.abs(op.disp_coef).T @ delta  # per time
+    eu = op.basis.sigma_u * np.abs(op.disp_coef).T @ delta  # per time
     RY = Ru @ (Z @ op.disp_coef)  # plus the compression's truncation, exactly
     eu = eu + np.linalg.norm(RY - Uu @ (Uu.T @ RY), axis=0)
     rel_u = float(np.linalg.norm(eu) / np.linalg.norm(disp)) if disp.size else 0.0
     rel_v = 0.0
     if op.n_velocity:
-        sig = op.arrays["sigma_v"]
+        sig = op.basis.sigma_v
         ev = sum(sig[m] * np.abs(op.vel_coef[m]).T @ delta for m in range(len(op.M)))
         if len(R):  # plus the compression's truncation, exactly
             RW = R @ op.stacked_states(Z)

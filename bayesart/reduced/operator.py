@@ -10,6 +10,7 @@ and each log-likelihood costs O(r^2), whatever the number of points.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -21,6 +22,7 @@ from ..measure.measurements import Measurements, point_indices, time_indices
 from ..operators.full import FullOrderOperator
 from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
 from ..scene import Scene
+from .basis import ReducedBasis
 from .bound import ErrorBound, error_bound
 from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import DEFAULT_BOX, build_offline
@@ -41,34 +43,35 @@ class ReducedOperator:
     kernels: ``"numba"`` or their NumPy reference, ``"numpy"``.
     """
 
-    def __init__(self, scene: Scene, parameters: Sequence[str], arrays: Mapping[str, np.ndarray],
-                 report: dict | None = None, backend: str = "numba"):
+    def __init__(self, scene: Scene, parameters: Sequence[str],
+                 basis: ReducedBasis | Mapping[str, np.ndarray], report: dict | None = None,
+                 backend: str = "numba"):
         if backend not in ("numba", "numpy"):
             raise ValueError(f"`backend` must be 'numba' or 'numpy', but got {backend!r}")
         self.scene, self.parameters, self.backend = scene, tuple(parameters), backend
         self.report = dict(report or {})
-        a = {k: np.asarray(v) for k, v in arrays.items()}
-        self._a = a
-        self.times = a["times"]
-        self.displacement_points = a["displacement_points"]
-        self.velocity_points = a["velocity_points"]
+        b = basis if isinstance(basis, ReducedBasis) else ReducedBasis.from_arrays(basis)
+        self.basis = b
+        self.times = b.times
+        self.displacement_points = b.displacement_points
+        self.velocity_points = b.velocity_points
         self.n_displacement = len(self.displacement_points)
         self.n_velocity = len(self.velocity_points)
         self.unit2 = scene.unit**2
-        self.G_0 = float(a["G_0"])
+        self.G_0 = b.G_0
         g = scene.values["wall.shear_modulus"]
         self._fixed = {"G_s": g["G_s"], "alpha": g["alpha"]}
         self._alpha_free = "alpha" in self.parameters
-        self.A_base = np.ascontiguousarray(a["A_base"])
-        self.A_terms = np.ascontiguousarray(a["A_terms"])
-        self.f = np.ascontiguousarray(a["f"])
-        self.P = np.ascontiguousarray(a["P"])
-        self.Cu = np.ascontiguousarray(a["Cu"])
-        self.disp_coef = a["disp_coef"]  # (n_states, p)
-        self.vel_coef = a["vel_coef"]  # (n_maps, n_states, p)
-        self.M = np.ascontiguousarray(a["M"]) if "M" in a else np.zeros((0, 0, self.size))
-        self.v0 = a["v0"]
-        self._eim_B, self._eim_d2 = a["eim_B"], a["eim_d2"]
+        self.A_base = np.ascontiguousarray(b.A_base)
+        self.A_terms = np.ascontiguousarray(b.A_terms)
+        self.f = np.ascontiguousarray(b.f)
+        self.P = np.ascontiguousarray(b.P)
+        self.Cu = np.ascontiguousarray(b.Cu)
+        self.disp_coef = b.disp_coef  # (n_states, p)
+        self.vel_coef = b.vel_coef  # (n_maps, n_states, p)
+        self.M = np.ascontiguousarray(b.M)
+        self.v0 = b.v0
+        self._eim_B, self._eim_d2 = b.eim_B, b.eim_d2
         if not self._alpha_free:  # exp(-alpha * 0) = 1: the same kernel gives c = G_s - G_0
             self._eim_B, self._eim_d2 = np.ones((1, 1)), np.zeros(1)
         self._eim_B = np.ascontiguousarray(self._eim_B, dtype=float)
@@ -81,7 +84,7 @@ class ReducedOperator:
             np.concatenate(list(self.M), axis=1) if n_maps else np.zeros((0, 0)))
         self._vel_coef = np.ascontiguousarray(self.vel_coef, dtype=float) if n_maps else \
             np.zeros((0, self.disp_coef.shape[0], len(self.times)))
-        self._v0w = np.ascontiguousarray(np.outer(self.v0, a["w"])) if self.n_velocity else \
+        self._v0w = np.ascontiguousarray(np.outer(self.v0, b.w)) if self.n_velocity else \
             np.zeros((0, len(self.times)))
         self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
         self.kernels = KERNELS[backend](self.G_0, self._eim_d2, self._eim_B, self.A_base,
@@ -157,14 +160,15 @@ class ReducedOperator:
                path: Path | None) -> ReducedOperator:
         op = FullOrderOperator(scene, parameters)
         result = build_offline(op, box, tol, progress=progress, **options)
-        arrays = dict(result.arrays)
+        basis = ReducedBasis.from_arrays(result.arrays)
+        arrays = basis.to_arrays()
         arrays["version"] = np.array(ROM_VERSION)
         for k, v in result.report.items():
             arrays[f"report_{k}"] = np.array(float(v))
         if path is not None:
             save_npz(path, arrays)
         report = dict(result.report, cache_file=str(path) if path is not None else None)
-        rom = cls(scene, parameters, arrays, report)
+        rom = cls(scene, parameters, basis, report)
         rom._full_order = op
         return rom
 
@@ -204,30 +208,24 @@ class ReducedOperator:
             raise ValueError(f"`size` must be in [1, {R}], but got {size}")
         if not 1 <= q <= Q or (q != Q and not self._alpha_free):
             raise ValueError(f"`eim_terms` must be in [1, {Q}] (alpha free) or {Q}, but got {q}")
-        a = dict(self._a)
-        r = size
-        a["A_base"] = a["A_base"][:r, :r]
-        a["A_terms"] = a["A_terms"][:q, :r, :r]
-        a["f"] = a["f"][:r]
-        a["P"] = a["P"][:, :r, :r]
-        a["Cu"] = a["Cu"][:, :r]
-        if "M" in a:
-            a["M"] = a["M"][:, :, :r]
-        a["V"] = a["V"][:, :r]
-        if self._alpha_free:
-            a["eim_B"], a["eim_d2"] = a["eim_B"][:q, :q], a["eim_d2"][:q]
+        b, r = self.basis, size
         # Gram matrix ordered [f | K_0 V | K_1 V ... | P_0 V | ...]: keep the kept pieces
         keep = [0]
         for k in range(1 + q):
             keep += list(range(1 + k * R, 1 + k * R + r))
         start = 1 + (1 + Q) * R
-        for i in range(len(a["P"])):
+        for i in range(len(b.P)):
             keep += list(range(start + i * R, start + i * R + r))
-        a["gram"] = a["gram"][np.ix_(keep, keep)]
+        changes = {"A_base": b.A_base[:r, :r], "A_terms": b.A_terms[:q, :r, :r], "f": b.f[:r],
+                   "P": b.P[:, :r, :r], "Cu": b.Cu[:, :r], "M": b.M[:, :, :r],
+                   "V": b.V[:, :r], "gram": b.gram[np.ix_(keep, keep)]}
+        if self._alpha_free:
+            changes.update(eim_B=b.eim_B[:q, :q], eim_d2=b.eim_d2[:q])
         if q != Q:
-            a["eim_error"] = np.array(np.nan)
+            changes["eim_error"] = math.nan
         report = dict(self.report, basis_size=r, eim_terms=q if self._alpha_free else 0)
-        return type(self)(self.scene, self.parameters, a, report, self.backend)
+        return type(self)(self.scene, self.parameters, b.replace(**changes), report,
+                          self.backend)
 
     def at_displacement_points(self, points: np.ndarray) -> ReducedOperator:
         """The same reduced operator observing the displacement at other ``points`` (n, 3; m).
@@ -244,11 +242,9 @@ class ReducedOperator:
             raise ValueError(f"`points` must be finite with shape (n, 3), but got {pts.shape}")
         solid = self.full_order.solid
         C = observation_matrix(solid.spaces.u, pts, what="displacement point")
-        a = dict(self._a)
-        a["Cu"] = np.ascontiguousarray(C.tocsr()[:, solid.free] @ a["V"])
-        a["displacement_points"] = pts
-        a["sigma_u"] = np.array(np.nan)
-        rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
+        basis = self.basis.replace(Cu=np.ascontiguousarray(C.tocsr()[:, solid.free] @ self.basis.V),
+                                   displacement_points=pts, sigma_u=math.nan)
+        rom = type(self)(self.scene, self.parameters, basis, dict(self.report), self.backend)
         rom._full_order = self._full_order
         return rom
 
@@ -266,25 +262,22 @@ class ReducedOperator:
         error bound stays certified: the norm of a map's rows is at most the
         norm of the whole map.
         """
-        a = dict(self._a)
+        b = self.basis
         du = point_indices(displacement, self.n_displacement, "displacement")
         dv = point_indices(velocity, self.n_velocity, "velocity")
         dt = time_indices(times, len(self.times))
-        a["times"] = a["times"][dt]
-        if "w" in a:
-            a["w"] = a["w"][dt]
-        a["disp_coef"] = a["disp_coef"][:, dt]
-        a["vel_coef"] = a["vel_coef"][..., dt]
         rows_u = (3 * du[:, None] + np.arange(3)).ravel()
         rows_v = (3 * dv[:, None] + np.arange(3)).ravel()
-        a["Cu"] = a["Cu"][rows_u]
-        a["displacement_points"] = a["displacement_points"][du]
-        a["velocity_points"] = a["velocity_points"][dv]
+        changes = {"times": b.times[dt], "w": b.w[dt], "dw": b.dw[dt],
+                   "disp_coef": b.disp_coef[:, dt], "vel_coef": b.vel_coef[..., dt],
+                   "Cu": b.Cu[rows_u], "displacement_points": b.displacement_points[du],
+                   "velocity_points": b.velocity_points[dv]}
         if self.n_velocity:
-            a["v0"] = a["v0"][rows_v]
-            if "M" in a:
-                a["M"] = a["M"][:, rows_v]
-        rom = type(self)(self.scene, self.parameters, a, dict(self.report), self.backend)
+            changes["v0"] = b.v0[rows_v]
+            if len(b.M):
+                changes["M"] = b.M[:, rows_v]
+        rom = type(self)(self.scene, self.parameters, b.replace(**changes), dict(self.report),
+                         self.backend)
         rom._full_order = self._full_order
         # the rows of the compressed maps: the same values as this operator's; its truncation
         # (computed in the bound from R and U_k) bounds the rows' truncation
@@ -304,14 +297,9 @@ class ReducedOperator:
     @property
     def box(self) -> dict[str, tuple[float, float]]:
         """Bounds of each free parameter the operator was built (and certified) for."""
-        T = self._a["training_theta"]
+        T = self.basis.training_theta
         return {k: (float(T[:, i].min()), float(T[:, i].max()))
                 for i, k in enumerate(self.parameters)}
-
-    @property
-    def arrays(self) -> Mapping[str, np.ndarray]:
-        """The offline arrays the operator was made from (read them, do not change them)."""
-        return self._a
 
     @property
     def alpha_free(self) -> bool:
@@ -394,7 +382,7 @@ class ReducedOperator:
         displacement, velocity : OutputMaps
         """
         if self._maps is None:
-            Zs = [self.states(t) for t in self._a["training_theta"]]
+            Zs = [self.states(t) for t in self.basis.training_theta]
             p = len(self.times)
             disp = compress(self.Cu, [Z @ self._disp_coef for Z in Zs], p)
             if self.n_velocity and self._M_stack.size:

@@ -70,7 +70,7 @@ class ReducedProjection:
         gv = np.zeros(ns * r)
         cv = 0.0
         if op.n_velocity:
-            yv = yv - np.outer(op.v0, op.arrays["w"])
+            yv = yv - np.outer(op.v0, op.basis.w)
             cv = float(np.sum(yv**2))
             G = vel.left.T @ vel.left
             blocks = [vel.right[:, m * r:(m + 1) * r] for m in range(len(op.M))]

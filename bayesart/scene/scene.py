@@ -66,6 +66,10 @@ class Scene:
              for s, t in self.values.items()}))
         object.__setattr__(self, "unit", LENGTH_UNITS[self.values["scene"]["length_unit"]])
 
+    def __reduce__(self):
+        """Pickled as plain dictionaries (read-only mappings do not pickle), frozen again."""
+        return (type(self), ({s: dict(t) for s, t in self.values.items()}, self.source))
+
     # --- convenience accessors, SI -------------------------------------------------
     @property
     def name(self) -> str:

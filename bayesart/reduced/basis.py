@@ -1,0 +1,127 @@
+"""The offline arrays of a reduced operator, each with its name, shape and meaning.
+
+r is the basis size, Q the number of affine (EIM) terms, n_s the number of reduced
+states (the unit-load state a and its corrections b_i), p the number of time
+instants, n_u and n_v the displacement and velocity points, n_m the velocity maps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ReducedBasis"]
+
+
+@dataclass(frozen=True)
+class ReducedBasis:
+    """What the offline stage computed; saved as one ``.npz``, loaded without pickling.
+
+    Attributes
+    ----------
+    A_base, A_terms : ndarray, (r, r) and (Q, r, r)
+        The reduced system A_r = A_base + sum_m c_m A_terms[m] (SPD).
+    f : ndarray, (r,)
+        The reduced unit load.
+    P : ndarray, (n_s - 1, r, r)
+        The correction operators: b_i solves A_r b_i = P_i a.
+    V : ndarray, (n_free, r)
+        The basis (free displacement dofs of the full-order solid).
+    Cu : ndarray, (3 n_u, r)
+        The displacement observation rows C_u V.
+    M : ndarray, (n_m, 3 n_v, r)
+        The velocity maps of the states (empty without velocity points).
+    v0 : ndarray, (3 n_v,)
+        The base flow at the velocity points, at unit load.
+    disp_coef, vel_coef : ndarray, (n_s, p) and (n_m, n_s, p)
+        Time coefficients of the states in the displacement and in each velocity map.
+    maps : tuple of str
+        The velocity maps' kinds; ``kind`` the flow perturbation.
+    eim_B, eim_d2 : ndarray, (Q, Q) and (Q,)
+        The EIM's lower-triangular matrix and the squared distances of its magic points
+        to the spot's centre (m^2).
+    eim_error : float
+        Largest EIM error of the field over the trained alpha (nan: not certified).
+    gram : ndarray
+        Gram matrix of the residual's affine pieces, ordered [f | K_0 V | ... | P_0 V | ...].
+    sigma_u : float
+        Norm estimate of the displacement map (nan: not certified at these points).
+    sigma_v, gamma : ndarray, (n_m,) and (n_s - 1,)
+        Norm estimates of the velocity maps and of the correction operators.
+    G_0 : float
+        The reference (healthy) shear modulus, Pa.
+    w, dw : ndarray, (p,)
+        The load's time factor and its rate at the times.
+    times : ndarray, (p,)
+    displacement_points, velocity_points : ndarray, (n_u, 3) and (n_v, 3)
+        m.
+    training_theta, chosen_theta : ndarray, (n_train, k) and (n_greedy, k)
+        The greedy's training grid and the parameters it chose.
+    greedy_history : ndarray, (n_greedy,)
+        The largest training bound after each greedy step.
+    """
+
+    A_base: np.ndarray
+    A_terms: np.ndarray
+    f: np.ndarray
+    P: np.ndarray
+    V: np.ndarray
+    Cu: np.ndarray
+    M: np.ndarray
+    v0: np.ndarray
+    disp_coef: np.ndarray
+    vel_coef: np.ndarray
+    maps: tuple[str, ...]
+    kind: str
+    eim_B: np.ndarray
+    eim_d2: np.ndarray
+    eim_error: float
+    gram: np.ndarray
+    sigma_u: float
+    sigma_v: np.ndarray
+    gamma: np.ndarray
+    G_0: float
+    w: np.ndarray
+    dw: np.ndarray
+    times: np.ndarray
+    displacement_points: np.ndarray
+    velocity_points: np.ndarray
+    training_theta: np.ndarray
+    chosen_theta: np.ndarray
+    greedy_history: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> ReducedBasis:
+        """From the arrays of an ``.npz`` (or the offline stage); names each missing one."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        a = dict(arrays)
+        if "M" not in a:  # no velocity points: no maps
+            a["M"] = np.zeros((0, 0, np.shape(a["A_base"])[0]))
+        missing = [n for n in names if n not in a]
+        if missing:
+            raise ValueError(f"the reduced operator's arrays lack {missing}")
+        values = {n: np.asarray(a[n]) for n in names}
+        for n in ("eim_error", "sigma_u", "G_0"):
+            values[n] = float(values[n])
+        values["maps"] = tuple(str(m) for m in np.atleast_1d(values["maps"]))
+        values["kind"] = str(values["kind"])
+        return cls(**values)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays to save (strings as unicode arrays, so no pickling is needed)."""
+        out = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        out["maps"] = np.array(self.maps, dtype="U16")
+        out["kind"] = np.array(self.kind)
+        return out
+
+    @property
+    def size(self) -> int:
+        """The basis size r."""
+        return len(self.f)
+
+    def replace(self, **changes) -> ReducedBasis:
+        """A copy with some arrays replaced (the views of a reduced operator)."""
+        return dataclasses.replace(self, **changes)
