@@ -27,12 +27,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -44,132 +42,19 @@ from .outputs import csv_text, prepare_output, read_table, run_identity
 from .plan import Plan
 from .reports.study import study_findings, study_plots, study_report
 from .scene import Scene
+from .trials import POSTERIOR_MEAN, StudyPoint, TrialSpec, run_trial
 
 if TYPE_CHECKING:
     from .reduced import ReducedOperator
 
-__all__ = ["POSTERIOR_MEAN", "StudyPoint", "run_study", "run_trial", "read_table"]
+__all__ = ["POSTERIOR_MEAN", "StudyPoint", "TrialSpec", "read_table", "run_study", "run_trial"]
 
-POSTERIOR_MEAN = "posterior-mean"
 SNR_SWEEPS = {"snr_db_velocity": ("velocity",), "snr_db_displacement": ("displacement",),
               "snr_db": ("velocity", "displacement")}
 TIMING_COLUMNS = ("wall_time_s",)  # the columns that differ between two runs of one study
 STUDY_VERSION = "1"
 
 
-@dataclass(frozen=True)
-class StudyPoint:
-    """One swept value: what its trials need.
-
-    Attributes
-    ----------
-    index : int
-        Position in the sweep.
-    value : float
-        The swept value (dB, or a number of points).
-    clean : Measurements
-        Noise-free data at the observed points.
-    noise : dict
-        Per-entry noise variance of each modality.
-    snr_db : dict
-        SNR of each modality.
-    displacement, velocity : ndarray or None
-        Indices of the observed points among the reduced operator's (None: all).
-    basis_size : int or None
-        The reduced operator truncated to this many basis vectors (None: all).
-    """
-
-    index: int
-    value: float
-    clean: Any
-    noise: dict[str, float]
-    snr_db: dict[str, float]
-    displacement: np.ndarray | None = None
-    velocity: np.ndarray | None = None
-    basis_size: int | None = None
-    noise_stream: int | None = None  # trials of points with the same stream share their noise
-
-    def operator(self, rom: ReducedOperator) -> ReducedOperator:
-        """The reduced operator this point's trials use."""
-        if self.basis_size is not None and self.basis_size < rom.size:
-            rom = rom.truncated(self.basis_size)
-        if self.displacement is None and self.velocity is None:
-            return rom
-        return rom.observing(self.displacement, self.velocity)
-
-
-def _trial_seed(seed: int, index: int, trial: int) -> list[int]:
-    return [int(seed), int(index), int(trial)]
-
-
-def run_trial(rom: ReducedOperator, point: StudyPoint, trial: int, spec: Mapping[str, Any]
-              ) -> list[dict]:
-    """One trial of a study: draw the noise, run each estimator; one table row per estimator.
-
-    Parameters
-    ----------
-    rom : ReducedOperator
-        The study's operator (all points); the trial observes ``point``'s.
-    point : StudyPoint
-    trial : int
-        Trial number (with the study seed and the sweep index, it seeds everything).
-    spec : mapping
-        ``seed``, ``methods``, ``box``, ``grid``, ``truth`` (mapping), ``priors``,
-        ``noise_treatment``, ``posterior_mean`` (bool), ``posterior_steps``,
-        ``posterior_walkers``, ``tau_multiple``, ``parameters``, ``likelihood``
-        (optional, "exact" by default).
-    """
-    from .estimation import Dataset, estimate, goodness_of_fit
-    from .measure.dataset import add_noise
-    from .posterior import sample_posterior
-
-    op = point.operator(rom)
-    stream = point.index if point.noise_stream is None else point.noise_stream
-    rng = np.random.default_rng(_trial_seed(spec["seed"], stream, trial))
-    noisy = add_noise(point.clean, point.noise, rng)
-    data = Dataset(noisy, dict(point.noise), dict(spec["truth"]), dict(point.snr_db), "study",
-                   None, point.clean)
-    base = {"index": point.index, "value": point.value, "trial": trial}
-    rows, mle = [], None
-    for method in spec["methods"]:
-        est = estimate(op, data, method=method, box=spec["box"], grid=spec["grid"])
-        if method == "mle":
-            mle = est.x
-        rows.append({**base, "method": method, **est.as_dict(), "success": bool(est.success),
-                     "evaluations": int(est.n_evaluations), "wall_time_s": est.wall_time_s,
-                     "fit": goodness_of_fit(op.predict(est.x), noisy),
-                     "noise_displacement": _finite(est.noise.get("displacement")),
-                     "noise_velocity": _finite(est.noise.get("velocity"))})
-    if spec["posterior_mean"]:
-        start = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            post = sample_posterior(
-                op, data, spec["priors"], noise=spec["noise_treatment"],
-                n_walkers=spec["posterior_walkers"], max_steps=spec["posterior_steps"],
-                check_every=spec["posterior_steps"], tau_multiple=spec["tau_multiple"],
-                seed=int(rng.integers(2**31)), start=mle,
-                likelihood=spec.get("likelihood", "exact"))
-        diag = post.diagnostics(warn=False)
-        x = [post.mean[p] for p in spec["parameters"]]
-        rhat = max(diag["r_hat"].values())
-        ess = min(diag["ess_bulk"].values())
-        rows.append({**base, "method": POSTERIOR_MEAN, **dict(zip(spec["parameters"], x,
-                                                                   strict=True)),
-                     "success": bool(rhat <= 1.05 and ess >= 100),
-                     "evaluations": int(post.run.get("steps", 0)) * spec["posterior_walkers"],
-                     "wall_time_s": time.perf_counter() - start,
-                     "fit": goodness_of_fit(op.predict(x), noisy),
-                     "noise_displacement": None, "noise_velocity": None,
-                     "r_hat": rhat, "ess_bulk": ess, "warnings": len(caught)})
-    return rows
-
-
-def _finite(x) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
-# --- the study -----------------------------------------------------------------------------
 def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[StudyPoint]:
     """The study points of the sweep (noise levels, or subsets of the points)."""
     from .measure.dataset import noise_variances
@@ -251,7 +136,8 @@ def _executor(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
-def _run_trials(rom: ReducedOperator, points: list[StudyPoint], todo: list[tuple[int, int]], spec: dict,
+def _run_trials(rom: ReducedOperator, points: list[StudyPoint], todo: list[tuple[int, int]],
+                spec: TrialSpec,
                 folder: Path, scheduler: str | None, workers: int | None,
                 progress: bool) -> Iterable[tuple[tuple[int, int], list[dict]]]:
     """Run the trials ``todo``; yield each one as it finishes (written to disk first)."""
@@ -354,13 +240,13 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     fidelity = _fidelity(rom, points, plan) if st["sweep"] == "basis_size" else None
     methods = list(v["estimators"]["methods"]) + ([POSTERIOR_MEAN] if st["posterior_mean"]
                                                   else [])
-    spec = {"seed": st["seed"], "methods": list(v["estimators"]["methods"]),
-            "box": box, "grid": v["estimators"]["grid"], "truth": truth,
-            "priors": plan.priors, "noise_treatment": v["noise"]["treatment"],
-            "posterior_mean": st["posterior_mean"], "posterior_steps": st["posterior_steps"],
-            "posterior_walkers": st["posterior_walkers"],
-            "tau_multiple": v["sampler"]["tau_multiple"], "parameters": list(plan.parameters),
-            "likelihood": v["sampler"]["likelihood"]}
+    spec = TrialSpec(seed=st["seed"], methods=tuple(v["estimators"]["methods"]), box=box,
+                     grid=v["estimators"]["grid"], truth=truth, priors=plan.priors,
+                     parameters=tuple(plan.parameters), noise_treatment=v["noise"]["treatment"],
+                     posterior_mean=st["posterior_mean"], posterior_steps=st["posterior_steps"],
+                     posterior_walkers=st["posterior_walkers"],
+                     tau_multiple=v["sampler"]["tau_multiple"],
+                     likelihood=v["sampler"]["likelihood"])
     done = _done(folder, len(points), st["trials"]) if resume else {}
     todo = [(i, k) for i in range(len(points)) for k in range(st["trials"]) if (i, k) not in done]
     say(f"study {plan.name}: {st['sweep']} over {st['values']}, {st['trials']} trials each, "
