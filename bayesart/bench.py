@@ -6,16 +6,21 @@ import platform
 import time
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from .estimation import cramer_rao, estimate
+from .estimation.data import finer_scene
 from .io import write_json
+from .likelihood import GaussianMisfit
+from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators import FullOrderOperator
+from .posterior import LogPosterior, Priors
+from .reduced import ReducedOperator
+from .reduced.bound import ErrorBound
+from .reduced.offline import DEFAULT_BOX
 from .scene import Scene
-
-if TYPE_CHECKING:
-    from .reduced import ReducedOperator
 
 __all__ = ["median_time", "run_bench"]
 
@@ -149,8 +154,6 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeat
     """Error against a fine full-order reference and time per evaluation, per fidelity."""
     import timeit
 
-    from .estimation.data import finer_scene
-    from .reduced.offline import DEFAULT_BOX
 
     rng = np.random.default_rng(seed + 1)
     box = DEFAULT_BOX
@@ -218,9 +221,6 @@ def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: fl
     by maximum likelihood with known variances (weighted least squares) with the
     reduced operator; the full-order fit of its own noise-free data is the truth.
     """
-    from .estimation import Dataset, cramer_rao, estimate
-    from .measure.dataset import noise_variances
-
     start = time.perf_counter()
     demanding = scene.with_values({"measurements.displacement_points": n_displacement})
     fom = FullOrderOperator(demanding, rom.parameters)
@@ -284,9 +284,6 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     """Reduced-operator figures: accuracy and bound against ``op``, online speed."""
     import timeit
 
-    from .reduced import ReducedOperator
-    from .reduced.bound import ErrorBound
-    from .reduced.offline import DEFAULT_BOX
 
     rom = ReducedOperator.build(scene, tol=tol)
     rng = np.random.default_rng(seed)
@@ -313,8 +310,6 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         return float(np.median(timeit.repeat(fn, number=n, repeat=max(3, repeats)))) / n
 
     t_predict = med(lambda: rom.predict(theta), number)
-    from .likelihood import GaussianMisfit
-    from .measure.dataset import add_noise, noise_variances
 
     clean = rom.predict(theta)  # noisy data: a misfit near 0 would time the exact fallback
     noise = noise_variances(clean, {"displacement": 15.0, "velocity": 15.0})
@@ -381,9 +376,6 @@ def _interpolated_line(f: dict) -> str:
 
 def _bench_interpolated(rom: ReducedOperator, data, noise, batch, med) -> dict:
     """The sampler's log-likelihood through the misfit's interpolant, against the exact one."""
-    from .measure.dataset import Dataset
-    from .posterior import LogPosterior, Priors
-
     priors = Priors({k: {"kind": "uniform", "low": lo, "high": hi}
                      for k, (lo, hi) in rom.box.items()})
     dataset = Dataset(data, dict(noise))

@@ -28,10 +28,15 @@ from typing import Any
 import numpy as np
 
 from .cache import atomic_write_bytes
+from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
 from .plan import Plan
+from .posterior import laplace, sample_posterior
+from .reduced import ReducedOperator
 from .reports.run import run_report
 from .scene import Scene
+from .stability import run_stability
+from .study import run_study
 
 __all__ = ["run_plan"]
 
@@ -45,7 +50,6 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     (:func:`bayesart.study.run_study`: ``scheduler``, ``workers``).
     """
     if plan.values["plan"]["kind"] == "study":
-        from .study import run_study
 
         return run_study(scene, plan, out, resume=resume, scheduler=scheduler,
                          workers=workers, say=say)
@@ -53,16 +57,12 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
                          f"a {plan.values['plan']['kind']} plan runs in this process")
     if plan.values["plan"]["kind"] == "stability":
-        from .stability import run_stability
 
         return run_stability(scene, plan, out, resume=resume, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say)
 
 
 def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> dict[str, Any]:
-    from .estimation import cramer_rao, estimate, misfit_ratio, simulate
-    from .posterior import laplace, sample_posterior
-    from .reduced import ReducedOperator
 
     start = time.perf_counter()
     timing: dict[str, float] = {}

@@ -34,20 +34,28 @@ import traceback
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from .cache import atomic_write_bytes
+from .estimation import cramer_rao, estimate, misfit_ratio, noise_free, simulate
+from .estimation.data import finer_scene
 from .io import write_json
+from .linalg import Factorized, condition_number, equilibrate
+from .measure import observation_matrix
+from .measure.points import displacement_points
+from .mesh import generate_mesh, region_mesh
 from .outputs import csv_text, prepare_output, run_identity
+from .physics.checks import check_small_strain
+from .physics.flow import FlowModel
+from .physics.solid import SolidModel
 from .plan import MEASUREMENT_CASES, STABILITY_GROUPS, Plan
+from .reduced import ReducedOperator
 from .reports.stability import stability_report
 from .scene import Scene
-
-if TYPE_CHECKING:
-    from .reduced import ReducedOperator
+from .verification.lame import lame_layered_displacement
 
 __all__ = ["CASE_STATUSES", "STABILITY_GROUPS", "MEASUREMENT_CASES", "run_stability"]
 
@@ -69,7 +77,6 @@ class _Context:
         self._finer: dict[tuple, tuple] = {}
 
     def region(self, scene: Scene, volumes: tuple[str, ...]):
-        from .mesh import generate_mesh, region_mesh
 
         key = (scene.digest(("geometry", "mesh")), volumes)
         if key not in self._regions:
@@ -80,14 +87,12 @@ class _Context:
         return ("wall", "muscle") if scene.has_muscle else ("wall",)
 
     def finer(self, scene: Scene) -> Scene:
-        from .estimation.data import finer_scene
 
         return finer_scene(scene, self.st["refinement"])
 
     @property
     def rom(self):
         if self._rom is None:
-            from .reduced import ReducedOperator
 
             self._rom = ReducedOperator.build(self.scene, parameters=self.plan.parameters,
                                               box=self.plan.priors.box(),
@@ -98,7 +103,6 @@ class _Context:
     @property
     def clean(self):
         if self._clean is None:
-            from .estimation import noise_free
 
             self._clean = noise_free(self.scene, None, self.plan.values["data"]["source"])
         return self._clean
@@ -106,8 +110,6 @@ class _Context:
 
 # --- the solid: an analytic or finer reference, conditioning before and after scaling ---------
 def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarray]:
-    from .linalg import Factorized, condition_number, equilibrate
-    from .physics.solid import SolidModel
 
     model = SolidModel.from_scene(scene, region=ctx.region(scene, ctx.solid_volumes(scene)))
     model.resolution()
@@ -134,7 +136,6 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
     row["iterations"] = 1
     u = np.zeros(model.spaces.n_displacement)
     u[model.free] = x[:nf]
-    from .physics.checks import check_small_strain
 
     row["strain"] = model.max_strain(u)
     check_small_strain(row["strain"])
@@ -142,7 +143,6 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
 
 
 def _lame_error(scene: Scene, model, u: np.ndarray) -> float:
-    from .verification.lame import lame_layered_displacement
 
     g = scene.values["wall.shear_modulus"]
     G_wall = g["G_s"] if g["alpha"] == 0 else g["G_0"]
@@ -158,9 +158,6 @@ def _lame_error(scene: Scene, model, u: np.ndarray) -> float:
 
 
 def _finer_error(ctx: _Context, scene: Scene, model, u: np.ndarray, row: dict) -> float:
-    from .measure import observation_matrix
-    from .measure.points import displacement_points
-    from .physics.solid import SolidModel
 
     fine_scene = ctx.finer(scene)
     key = fine_scene.digest(("geometry", "mesh", "wall", "wall.shear_modulus", "muscle", "load"))
@@ -216,7 +213,6 @@ def _case_alpha(ctx, alpha, row):
 
 # --- estimation on the reduced operator --------------------------------------------------------
 def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: bool = True) -> None:
-    from .estimation import cramer_rao, estimate, misfit_ratio
 
     truth = np.array([data.truth[k] for k in rom.parameters])
     est = estimate(rom, data, method="mle", grid=ctx.plan.values["estimators"]["grid"])
@@ -267,7 +263,6 @@ def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: 
 
 
 def _case_snr_db(ctx, snr, row):
-    from .estimation import simulate
 
     clean, truth = ctx.clean
     data = simulate(ctx.scene, truth, seed=ctx.st["seed"], clean=clean,
@@ -276,7 +271,6 @@ def _case_snr_db(ctx, snr, row):
 
 
 def _case_identifiability(ctx, value, row):
-    from .estimation import simulate
 
     theta = {"G_s": ctx.scene.values["wall.shear_modulus"]["G_0"],
              "alpha": ctx.scene.values["wall.shear_modulus"]["alpha"]}
@@ -285,7 +279,6 @@ def _case_identifiability(ctx, value, row):
 
 
 def _case_measurements(ctx, which, row):
-    from .estimation import simulate
 
     if which == "none":
         ctx.scene.with_values({"measurements.velocity_points": 0,
@@ -303,7 +296,6 @@ def _case_measurements(ctx, which, row):
 
 
 def _case_navier_stokes(ctx, drop, row):
-    from .physics.flow import FlowModel
 
     scene = ctx.scene.with_values({"blood.model": "navier-stokes",
                                    "load.axial_pressure_drop": drop})

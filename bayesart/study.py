@@ -32,20 +32,21 @@ import time
 import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .cache import atomic_write_bytes
+from .estimation import cramer_rao, performance
+from .estimation.data import noise_free
 from .io import write_json
+from .measure.dataset import noise_variances
 from .outputs import csv_text, prepare_output, read_table, run_identity
 from .plan import Plan
+from .reduced import ReducedOperator
 from .reports.study import study_findings, study_plots, study_report
 from .scene import Scene
 from .trials import POSTERIOR_MEAN, StudyPoint, TrialSpec, run_trial
-
-if TYPE_CHECKING:
-    from .reduced import ReducedOperator
 
 __all__ = ["POSTERIOR_MEAN", "StudyPoint", "TrialSpec", "read_table", "run_study", "run_trial"]
 
@@ -57,8 +58,6 @@ STUDY_VERSION = "1"
 
 def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[StudyPoint]:
     """The study points of the sweep (noise levels, or subsets of the points)."""
-    from .measure.dataset import noise_variances
-
     st, d = plan.values["study"], plan.values["data"]
     m = scene.values["measurements"]
     snr = {"displacement": m["snr_db_displacement"], "velocity": m["snr_db_velocity"]}
@@ -203,10 +202,6 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     dict
         The content of ``summary.json``.
     """
-    from .estimation import cramer_rao
-    from .estimation.data import noise_free
-    from .reduced import ReducedOperator
-
     if plan.values["plan"]["kind"] != "study":
         raise ValueError(f"`plan` must be a study plan (plan.kind = 'study'), but its kind is "
                          f"{plan.values['plan']['kind']!r}")
@@ -319,7 +314,6 @@ def _columns(parameters, rows) -> list[str]:
 
 # --- what the trials say -------------------------------------------------------------------
 def _summarize(scene, plan, points, bounds, rows, truth, methods) -> dict[str, Any]:
-    from .estimation import performance
 
     ps = list(plan.parameters)
     t = np.array([truth[p] for p in ps])

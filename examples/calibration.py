@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import bayesart
-from bayesart.measure.dataset import add_noise, noise_variances
+from bayesart.measure import add_noise, noise_variances
 from bayesart.plan import load_plan
 from bayesart.posterior import simulation_based_calibration
 from bayesart.reduced import ReducedOperator

@@ -22,6 +22,7 @@ import numpy as np
 from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..measure.dataset import MODALITIES, Dataset, add_noise, measurements_from_arrays, noise_variances
 from ..measure.measurements import Measurements
+from ..operators import FullOrderOperator
 from ..operators.protocol import PARAMETERS, ForwardOperator, parse_theta
 from ..scene import Scene
 
@@ -66,7 +67,6 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
                                    "measurements.snr_db_displacement": 0.0}
                                   ).digest(extra=["noise_free", truth, "3"])
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
-    from ..operators import FullOrderOperator
 
     if not cache:
         return FullOrderOperator(model_scene, PARAMETERS).predict(truth), truth

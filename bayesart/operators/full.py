@@ -35,7 +35,8 @@ from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh
 from ..physics.checks import check_small_strain
 from ..physics.coupling import LumenInterface
-from ..physics.flow import FlowModel, convection_jacobian
+from ..physics.flow import FlowModel, FlowSolution, convection_jacobian
+from ..physics.moving import MovingLumen
 from ..physics.solid import SolidModel
 from ..scene import Scene
 from .protocol import PARAMETERS, parse_theta
@@ -305,8 +306,6 @@ class FullOrderOperator:
 
     def moving_lumen(self):
         """The lumen that follows the wall (built on first use)."""
-        from ..physics.moving import MovingLumen
-
         if getattr(self, "_moving", None) is None:
             self._moving = MovingLumen(self.flow)
         return self._moving
@@ -366,8 +365,6 @@ class FullOrderOperator:
         The viscous traction of the transpiration v1 = rate on the reference lumen;
         linear in ``rate`` and independent of the end pressures (Stokes).
         """
-        from ..physics.flow import FlowSolution
-
         v, p = self.perturbation_solution(0, np.zeros_like(rate), rate)
         return self.interface.to_solid(self.flow.wall_force(FlowSolution(v, p, 0.0, 0.0))
                                        )[self.solid.free]

@@ -38,6 +38,7 @@ from skfem.quadrature import get_quadrature
 from ..linalg import solve_sparse
 from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
+from .checks import local_element_size
 from .spaces import dof_components
 
 __all__ = ["CELL_REYNOLDS_LIMIT", "FlowModel", "FlowResolutionWarning", "FlowSolution",
@@ -324,8 +325,6 @@ class FlowModel:
 
     def cell_reynolds_number(self, sol: FlowSolution) -> float:
         """The cell Reynolds number rho max|u| h / (2 mu), h the lumen's median longest edge."""
-        from .checks import local_element_size
-
         mesh = self.region.mesh
         h = local_element_size(mesh.p, mesh.t, mesh.p.mean(axis=1), np.inf)
         speed = float(np.max(np.linalg.norm(self.nodal_velocity(sol.velocity), axis=0)))

@@ -32,6 +32,7 @@ import scipy.sparse as sp
 
 from ..linalg import Factorized
 from ..operators.full import FullOrderOperator, waveform_second_derivative
+from ..physics.flow import FlowSolution
 from .affine import AffineSolid, stiffening_eim
 
 __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "training_grid"]
@@ -129,7 +130,6 @@ class _Structure:
         out["rate"] = op.C_v @ rate_v
         out["gradient"] = (op.C_v @ op.perturbation(0, u, zero)) / self.grad_scale
         if self.kind == "mesh-derivative":
-            from ..physics.flow import FlowSolution
 
             d = op.moving_lumen().wall_only(op.interface.to_flow(scale * u))
             dv, df = op.mesh_derivative(d, None, *self.p_unit, self.base_unit)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import build_lock, cache_dir, load_npz, save_npz
+from ..measure import observation_matrix
 from ..measure.measurements import Measurements, point_indices, time_indices
 from ..operators.full import FullOrderOperator
 from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
@@ -235,8 +236,6 @@ class ReducedOperator:
         is not certified at the new points (its output norm is not recomputed):
         :meth:`error_bound` refuses.
         """
-        from ..measure import observation_matrix
-
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
             raise ValueError(f"`points` must be finite with shape (n, 3), but got {pts.shape}")
