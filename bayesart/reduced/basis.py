@@ -98,8 +98,9 @@ class ReducedBasis:
         """From the arrays of an ``.npz`` (or the offline stage); names each missing one."""
         names = [f.name for f in dataclasses.fields(cls)]
         a = dict(arrays)
-        if "M" not in a:  # no velocity points: no maps
+        if "M" not in a:  # no velocity points: no maps and no map norms
             a["M"] = np.zeros((0, 0, np.shape(a["A_base"])[0]))
+            a.setdefault("sigma_v", np.zeros(0))
         missing = [n for n in names if n not in a]
         if missing:
             raise ValueError(f"the reduced operator's arrays lack {missing}")

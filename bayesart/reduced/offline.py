@@ -403,7 +403,8 @@ def _output_norms(op: FullOrderOperator, st: _Structure, reference: Factorized, 
         return float(np.sqrt(max(lam[0], 0.0)))
 
     Cu = op.C_u[:, op.solid.free].tocsr()
-    out = {"sigma_u": np.array(top(lambda v: Cu @ v, lambda y: Cu.T @ y, Cu.shape[0]))}
+    out = {"sigma_u": np.array(top(lambda v: Cu @ v, lambda y: Cu.T @ y, Cu.shape[0])),
+           "sigma_v": np.zeros(0)}
     if not st.maps:
         return out
     sig = {}
