@@ -1,16 +1,7 @@
 r"""Synthetic datasets: noise-free data of a finer (or the same) model, and noise.
 
-Noise follows the per-entry signal-to-noise ratio of each modality,
-
-    SNR = 10 log10(mean(y^2) / sigma^2),
-
-with the mean over all entries (points, directions, times) of the noise-free
-data. The thesis writes SNR = 10 log10(sum ||y||^2 / sigma^2) (its eq. 5.3,
-5.4) with its sigma^2 the noise power of the whole vector at one time instant,
-(1/p) sum_j ||e_j||^2 (eq. 5.1, 4.34), that is 3 n times the per-entry
-variance. Its SNR is therefore the per-entry SNR plus 10 log10 p: +6 dB at the
-p = 4 time instants of the default scene, whatever the number of points.
-``SNR = inf`` is noise-free data.
+The noise follows the per-entry SNR of each modality; its definition, and its offset
+from the thesis's SNR, are in :mod:`bayesart.measure.dataset`.
 """
 
 from __future__ import annotations
