@@ -26,7 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..likelihood.gaussian import check_matches
 from ..measure.dataset import MODALITIES
+from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasJacobian
 
 __all__ = ["CramerRao", "cramer_rao", "fisher_information", "van_trees"]
@@ -83,7 +85,17 @@ class CramerRao:
         return None if self.crlb is None else np.sqrt(np.diag(self.crlb))
 
 
-def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None):
+def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None,
+               observation: Observation | None = None):
+    Ju, Jv = _entry_jacobians(operator, theta, step)
+    if observation is None:
+        return Ju, Jv
+    check_matches(operator, observation)
+    return (observation.displacement.whitened()[0] @ Ju,
+            observation.velocity.whitened()[0] @ Jv)
+
+
+def _entry_jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None):
     if step is None and isinstance(operator, HasJacobian):
         Ju, Jv = operator.jacobian(theta)
         k = Ju.shape[-1]
@@ -102,16 +114,18 @@ def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None)
 
 
 def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, float],
-                       step: float | None = None
+                       step: float | None = None, observation: Observation | None = None
                        ) -> dict[str, np.ndarray]:
     """Fisher information of each modality at ``theta`` (``"displacement"``, ``"velocity"``).
 
     Uses ``operator.jacobian`` when it has one and ``step`` is None, else
     central differences of ``predict`` with relative step ``step`` (1e-4).
-    A modality without entries, or with infinite variance, carries none.
+    A modality without entries, or with infinite variance, carries none. With an
+    ``observation`` the information is that of its rows, each with its weight
+    (``noise`` then holds the reference variances, as a dataset's ``noise`` does).
     """
     theta = np.atleast_1d(np.asarray(theta, dtype=float))
-    Ju, Jv = _jacobians(operator, theta, step)
+    Ju, Jv = _jacobians(operator, theta, step, observation)
     out = {}
     for k, J in zip(MODALITIES, (Ju, Jv), strict=True):
         s2 = float(noise[k])
@@ -162,8 +176,8 @@ def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
                      relative_crlb=relative)
 
 
-def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float], step: float | None = None
-               ) -> CramerRao:
+def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float],
+               step: float | None = None, observation: Observation | None = None) -> CramerRao:
     """Cramér-Rao bound of the free parameters of ``operator`` at ``theta``.
 
     Parameters
@@ -175,13 +189,17 @@ def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float], ste
         Per-entry noise variances ``{"displacement": m^2, "velocity": m^2/s^2}``.
     step : float, optional
         Relative step of central differences (instead of the analytic Jacobian).
+    observation : Observation, optional
+        What is measured (a dataset's ``observed``): its rows and weights; every entry
+        of the operator's points and times by default.
 
     Returns
     -------
     CramerRao
     """
     theta = _as_array(operator, theta)
-    return _bounds(theta, operator.parameters, fisher_information(operator, theta, noise, step))
+    return _bounds(theta, operator.parameters,
+                   fisher_information(operator, theta, noise, step, observation))
 
 
 def van_trees(operator: ForwardOperator, noise: Mapping[str, float], priors,

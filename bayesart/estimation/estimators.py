@@ -34,6 +34,7 @@ import scipy.optimize as so
 from ..likelihood import GaussianMisfit
 from ..measure.dataset import MODALITIES, Dataset
 from ..measure.measurements import Measurements
+from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasBox, HasJacobian
 
 __all__ = ["METHODS", "Estimate", "estimate", "grid_start"]
@@ -102,7 +103,7 @@ def _box_of(operator: ForwardOperator, box) -> np.ndarray:
     return np.array(out)
 
 
-def grid_start(operator: ForwardOperator, data: Measurements, weights: tuple[float, float],
+def grid_start(operator: ForwardOperator, data: Observation | Measurements, weights: tuple[float, float],
                box=None, n: int = 9, misfit: GaussianMisfit | None = None) -> np.ndarray:
     """The best point of an ``n``-per-parameter grid over ``box`` for the weighted misfit.
 
@@ -126,10 +127,10 @@ def _weights(data: Dataset, weights) -> tuple[float, float]:
                              f"velocity), not both 0, but got {weights}")
         return w
     out = []
-    m = data.measurements
+    obs = data.observed
     for k in MODALITIES:
         s2 = data.noise.get(k, math.nan)
-        y = np.asarray(getattr(m, k))
+        y = obs.rows(k).value
         if y.size == 0:
             out.append(0.0)
         elif math.isfinite(s2) and s2 > 0:
@@ -181,10 +182,10 @@ def estimate(operator: ForwardOperator, data: Dataset | Measurements, method: st
     w = _weights(dataset, weights)
     b = _box_of(operator, box)
     k = len(operator.parameters)
-    prob = GaussianMisfit(operator, dataset.measurements)
+    prob = GaussianMisfit(operator, dataset.observed)
     start = time.perf_counter()
     if x0 is None:
-        x0 = grid_start(operator, dataset.measurements, w, box=dict(zip(
+        x0 = grid_start(operator, dataset.observed, w, box=dict(zip(
             operator.parameters, b.tolist(), strict=True)), n=grid, misfit=prob)
     x0 = np.asarray(x0, dtype=float).ravel()
     if x0.shape != (k,) or not np.all(np.isfinite(x0)):

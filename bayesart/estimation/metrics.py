@@ -114,11 +114,11 @@ def misfit_ratio(operator: ForwardOperator, dataset, theta, warn: bool = True, s
     """
     import warnings
 
-    m = dataset.measurements
-    ss = dict(zip(MODALITIES, GaussianMisfit(operator, m).sum(theta), strict=True))
+    misfit = GaussianMisfit(operator, dataset.observed)
+    ss = dict(zip(MODALITIES, misfit.sum(theta), strict=True))
     out = {}
     for k, s in ss.items():
-        n = getattr(m, k).size
+        n = misfit.n[k]
         var = dataset.noise.get(k, float("nan"))
         if n == 0 or not np.isfinite(var) or var <= 0:
             continue

@@ -2,10 +2,12 @@ r"""The Gaussian misfit of one dataset under one forward operator.
 
 Every estimator, the sampler, the misfit's interpolant, the Cramér-Rao code and
 ``misfit_ratio`` compute the data's fit through this one class: the residuals
-y - a(theta) per modality, their sums of squares S_u, S_v, weighted combinations
-w_u S_u + w_v S_v, and the Gaussian log-likelihood with known per-entry variances
+y - S a(theta) per modality (S the data's :class:`~bayesart.measure.Observation`: one
+row per measured scalar), their weighted sums of squares S_u, S_v (weights
+sigma_ref^2 / sigma_k^2 for known per-entry sds, else 1), weighted combinations
+w_u S_u + w_v S_v, and the Gaussian log-likelihood with the reference variances
 
-    log L = -1/2 sum_m (S_m / sigma_m^2 + n_m log(2 pi sigma_m^2)).
+    log L = -1/2 sum_m (S_m / sigma_m^2 + n_m log(2 pi sigma_m^2) - sum_k log w_k).
 
 An operator that projects the misfit into its own coordinates (the reduced
 operator, :class:`~bayesart.operators.protocol.Projecting`) supplies the sums in
@@ -22,12 +24,13 @@ from numpy.typing import ArrayLike
 
 from ..measure.dataset import MODALITIES
 from ..measure.measurements import Measurements
+from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasJacobian, Projecting, Projection, Theta, theta_array
 
 __all__ = ["MODALITIES", "GaussianMisfit", "check_matches"]
 
 
-def check_matches(operator: ForwardOperator, data: Measurements) -> None:
+def check_matches(operator: ForwardOperator, data: Measurements | Observation) -> None:
     """Refuse data whose points or times are not the operator's (before any numerics).
 
     Raises
@@ -59,25 +62,30 @@ class GaussianMisfit:
     ----------
     operator : ForwardOperator
         Checked against the data's points and times.
-    data : Measurements
+    data : Observation or Measurements
+        What was measured (dense measurements: every finite entry).
 
     Attributes
     ----------
+    observation : Observation
     n : dict
-        Number of entries per modality.
+        Number of measured scalars per modality.
+    log_weights : dict
+        sum_k log w_k of each modality (0 without per-entry sds).
     projection : Projection or None
         The operator's projected misfit, when it has one.
     evaluations : int
         Sums of squares (or predictions) computed so far, one per theta.
     """
 
-    def __init__(self, operator: ForwardOperator, data: Measurements):
-        check_matches(operator, data)
-        self.operator, self.data = operator, data
-        self.yu = np.asarray(data.displacement, dtype=float).ravel()
-        self.yv = np.asarray(data.velocity, dtype=float).ravel()
-        self.n = {"displacement": self.yu.size, "velocity": self.yv.size}
-        self.projection: Projection | None = (operator.project(data)
+    def __init__(self, operator: ForwardOperator, data: Observation | Measurements):
+        obs = data if isinstance(data, Observation) else Observation.entries(data)
+        check_matches(operator, obs)
+        self.operator, self.observation = operator, obs
+        (self.Su, self.yu), (self.Sv, self.yv) = (obs.rows(m).whitened() for m in MODALITIES)
+        self.n = obs.n_entries
+        self.log_weights = {m: float(np.sum(np.log(obs.rows(m).weights))) for m in MODALITIES}
+        self.projection: Projection | None = (operator.project(obs)
                                               if isinstance(operator, Projecting) else None)
         self.evaluations = 0
 
@@ -90,7 +98,8 @@ class GaussianMisfit:
         """Y - a(theta) of the displacement and of the velocity, flat."""
         self.evaluations += 1
         pred = self.operator.predict(theta_array(theta, self.operator.parameters))
-        return self.yu - pred.displacement.ravel(), self.yv - pred.velocity.ravel()
+        return (self.yu - self.Su @ np.asarray(pred.displacement).ravel(),
+                self.yv - self.Sv @ np.asarray(pred.velocity).ravel())
 
     def residual(self, theta: Theta) -> np.ndarray:
         """All residuals in one vector, displacements first (for least squares)."""
@@ -133,7 +142,8 @@ class GaussianMisfit:
         """
         s2 = self.variances(variances)
         w = tuple(1.0 / s2[m] if self.n[m] else 0.0 for m in MODALITIES)
-        const = sum(self.n[m] * math.log(2 * math.pi * s2[m]) for m in MODALITIES if self.n[m])
+        const = sum(self.n[m] * math.log(2 * math.pi * s2[m]) - self.log_weights[m]
+                    for m in MODALITIES if self.n[m])
         return -0.5 * (self.weighted(thetas, w) + const)
 
     def variances(self, variances: Mapping[str, float]) -> dict[str, float]:
@@ -153,9 +163,9 @@ class GaussianMisfit:
         return out
 
     def jacobian(self, theta: Theta) -> np.ndarray | None:
-        """D a / d theta, all entries (displacements first), shape (N, k); None without one."""
+        """D (S a) / d theta of the whitened rows (displacements first), (N, k); None without one."""
         if not isinstance(self.operator, HasJacobian):
             return None
         Ju, Jv = self.operator.jacobian(theta_array(theta, self.operator.parameters))
         k = Ju.shape[-1]
-        return np.vstack([Ju.reshape(-1, k), Jv.reshape(-1, k)])
+        return np.vstack([self.Su @ Ju.reshape(-1, k), self.Sv @ Jv.reshape(-1, k)])

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..cache import save_npz
 from .measurements import Measurements
+from .observation import Observation
 
 __all__ = ["MODALITIES", "Dataset", "add_noise", "measurements_from_arrays", "noise_variances"]
 
@@ -52,6 +53,13 @@ class Dataset:
         Seed of the noise draw.
     clean : Measurements or None
         The noise-free values the noise was added to.
+    observation : Observation or None
+        What was measured, when it is not every entry of ``measurements`` (measured
+        files: components, beams, sample volumes, missing values, per-entry sds).
+    counts : dict or None
+        For a file: ``{modality: {"entries": rows, "used": finite values}}``.
+    file : str or None
+        The file the data were read from.
     """
 
     measurements: Measurements
@@ -61,12 +69,24 @@ class Dataset:
     source: str = "measured"
     seed: int | None = None
     clean: Measurements | None = None
+    observation: Observation | None = None
+    counts: dict[str, dict[str, int]] | None = None
+    file: str | None = None
+
+    @property
+    def observed(self) -> Observation:
+        """The observation operator: the file's, or every finite entry of ``measurements``."""
+        if self.observation is not None:
+            return self.observation
+        return Observation.entries(self.measurements)
 
     @property
     def n_entries(self) -> dict[str, int]:
-        """Number of scalar values of each modality."""
-        return {"displacement": int(self.measurements.displacement.size),
-                "velocity": int(self.measurements.velocity.size)}
+        """Number of measured scalars of each modality (missing values not counted)."""
+        if self.observation is not None:
+            return self.observation.n_entries
+        return {"displacement": int(np.isfinite(self.measurements.displacement).sum()),
+                "velocity": int(np.isfinite(self.measurements.velocity).sum())}
 
     def save(self, path: str | Path) -> Path:
         """Write the dataset to ``path`` (``.npz``, atomically)."""
@@ -136,8 +156,12 @@ def _floats(a: Mapping[str, np.ndarray], key: str, where: str) -> np.ndarray:
     return x.astype(float)
 
 
-def measurements_from_arrays(a: Mapping[str, np.ndarray], where: str) -> Measurements:
-    """Measurements from arrays, with shapes and finiteness checked (errors name the array)."""
+def measurements_from_arrays(a: Mapping[str, np.ndarray], where: str,
+                             allow_missing: bool = False) -> Measurements:
+    """Measurements from arrays, with shapes and finiteness checked (errors name the array).
+
+    With ``allow_missing``, ``nan`` values (not points or times) are missing entries.
+    """
     t = _floats(a, "times", where)
     if t.ndim != 1 or t.size == 0:
         raise ValueError(f"`times` in {where} must be a non-empty 1-D array, but has shape "
@@ -158,6 +182,14 @@ def measurements_from_arrays(a: Mapping[str, np.ndarray], where: str) -> Measure
             raise ValueError(f"`{k}` in {where} must have shape ({len(x)}, 3, {p}) to match "
                              f"`{pts}` and `times`, but has {y.shape}")
         for name, arr in ((k, y), (pts, x)):
+            if allow_missing and name == k:
+                if np.any(np.isinf(arr)):
+                    bad = np.argwhere(np.isinf(arr))[0]
+                    raise ValueError(f"`{name}` in {where} has an infinite value at index "
+                                     f"{tuple(int(i) for i in bad)}")
+                if arr.size and not np.isfinite(arr).any():
+                    raise ValueError(f"`{name}` in {where}: every value is missing (nan)")
+                continue
             if not np.all(np.isfinite(arr)):
                 bad = np.argwhere(~np.isfinite(arr))[0]
                 raise ValueError(f"`{name}` in {where} has a non-finite value at index "

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..measure.measurements import Measurements
+from ..measure.observation import Observation
 
 __all__ = ["PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian", "Projecting",
            "Projection", "Theta", "check_box", "parse_theta", "theta_array", "theta_rows"]
@@ -100,7 +101,7 @@ class Projection(Protocol):
 class Projecting(Protocol):
     """An operator that projects a dataset's misfit into its own coordinates."""
 
-    def project(self, data: Measurements) -> Projection:
+    def project(self, data: Observation) -> Projection:
         """The :class:`Projection` of ``data``'s misfit."""
 
 

@@ -69,7 +69,7 @@ class LogPosterior:
         if noise not in NOISE_MODES:
             raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
         check_likelihood(likelihood, operator)
-        self.misfit = GaussianMisfit(operator, data.measurements)
+        self.misfit = GaussianMisfit(operator, data.observed)
         self.op, self.data, self.noise = operator, data, noise
         self.priors = priors.ordered(operator.parameters)
         self.k = len(operator.parameters)
@@ -93,7 +93,7 @@ class LogPosterior:
         """
         check_likelihood("interpolated", self.op)
         try:
-            it = interpolate_misfit(self.op, self.data.measurements)
+            it = interpolate_misfit(self.op, self.data.observed)
         except ValueError as exc:
             self._fall_back(str(exc))
             return

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -134,7 +135,7 @@ def laplace(operator: ForwardOperator, data: Dataset, priors: Priors | Mapping,
     if bad:
         raise ValueError(f"`noise[{bad[0]!r}]` must be a positive variance for the Laplace "
                          f"approximation, but got {noise.get(bad[0])}")
-    known = Dataset(data.measurements, noise, truth=data.truth)
+    known = dataclasses.replace(data, noise=noise)
     coords = SamplingCoordinates(LogPosterior(operator, known, priors, "known"),
                                  natural=coordinates == "natural")
     box = priors.box()

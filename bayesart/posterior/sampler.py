@@ -192,7 +192,7 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
             if not (s2 > 0):
                 s2 = data.noise.get(m, math.nan)
             if not (s2 > 0):
-                y = np.asarray(getattr(data.measurements, m))
+                y = data.observed.rows(m).value
                 s2 = float(np.var(y)) * 1e-2
             lv.append(math.log(s2))
         U = np.column_stack([U, np.array(lv) + 1e-3 * rng.standard_normal((n_walkers, len(lv)))])
@@ -286,8 +286,8 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
     wall = time.perf_counter()
     if likelihood == "interpolated":
         log_post.interpolate()
-    m = data.measurements
-    parts = (np.asarray(m.displacement), np.asarray(m.velocity), log_post.names, noise,
+    obs = data.observed
+    parts = (obs.displacement.value, obs.velocity.value, log_post.names, noise,
              n_walkers, seed, repr(sorted(priors.as_dict().items())), start, ball, check_every,
              coords.transforms)
     meta = {"run": _digest(*parts, *(("interpolated",) if log_post.interpolant else ()))}

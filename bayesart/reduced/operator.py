@@ -20,6 +20,7 @@ import numpy as np
 from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..measure import observation_matrix
 from ..measure.measurements import Measurements, point_indices, time_indices
+from ..measure.observation import Observation
 from ..operators.full import FullOrderOperator
 from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
 from ..scene import Scene
@@ -446,7 +447,7 @@ class ReducedOperator:
         return error_bound(self, theta)
 
     # --- the misfit ---------------------------------------------------------------
-    def project(self, data: Measurements) -> ReducedProjection:
+    def project(self, data: Observation) -> ReducedProjection:
         """The Gaussian misfit of ``data`` as quadratic forms in the reduced states.
 
         The projection of the last dataset is kept, so repeated calls with the

@@ -1,11 +1,13 @@
 r"""One dataset's Gaussian misfit as quadratic forms in the reduced states.
 
 The predictions are linear in the reduced states z(theta) (all states and times
-stacked), y_hat = C z + v0 w^T, so each modality's sum of squares is
+stacked), a = C z + v0 w^T, and the measured scalars are rows S a of them (the
+dataset's :class:`~bayesart.measure.Observation`, whitened by its per-entry
+weights), so with Phi = S C each modality's sum of squares is
 
-    ||y - y_hat||^2 = ||y - v0 w^T||^2 - 2 g.z + z.H z,
+    ||y - S a||^2 = ||y - S v0 w^T||^2 - 2 g.z + z.H z,   H = Phi^T Phi, g = Phi^T (y - S v0 w^T),
 
-with H and g projected once per dataset: each misfit then costs O(r^2), whatever
+projected once per dataset: each misfit then costs O(r^2), whatever
 the number of points. This is the reduced operator's
 :class:`~bayesart.operators.protocol.Projection`; :class:`~bayesart.likelihood.GaussianMisfit`
 uses it.
@@ -16,9 +18,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
-from ..measure.measurements import Measurements
+from ..measure.observation import Observation
 from ..operators.protocol import Theta, theta_rows
 
 if TYPE_CHECKING:
@@ -48,41 +51,38 @@ class ReducedProjection:
     over the predicted entries instead.
     """
 
-    def __init__(self, op: ReducedOperator, data: Measurements):
+    def __init__(self, op: ReducedOperator, data: Observation):
         p = len(op.times)
-        yu = np.asarray(data.displacement, dtype=float).reshape(-1, p)
-        yv = np.asarray(data.velocity, dtype=float).reshape(-1, p)
-        if yu.shape != (3 * op.n_displacement, p) or yv.shape != (3 * op.n_velocity, p):
-            raise ValueError(
-                f"`data` must hold displacement ({op.n_displacement}, 3, {p}) and velocity "
-                f"({op.n_velocity}, 3, {p}), but got {np.shape(data.displacement)} and "
-                f"{np.shape(data.velocity)}")
+        shapes = (3 * op.n_displacement * p, 3 * op.n_velocity * p)
+        got = (data.displacement.matrix.shape[1], data.velocity.matrix.shape[1])
+        if got != shapes:
+            raise ValueError(f"`data` must observe displacement ({op.n_displacement}, 3, {p}) "
+                             f"and velocity ({op.n_velocity}, 3, {p}) entries, but its rows act "
+                             f"on {got[0]} and {got[1]}")
         self.op, self.data = op, data
+        (Su, yu), (Sv, yv) = data.displacement.whitened(), data.velocity.whitened()
+        self.rows = (Su, Sv)
+        self.y = (yu, yv)
         ns, r = op.disp_coef.shape[0], op.size
         # the compressed maps of `predict` (C = left @ right), so that the misfit is predict's
         disp, vel = op.output_maps()
-        # displacement: y_j ~ sum_s coef[s, j] C z_s
-        CtC = disp.right.T @ (disp.left.T @ disp.left) @ disp.right
-        Hu = np.kron(op.disp_coef @ op.disp_coef.T, CtC)
-        gu = ((disp.right.T @ (disp.left.T @ yu)) @ op.disp_coef.T).T.ravel()  # state-major
-        cu = float(np.sum(yu**2))
-        Hv = np.zeros((ns * r, ns * r))
-        gv = np.zeros(ns * r)
+        # displacement: entry (c, j) of the prediction is sum_s coef[s, j] (C z_s)[c]
+        Phi_u = np.hstack([(_scaled(Su, op.disp_coef[s], p) @ disp.left) @ disp.right
+                           for s in range(ns)]) if ns else np.zeros((len(yu), 0))
+        Phi_v = np.zeros((len(yv), ns * r))
         cv = 0.0
-        if op.n_velocity:
-            yv = yv - np.outer(op.v0, op.basis.w)
-            cv = float(np.sum(yv**2))
-            G = vel.left.T @ vel.left
-            blocks = [vel.right[:, m * r:(m + 1) * r] for m in range(len(op.M))]
-            for m, Pm in enumerate(blocks):
-                gv += ((Pm.T @ (vel.left.T @ yv)) @ op.vel_coef[m].T).T.ravel()
-                for m2, Pm2 in enumerate(blocks):
-                    cross = op.vel_coef[m] @ op.vel_coef[m2].T  # (ns, ns)
-                    Hv += np.kron(cross, Pm.T @ G @ Pm2)
-        self.H = np.ascontiguousarray(np.stack([Hu, Hv]))
-        self.g = np.ascontiguousarray(np.stack([gu, gv]))
-        self.c = np.array([cu, cv])
-        self.n = {"displacement": yu.size, "velocity": yv.size}
+        if op.n_velocity and len(yv):
+            yv = yv - Sv @ np.outer(op.v0, op.basis.w).ravel()
+            for m in range(len(op.M)):
+                right = vel.right[:, m * r:(m + 1) * r]
+                for s in range(ns):
+                    Phi_v[:, s * r:(s + 1) * r] += (_scaled(Sv, op.vel_coef[m, s], p)
+                                                    @ vel.left) @ right
+        cv = float(yv @ yv)
+        self.H = np.ascontiguousarray(np.stack([Phi_u.T @ Phi_u, Phi_v.T @ Phi_v]))
+        self.g = np.ascontiguousarray(np.stack([Phi_u.T @ yu, Phi_v.T @ yv]))
+        self.c = np.array([float(yu @ yu), cv])
+        self.n = {"displacement": len(yu), "velocity": len(yv)}
         self._weighted: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def _form(self, wu: float, wv: float) -> tuple[np.ndarray, np.ndarray]:
@@ -106,9 +106,9 @@ class ReducedProjection:
     def direct(self, theta: Theta) -> tuple[float, float]:
         """The two sums over the predicted entries (no projection)."""
         pred = self.op.predict(np.asarray(theta, dtype=float))
-        ru = np.asarray(self.data.displacement) - pred.displacement
-        rv = np.asarray(self.data.velocity) - pred.velocity
-        return float(np.sum(ru**2)), float(np.sum(rv**2))
+        ru = self.y[0] - self.rows[0] @ np.asarray(pred.displacement).ravel()
+        rv = self.y[1] - self.rows[1] @ np.asarray(pred.velocity).ravel()
+        return float(ru @ ru), float(rv @ rv)
 
     def sum(self, theta: Theta) -> tuple[float, float]:
         """||y_u - a_u||^2 and ||y_v - a_v||^2 at one theta."""
@@ -139,3 +139,15 @@ class ReducedProjection:
             su, sv = self.direct(T[i])
             out[i] = wu * su + wv * sv
         return out
+
+
+def _scaled(S: sp.csr_matrix, coef: np.ndarray, p: int) -> sp.csr_matrix:
+    """S acting on a (rows, p) prediction as ``sum_j coef[j] column j``: (K, rows) matrix.
+
+    Column (c, j) of S (flattened c p + j) becomes column c with its value times coef[j].
+    """
+    S = S.tocoo()
+    out = sp.csr_matrix((S.data * coef[S.col % p], (S.row, S.col // p)),
+                        shape=(S.shape[0], S.shape[1] // p))
+    out.sum_duplicates()
+    return out

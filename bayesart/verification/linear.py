@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ..measure.measurements import Measurements
+from ..measure.observation import Observation
 from ..operators.protocol import Theta, theta_array
 
 __all__ = ["LinearOperator", "LinearProjection"]
@@ -59,7 +60,7 @@ class LinearOperator:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
-    def project(self, data: Measurements) -> LinearProjection:
+    def project(self, data: Observation) -> LinearProjection:
         """The misfit of ``data``, evaluated for many theta in one matrix product."""
         return LinearProjection(self, data)
 
@@ -77,12 +78,13 @@ class LinearOperator:
 class LinearProjection:
     """The sums of squares of one dataset under a :class:`LinearOperator`, batched."""
 
-    def __init__(self, op: LinearOperator, data: Measurements):
+    def __init__(self, op: LinearOperator, data: Observation):
         k = len(op.parameters)
         self.op = op
-        self.parts = [((np.asarray(y) - b).reshape(-1, 1), G.reshape(-1, k))
-                      for G, b, y in ((op.Gu, op.bu, data.displacement),
-                                      (op.Gv, op.bv, data.velocity))]
+        self.parts = []
+        for G, b, rows in ((op.Gu, op.bu, data.displacement), (op.Gv, op.bv, data.velocity)):
+            S, y = rows.whitened()  # the measured rows S a = S (G theta + b)
+            self.parts.append(((y - S @ np.ravel(b)).reshape(-1, 1), S @ G.reshape(-1, k)))
 
     def sums(self, thetas) -> np.ndarray:
         """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""
