@@ -77,6 +77,8 @@ def _run(args) -> int:
             plan_sets[key] = value
         else:
             scene_sets.append(text)
+    if args.data is not None:
+        plan_sets.update({"data.source": "file", "data.file": args.data})
     plan = load_plan(args.plan, plan_sets)
     args.set = scene_sets
     scene = _scene(args)
@@ -90,6 +92,9 @@ def _run(args) -> int:
     if plan.values["plan"]["kind"] == "stability":  # exit status 1 when a case is wrong
         return 0 if summary["ok"] else 1
     inside = summary["truth_inside_95"]
+    if inside is None:  # measured data: no truth to compare with
+        print(f"report: {out / 'report.md'}")
+        return 0
     print("truth inside the 95 % intervals: " + "; ".join(
         f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"
         for p, v in inside.items()))
@@ -139,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scene or plan key, e.g. --set sampler.walkers=64 "
                         "--set measurements.snr_db_velocity=20")
     p.add_argument("--out", help="output folder (default out/<scene name>/<plan name>)")
+    p.add_argument("--data", metavar="FILE",
+                   help="measured data (CSV, NPZ, VTU/VTK) instead of synthetic ones: the "
+                        "plan's data.source = 'file', data.file = FILE")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in the output folder (the sampler's "
                         "checkpoint, or a study's finished trials)")

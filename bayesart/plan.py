@@ -30,8 +30,11 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "kind": Field("str", "posterior", choices=PLAN_KINDS),
     },
     "data": {
-        "source": Field("str", "finer", choices=("finer", "same"),
-                        doc="data from a finer full-order model, or from the inverting one"),
+        "source": Field("str", "finer", choices=("finer", "same", "file"),
+                        doc="data from a finer full-order model, from the inverting one, or "
+                            "measured (`data.file`)"),
+        "file": Field("str", None, doc="measured data (CSV, NPZ, VTU/VTK; see "
+                                       "bayesart.load_data); relative to the plan's folder"),
         "seed": Field("int", 1, low=0, doc="seed of the noise"),
         "snr_db_velocity": Field("float", None, doc="the scene's value when absent"),
         "snr_db_displacement": Field("float", None, doc="the scene's value when absent"),
@@ -143,6 +146,11 @@ class Plan:
         return out
 
 
+def kind_of(values: dict[str, dict[str, Any]]) -> str:
+    """The plan's kind."""
+    return values["plan"]["kind"]
+
+
 def _validate(data: dict[str, Any]) -> Plan:
     if not isinstance(data, dict):
         raise ValueError(f"a plan must be a TOML table, but got {type(data).__name__}")
@@ -190,6 +198,17 @@ def _validate(data: dict[str, Any]) -> Plan:
         raise ValueError(f"unknown plan section `[{bad}]`; allowed sections are "
                          + ", ".join(f"[{s}]" for s in ("parameters", *PLAN_SCHEMA)))
     _check_study(values, "study" in given_sections)
+    d = values["data"]
+    if (d["source"] == "file") != (d["file"] is not None):
+        raise ValueError("plan keys `data.source` = 'file' and `data.file` go together (measured "
+                         f"data), but got source {d['source']!r} and file {d['file']!r}")
+    if d["source"] == "file" and kind_of(values) != "posterior":
+        raise ValueError("plan key `data.file`: measured data are for `plan.kind` = 'posterior' "
+                         f"plans, but the plan's kind is {kind_of(values)!r}")
+    if d["source"] == "file" and any(d[k] is not None for k in ("snr_db_velocity",
+                                                               "snr_db_displacement")):
+        raise ValueError("plan keys `data.snr_db_*` set the noise of synthetic data; measured "
+                         "data (`data.source` = 'file') have their own")
     kind = values["plan"]["kind"]
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
@@ -284,4 +303,9 @@ def load_plan(path: str | Path, overrides: dict[str, Any] | None = None) -> Plan
                 raise ValueError(f"plan override `{key}`: `{part}` is not a table")
         node[parts[-1]] = value
     plan = _validate(data)
+    f = plan.values["data"]["file"]
+    if f is not None and not Path(f).is_absolute():
+        given = (overrides or {}).get("data.file")  # a command-line file is the caller's path
+        plan.values["data"]["file"] = str(Path(f).resolve() if given is not None
+                                          else (path.parent / f).resolve())
     return Plan(plan.values, plan.priors, str(path))

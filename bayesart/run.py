@@ -30,6 +30,7 @@ import numpy as np
 from .cache import atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
+from .measure.files import load_data, scene_for
 from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .reduced import ReducedOperator
@@ -73,6 +74,23 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
         checkpoint.unlink(missing_ok=True)
     priors = plan.priors
     box = priors.box()
+    d = v["data"]
+    measured = None
+    if d["source"] == "file":  # read and check the file before any numerics
+        t = time.perf_counter()
+        measured = load_data(d["file"], scene)
+        unknown = [m for m, n in measured.n_entries.items()
+                   if n and not math.isfinite(measured.noise[m])]
+        if unknown and v["noise"]["treatment"] == "known":
+            raise ValueError(f"plan key `noise.treatment` = 'known' needs the noise sds, but "
+                             f"{d['file']} gives no `sigma` for the {unknown[0]}: give them, or "
+                             "use 'marginal' or 'sample'")
+        scene = scene_for(scene, measured.observed)
+        timing["data_s"] = time.perf_counter() - t
+        c = measured.counts
+        say(f"data: {d['file']}: " + ", ".join(
+            f"{m} {c[m]['used']} of {c[m]['entries']} values" for m in c if c[m]["entries"])
+            + f" at {len(measured.observed.times)} times [{timing['data_s']:.1f} s]")
     # --- the forward model ---------------------------------------------------------
     t = time.perf_counter()
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
@@ -82,18 +100,23 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
         f"({'loaded from the cache' if 'cached_load_s' in rom.report else 'built'} in "
         f"{timing['reduced_operator_s']:.1f} s)")
     # --- data -----------------------------------------------------------------------
-    t = time.perf_counter()
-    d = v["data"]
-    snr = {k: d[f"snr_db_{k}"] for k in ("displacement", "velocity")
-           if d[f"snr_db_{k}"] is not None}
-    data = simulate(scene, seed=d["seed"], source=d["source"], snr_db=snr or None,
-                    operator=rom if d["source"] == "same" else None)
-    data.save(out / "data.npz")
-    timing["data_s"] = time.perf_counter() - t
-    truth = {p: data.truth[p] for p in plan.parameters}
-    say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
-        f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
-        f"[{timing['data_s']:.1f} s]")
+    if measured is not None:
+        data = measured
+        data_file = out / f"data{Path(d['file']).suffix.lower()}"
+        atomic_write_bytes(data_file, Path(d["file"]).read_bytes())
+        truth = None
+    else:
+        t = time.perf_counter()
+        snr = {k: d[f"snr_db_{k}"] for k in ("displacement", "velocity")
+               if d[f"snr_db_{k}"] is not None}
+        data = simulate(scene, seed=d["seed"], source=d["source"], snr_db=snr or None,
+                        operator=rom if d["source"] == "same" else None)
+        data_file = data.save(out / "data.npz")
+        timing["data_s"] = time.perf_counter() - t
+        truth = {p: data.truth[p] for p in plan.parameters}
+        say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
+            f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
+            f"[{timing['data_s']:.1f} s]")
     # --- classical estimates and the bound -----------------------------------------------
     estimates = {}
     for method in v["estimators"]["methods"]:
@@ -108,8 +131,17 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                              "misfit_ratio": ratio}
         say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.as_dict().items())
             + f"  ({est.wall_time_s * 1e3:.0f} ms, {est.n_evaluations} evaluations)")
-    crb = cramer_rao(rom, [truth[p] for p in plan.parameters], data.noise)
-    crlb = {"identifiable": crb.identifiable, "message": crb.message,
+    # the bound at the truth with the data's noise; for measured data at the MLE, with the
+    # MLE's noise where the file gives no sds
+    at = truth if truth is not None else estimates.get("mle", next(iter(estimates.values())))[
+        "value"]
+    bound_noise = {m: (s2 if math.isfinite(s2) else
+                       (estimates.get("mle", {}).get("noise", {}).get(m) or math.nan))
+                   for m, s2 in data.noise.items()}
+    crb = cramer_rao(rom, [at[p] for p in plan.parameters], bound_noise,
+                     observation=data.observed)
+    crlb = {"at": "truth" if truth is not None else "mle", "identifiable": crb.identifiable,
+            "message": crb.message,
             "condition": crb.condition if math.isfinite(crb.condition) else None,
             "variance": (dict(zip(plan.parameters, np.diag(crb.crlb).tolist(), strict=True))
                          if crb.identifiable else None),
@@ -152,13 +184,19 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
     post.to_netcdf(out / "posterior.nc")
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
     plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
-                      center=np.array([truth[p] for p in plan.parameters]))
+                      center=np.array([at[p] for p in plan.parameters]))
     timing["total_s"] = time.perf_counter() - start
-    inside = {p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1],
-                  "eti": eti[p][0] <= truth[p] <= eti[p][1]} for p in plan.parameters}
+    inside = None if truth is None else {
+        p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1], "eti": eti[p][0] <= truth[p] <= eti[p][1]}
+        for p in plan.parameters}
     summary = {
         "scene": scene.name, "plan": plan.as_dict(), "truth": truth,
+        "parameters": list(plan.parameters),
         "noise": data.noise, "snr_db": data.snr_db, "n_entries": data.n_entries,
+        "data": {"source": d["source"], "file": d["file"], "counts": data.counts,
+                 "times": [float(x) for x in data.observed.times],
+                 "points": {m: len(getattr(data.observed, f"{m}_points")) for m in
+                            ("displacement", "velocity")}},
         "estimates": estimates,
         "credible_intervals": {p: {"hdi95": list(hdi[p]), "eti95": list(eti[p])}
                                for p in post.names},
@@ -169,7 +207,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                              "training_bound": rom.report.get("training_bound"),
                              "cache_file": rom.report.get("cache_file")},
         "timing": timing,
-        "files": sorted(["summary.json", "report.md", "data.npz", "chain.h5", "posterior.nc"]
+        "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc"]
                         + [p.name for p in plots]),
     }
     write_json(out / "summary.json", summary)

@@ -54,9 +54,11 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
         return operator.predict(free), truth
     model_scene = finer_scene(scene) if source == "finer" else scene
     # the noise-free values do not depend on the SNRs: one cache entry for every SNR
+    # (the reference time enters the observation of measured data only)
     key = model_scene.with_values({"measurements.snr_db_velocity": 0.0,
                                    "measurements.snr_db_displacement": 0.0}
-                                  ).digest(extra=["noise_free", truth, "3"])
+                                  ).digest(extra=["noise_free", truth, "3"],
+                                           ignore=("measurements.reference_time",))
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
 
     if not cache:

@@ -1,4 +1,4 @@
-"""Reading and writing measured data: CSV (long format), NPZ and VTK point data.
+"""Reading and writing measured data: CSV (long format), NPZ and VTK (VTU) point data.
 
 Every format is read into the long table of :mod:`bayesart.measure.table` and
 checked there, so a file means the same whatever its format. Errors are one line
@@ -14,14 +14,16 @@ array or row at fault. Nothing is unpickled.
   (``times``, ``displacement`` (n_u, 3, p), ``velocity`` (n_v, 3, p) and their
   ``*_points`` (n, 3) in m; ``nan``: missing), with optional per-entry sds
   ``displacement_sigma`` and ``velocity_sigma``.
-- **VTP/VTU** (meshio): one point per row of the long table; the point data hold the
-  other columns (``modality`` as 0 = displacement, 1 = velocity; ``component`` as
+- **VTU/VTK** (meshio, which reads no VTP): one point per row of the long table; the
+  point data hold the other columns (``modality`` as 0 = displacement, 1 = velocity; ``component`` as
   0-3 = x, y, z, beam), the points the coordinates.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import hashlib
 import io
 import math
 from pathlib import Path
@@ -29,7 +31,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from ..cache import atomic_write_bytes, save_npz
+from ..cache import atomic_write_bytes, cache_dir, save_npz
 from ..scene import Scene
 from .dataset import Dataset, measurements_from_arrays
 from .measurements import Measurements
@@ -44,15 +46,16 @@ from .table import (
     observation_from_table,
 )
 
-__all__ = ["FORMATS", "load_data", "read_table", "write_csv", "write_npz", "write_vtp"]
+__all__ = ["FORMATS", "load_data", "read_table", "scene_for", "write_csv", "write_npz",
+           "write_vtu"]
 
-FORMATS = (".csv", ".npz", ".vtp", ".vtu")
+FORMATS = (".csv", ".npz", ".vtu", ".vtk")
 DENSE_ARRAYS = ("times", "displacement", "velocity", "displacement_points", "velocity_points")
 EMPTY_MEANS_NAN = ("value", "sigma", "bx", "by", "bz", "sample_radius")
 
 
 def load_data(path: str | Path, scene: Scene) -> Dataset:
-    """Measured data from ``path`` (CSV, NPZ, VTP/VTU), checked against ``scene``.
+    """Measured data from ``path`` (CSV, NPZ, VTU/VTK), checked against ``scene``.
 
     The file's points, times and components define the measurement: the returned
     dataset's :attr:`~bayesart.measure.Dataset.observation` is the operator's
@@ -83,6 +86,31 @@ def load_data(path: str | Path, scene: Scene) -> Dataset:
     return _dataset(obs, dense, counts, where)
 
 
+def scene_for(scene: Scene, observation: Observation) -> Scene:
+    """``scene`` measuring at ``observation``'s points and times (its operators predict there).
+
+    The points are written once to content-addressed ``.npy`` files in the cache
+    (``$BAYESART_CACHE/points``, scene units) and named by
+    ``measurements.*_points_file``; a modality without rows gets no points.
+    """
+    over: dict = {"measurements.times": [float(t) for t in observation.times]}
+    for m in MODALITIES:
+        x = np.asarray(getattr(observation, f"{m}_points"), dtype=float) / scene.unit
+        if len(x) == 0 or observation.rows(m).size == 0:
+            over[f"measurements.{m}_points"] = 0
+            over[f"measurements.{m}_points_file"] = None
+            continue
+        blob = np.ascontiguousarray(x).tobytes()
+        path = cache_dir("points") / f"{m}-{hashlib.sha256(blob).hexdigest()[:16]}.npy"
+        if not path.is_file():
+            buf = io.BytesIO()
+            np.save(buf, x, allow_pickle=False)
+            atomic_write_bytes(path, buf.getvalue())
+        over[f"measurements.{m}_points_file"] = str(path)
+        over[f"measurements.{m}_points"] = len(x)
+    return scene.with_values(over)
+
+
 def _dataset(obs: Observation, dense: Measurements, counts, where: str) -> Dataset:
     noise = {m: obs.rows(m).reference_variance for m in MODALITIES}
     return Dataset(dense, noise, source="measured", observation=obs,
@@ -110,12 +138,9 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
         raise DataFileError(f"{where}: empty file; a header row "
                             f"({','.join(COLUMNS)}) and data rows are expected")
     header = [h.strip().lower() for h in lines[0]]
-    try:
-        [float(h) for h in header]
+    if all(_is_number(h) for h in header):
         raise DataFileError(f"{where}: the first row must be the header "
                             f"({','.join(COLUMNS)}), but it holds numbers")
-    except ValueError:
-        pass
     check_columns(header, where)
     cols: dict[str, list] = {h: [] for h in header}
     for n, ln in enumerate(lines[1:], start=1):
@@ -138,7 +163,18 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return {h: np.array(v, dtype=str if h in TEXT_COLUMNS else float) for h, v in cols.items()}
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _open_npz(path: Path) -> dict[str, np.ndarray]:
+    with open(path, "rb") as fh:
+        if fh.read(4) != b"PK\x03\x04":  # numpy would try it as a pickle
+            raise DataFileError(f"{path}: cannot be read as .npz (not a zip archive of arrays)")
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
@@ -193,10 +229,14 @@ def _dense_sigma(path: Path, m: Measurements) -> dict[str, np.ndarray] | None:
 
 
 def _read_vtk(path: Path) -> dict[str, np.ndarray]:
-    try:
-        mesh = meshio.read(path)
-    except Exception as exc:  # meshio raises many kinds on a file that is not VTK
-        raise DataFileError(f"{path}: cannot be read as VTK point data ({exc})") from None
+    said = io.StringIO()
+    try:  # meshio prints and exits on some bad files: keep its words for the error
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            mesh = meshio.read(path)
+    except (Exception, SystemExit) as exc:  # meshio raises many kinds on a file that is not VTK
+        why = str(exc) if not isinstance(exc, SystemExit) else said.getvalue().strip()
+        raise DataFileError(f"{path}: cannot be read as VTK point data "
+                            f"({' '.join(why.split()) or type(exc).__name__})") from None
     pd = dict(mesh.point_data)
     need = [c for c in COLUMNS if c not in ("x", "y", "z")]
     missing = [c for c in need if c not in pd]
@@ -250,8 +290,8 @@ def write_npz(path: str | Path, table) -> Path:
     return path
 
 
-def write_vtp(path: str | Path, table) -> Path:
-    """Write a long table as VTK polydata: one vertex per row, the columns as point data."""
+def write_vtu(path: str | Path, table) -> Path:
+    """Write a long table as a VTU (or ``.vtk``) of vertices, the columns as point data."""
     t = _check_table(table)
     points = np.column_stack([np.asarray(t[c], dtype=float) for c in "xyz"])
     pd = {}

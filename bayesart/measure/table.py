@@ -15,10 +15,11 @@ The columns (every file format is read into them) are
 
 A velocity with a sample radius R is the mean of the predicted velocity over the
 ball of radius R about the point, clipped to the lumen: a degree-5 rule on the
-sphere (14 directions, Lebedev) times a 2-node Gauss-Jacobi rule in r (weight r^2),
-28 quadrature points, of which those outside the lumen are dropped and the
-weights renormalised. A displacement with ``measurements.reference_time`` set is
-u(t) - u(t_ref) (tagged MRI from its reference frame, e.g. end-diastole).
+sphere (14 directions, Lebedev) times a 3-node Gauss-Jacobi rule in r (weight r^2),
+42 quadrature points exact for polynomials of degree 5 over the ball, of which those
+outside the lumen are dropped and the weights renormalised. A displacement with
+``measurements.reference_time`` set is u(t) - u(t_ref) (tagged MRI from its reference
+frame, e.g. end-diastole).
 """
 
 from __future__ import annotations
@@ -51,12 +52,12 @@ class DataFileError(ValueError):
 
 
 def sample_volume_rule() -> tuple[np.ndarray, np.ndarray]:
-    """Nodes (28, 3) in the unit ball and weights (28,) summing to 1, exact to degree 5 in angle."""
+    """Nodes (42, 3) in the unit ball and weights (summing to 1) of the ball's mean, degree 5."""
     axes = np.vstack([np.eye(3), -np.eye(3)])
     corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) / math.sqrt(3)
     dirs = np.vstack([axes, corners])
     wdir = np.concatenate([np.full(6, 1 / 15), np.full(8, 3 / 40)])
-    x, w = roots_jacobi(2, 0.0, 2.0)  # weight (1 + x)^2 on [-1, 1]: r^2 on [0, 1]
+    x, w = roots_jacobi(3, 0.0, 2.0)  # weight (1 + x)^2 on [-1, 1]: r^2 on [0, 1]
     r, wr = (1 + x) / 2, w / w.sum()
     nodes = (r[:, None, None] * dirs[None]).reshape(-1, 3)
     weights = (wr[:, None] * wdir[None]).ravel()
@@ -174,9 +175,11 @@ def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where:
         if len(bad):
             raise _fail(where, f"{row(bad[0])}: `{c}` must be a finite number, but is "
                                f"{col[c][bad[0]]}")
-    bad = np.flatnonzero(col["time"] < 0)
+    period = scene.values["load"]["period"]
+    bad = np.flatnonzero((col["time"] < 0) | (col["time"] > period))
     if len(bad):
-        raise _fail(where, f"{row(bad[0])}: `time` must be >= 0 s, but is {col['time'][bad[0]]}")
+        raise _fail(where, f"{row(bad[0])}: `time` must lie in the pressure record [0, "
+                           f"`load.period` = {period:g}] s, but is {col['time'][bad[0]]}")
     value, sigma = col["value"], col["sigma"]
     bad = np.flatnonzero(np.isinf(value))
     if len(bad):

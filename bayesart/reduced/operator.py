@@ -460,8 +460,9 @@ class ReducedOperator:
 
 def _cache_key(scene: Scene, parameters, box, tol, options) -> str:
     values = {k: dict(v) for k, v in scene.values.items()}
+    # the SNRs and the reference time enter the data, not the operator
     values["measurements"] = {k: v for k, v in values["measurements"].items()
-                              if not k.startswith("snr")}
+                              if not k.startswith("snr") and k != "reference_time"}
     extra = {"parameters": parameters, "box": box, "tol": tol, "options": options,
              "version": ROM_VERSION, "free_values_ignored": True}
     for k in parameters:  # the free parameters' scene values do not enter the ROM

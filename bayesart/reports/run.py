@@ -15,16 +15,23 @@ def _fmt(x) -> str:
 
 def run_report(s: dict) -> str:
     """The posterior run's ``report.md``."""
-    ps = list(s["truth"])
+    ps = list(s["parameters"])
+    if s["data"]["source"] == "file":
+        c = s["data"]["counts"]
+        data = (f"Data: measured, `{s['data']['file']}`: " + ", ".join(
+            f"{m} {c[m]['used']} of {c[m]['entries']} values" for m in c if c[m]["entries"])
+            + f" at {len(s['data']['times'])} times")
+    else:
+        data = (f"Data: {s['data']['source']} model, SNR {s['snr_db']['velocity']:g} dB "
+                f"(velocity, {s['n_entries']['velocity']} values), "
+                f"{s['snr_db']['displacement']:g} dB (displacement, "
+                f"{s['n_entries']['displacement']} values)")
     lines = [f"# Posterior of {', '.join(ps)}: scene `{s['scene']}`, plan "
              f"`{s['plan']['plan']['name']}`", "",
-             f"Data: {s['plan']['data']['source']} model, SNR {s['snr_db']['velocity']:g} dB "
-             f"(velocity, {s['n_entries']['velocity']} values), {s['snr_db']['displacement']:g} "
-             f"dB (displacement, {s['n_entries']['displacement']} values); noise "
-             f"{s['plan']['noise']['treatment']}. Reduced operator: basis "
+             f"{data}; noise {s['plan']['noise']['treatment']}. Reduced operator: basis "
              f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
              "affine terms.", ""]
-    rows = [["truth", *(_fmt(s["truth"][p]) for p in ps)]]
+    rows = [["truth", *(_fmt(s["truth"][p]) for p in ps)]] if s["truth"] else []
     rows += [[f"{m} ({e['wall_time_s'] * 1e3:.0f} ms)", *(_fmt(e["value"][p]) for p in ps)]
              for m, e in s["estimates"].items()]
     ci = s["credible_intervals"]
@@ -35,7 +42,7 @@ def run_report(s: dict) -> str:
              ["95 % equal-tailed", *(f"[{_fmt(ci[p]['eti95'][0])}, {_fmt(ci[p]['eti95'][1])}]"
                                      for p in ps)]]
     var = s["crlb"]["variance"]
-    rows.append(["Cramér-Rao sd at the truth",
+    rows.append([f"Cramér-Rao sd at the {'truth' if s['crlb']['at'] == 'truth' else 'MLE'}",
                  *(_fmt(math.sqrt(var[p]) if var else None) for p in ps)])
     if "sd" in s["laplace"]:
         rows.append(["Laplace sd", *(_fmt(s["laplace"]["sd"][p]) for p in ps)])
@@ -46,12 +53,15 @@ def run_report(s: dict) -> str:
     rows.append(["ess_bulk", *(f"{d['ess_bulk'][p]:.0f}" for p in ps)])
     lines += markdown_table(["", *ps], rows)
     inside = s["truth_inside_95"]
-    lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
-        f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
-        f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + ".",
-        f"Identifiability: {s['crlb']['message']}.",
-        f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
-        f"Sampler: {s['sampler']['message']}; acceptance {s['sampler']['acceptance']:.2f}.",
-        "", "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".", "",
-        "![marginals](marginals.png)", "", "![pair](pair.png)", "", "![trace](trace.png)", ""]
+    if inside is not None:
+        lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
+            f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
+            f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + "."]
+    lines += ["", f"Identifiability: {s['crlb']['message']}.",
+              f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
+              f"Sampler: {s['sampler']['message']}; acceptance "
+              f"{s['sampler']['acceptance']:.2f}.", "",
+              "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".",
+              "", "![marginals](marginals.png)", "", "![pair](pair.png)", "",
+              "![trace](trace.png)", ""]
     return "\n".join(lines)

@@ -128,16 +128,23 @@ class Scene:
         omega = 2 * math.pi / self.values["load"]["period"]
         return self.length("lumen_radius") * math.sqrt(omega * b["density"] / b["viscosity"])
 
-    def digest(self, sections: tuple[str, ...] | None = None, extra: Any = None) -> str:
-        """Hash of the values of some sections (all by default), for cache keys."""
+    def digest(self, sections: tuple[str, ...] | None = None, extra: Any = None,
+               ignore: tuple[str, ...] = ()) -> str:
+        """Hash of the values of some sections (all by default), for cache keys.
+
+        ``ignore`` lists dotted keys that do not enter what is cached.
+        """
         chosen = {k: dict(v) for k, v in self.values.items() if sections is None or k in sections}
+        for dotted in ignore:
+            section, _, key = dotted.rpartition(".")
+            chosen.get(section, {}).pop(key, None)
         if "scene" in chosen:  # the name and description change no computed result
             chosen["scene"] = {"length_unit": chosen["scene"]["length_unit"]}
         blob = json.dumps([chosen, extra], sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def with_values(self, overrides: dict[str, Any]) -> Scene:
-        """A new scene with dotted-key overrides applied and validated."""
+        """A new scene with dotted-key overrides applied and validated (None: the default)."""
         return _build(_nested(self.values), overrides, self.source)
 
     def to_toml_dict(self) -> dict[str, Any]:
@@ -200,7 +207,10 @@ def _build(data: dict[str, Any], overrides: dict[str, Any] | None, source: str |
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ValueError(f"scene key `{section}` must be a table, but got {node!r}")
-        node[key] = value
+        if value is None:  # None: the key as if absent (its default)
+            node.pop(key, None)
+        else:
+            node[key] = value
     return Scene(validate(data), source)
 
 

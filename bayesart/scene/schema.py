@@ -127,6 +127,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "measurements": {
         "times": Field("floats", [0.25, 0.5, 0.75, 1.0], **NONNEG),
+        "reference_time": Field("float", None, **NONNEG,
+                                doc="measured displacements are u(t) - u(reference_time) "
+                                    "(tagged MRI's reference frame); absent: from the "
+                                    "unloaded state"),
         "velocity_points": Field("int", 1000, low=0, high=10**7),
         "displacement_points": Field("int", 250, low=0, high=10**7),
         "displacement_sections": Field("int", 5, low=1, high=10**4),
@@ -312,6 +316,10 @@ def _check_consistency(s: dict[str, dict[str, Any]]) -> None:
         s["mesh"]["refine_center"] = list(center)
     m = s["measurements"]
     period = s["load"]["period"]
+    ref = m.get("reference_time")
+    if ref is not None and ref > period:
+        raise ValueError(f"scene key `measurements.reference_time` must lie in [0, `load.period`"
+                         f" = {period:g}], but got {ref!r}")
     for t in m["times"]:
         if t > period:
             raise ValueError(
