@@ -96,9 +96,15 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
                                 tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
-    say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms "
-        f"({'loaded from the cache' if 'cached_load_s' in rom.report else 'built'} in "
+    rep = rom.report
+    how = ("loaded from the cache" if "cached_load_s" in rep else
+           "the cached basis read at a new point set" if rep.get("new_point_set") else "built")
+    say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms ({how} in "
         f"{timing['reduced_operator_s']:.1f} s)")
+    if rep.get("new_point_set"):
+        say(f"  new point set: output maps in {rep['output_maps_s']:.1f} s, "
+            f"{100 * rep['output_maps_s'] / rep['offline_build_s']:.1f} % of the offline "
+            f"build's {rep['offline_build_s']:.0f} s")
     # --- data -----------------------------------------------------------------------
     if measured is not None:
         data = measured
@@ -204,8 +210,12 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
         "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
-                             "training_bound": rom.report.get("training_bound"),
-                             "cache_file": rom.report.get("cache_file")},
+                             "training_bound": rep.get("training_bound"),
+                             "offline_build_s": rep.get("offline_build_s"),
+                             "output_maps_s": rep.get("output_maps_s"),
+                             "new_point_set": bool(rep.get("new_point_set")),
+                             "cache_file": rep.get("cache_file"),
+                             "outputs_file": rep.get("outputs_file")},
         "timing": timing,
         "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc"]
                         + [p.name for p in plots]),

@@ -177,15 +177,19 @@ def test_cache_reloads_and_a_corrupt_file_is_rebuilt(rom_gs):
     other = rom_gs.scene.with_values({"muscle.shear_modulus": 8e5})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        from bayesart.reduced.operator import _cache_key
+        from bayesart.reduced.store import basis_key, points_key
 
-        assert _cache_key(other, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {}) != \
-            _cache_key(rom_gs.scene, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {})
+        def key(scene):
+            return basis_key(scene, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {})
+
+        assert key(other) != key(rom_gs.scene)
         # the free parameter's scene value and the SNRs do not change the ROM
         same = rom_gs.scene.with_values({"wall.shear_modulus.G_s": 1e7,
                                          "measurements.snr_db_velocity": 40.0})
-        assert _cache_key(same, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {}) == \
-            _cache_key(rom_gs.scene, ("G_s",), {"G_s": BOX["G_s"]}, 1e-5, {})
+        assert key(same) == key(rom_gs.scene) and points_key(same) == points_key(rom_gs.scene)
+        # other points share the basis, not the outputs
+        moved = rom_gs.scene.with_values({"measurements.seed": 5, "measurements.times": [0.5]})
+        assert key(moved) == key(rom_gs.scene) and points_key(moved) != points_key(rom_gs.scene)
 
 
 @pytest.mark.slow
@@ -257,3 +261,37 @@ def test_the_error_bound_refuses_alpha_outside_the_eim_range(rom):
             rom.error_bound([8e6, alpha])
     b = rom.error_bound([8e6, 2.0])
     assert "sigma_u (Lanczos)" in b.estimated  # the output bounds are named estimators
+
+
+@pytest.mark.slow
+def test_a_new_point_set_reuses_the_basis_and_keeps_the_bound(rom, rng):
+    """Other points and times: the cached basis is read there (no greedy), still certified."""
+    scene = rom.scene.with_values({"measurements.seed": 11, "measurements.times": [0.1, 0.6],
+                                   "measurements.velocity_points": 40,
+                                   "measurements.displacement_points": 30})
+    moved = ReducedOperator.build(scene, tol=1e-4)
+    assert moved.report.get("new_point_set") == 1.0 and "cached_load_s" not in moved.report
+    assert moved.size == rom.size and np.array_equal(moved.basis.V, rom.basis.V)
+    assert moved.n_velocity == 40 and moved.n_displacement == 30 and len(moved.times) == 2
+    # the outputs cost a fraction of the build (the run prints this ratio)
+    assert moved.report["output_maps_s"] < 0.5 * rom.report["offline_build_s"]
+    fom = moved.full_order
+    for theta in _random_theta(rng, 3):
+        full, red = fom.predict(theta), moved.predict(theta)
+        bound = moved.error_bound(theta)
+        assert _relative(red.displacement, full.displacement) <= bound.displacement
+        assert _relative(red.velocity, full.velocity) <= bound.velocity
+    # read back from the cache: the same operator
+    again = ReducedOperator.build(scene, tol=1e-4)
+    assert "cached_load_s" in again.report
+    np.testing.assert_array_equal(again.predict([9e6, 3.0]).velocity,
+                                  moved.predict([9e6, 3.0]).velocity)
+    # the outputs at the build's own points, recomputed from the fields, are the build's
+    from bayesart.reduced.structure import Structure, output_arrays
+
+    b = rom.basis
+    out = output_arrays(Structure(rom.full_order), b.V, b.flow_fields, b.mesh_motion)
+    for k in ("Cu", "M", "v0", "disp_coef", "vel_coef"):
+        np.testing.assert_allclose(out[k], getattr(b, k), rtol=1e-12,
+                                   atol=1e-12 * np.abs(getattr(b, k)).max())
+    assert out["sigma_u"] == pytest.approx(b.sigma_u, rel=1e-5)

@@ -41,7 +41,7 @@ from ..physics.solid import SolidModel
 from ..scene import Scene
 from .protocol import PARAMETERS, parse_theta
 
-__all__ = ["PARAMETERS", "BaseFlow", "FullOrderOperator"]
+__all__ = ["PARAMETERS", "BaseFlow", "FullOrderOperator", "eulerian_change"]
 
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
 MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
@@ -347,6 +347,22 @@ class FullOrderOperator:
         force : ndarray
             On the solid's free dofs.
         """
+        dv, motion, force = self.mesh_derivative_fields(d, rate, p_in, p_out)
+        return eulerian_change(self.C_v, self.velocity_gradient_matrix, dv, motion, base), force
+
+    def mesh_derivative_fields(self, d: np.ndarray, rate: np.ndarray | None, p_in: float,
+                               p_out: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fields of :meth:`mesh_derivative`, before they are read at the points.
+
+        Returns
+        -------
+        dv : ndarray
+            d(velocity dofs)/dh on the moved lumen (flow dofs).
+        motion : ndarray
+            The mesh displacement m, the wall's ``d`` extended into the lumen (flow dofs).
+        force : ndarray
+            The change of the wall force (solid free dofs).
+        """
         lumen = self.moving_lumen()
         dofs, forces = [], []
         for h in (MESH_STEP, -MESH_STEP):
@@ -354,10 +370,7 @@ class FullOrderOperator:
             dofs.append(sol.velocity)
             forces.append(self.interface.to_solid(fm.wall_force(sol))[self.solid.free])
         dv = (dofs[0] - dofs[1]) / (2 * MESH_STEP)
-        m = (self.C_v @ lumen.extend(d)).reshape(-1, 3)
-        grad = (self.velocity_gradient_matrix @ base).reshape(-1, 3, 3)
-        velocity = (self.C_v @ dv).reshape(-1, 3) - np.einsum("nab,nb->na", grad, m)
-        return velocity, (forces[0] - forces[1]) / (2 * MESH_STEP)
+        return dv, lumen.extend(d), (forces[0] - forces[1]) / (2 * MESH_STEP)
 
     def wall_velocity_force(self, rate: np.ndarray) -> np.ndarray:
         """Force (solid free dofs) of the Stokes flow driven by the wall velocity ``rate``.
@@ -435,6 +448,22 @@ class FullOrderOperator:
         return Measurements(times=self.times, displacement=disp, velocity=vel,
                             displacement_points=self.displacement_points,
                             velocity_points=self.velocity_points)
+
+
+def eulerian_change(C: sp.spmatrix, G: sp.spmatrix, dv: np.ndarray, motion: np.ndarray,
+                    base: np.ndarray) -> np.ndarray:
+    """C dv - grad v0(x) . m(x) at the points of the observation matrices C and G, (n, 3[, k]).
+
+    ``dv`` and ``motion`` may hold k fields as columns; G gives the gradient rows
+    ``9 i + 3 a + b`` and ``base`` is v0 (flow dofs).
+    """
+    grad = (G @ base).reshape(-1, 3, 3)
+    if np.ndim(dv) == 1:
+        m = (C @ motion).reshape(-1, 3)
+        return (C @ dv).reshape(-1, 3) - np.einsum("nab,nb->na", grad, m)
+    k = dv.shape[1]
+    m = (C @ motion).reshape(-1, 3, k)
+    return (C @ dv).reshape(-1, 3, k) - np.einsum("nab,nbk->nak", grad, m)
 
 
 def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:

@@ -62,6 +62,18 @@ class ReducedBasis:
         The greedy's training grid and the parameters it chose.
     greedy_history : ndarray, (n_greedy,)
         The largest training bound after each greedy step.
+    flow_fields : ndarray, (n_m, N_flow, r)
+        The flow fields (velocity dofs) of the velocity maps for each basis vector: the
+        maps at any points are read from them (:func:`~bayesart.reduced.structure.output_arrays`).
+    mesh_motion : ndarray, (N_flow, r)
+        The mesh motion of the mesh-derivative map (empty without it).
+    base_unit : ndarray, (N_flow,)
+        The base flow at unit load (empty without velocity).
+
+    Notes
+    -----
+    The arrays of :data:`~bayesart.reduced.structure.OUTPUT_FIELDS` depend on the
+    measurement points and times; all others do not, and are cached apart from them.
     """
 
     A_base: np.ndarray
@@ -92,15 +104,23 @@ class ReducedBasis:
     training_theta: np.ndarray
     chosen_theta: np.ndarray
     greedy_history: np.ndarray
+    flow_fields: np.ndarray
+    mesh_motion: np.ndarray
+    base_unit: np.ndarray
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> ReducedBasis:
         """From the arrays of an ``.npz`` (or the offline stage); names each missing one."""
         names = [f.name for f in dataclasses.fields(cls)]
         a = dict(arrays)
+        r = np.shape(a["A_base"])[0]
         if "M" not in a:  # no velocity points: no maps and no map norms
-            a["M"] = np.zeros((0, 0, np.shape(a["A_base"])[0]))
+            a["M"] = np.zeros((0, 0, r))
             a.setdefault("sigma_v", np.zeros(0))
+        if np.size(a.get("maps", ())) == 0:  # no velocity maps: no flow fields
+            a.setdefault("flow_fields", np.zeros((0, 0, r)))
+            a.setdefault("mesh_motion", np.zeros((0, r)))
+            a.setdefault("base_unit", np.zeros(0))
         missing = [n for n in names if n not in a]
         if missing:
             raise ValueError(f"the reduced operator's arrays lack {missing}")

@@ -31,9 +31,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..linalg import Factorized
-from ..operators.full import FullOrderOperator, waveform_second_derivative
-from ..physics.flow import FlowSolution
+from ..operators.full import FullOrderOperator
 from .affine import AffineSolid, stiffening_eim
+from .structure import Structure, output_arrays
 
 __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "training_grid"]
 
@@ -56,88 +56,6 @@ def training_grid(parameters: tuple[str, ...], box: dict[str, tuple[float, float
             for k in parameters]
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.column_stack([m.ravel() for m in mesh])
-
-
-class _Structure:
-    """The full-order operator's pieces as linear maps on the solid's free dofs."""
-
-    def __init__(self, op: FullOrderOperator):
-        self.op = op
-        solid = op.solid
-        self.nf = solid.sizes[0]
-        w, dw = op.waveform
-        self.f1 = op.loads[:, 0] / w[0]
-        if not np.allclose(op.loads, np.outer(self.f1, w), rtol=1e-12, atol=0):
-            raise ValueError("the reduced operator needs wall loads proportional to the "
-                             "waveform (`blood.model` = 'stokes' or no velocity points)")
-        self.kind = "none" if op.flow is None else op.flow_perturbation
-        if self.kind in ("none", "transpiration"):
-            self.D1 = op.load_stiffness[0] / w[0]
-            self.n_corrections = 1
-            self.disp_coef = np.array([w, w**2])  # states a, b1
-        else:
-            self.D1 = op.load_stiffness[0] / w[0]  # pressure part, for the norm estimate
-            self.n_corrections = 2
-            # states a, b_p (the moved wall at pressure w: w^2), b_r (the wall's velocity: dw)
-            self.disp_coef = np.array([w, w**2, dw])
-        self.maps: list[str] = []
-        self.vel_coef = np.zeros((0, self.n_corrections + 1, len(w)))
-        if self.kind == "transpiration":
-            self.maps = ["rate", "gradient"]
-            c = np.zeros((2, 2, len(w)))
-            c[0, 0], c[0, 1] = dw, 2 * w * dw  # transpiration by the wall's velocity
-            c[1, 0], c[1, 1] = w**2, w**3  # by the base flow's gradient (it scales with w)
-            self.vel_coef = c
-        elif self.kind == "mesh-derivative":
-            self.maps = ["mesh", "rate", "gradient"]
-            c = np.zeros((3, 3, len(w)))
-            d2w = waveform_second_derivative(op.scene, op.times)
-            c[0, 0] = w**2
-            # the wall's velocity: d/dt of the states' coefficients (w, w^2, dw)
-            c[1, 0], c[1, 1], c[1, 2] = dw, 2 * w * dw, d2w
-            # the base flow's gradient (it scales with w) times the correction u - w a
-            c[2, 1], c[2, 2] = w**3, w * dw
-            self.vel_coef = c
-        if op.flow is not None:
-            sc = op.scene.values["load"]
-            self.p_unit = (sc["pressure_amplitude"], sc["pressure_amplitude"]
-                           - sc["axial_pressure_drop"])
-            self.base_unit = op.base_flow.velocity[0] / w[0]  # the base flow at p_unit
-            self.v0 = op.C_v @ self.base_unit
-            self.grad_scale = w[0]
-
-    def full(self, v: np.ndarray) -> np.ndarray:
-        """Free-dof vector as all displacement dofs."""
-        u = np.zeros(self.op.solid.spaces.n_displacement)
-        u[self.op.solid.free] = v
-        return u
-
-    def responses(self, v: np.ndarray, scale: float) -> dict[str, np.ndarray]:
-        """Everything the reduced operator needs of one basis vector ``v`` (free dofs).
-
-        ``scale`` brings ``v`` to the size of a physical wall displacement for
-        the mesh derivative's finite difference (the result is per unit v).
-        """
-        op = self.op
-        out = {"disp": op.C_u @ self.full(v)}
-        if self.kind in ("none", "transpiration"):
-            out["P0"] = -(self.D1 @ v)
-        if op.flow is None:
-            return out
-        u = self.full(v)
-        zero = np.zeros_like(u)
-        rate_v, rate_p = op.perturbation_solution(0, zero, u)
-        out["rate"] = op.C_v @ rate_v
-        out["gradient"] = (op.C_v @ op.perturbation(0, u, zero)) / self.grad_scale
-        if self.kind == "mesh-derivative":
-
-            d = op.moving_lumen().wall_only(op.interface.to_flow(scale * u))
-            dv, df = op.mesh_derivative(d, None, *self.p_unit, self.base_unit)
-            out["mesh"] = dv.ravel() / scale
-            out["P0"] = df / scale
-            viscous = op.flow.wall_force(FlowSolution(rate_v, rate_p, 0.0, 0.0))
-            out["P1"] = op.interface.to_solid(viscous)[op.solid.free]
-        return out
 
 
 def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, tol: float = 1e-9):
@@ -178,7 +96,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     say = progress or (lambda s: None)
     sc = op.scene
     unit2 = sc.unit**2
-    st = _Structure(op)
+    st = Structure(op)
     solid, nf = op.solid, st.nf
     G_0 = sc.values["wall.shear_modulus"]["G_0"]
     alpha_free = "alpha" in op.parameters
@@ -310,40 +228,38 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         if bounds[worst] <= tol or V.shape[1] + nb + 1 > max_size or added == 0:
             break
         theta = train[worst]
-    arrays.update(_output_norms(op, st, reference, nf))
+    r = V.shape[1]
+    # the flow fields of the velocity maps: the outputs at any points are read from them
+    fields = (np.array([np.column_stack(resp[m]) for m in st.maps]) if st.maps
+              else np.zeros((0, 0, r)))
+    motion = np.column_stack(resp["mesh_motion"]) if "mesh" in st.maps else np.zeros((0, r))
+    outputs_start = time.perf_counter()
+    arrays.update(output_arrays(st, V, fields, motion, reference))
+    outputs_s = time.perf_counter() - outputs_start
     arrays["gamma"] = _correction_norms(st, arrays, V, X, riesz)
     reference.free()
-    if "mesh" in st.maps:  # estimate: the gradient map's norm times the largest ratio seen
-        M = arrays["M"]
-        i, g = st.maps.index("mesh"), st.maps.index("gradient")
-        ratio = np.max(np.linalg.norm(M[i], axis=0) / np.linalg.norm(M[g], axis=0))
-        arrays["sigma_v"][i] = arrays["sigma_v"][g] * ratio
     arrays.update({
         "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
-        "G_0": np.array(G_0), "w": op.waveform[0], "dw": op.waveform[1], "times": op.times,
-        "displacement_points": op.displacement_points, "velocity_points": op.velocity_points,
-        "disp_coef": st.disp_coef, "vel_coef": st.vel_coef,
-        "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
-        "v0": st.v0 if op.flow is not None else np.zeros(0),
-        "V": V, "training_theta": train, "chosen_theta": np.array(chosen),
+        "G_0": np.array(G_0), "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
+        "V": V, "flow_fields": fields, "mesh_motion": motion,
+        "base_unit": st.base_unit if op.flow is not None else np.zeros(0),
+        "training_theta": train, "chosen_theta": np.array(chosen),
         "greedy_history": np.array(history),
     })
     report = {"basis_size": int(V.shape[1]), "eim_terms": int(aff.n_terms if alpha_free else 0),
               "eim_error": eim_error, "training_bound": history[-1],
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
+              "output_maps_s": outputs_s,
               "full_order_setup_s": op.setup_time_s}
     return OfflineResult(arrays, report)
 
 
 def _assemble(st, V, KV, resp, labels, gram, nb, Q) -> dict:
-    """Projected matrices, and the Gram matrix ordered [f | K_0 V | ... | P_0 V | ...]."""
+    """Projected state matrices, and the Gram matrix ordered [f | K_0 V | ... | P_0 V | ...]."""
     A_q = np.array([V.T @ np.column_stack(cols) for cols in KV])
     A_q = 0.5 * (A_q + A_q.transpose(0, 2, 1))  # symmetric to round-off; make it exact
     P = np.array([V.T @ np.column_stack(resp[f"P{i}"]) for i in range(nb)])
-    out = {"A_base": A_q[0], "A_terms": A_q[1:], "f": V.T @ st.f1, "P": P,
-           "Cu": np.column_stack(resp["disp"])}
-    if st.maps:
-        out["M"] = np.array([np.column_stack(resp[m]) for m in st.maps])
+    out = {"A_base": A_q[0], "A_terms": A_q[1:], "f": V.T @ st.f1, "P": P}
     r = V.shape[1]
     index = {lab: n for n, lab in enumerate(labels)}
     order = [0]
@@ -371,93 +287,7 @@ def _energy_bound(arrays, c, Gs, G_0, eim_error) -> float:
     return (np.sqrt(res2) + abs(Gs - G_0) / G_0 * eim_error * norm) / beta / norm
 
 
-def _output_norms(op: FullOrderOperator, st: _Structure, reference: Factorized, nf: int,
-                  iterations: int = 40) -> dict:
-    """Norms of the output maps from the energy norm (on the constrained space) to l2.
-
-    sigma_u^2 = lambda_max(C_u X^-1 C_u^T), by Lanczos (scipy ``eigsh``) with the
-    reference saddle-point solve as X^-1. The velocity maps (transpiration) are
-    handled the same way with their adjoints; the mesh derivative, whose
-    adjoint is not formed, takes the norm of the base-flow gradient map times
-    the largest ratio of the two seen on the basis vectors (an estimate).
-    """
-    import scipy.sparse.linalg as spla
-
-    N = reference.shape[0]
-
-    def xinv(g):
-        rhs = np.zeros(N)
-        rhs[:nf] = g
-        return reference.solve(rhs)[:nf]
-
-    def top(apply, apply_t, n_out):
-        op_ = spla.LinearOperator((n_out, n_out), matvec=lambda y: apply(xinv(apply_t(y))),
-                                  dtype=float)
-        if n_out == 0:
-            return 0.0
-        if n_out <= 3:
-            M = np.column_stack([op_.matvec(e) for e in np.eye(n_out)])
-            return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (M + M.T)).max(), 0.0)))
-        lam = spla.eigsh(op_, k=1, which="LA", maxiter=iterations * 10, tol=1e-6,
-                         return_eigenvectors=False)
-        return float(np.sqrt(max(lam[0], 0.0)))
-
-    Cu = op.C_u[:, op.solid.free].tocsr()
-    out = {"sigma_u": np.array(top(lambda v: Cu @ v, lambda y: Cu.T @ y, Cu.shape[0])),
-           "sigma_v": np.zeros(0)}
-    if not st.maps:
-        return out
-    sig = {}
-    for name in ("rate", "gradient"):
-        fwd, adj = _transpiration_maps(op, name, st.grad_scale)
-        sig[name] = top(fwd, adj, op.C_v.shape[0])
-    out["sigma_v"] = np.array([sig[m] if m in sig else np.nan for m in st.maps])
-    return out
-
-
-def _transpiration_maps(op: FullOrderOperator, name: str, grad_scale: float):
-    """Free solid dofs -> velocity at the points, and its adjoint, for one transpiration map."""
-    flow, it = op.flow, op.interface
-    lu, lift, keep = op.base_flow.solvers[0]
-    nodes = op.wall_nodes
-    nfree = len(flow.free)
-    grad = op.base_flow.wall_gradient[0] / grad_scale  # (n_wall, 3, 3)
-    free_s = op.solid.free
-
-    def wall_values(v):
-        u = np.zeros(op.solid.spaces.n_displacement)
-        u[free_s] = v
-        d = it.to_flow(u).reshape(-1, 3)[nodes]
-        return d if name == "rate" else -np.einsum("nij,nj->ni", grad, d)
-
-    def fwd(v):
-        g = np.zeros(flow.u.N)
-        g.reshape(-1, 3)[nodes] = wall_values(v)
-        x = lu.solve(-(lift @ g[flow.fixed]))
-        v1 = g.copy()
-        v1[flow.free] = x[:nfree]
-        return op.C_v @ v1
-
-    def adj(y):
-        t = op.C_v.T @ y
-        rhs = np.zeros(len(keep))
-        rhs[:nfree] = t[flow.free]
-        lam = lu.solve(rhs, trans="T")
-        gf = -(lift.T @ lam)
-        g = t.copy()
-        g[flow.free] = 0.0
-        g[flow.fixed] += gf
-        gn = g.reshape(-1, 3)[nodes]
-        if name != "rate":
-            gn = -np.einsum("nij,ni->nj", grad, gn)
-        full = np.zeros(flow.u.N)
-        full.reshape(-1, 3)[nodes] = gn
-        return it.to_solid(full)[free_s]
-
-    return fwd, adj
-
-
-def _correction_norms(st: _Structure, arrays: dict, V: np.ndarray, X: sp.csr_matrix, riesz,
+def _correction_norms(st: Structure, arrays: dict, V: np.ndarray, X: sp.csr_matrix, riesz,
                       iterations: int = 15) -> np.ndarray:
     """Estimates of ||P_i||, from the energy norm to its dual on the constrained space.
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import build_lock, cache_dir, load_npz, save_npz
+from ..cache import build_lock
 from ..measure import observation_matrix
 from ..measure.measurements import Measurements, point_indices, time_indices
 from ..measure.observation import Observation
@@ -29,10 +29,11 @@ from .bound import ErrorBound, error_bound
 from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import DEFAULT_BOX, build_offline
 from .projection import ReducedProjection
+from .store import cache_paths, load_parts, save_parts
+from .structure import Structure, output_arrays
 
 __all__ = ["ErrorBound", "ReducedOperator"]
 
-ROM_VERSION = "3"  # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates
 
 
 class ReducedOperator:
@@ -133,44 +134,65 @@ class ReducedOperator:
         bad = sorted(set(options) - {"max_size", "n_train"})
         if bad:
             raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train'")
-        key = _cache_key(scene, parameters, box, tol, options)
-        path = cache_dir("reduced") / f"{scene.name}-{key}.npz"
         if not cache:
-            return cls._build(scene, parameters, box, tol, progress, options, None)
-        rom = cls._load(scene, parameters, path)
+            return cls._build(scene, parameters, box, tol, progress, options, None, None)
+        basis_path, outputs_path = cache_paths(scene, parameters, box, tol, options)
+        rom = cls._load(scene, parameters, basis_path, outputs_path)
         if rom is not None:
             return rom
-        with build_lock(path):  # one process builds, the others wait and load
-            rom = cls._load(scene, parameters, path)
+        with build_lock(basis_path):  # one process builds, the others wait and load
+            rom = cls._load(scene, parameters, basis_path, outputs_path)
             if rom is not None:
                 return rom
-            return cls._build(scene, parameters, box, tol, progress, options, path)
+            basis = load_parts(basis_path)
+            if basis is None:
+                return cls._build(scene, parameters, box, tol, progress, options, basis_path,
+                                  outputs_path)
+            return cls._new_points(scene, parameters, *basis, outputs_path)
 
     @classmethod
-    def _load(cls, scene: Scene, parameters: tuple, path: Path) -> ReducedOperator | None:
+    def _load(cls, scene: Scene, parameters: tuple, basis_path: Path, outputs_path: Path
+              ) -> ReducedOperator | None:
         start = time.perf_counter()
-        arrays = load_npz(path)
-        if arrays is None or str(arrays.get("version", "")) != ROM_VERSION:
+        basis = load_parts(basis_path)
+        outputs = load_parts(outputs_path) if basis is not None else None
+        if outputs is None:
             return None
-        report = {k[7:]: float(v) for k, v in arrays.items() if k.startswith("report_")}
-        report["cached_load_s"] = time.perf_counter() - start
-        report["cache_file"] = str(path)
-        return cls(scene, parameters, arrays, report)
+        report = dict(basis[1], output_maps_s=outputs[1].get("output_maps_s", math.nan),
+                      cached_load_s=time.perf_counter() - start, cache_file=str(basis_path),
+                      outputs_file=str(outputs_path))
+        return cls(scene, parameters, {**basis[0], **outputs[0]}, report)
 
     @classmethod
     def _build(cls, scene: Scene, parameters: tuple, box, tol: float, progress, options,
-               path: Path | None) -> ReducedOperator:
+               basis_path: Path | None, outputs_path: Path | None) -> ReducedOperator:
         op = FullOrderOperator(scene, parameters)
         result = build_offline(op, box, tol, progress=progress, **options)
         basis = ReducedBasis.from_arrays(result.arrays)
-        arrays = basis.to_arrays()
-        arrays["version"] = np.array(ROM_VERSION)
-        for k, v in result.report.items():
-            arrays[f"report_{k}"] = np.array(float(v))
-        if path is not None:
-            save_npz(path, arrays)
-        report = dict(result.report, cache_file=str(path) if path is not None else None)
+        if outputs_path is not None:
+            save_parts(basis_path, outputs_path, basis.to_arrays(), result.report)
+        report = dict(result.report, cache_file=str(basis_path) if basis_path else None)
         rom = cls(scene, parameters, basis, report)
+        rom._full_order = op
+        return rom
+
+    @classmethod
+    def _new_points(cls, scene: Scene, parameters: tuple, arrays: dict, report: dict,
+                    outputs_path: Path) -> ReducedOperator:
+        """The cached basis read at ``scene``'s points and times (no greedy)."""
+        start = time.perf_counter()
+        op = FullOrderOperator(scene, parameters)
+        st = Structure(op)
+        if tuple(str(m) for m in np.atleast_1d(arrays["maps"])) != tuple(st.maps):
+            raise ValueError("the cached basis has velocity maps "
+                             f"{list(np.atleast_1d(arrays['maps']))}, the scene's model "
+                             f"{st.maps}: rebuild it (remove {outputs_path.parent})")
+        outputs = output_arrays(st, arrays["V"], arrays["flow_fields"], arrays["mesh_motion"])
+        elapsed = time.perf_counter() - start
+        report = dict(report, output_maps_s=elapsed, new_point_set=1.0)
+        save_parts(None, outputs_path, outputs, report)
+        basis = ReducedBasis.from_arrays({**arrays, **outputs})
+        rom = cls(scene, parameters, basis, dict(report, outputs_file=str(outputs_path)))
         rom._full_order = op
         return rom
 
@@ -220,7 +242,8 @@ class ReducedOperator:
             keep += list(range(start + i * R, start + i * R + r))
         changes = {"A_base": b.A_base[:r, :r], "A_terms": b.A_terms[:q, :r, :r], "f": b.f[:r],
                    "P": b.P[:, :r, :r], "Cu": b.Cu[:, :r], "M": b.M[:, :, :r],
-                   "V": b.V[:, :r], "gram": b.gram[np.ix_(keep, keep)]}
+                   "V": b.V[:, :r], "gram": b.gram[np.ix_(keep, keep)],
+                   "flow_fields": b.flow_fields[:, :, :r], "mesh_motion": b.mesh_motion[:, :r]}
         if self._alpha_free:
             changes.update(eim_B=b.eim_B[:q, :q], eim_d2=b.eim_d2[:q])
         if q != Q:
@@ -456,31 +479,3 @@ class ReducedOperator:
         if self._projection is None or self._projection.data is not data:
             self._projection = ReducedProjection(self, data)
         return self._projection
-
-
-def _cache_key(scene: Scene, parameters, box, tol, options) -> str:
-    values = {k: dict(v) for k, v in scene.values.items()}
-    # the SNRs and the reference time enter the data, not the operator
-    values["measurements"] = {k: v for k, v in values["measurements"].items()
-                              if not k.startswith("snr") and k != "reference_time"}
-    extra = {"parameters": parameters, "box": box, "tol": tol, "options": options,
-             "version": ROM_VERSION, "free_values_ignored": True}
-    for k in parameters:  # the free parameters' scene values do not enter the ROM
-        values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
-    files = [values["measurements"].get(k) for k in ("velocity_points_file",
-                                                     "displacement_points_file")]
-    extra["point_files"] = [_file_digest(f) for f in files]
-    import hashlib
-    import json
-
-    blob = json.dumps([values, extra], sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _file_digest(path) -> str | None:
-    if path is None:
-        return None
-    import hashlib
-    from pathlib import Path
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
