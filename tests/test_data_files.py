@@ -272,3 +272,36 @@ def test_every_mutated_csv_loads_or_is_refused_by_name(tmp_path, mutations):
         assert msg.startswith(str(path)) and "\n" not in msg
     else:
         assert sum(data.n_entries.values()) > 0
+
+
+def test_a_pressure_trace_of_the_cosine_gives_the_cosine(tmp_path):
+    from bayesart.physics.waveform import waveform
+
+    t = np.linspace(0, 1, 201)
+    amp = SCENE.values["load"]["pressure_amplitude"]
+    path = tmp_path / "p.csv"
+    path.write_text("time,pressure\n" + "\n".join(
+        f"{float(a)!r},{float(amp * (1.5 - 0.5 * np.cos(2 * np.pi * a)))!r}" for a in t) + "\n")
+    traced = SCENE.with_values({"load.pressure_file": str(path)})
+    s = np.linspace(0, 1, 37)
+    # a periodic cubic spline through 200 intervals: error ~ h^4 w'''' (and h^3, h^2 for
+    # its derivatives) with h = 1/200
+    for k, tol in ((0, 1e-8), (1, 1e-5), (2, 2e-3)):
+        exact = waveform(SCENE, s, k)
+        assert np.max(np.abs(waveform(traced, s, k) - exact)) <= tol * np.max(np.abs(exact))
+
+
+@pytest.mark.parametrize("text, message", [
+    ("time,pressure\n0,1\n0.5,2\n", "at least 4 rows"),
+    ("time,pressure\n0,1\n0.2,2\n0.1,2\n0.9,1\n", "must increase from 0"),
+    ("time,pressure\n0,1\n0.3,-2\n0.6,2\n0.9,1\n", "positive pressures"),
+    ("time,pressure\n0,1\n0.3,2\n0.6,2\n1.0,3\n", "must repeat the first"),
+])
+def test_a_bad_pressure_trace_is_refused_by_name(text, message, tmp_path):
+    from bayesart.physics.waveform import read_pressure_trace
+
+    path = tmp_path / "p.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as err:
+        read_pressure_trace(path, 1.0)
+    assert "`load.pressure_file`" in str(err.value)

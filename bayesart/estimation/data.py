@@ -6,7 +6,9 @@ from the thesis's SNR, are in :mod:`bayesart.measure.dataset`.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 
@@ -54,10 +56,13 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
         return operator.predict(free), truth
     model_scene = finer_scene(scene) if source == "finer" else scene
     # the noise-free values do not depend on the SNRs: one cache entry for every SNR
-    # (the reference time enters the observation of measured data only)
+    # (the reference time enters the observation of measured data only; a pressure trace by
+    # its content)
+    f = model_scene.values["load"].get("pressure_file")
+    trace = [] if f is None else [hashlib.sha256(Path(f).read_bytes()).hexdigest()]
     key = model_scene.with_values({"measurements.snr_db_velocity": 0.0,
                                    "measurements.snr_db_displacement": 0.0}
-                                  ).digest(extra=["noise_free", truth, "3"],
+                                  ).digest(extra=["noise_free", truth, "3", *trace],
                                            ignore=("measurements.reference_time",))
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
 

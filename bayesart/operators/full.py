@@ -38,6 +38,7 @@ from ..physics.coupling import LumenInterface
 from ..physics.flow import FlowModel, FlowSolution, convection_jacobian
 from ..physics.moving import MovingLumen
 from ..physics.solid import SolidModel
+from ..physics.waveform import read_pressure_trace, waveform
 from ..scene import Scene
 from .protocol import PARAMETERS, parse_theta
 
@@ -48,15 +49,13 @@ MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displaceme
 
 
 def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """w(t) = 3/2 - cos(2 pi t / T) / 2 and dw/dt (thesis eq. 3.1 without the amplitude)."""
-    T = scene.values["load"]["period"]
-    return 1.5 - 0.5 * np.cos(2 * np.pi * t / T), (np.pi / T) * np.sin(2 * np.pi * t / T)
+    """w(t) and dw/dt (:mod:`bayesart.physics.waveform`: the cosine or a measured trace)."""
+    return waveform(scene, t), waveform(scene, t, 1)
 
 
 def waveform_second_derivative(scene: Scene, t: np.ndarray) -> np.ndarray:
     """d^2 w / dt^2 of the waveform of :func:`_waveform`."""
-    T = scene.values["load"]["period"]
-    return 2 * (np.pi / T) ** 2 * np.cos(2 * np.pi * np.asarray(t) / T)
+    return waveform(scene, t, 2)
 
 
 @dataclass(frozen=True)
@@ -114,6 +113,9 @@ class FullOrderOperator:
             raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
                              f"but got {tuple(parameters)}")
         start = time.perf_counter()
+        if scene.values["load"].get("pressure_file") is not None:  # checked before any numerics
+            read_pressure_trace(scene.values["load"]["pressure_file"],
+                                scene.values["load"]["period"])
         self.scene = scene
         self.parameters = tuple(parameters)
         self.times = scene.times

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..cache import cache_dir, load_npz, save_npz
 from ..measure.points import displacement_points, velocity_points
+from ..physics.waveform import waveform
 from ..scene import Scene
 from .structure import OUTPUT_FIELDS
 
@@ -46,6 +47,8 @@ def basis_key(scene: Scene, parameters, box, tol, options) -> str:
     """Hash of what the basis depends on (not the measurement points, times or SNRs)."""
     values = {k: dict(v) for k, v in scene.values.items()}
     values["measurements"] = {"observes_velocity": observes_velocity(scene)}
+    # the basis is of unit load: the pressure's time course enters the outputs only
+    values["load"] = {k: v for k, v in values["load"].items() if k != "pressure_file"}
     values.pop("scene")  # the name and description change nothing
     for k in parameters:  # the free parameters' scene values do not enter the ROM
         values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
@@ -64,6 +67,8 @@ def points_key(scene: Scene) -> str:
         h.update(np.ascontiguousarray(velocity_points(scene), dtype=float).tobytes())
     h.update(b"|")
     h.update(np.ascontiguousarray(scene.times, dtype=float).tobytes())
+    for k in range(3):  # the load's time course at the times (a measured trace's included)
+        h.update(np.ascontiguousarray(waveform(scene, scene.times, k), dtype=float).tobytes())
     return h.hexdigest()[:16]
 
 

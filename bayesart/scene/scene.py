@@ -253,7 +253,7 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
     scene = _build(data, overrides, str(path))
     resolved = {}
     for section, key in (("geometry", "mesh_file"), ("measurements", "velocity_points_file"),
-                         ("measurements", "displacement_points_file")):
+                         ("measurements", "displacement_points_file"), ("load", "pressure_file")):
         name = scene.values[section][key]
         if name is not None and not Path(name).is_absolute():
             name = str((path.parent / name).resolve())

@@ -122,6 +122,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "pressure_amplitude": Field("float", 8000.0, **NONNEG),
         "period": Field("float", 1.0, **POS),
         "axial_pressure_drop": Field("float", 50.0, **NONNEG),
+        "pressure_file": Field("str", None,
+                               doc="CSV of time (s), pressure (Pa) over one period: the inlet "
+                                   "pressure, periodic, instead of the cosine"),
         "ends": Field("str", "sliding", choices=("sliding", "clamped")),
         "outer": Field("str", "free", choices=("free", "fixed")),
     },
