@@ -1,6 +1,7 @@
 import runpy
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -47,3 +48,33 @@ def test_calibration_example(rom, capsys):  # a few datasets of the coarse opera
     out = capsys.readouterr().out
     for p, c in zip(s["parameters"], s["coverage"], strict=True):
         assert f"{p:6s} rank deciles" in out and f"90 % coverage {c:.1%}" in out
+
+
+@pytest.mark.slow
+def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basis, built once
+    import h5py
+
+    s = runpy.run_path(str(EXAMPLES / "measured_data.py"))["main"](
+        coarse=True, out=tmp_path, formats=("csv", "npz", "vtu"))
+    assert 0.03 < s["missing"] < 0.07  # 5 % of the entries left out
+    summary = s["summaries"]["csv"]
+    for p in ("G_s", "alpha"):  # data of another model: the truth inside the 95 % HDI
+        assert s["inside"][p], (p, summary["credible_intervals"][p], s["truth"][p])
+        assert summary["diagnostics"]["r_hat"][p] <= 1.01
+    counts = summary["data"]["counts"]
+    assert counts["velocity"]["used"] < counts["velocity"]["entries"]
+    # the new point set read the cached basis: its output maps cost a fraction of a build
+    rom_info = summary["reduced_operator"]
+    assert Path(rom_info["outputs_file"]).is_file()
+    if rom_info["new_point_set"]:  # (a warm cache may hold this point set already)
+        assert rom_info["output_maps_s"] <= 0.10 * rom_info["offline_build_s"]
+    # the same data as CSV, NPZ and VTU give the same chain
+    chains = []
+    for kind in ("csv", "npz", "vtu"):
+        with h5py.File(tmp_path / f"run-{kind}" / "chain.h5") as f:
+            chains.append({k: f[k][...] for k in f if isinstance(f[k], h5py.Dataset)})
+    for other in chains[1:]:
+        assert other.keys() == chains[0].keys()
+        for k in chains[0]:
+            np.testing.assert_array_equal(other[k], chains[0][k])
+    assert "truth inside: yes" in capsys.readouterr().out

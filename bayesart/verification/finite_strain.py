@@ -26,17 +26,23 @@ from skfem.helpers import ddot, det, grad, inv, mul, transpose
 from ..linalg import solve_sparse
 from ..physics.solid import SolidModel
 
-__all__ = ["FiniteStrainResult", "solve_finite_strain"]
+__all__ = ["FiniteStrainResult", "kinematics", "solve_finite_strain"]
 
 
 def _kinematics(w):
-    """F^-T, J - 1 and F - F^-T, the last two free of cancellation at small strain.
+    """The kinematics of the forms' ``w``: computed once per assembly when given (``FinvT``)."""
+    if "FinvT" in w:
+        return tuple(np.asarray(w[k]) for k in ("FmFinvT", "Jm1", "FinvT"))
+    return kinematics(w["uk"].grad)
 
-    With H = grad u: F - F^-T = (H + H^T + H H^T) F^-T and
-    J - 1 = tr H + ((tr H)^2 - tr(H H)) / 2 + det H. Subtracting O(1) numbers
-    instead would leave a round-off floor of eps / strain in the residual.
+
+def kinematics(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F - F^-T, J - 1 and F^-T of H = grad u, the first two free of cancellation at small strain.
+
+    F - F^-T = (H + H^T + H H^T) F^-T and J - 1 = tr H + ((tr H)^2 - tr(H H)) / 2 + det H.
+    Subtracting O(1) numbers instead would leave a round-off floor of eps / strain in the
+    residual.
     """
-    H = w["uk"].grad
     F = H + np.eye(3).reshape(3, 3, 1, 1)
     FinvT = transpose(inv(F))
     trH = H[0, 0] + H[1, 1] + H[2, 2]
@@ -229,10 +235,13 @@ def _newton(u, p, pl, ub, pb, fb, G, c, free, C, nf, npr, nc, tol, max_iteration
         if not np.all(det(F) > 0):
             return False, u, p, history
         fuk = fb.interpolate(u)
-        kw = dict(uk=uk, pk=pk, G=G, c=c)
-        Ru = asm(_residual_u, ub, **kw) + asm(_load_residual, fb, uk=fuk, pl=pl)
+        # the kinematics once per iteration, not once per pair of basis functions
+        kin = dict(zip(("FmFinvT", "Jm1", "FinvT"), kinematics(uk.grad), strict=True))
+        fkin = dict(zip(("FmFinvT", "Jm1", "FinvT"), kinematics(fuk.grad), strict=True))
+        kw = dict(uk=uk, pk=pk, G=G, c=c, **kin)
+        Ru = asm(_residual_u, ub, **kw) + asm(_load_residual, fb, uk=fuk, pl=pl, **fkin)
         Rp = asm(_residual_p, pb, **kw)
-        Kuu = asm(_tangent_uu, ub, **kw) + asm(_load_tangent, fb, uk=fuk, pl=pl)
+        Kuu = asm(_tangent_uu, ub, **kw) + asm(_load_tangent, fb, uk=fuk, pl=pl, **fkin)
         Kup = asm(_tangent_up, pb, ub, **kw)  # rows: u tests, columns: p trials
         Kpp = asm(_tangent_pp, pb, c=c)
         Kuu, Kup = Kuu.tocsr()[free][:, free], Kup.tocsr()[free]
