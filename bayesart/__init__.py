@@ -12,6 +12,7 @@ _LAZY = {
     "Measurements": "bayesart.operators",
     "ReducedOperator": "bayesart.reduced",
     "Dataset": "bayesart.estimation",
+    "load_data": "bayesart.measure.files",
     "simulate": "bayesart.estimation",
     "estimate": "bayesart.estimation",
     "cramer_rao": "bayesart.estimation",
