@@ -150,3 +150,31 @@ def test_the_finer_data_model_refines_every_region(models_dir):
         print(f"{name}: {np.sum(base.tet_volume == k)} -> {np.sum(fine.tet_volume == k)} "
               f"elements, x{ratio:.2f} (f^-3 = {expected:.2f})")
         assert ratio == pytest.approx(expected, rel=0.3), name
+
+
+def test_a_user_mesh_keeps_its_muscle_without_the_radius_key(coronary, tmp_path):
+    """The mesh decides the solid's volumes; a key that contradicts it is refused by name."""
+    from bayesart.mesh import solid_volumes
+    from bayesart.physics import SolidModel
+
+    path = tmp_path / "vessel.msh"
+    export_msh(coronary, path)  # with its muscle
+    user = coronary.with_values({"geometry.muscle_outer_radius": None,  # None: absent
+                                 "geometry.kind": "mesh", "geometry.mesh_file": str(path)})
+    assert not user.has_muscle  # the key is absent ...
+    raw = generate_mesh(user, use_cache=False)
+    assert solid_volumes(user, raw) == ("wall", "muscle")  # ... and the muscle is kept
+    solid = SolidModel.from_scene(user)
+    ref = SolidModel.from_scene(coronary)
+    assert set(solid.spaces.region.mesh.subdomains) == {"wall", "muscle"}
+    assert solid.sizes == ref.sizes
+    # the muscle's own modulus there, as in the generated mesh
+    muscle = solid.spaces.region.mesh.subdomains["muscle"]
+    assert np.all(solid.shear_modulus()[muscle] == coronary.values["muscle"]["shear_modulus"])
+    # a wall-only mesh with the key is refused, naming it
+    no_muscle = coronary.with_values({"geometry.muscle_outer_radius": None})
+    path2 = tmp_path / "wall.msh"
+    export_msh(no_muscle, path2)
+    wrong = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(path2)})
+    with pytest.raises(ValueError, match="`geometry.muscle_outer_radius` is given, but the mesh"):
+        solid_volumes(wrong, generate_mesh(wrong, use_cache=False))

@@ -16,7 +16,8 @@ import numpy as np
 from ..cache import build_lock, cache_dir, load_npz, save_npz
 from ..scene import Scene
 
-__all__ = ["RawMesh", "VOLUMES", "SURFACES", "export_msh", "generate_mesh", "read_msh"]
+__all__ = ["RawMesh", "VOLUMES", "SURFACES", "export_msh", "generate_mesh", "read_msh",
+           "solid_volumes"]
 
 VOLUMES = ("blood", "wall", "muscle")
 SURFACES = (
@@ -103,6 +104,28 @@ def generate_mesh(scene: Scene, use_cache: bool = True) -> RawMesh:
             raw = _mesh_with_gmsh(scene)
         save_npz(path_npz, raw.arrays())
     return raw
+
+
+def solid_volumes(scene: Scene, raw: RawMesh) -> tuple[str, ...]:
+    """The solid's volumes: the scene's, or with a user mesh the ones its file holds.
+
+    With ``geometry.kind = "mesh"`` the file decides: a muscle present in the mesh is
+    kept even when ``geometry.muscle_outer_radius`` is absent; the key given for a mesh
+    without a muscle is refused.
+
+    Raises
+    ------
+    ValueError
+        Naming ``geometry.muscle_outer_radius`` when it contradicts the mesh.
+    """
+    if scene.values["geometry"]["kind"] != "mesh":
+        return ("wall", "muscle") if scene.has_muscle else ("wall",)
+    present = {VOLUMES[i] for i in np.unique(raw.tet_volume)}
+    if scene.has_muscle and "muscle" not in present:
+        raise ValueError("scene key `geometry.muscle_outer_radius` is given, but the mesh "
+                         f"{scene.values['geometry']['mesh_file']} has no `muscle` volume: "
+                         "drop the key, or add the muscle to the mesh")
+    return tuple(v for v in ("wall", "muscle") if v in present)
 
 
 def export_msh(scene: Scene, path: str | Path) -> None:

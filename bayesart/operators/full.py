@@ -32,7 +32,7 @@ from ..linalg import solve_sparse
 from ..measure import gradient_observation_matrix, observation_matrix
 from ..measure.measurements import Measurements
 from ..measure.points import displacement_points, velocity_points
-from ..mesh import generate_mesh, region_mesh
+from ..mesh import generate_mesh, region_mesh, solid_volumes
 from ..physics.checks import check_small_strain
 from ..physics.coupling import LumenInterface
 from ..physics.flow import FlowModel, FlowSolution, convection_jacobian
@@ -127,8 +127,8 @@ class FullOrderOperator:
         self.n_velocity = len(self.velocity_points)
         self.n_displacement = len(self.displacement_points)
         raw = generate_mesh(scene)
-        volumes = ("wall", "muscle") if scene.has_muscle else ("wall",)
-        self.solid = SolidModel.from_scene(scene, region=region_mesh(raw, volumes))
+        self.solid = SolidModel.from_scene(scene, region=region_mesh(raw,
+                                                                     solid_volumes(scene, raw)))
         self.C_u = observation_matrix(self.solid.spaces.u, self.displacement_points,
                                       what="displacement point")
         self.resolution = self.solid.resolution(stacklevel=3)

@@ -24,7 +24,7 @@ from skfem import BilinearForm, FacetBasis, LinearForm, asm
 from skfem.helpers import ddot, div, dot, grad, sym_grad
 
 from ..linalg import solve_sparse
-from ..mesh import RegionMesh, generate_mesh, region_mesh
+from ..mesh import RegionMesh, generate_mesh, region_mesh, solid_volumes
 from ..scene import Scene
 from .assembly import ElasticityPattern, csr_positions, refill_numba, refill_numpy
 from .checks import Resolution, check_small_strain, resolution
@@ -92,8 +92,8 @@ class SolidModel:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"`backend` must be 'numba' or 'numpy', but got {backend!r}")
         if region is None:
-            volumes = ("wall", "muscle") if scene.has_muscle else ("wall",)
-            region = region_mesh(generate_mesh(scene), volumes)
+            raw = generate_mesh(scene)
+            region = region_mesh(raw, solid_volumes(scene, raw))
         return cls(scene, SolidSpaces.build(region, quadrature_order), backend)
 
     def __post_init__(self) -> None:
