@@ -50,3 +50,21 @@ def test_non_convergence_is_reported(tube):
         solve_finite_strain(model, G, 5e8, max_iterations=2, max_halvings=1)
     with pytest.raises(ValueError, match="`steps` must be >= 1"):
         solve_finite_strain(model, G, 1.0, steps=0)
+
+
+def test_the_tensor_assembly_of_the_tangent_equals_the_form(rng):
+    """tangent_uu_matrix against scikit-fem's assembly of the same form, at a strained state."""
+    from skfem import Basis, ElementTetP2, ElementVector, MeshTet, asm
+
+    from bayesart.verification.finite_strain import _tangent_uu, kinematics, tangent_uu_matrix
+
+    mesh = MeshTet().refined(2)
+    ub = Basis(mesh, ElementVector(ElementTetP2()))
+    u = 1e-2 * rng.standard_normal(ub.N)
+    uk = ub.interpolate(u)
+    G = 1e6 * (1 + rng.random(ub.dx.shape))
+    pk = ub.interpolate(rng.standard_normal(ub.N))[0] * 1e5  # any field of shape (E, Q)
+    kin = dict(zip(("FmFinvT", "Jm1", "FinvT"), kinematics(uk.grad), strict=True))
+    ref = asm(_tangent_uu, ub, uk=uk, pk=pk, G=G, **kin).tocsr()
+    new = tangent_uu_matrix(ub, G, pk, kin["Jm1"], kin["FinvT"], chunk=97)
+    assert abs(new - ref).max() <= 1e-12 * abs(ref).max()

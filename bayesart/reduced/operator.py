@@ -29,7 +29,7 @@ from .bound import ErrorBound, error_bound
 from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import DEFAULT_BOX, build_offline
 from .projection import ReducedProjection
-from .store import cache_paths, load_parts, save_parts
+from .store import cache_paths, covering_basis, family_key, load_parts, outputs_path_of, save_parts
 from .structure import Structure, output_arrays
 
 __all__ = ["ErrorBound", "ReducedOperator"]
@@ -145,9 +145,20 @@ class ReducedOperator:
             if rom is not None:
                 return rom
             basis = load_parts(basis_path)
+            if basis is None:  # a cached basis over a larger box (and as fine) serves too
+                larger = covering_basis(scene, parameters, box, tol, options)
+                if larger is not None:
+                    rom = cls._load(scene, parameters, larger, outputs_path_of(larger, scene))
+                    if rom is not None:
+                        return rom
+                    basis = load_parts(larger)
+                    outputs_path = outputs_path_of(larger, scene)
             if basis is None:
+                identity = {"family": np.array(family_key(scene, parameters, options)),
+                            "box": np.array([box[k] for k in parameters], dtype=float),
+                            "tol": np.array(float(tol))}
                 return cls._build(scene, parameters, box, tol, progress, options, basis_path,
-                                  outputs_path)
+                                  outputs_path, identity)
             return cls._new_points(scene, parameters, *basis, outputs_path)
 
     @classmethod
@@ -165,12 +176,13 @@ class ReducedOperator:
 
     @classmethod
     def _build(cls, scene: Scene, parameters: tuple, box, tol: float, progress, options,
-               basis_path: Path | None, outputs_path: Path | None) -> ReducedOperator:
+               basis_path: Path | None, outputs_path: Path | None,
+               identity: dict | None = None) -> ReducedOperator:
         op = FullOrderOperator(scene, parameters)
         result = build_offline(op, box, tol, progress=progress, **options)
         basis = ReducedBasis.from_arrays(result.arrays)
         if outputs_path is not None:
-            save_parts(basis_path, outputs_path, basis.to_arrays(), result.report)
+            save_parts(basis_path, outputs_path, basis.to_arrays(), result.report, identity)
         report = dict(result.report, cache_file=str(basis_path) if basis_path else None)
         rom = cls(scene, parameters, basis, report)
         rom._full_order = op

@@ -29,8 +29,8 @@ from ..physics.waveform import waveform
 from ..scene import Scene
 from .structure import OUTPUT_FIELDS
 
-__all__ = ["ROM_VERSION", "basis_key", "cache_paths", "load_parts", "observes_velocity",
-           "points_key", "save_parts"]
+__all__ = ["ROM_VERSION", "basis_key", "cache_paths", "covering_basis", "family_key",
+           "load_parts", "observes_velocity", "outputs_path_of", "points_key", "save_parts"]
 
 # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates; 4: basis and outputs
 # apart, the flow fields kept
@@ -45,6 +45,15 @@ def observes_velocity(scene: Scene) -> bool:
 
 def basis_key(scene: Scene, parameters, box, tol, options) -> str:
     """Hash of what the basis depends on (not the measurement points, times or SNRs)."""
+    return _key(scene, parameters, {"box": box, "tol": tol}, options)
+
+
+def family_key(scene: Scene, parameters, options) -> str:
+    """:func:`basis_key` without the box and the tolerance: bases that may stand in for others."""
+    return _key(scene, parameters, {}, options)
+
+
+def _key(scene: Scene, parameters, target: dict, options) -> str:
     values = {k: dict(v) for k, v in scene.values.items()}
     values["measurements"] = {"observes_velocity": observes_velocity(scene)}
     # the basis is of unit load: the pressure's time course enters the outputs only
@@ -52,7 +61,7 @@ def basis_key(scene: Scene, parameters, box, tol, options) -> str:
     values.pop("scene")  # the name and description change nothing
     for k in parameters:  # the free parameters' scene values do not enter the ROM
         values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
-    extra = {"parameters": parameters, "box": box, "tol": tol, "options": options,
+    extra = {"parameters": parameters, **target, "options": options,
              "version": ROM_VERSION, "unit": scene.values["scene"]["length_unit"]}
     blob = json.dumps([values, extra], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -80,6 +89,41 @@ def cache_paths(scene: Scene, parameters, box, tol, options) -> tuple[Path, Path
             folder / f"{scene.name}-{b}-{points_key(scene)}.outputs.npz")
 
 
+def covering_basis(scene: Scene, parameters, box, tol, options) -> Path | None:
+    """A cached basis of the same model whose box holds ``box`` and whose tol is <= ``tol``.
+
+    Of several, the one with the smallest box (the product of its widths in the
+    parameters' coordinates, log for alpha) is returned; None when there is none.
+    """
+    family = family_key(scene, parameters, options)
+    best, size = None, np.inf
+    for path in cache_dir("reduced").glob(f"{scene.name}-*.basis.npz"):
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                if str(f["version"]) != ROM_VERSION or str(f["family"]) != family:
+                    continue
+                their_box, their_tol = f["box"], float(f["tol"])
+        except Exception:  # a partial or foreign file: not a candidate
+            continue
+        if their_tol > tol or their_box.shape != (len(parameters), 2):
+            continue
+        inside = all(lo >= b[0] * (1 - 1e-12) and hi <= b[1] * (1 + 1e-12)
+                     for (lo, hi), b in zip((box[k] for k in parameters), their_box, strict=True))
+        if not inside:
+            continue
+        widths = [np.log(b[1] / b[0]) if k == "alpha" else b[1] - b[0]
+                  for k, b in zip(parameters, their_box, strict=True)]
+        if float(np.prod(widths)) < size:
+            best, size = path, float(np.prod(widths))
+    return best
+
+
+def outputs_path_of(basis_path: Path, scene: Scene) -> Path:
+    """The outputs file of ``scene``'s points for the basis in ``basis_path``."""
+    stem = basis_path.name[: -len(".basis.npz")]
+    return basis_path.with_name(f"{stem}-{points_key(scene)}.outputs.npz")
+
+
 def _report(arrays: dict) -> dict[str, float]:
     return {k[7:]: float(v) for k, v in arrays.items() if k.startswith("report_")}
 
@@ -90,16 +134,22 @@ def load_parts(path: Path) -> tuple[dict, dict] | None:
     if arrays is None or str(arrays.get("version", "")) != ROM_VERSION:
         return None
     report = _report(arrays)
-    return {k: v for k, v in arrays.items() if k != "version" and not k.startswith("report_")
+    skip = {"version", "family", "box", "tol"}
+    return {k: v for k, v in arrays.items() if k not in skip and not k.startswith("report_")
             }, report
 
 
-def save_parts(basis_path: Path | None, outputs_path: Path, arrays: dict, report: dict) -> None:
-    """Save the basis arrays (unless ``basis_path`` is None) and the outputs apart."""
+def save_parts(basis_path: Path | None, outputs_path: Path, arrays: dict, report: dict,
+               identity: dict | None = None) -> None:
+    """Save the basis arrays (unless ``basis_path`` is None) and the outputs apart.
+
+    ``identity`` (``family``, ``box``, ``tol``) goes into the basis file, so that
+    :func:`covering_basis` can find it for a smaller box.
+    """
     tag = {"version": np.array(ROM_VERSION)}
     rep = {f"report_{k}": np.array(float(v)) for k, v in report.items()
            if isinstance(v, int | float)}
     if basis_path is not None:
         save_npz(basis_path, {**{k: v for k, v in arrays.items() if k not in OUTPUT_FIELDS},
-                              **tag, **rep})
+                              **tag, **rep, **(identity or {})})
     save_npz(outputs_path, {**{k: arrays[k] for k in OUTPUT_FIELDS}, **tag, **rep})

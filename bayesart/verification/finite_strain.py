@@ -26,7 +26,7 @@ from skfem.helpers import ddot, det, grad, inv, mul, transpose
 from ..linalg import solve_sparse
 from ..physics.solid import SolidModel
 
-__all__ = ["FiniteStrainResult", "kinematics", "solve_finite_strain"]
+__all__ = ["FiniteStrainResult", "kinematics", "solve_finite_strain", "tangent_uu_matrix"]
 
 
 def _kinematics(w):
@@ -76,6 +76,37 @@ def _tangent_uu(du, v, w):
     dU = grad(du)
     dP = w["G"] * (dU + mul(FinvT, mul(transpose(dU), FinvT))) - w["pk"] * _dJFinvT(J, FinvT, dU)
     return ddot(dP, grad(v))
+
+
+def tangent_uu_matrix(ub, G: np.ndarray, pk: np.ndarray, Jm1: np.ndarray, FinvT: np.ndarray,
+                      chunk: int = 2000) -> sp.csr_matrix:
+    """The matrix of :func:`_tangent_uu`, assembled with its fourth-order tensor at once.
+
+    dP = A : dU with A_ijab = G d_ia d_jb + (G + p J) F^-T_ib F^-T_aj - p J F^-T_ij F^-T_ab,
+    and the element matrices sum_q dx B_m : A : B_n over all pairs of basis functions in
+    two tensor contractions per block of ``chunk`` elements (instead of one Python-level
+    form evaluation per pair).
+    """
+    n_el = ub.nelems
+    nb = ub.Nbfun
+    pJ = np.asarray(pk) * (1.0 + Jm1)
+    eye = np.eye(3)
+    rows, cols, vals = [], [], []
+    for start in range(0, n_el, chunk):
+        e = slice(start, min(start + chunk, n_el))
+        Fi, g, pj = FinvT[..., e, :], np.asarray(G)[e], pJ[e]
+        A = (np.einsum("ia,jb,eq->ijabeq", eye, eye, g)
+             + np.einsum("ibeq,ajeq,eq->ijabeq", Fi, Fi, g + pj)
+             - np.einsum("ijeq,abeq,eq->ijabeq", Fi, Fi, pj))
+        B = np.array([np.asarray(ub.basis[m][0].grad)[..., e, :] for m in range(nb)])
+        T = np.einsum("ijabeq,nabeq->nijeq", A, B, optimize=True)
+        K = np.einsum("mijeq,nijeq,eq->emn", B, T, ub.dx[e], optimize=True)
+        dofs = ub.element_dofs[:, e]  # (nb, n)
+        rows.append(np.broadcast_to(dofs.T[:, :, None], K.shape).ravel())
+        cols.append(np.broadcast_to(dofs.T[:, None, :], K.shape).ravel())
+        vals.append(K.ravel())
+    return sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(ub.N, ub.N)).tocsr()
 
 
 @BilinearForm
@@ -241,7 +272,8 @@ def _newton(u, p, pl, ub, pb, fb, G, c, free, C, nf, npr, nc, tol, max_iteration
         kw = dict(uk=uk, pk=pk, G=G, c=c, **kin)
         Ru = asm(_residual_u, ub, **kw) + asm(_load_residual, fb, uk=fuk, pl=pl, **fkin)
         Rp = asm(_residual_p, pb, **kw)
-        Kuu = asm(_tangent_uu, ub, **kw) + asm(_load_tangent, fb, uk=fuk, pl=pl, **fkin)
+        Kuu = (tangent_uu_matrix(ub, G, pk, kin["Jm1"], kin["FinvT"])
+               + asm(_load_tangent, fb, uk=fuk, pl=pl, **fkin))
         Kup = asm(_tangent_up, pb, ub, **kw)  # rows: u tests, columns: p trials
         Kpp = asm(_tangent_pp, pb, c=c)
         Kuu, Kup = Kuu.tocsr()[free][:, free], Kup.tocsr()[free]
