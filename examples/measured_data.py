@@ -95,7 +95,7 @@ def measure(scene, truth: dict, rng, n_velocity: int) -> dict[str, np.ndarray]:
     disp = np.empty_like(pred.displacement)
     for j, t in enumerate(obs.times):  # the finite-strain wall under the mean lumen pressure
         p = (ld["pressure_amplitude"] - ld["axial_pressure_drop"] / 2) * waveform(scene, t)
-        u = solve_finite_strain(solid, G, float(p), steps=2).displacement
+        u = solve_finite_strain(solid, G, float(p)).displacement
         disp[:, :, j] = (model.C_u @ u).reshape(-1, 3)
     clean = {"displacement": obs.displacement.matrix @ disp.ravel(),
              "velocity": obs.velocity.matrix @ pred.velocity.ravel()}

@@ -99,8 +99,13 @@ def tangent_uu_matrix(ub, G: np.ndarray, pk: np.ndarray, Jm1: np.ndarray, FinvT:
              + np.einsum("ibeq,ajeq,eq->ijabeq", Fi, Fi, g + pj)
              - np.einsum("ijeq,abeq,eq->ijabeq", Fi, Fi, pj))
         B = np.array([np.asarray(ub.basis[m][0].grad)[..., e, :] for m in range(nb)])
-        T = np.einsum("ijabeq,nabeq->nijeq", A, B, optimize=True)
-        K = np.einsum("mijeq,nijeq,eq->emn", B, T, ub.dx[e], optimize=True)
+        ne, nq = B.shape[3], B.shape[4]
+        # batched matrix products over the quadrature points: (A : B_n) then B_m . (A : B_n)
+        Bq = B.reshape(nb, 9, ne, nq).transpose(2, 3, 0, 1)  # (e, q, nb, 9)
+        Aq = A.reshape(9, 9, ne, nq).transpose(2, 3, 0, 1)  # (e, q, ij, ab)
+        T = (Bq @ Aq.transpose(0, 1, 3, 2)) * ub.dx[e][:, :, None, None]  # (e, q, nb, ij)
+        K = Bq.transpose(0, 2, 1, 3).reshape(ne, nb, nq * 9) @ \
+            T.transpose(0, 1, 3, 2).reshape(ne, nq * 9, nb)  # (e, m, n)
         dofs = ub.element_dofs[:, e]  # (nb, n)
         rows.append(np.broadcast_to(dofs.T[:, :, None], K.shape).ravel())
         cols.append(np.broadcast_to(dofs.T[:, None, :], K.shape).ravel())
