@@ -102,7 +102,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
     say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms ({how} in "
         f"{timing['reduced_operator_s']:.1f} s)")
     if rep.get("new_point_set"):
-        say(f"  new point set: output maps in {rep['output_maps_s']:.1f} s, "
+        say(f"  new point set: output maps in {rep['output_maps_s']:.1f} s (of which the "
+            f"full-order set-up {rep['output_maps_setup_s']:.1f} s), "
             f"{100 * rep['output_maps_s'] / rep['offline_build_s']:.1f} % of the offline "
             f"build's {rep['offline_build_s']:.0f} s")
     # --- data -----------------------------------------------------------------------

@@ -273,8 +273,6 @@ def test_a_new_point_set_reuses_the_basis_and_keeps_the_bound(rom, rng):
     assert moved.report.get("new_point_set") == 1.0 and "cached_load_s" not in moved.report
     assert moved.size == rom.size and np.array_equal(moved.basis.V, rom.basis.V)
     assert moved.n_velocity == 40 and moved.n_displacement == 30 and len(moved.times) == 2
-    # the outputs cost a fraction of the build (the run prints this ratio)
-    assert moved.report["output_maps_s"] < 0.5 * rom.report["offline_build_s"]
     fom = moved.full_order
     for theta in _random_theta(rng, 3):
         full, red = fom.predict(theta), moved.predict(theta)

@@ -201,7 +201,8 @@ class ReducedOperator:
                              f"{st.maps}: rebuild it (remove {outputs_path.parent})")
         outputs = output_arrays(st, arrays["V"], arrays["flow_fields"], arrays["mesh_motion"])
         elapsed = time.perf_counter() - start
-        report = dict(report, output_maps_s=elapsed, new_point_set=1.0)
+        report = dict(report, output_maps_s=elapsed, output_maps_setup_s=op.setup_time_s,
+                      new_point_set=1.0)
         save_parts(None, outputs_path, outputs, report)
         basis = ReducedBasis.from_arrays({**arrays, **outputs})
         rom = cls(scene, parameters, basis, dict(report, outputs_file=str(outputs_path)))
