@@ -299,10 +299,11 @@ def test_a_new_point_set_reuses_the_basis_and_keeps_the_bound(rom, rng):
 def test_a_box_inside_a_cached_box_reuses_that_operator(rom_gs):
     inner = ReducedOperator.build(rom_gs.scene, parameters=("G_s",), box={"G_s": (4e6, 1.2e7)},
                                   tol=1e-4)  # a coarser target than the cached 1e-5 as well
-    assert inner.report["cache_file"] == rom_gs.report["cache_file"]
-    assert inner.box == rom_gs.box and inner.size == rom_gs.size
+    cached = ReducedOperator.build(rom_gs.scene, parameters=("G_s",), tol=1e-5)  # the file's
+    assert inner.report["cache_file"] == cached.report["cache_file"]
+    assert inner.box == cached.box == rom_gs.box and inner.size == cached.size
     np.testing.assert_array_equal(inner.predict([7e6]).displacement,
-                                  rom_gs.predict([7e6]).displacement)
+                                  cached.predict([7e6]).displacement)
     # a finer target, or a box reaching outside, is not served by it
     from bayesart.reduced.store import covering_basis
 

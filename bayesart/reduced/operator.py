@@ -152,14 +152,16 @@ class ReducedOperator:
                     if rom is not None:
                         return rom
                     basis = load_parts(larger)
-                    outputs_path = outputs_path_of(larger, scene)
+                    basis_path, outputs_path = larger, outputs_path_of(larger, scene)
             if basis is None:
                 identity = {"family": np.array(family_key(scene, parameters, options)),
                             "box": np.array([box[k] for k in parameters], dtype=float),
                             "tol": np.array(float(tol))}
                 return cls._build(scene, parameters, box, tol, progress, options, basis_path,
                                   outputs_path, identity)
-            return cls._new_points(scene, parameters, *basis, outputs_path)
+            arrays, report = basis
+            return cls._new_points(scene, parameters, arrays,
+                                   dict(report, cache_file=str(basis_path)), outputs_path)
 
     @classmethod
     def _load(cls, scene: Scene, parameters: tuple, basis_path: Path, outputs_path: Path
