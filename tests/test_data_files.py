@@ -114,17 +114,46 @@ def test_missing_values_are_left_out_and_counted(table, tmp_path):
     assert data.n_entries["displacement"] == n_u - 3
 
 
+def _random_rows(rng, n, p, K, scale):
+    S = sp.random(K, 3 * n * p, density=4 / (3 * n * p), random_state=rng.integers(1 << 31),
+                  data_rvs=lambda k: rng.standard_normal(k), format="csr")
+    return Rows(S, scale * rng.standard_normal(K), scale * rng.uniform(0.05, 0.2, K))
+
+
+def test_weighted_rows_give_the_gaussian_density_and_its_fisher_information(rng):
+    """Per-entry sds: the misfit's log-likelihood and the bound are those of y ~ N(S a, diag s^2)."""
+    from bayesart.estimation.crlb import fisher_information
+    from bayesart.verification.linear import LinearOperator
+
+    p = 3
+    op = LinearOperator(rng.standard_normal((7, 3, p, 2)), rng.standard_normal((9, 3, p, 2)),
+                        rng.standard_normal((7, 3, p)), rng.standard_normal((9, 3, p)))
+    rows = {"displacement": _random_rows(rng, 7, p, 25, 1.0),
+            "velocity": _random_rows(rng, 9, p, 30, 2.0)}
+    obs = Observation(op.times, op.displacement_points, op.velocity_points,
+                      rows["displacement"], rows["velocity"])
+    misfit = GaussianMisfit(op, obs)
+    assert misfit.projection is not None  # the linear operator projects the rows too
+    ref = {m: r.reference_variance for m, r in rows.items()}
+    theta = np.array([0.3, -1.2])
+    pred = op.predict(theta)
+    direct = 0.0
+    for m, r in rows.items():
+        res = r.value - r.matrix @ np.asarray(getattr(pred, m)).ravel()
+        direct += -0.5 * np.sum(res**2 / r.sigma**2 + np.log(2 * np.pi * r.sigma**2))
+    assert misfit.log_likelihood([theta], ref)[0] == pytest.approx(direct, rel=1e-12)
+    info = fisher_information(op, theta, ref, observation=obs)
+    for m, r in rows.items():
+        J = r.matrix @ getattr(op, "Gu" if m == "displacement" else "Gv").reshape(-1, 2)
+        np.testing.assert_allclose(info[m], J.T @ (J / r.sigma[:, None] ** 2), rtol=1e-12)
+
+
+@pytest.mark.slow
 def test_the_projected_misfit_of_weighted_rows_equals_the_direct_sum(rom, rng):
     """Beams, sample-volume means, reference times and weights through the projection."""
     p = len(rom.times)
-    obs_rows = {}
-    for m, n in (("displacement", rom.n_displacement), ("velocity", rom.n_velocity)):
-        K = 40
-        S = sp.random(K, 3 * n * p, density=4 / (3 * n * p), random_state=rng.integers(1 << 31),
-                      data_rvs=lambda k: rng.standard_normal(k), format="csr")
-        scale = 1e-6 if m == "displacement" else 0.1
-        obs_rows[m] = Rows(S, scale * rng.standard_normal(K),
-                           scale * rng.uniform(0.5, 2.0, K) * 0.1)
+    obs_rows = {m: _random_rows(rng, n, p, 40, 1e-6 if m == "displacement" else 0.1)
+                for m, n in (("displacement", rom.n_displacement), ("velocity", rom.n_velocity))}
     obs = Observation(rom.times, rom.displacement_points, rom.velocity_points,
                       obs_rows["displacement"], obs_rows["velocity"])
     misfit = GaussianMisfit(rom, obs)
