@@ -178,3 +178,26 @@ def test_a_user_mesh_keeps_its_muscle_without_the_radius_key(coronary, tmp_path)
     wrong = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(path2)})
     with pytest.raises(ValueError, match="`geometry.muscle_outer_radius` is given, but the mesh"):
         solid_volumes(wrong, generate_mesh(wrong, use_cache=False))
+
+
+def test_a_user_mesh_off_the_z_axis_is_refused(coronary, tmp_path):
+    import gmsh
+
+    path = tmp_path / "vessel.msh"
+    export_msh(coronary, path)
+    tilted = tmp_path / "tilted.msh"
+    gmsh.initialize(["-noenv"], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.open(str(path))
+        c, s = np.cos(0.3), np.sin(0.3)  # 0.3 rad about the x axis
+        gmsh.model.mesh.affineTransform([1, 0, 0, 0, 0, c, -s, 0, 0, s, c, 0])
+        gmsh.write(str(tilted))
+    finally:
+        gmsh.finalize()
+    user = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(tilted)})
+    with pytest.raises(ValueError, match="the vessel axis runs from the inlet centroid"):
+        generate_mesh(user, use_cache=False)
+    # the untilted file passes the same check
+    ok = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(path)})
+    assert generate_mesh(ok, use_cache=False).tets.size

@@ -353,5 +353,34 @@ def read_msh(path: Path, unit: float = 1.0) -> RawMesh:
         gmsh.finalize()
     if raw.tets.size == 0:
         raise ValueError(f"mesh file {path} has no tetrahedra in its named volumes")
+    _check_axis(raw, path)
     return RawMesh(raw.points * unit, raw.tets, raw.tet_volume, raw.triangles,
                    raw.triangle_surface)
+
+
+def _check_axis(raw: RawMesh, path: Path, tol: float = 1e-3) -> None:
+    """Refuse a mesh whose vessel axis (inlet to outlet centroid) is not the z axis.
+
+    The model takes the axis as z (inlet at z = 0, outlet at z = length, the stiff spot's
+    centre and the points in those coordinates); the ends are the blood's ``inlet`` and
+    ``outlet`` faces, else the wall's.
+    """
+    for ends in (("inlet", "outlet"), ("wall_inlet", "wall_outlet")):
+        ids = [SURFACES.index(e) for e in ends]
+        if all(np.any(raw.triangle_surface == i) for i in ids):
+            break
+    else:
+        return  # no named ends: nothing to check against
+    c = [raw.points[:, raw.triangles[:, raw.triangle_surface == i].ravel()].mean(axis=1)
+         for i in ids]
+    axis = c[1] - c[0]
+    length = float(np.linalg.norm(axis))
+    off = max(float(np.hypot(*c[0][:2])), float(np.hypot(*c[1][:2])))
+    if length == 0 or np.hypot(axis[0], axis[1]) > tol * length or axis[2] <= 0 \
+            or off > tol * length or abs(c[0][2]) > tol * length:
+        where = ", ".join(f"{v:.4g}" for v in c[0])
+        to = ", ".join(f"{v:.4g}" for v in c[1])
+        raise ValueError(f"mesh file {path}: the vessel axis runs from the {ends[0]} centroid "
+                         f"({where}) to the {ends[1]} centroid ({to}), but the model needs it "
+                         "on the z axis from z = 0 (x = y = 0, outlet at larger z): rotate "
+                         "and shift the mesh")
