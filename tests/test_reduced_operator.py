@@ -269,6 +269,12 @@ def test_a_new_point_set_reuses_the_basis_and_keeps_the_bound(rom, rng):
     scene = rom.scene.with_values({"measurements.seed": 11, "measurements.times": [0.1, 0.6],
                                    "measurements.velocity_points": 40,
                                    "measurements.displacement_points": 30})
+    from bayesart.operators.protocol import check_box
+    from bayesart.reduced.store import cache_paths
+
+    # a point set new to this cache, whatever ran before
+    box = check_box(rom.parameters, BOX)
+    cache_paths(scene, rom.parameters, box, 1e-4, {})[1].unlink(missing_ok=True)
     moved = ReducedOperator.build(scene, tol=1e-4)
     assert moved.report.get("new_point_set") == 1.0 and "cached_load_s" not in moved.report
     assert moved.size == rom.size and np.array_equal(moved.basis.V, rom.basis.V)
