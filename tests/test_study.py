@@ -280,7 +280,9 @@ def test_a_study_on_a_cluster_with_an_operator_built_in_the_run(small_plan, mode
                       dashboard_address=None) as cluster:
         s = run_study(scene, plan, tmp_path / "there", scheduler=cluster.scheduler_address,
                       progress=False)
-    assert len(list((tmp_path / "cache").glob("reduced/*.npz"))) == 1  # built in this run
+    # built in this run: one basis and the outputs at the plan's points
+    assert len(list((tmp_path / "cache").glob("reduced/*.basis.npz"))) == 1
+    assert len(list((tmp_path / "cache").glob("reduced/*.outputs.npz"))) == 1
     rows = _table(tmp_path / "there" / "trials.csv")
     assert len(rows) == 2 * 2 and all(r["success"] for r in rows)
     assert s["points"][0]["crlb"]["identifiable"]

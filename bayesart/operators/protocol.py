@@ -101,7 +101,7 @@ class Projection(Protocol):
 class Projecting(Protocol):
     """An operator that projects a dataset's misfit into its own coordinates."""
 
-    def project(self, data: Observation) -> Projection:
+    def project(self, data: Observation | Measurements) -> Projection:
         """The :class:`Projection` of ``data``'s misfit."""
 
 

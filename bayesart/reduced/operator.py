@@ -485,12 +485,12 @@ class ReducedOperator:
         return error_bound(self, theta)
 
     # --- the misfit ---------------------------------------------------------------
-    def project(self, data: Observation) -> ReducedProjection:
+    def project(self, data: Observation | Measurements) -> ReducedProjection:
         """The Gaussian misfit of ``data`` as quadratic forms in the reduced states.
 
         The projection of the last dataset is kept, so repeated calls with the
         same ``data`` object cost nothing.
         """
-        if self._projection is None or self._projection.data is not data:
+        if self._projection is None or self._projection.source is not data:
             self._projection = ReducedProjection(self, data)
         return self._projection

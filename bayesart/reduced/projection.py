@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
+from ..measure.measurements import Measurements
 from ..measure.observation import Observation
 from ..operators.protocol import Theta, theta_rows
 
@@ -51,7 +52,9 @@ class ReducedProjection:
     over the predicted entries instead.
     """
 
-    def __init__(self, op: ReducedOperator, data: Observation):
+    def __init__(self, op: ReducedOperator, data: Observation | Measurements):
+        self.source = data  # what the caller passed (dense measurements: every entry a row)
+        data = data if isinstance(data, Observation) else Observation.entries(data)
         p = len(op.times)
         shapes = (3 * op.n_displacement * p, 3 * op.n_velocity * p)
         got = (data.displacement.matrix.shape[1], data.velocity.matrix.shape[1])

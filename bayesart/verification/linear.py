@@ -60,7 +60,7 @@ class LinearOperator:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
-    def project(self, data: Observation) -> LinearProjection:
+    def project(self, data: Observation | Measurements) -> LinearProjection:
         """The misfit of ``data``, evaluated for many theta in one matrix product."""
         return LinearProjection(self, data)
 
@@ -78,7 +78,8 @@ class LinearOperator:
 class LinearProjection:
     """The sums of squares of one dataset under a :class:`LinearOperator`, batched."""
 
-    def __init__(self, op: LinearOperator, data: Observation):
+    def __init__(self, op: LinearOperator, data: Observation | Measurements):
+        data = data if isinstance(data, Observation) else Observation.entries(data)
         k = len(op.parameters)
         self.op = op
         self.parts = []
