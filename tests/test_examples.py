@@ -55,7 +55,7 @@ def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basi
     import h5py
 
     s = runpy.run_path(str(EXAMPLES / "measured_data.py"))["main"](
-        coarse=True, out=tmp_path, formats=("csv", "npz", "vtu"))
+        coarse=True, out=tmp_path, formats=("csv", "vtu"))
     assert 0.03 < s["missing"] < 0.07  # 5 % of the entries left out
     summary = s["summaries"]["csv"]
     for p in ("G_s", "alpha"):  # data of another model: the truth inside the 95 % HDI
@@ -66,9 +66,10 @@ def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basi
     # the new point set read the cached basis (its cost is printed by the run, not timed here)
     rom_info = summary["reduced_operator"]
     assert Path(rom_info["outputs_file"]).is_file() and rom_info["output_maps_s"] > 0
-    # the same data as CSV, NPZ and VTU give the same chain
+    # the same data as CSV and VTU give the same chain (the NPZ's observation equals the
+    # CSV's: test_data_files)
     chains = []
-    for kind in ("csv", "npz", "vtu"):
+    for kind in ("csv", "vtu"):
         with h5py.File(tmp_path / f"run-{kind}" / "chain.h5") as f:
             chains.append({k: f[k][...] for k in f if isinstance(f[k], h5py.Dataset)})
     for other in chains[1:]:

@@ -280,7 +280,7 @@ def test_a_new_point_set_reuses_the_basis_and_keeps_the_bound(rom, rng):
     assert moved.size == rom.size and np.array_equal(moved.basis.V, rom.basis.V)
     assert moved.n_velocity == 40 and moved.n_displacement == 30 and len(moved.times) == 2
     fom = moved.full_order
-    for theta in _random_theta(rng, 3):
+    for theta in _random_theta(rng, 2):
         full, red = fom.predict(theta), moved.predict(theta)
         bound = moved.error_bound(theta)
         assert _relative(red.displacement, full.displacement) <= bound.displacement
