@@ -146,11 +146,6 @@ class Plan:
         return out
 
 
-def kind_of(values: dict[str, dict[str, Any]]) -> str:
-    """The plan's kind."""
-    return values["plan"]["kind"]
-
-
 def _validate(data: dict[str, Any]) -> Plan:
     if not isinstance(data, dict):
         raise ValueError(f"a plan must be a TOML table, but got {type(data).__name__}")
@@ -202,9 +197,9 @@ def _validate(data: dict[str, Any]) -> Plan:
     if (d["source"] == "file") != (d["file"] is not None):
         raise ValueError("plan keys `data.source` = 'file' and `data.file` go together (measured "
                          f"data), but got source {d['source']!r} and file {d['file']!r}")
-    if d["source"] == "file" and kind_of(values) != "posterior":
+    if d["source"] == "file" and values["plan"]["kind"] != "posterior":
         raise ValueError("plan key `data.file`: measured data are for `plan.kind` = 'posterior' "
-                         f"plans, but the plan's kind is {kind_of(values)!r}")
+                         f"plans, but the plan's kind is {values['plan']['kind']!r}")
     if d["source"] == "file" and any(d[k] is not None for k in ("snr_db_velocity",
                                                                "snr_db_displacement")):
         raise ValueError("plan keys `data.snr_db_*` set the noise of synthetic data; measured "

@@ -1,4 +1,5 @@
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -99,19 +100,12 @@ def test_user_mesh_file_round_trip(coronary, tmp_path):
 
 
 def test_user_mesh_missing_names_is_an_error(tmp_path, coronary):
-    import gmsh
-
     path = tmp_path / "bare.msh"
-    gmsh.initialize(["-noenv"], readConfigFiles=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
+    with _gmsh_model(path) as gmsh:
         gmsh.model.occ.addBox(0, 0, 0, 1, 1, 1)
         gmsh.model.occ.synchronize()
         gmsh.model.addPhysicalGroup(3, [1], name="wall")
         gmsh.model.mesh.generate(3)
-        gmsh.write(str(path))
-    finally:
-        gmsh.finalize()
     user = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(path)})
     with pytest.raises(ValueError, match="lacks the physical names lumen_surface"):
         generate_mesh(user, use_cache=False)
@@ -181,23 +175,30 @@ def test_a_user_mesh_keeps_its_muscle_without_the_radius_key(coronary, tmp_path)
 
 
 def test_a_user_mesh_off_the_z_axis_is_refused(coronary, tmp_path):
-    import gmsh
-
     path = tmp_path / "vessel.msh"
     export_msh(coronary, path)
     tilted = tmp_path / "tilted.msh"
-    gmsh.initialize(["-noenv"], readConfigFiles=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
+    with _gmsh_model(tilted) as gmsh:
         gmsh.open(str(path))
         c, s = np.cos(0.3), np.sin(0.3)  # 0.3 rad about the x axis
         gmsh.model.mesh.affineTransform([1, 0, 0, 0, 0, c, -s, 0, 0, s, c, 0])
-        gmsh.write(str(tilted))
-    finally:
-        gmsh.finalize()
     user = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(tilted)})
     with pytest.raises(ValueError, match="the vessel axis runs from the inlet centroid"):
         generate_mesh(user, use_cache=False)
     # the untilted file passes the same check
     ok = coronary.with_values({"geometry.kind": "mesh", "geometry.mesh_file": str(path)})
     assert generate_mesh(ok, use_cache=False).tets.size
+
+
+@contextmanager
+def _gmsh_model(path):
+    """A gmsh session whose model is written to ``path`` at the end."""
+    import gmsh
+
+    gmsh.initialize(["-noenv"], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        yield gmsh
+        gmsh.write(str(path))
+    finally:
+        gmsh.finalize()

@@ -75,9 +75,10 @@ def load_data(path: str | Path, scene: Scene) -> Dataset:
     if suffix not in FORMATS:
         raise DataFileError(f"{where}: unknown data format {suffix or '(no suffix)'!r}; "
                             f"allowed: {', '.join(FORMATS)}")
-    table = read_table(path)
+    arrays = _open_npz(path) if suffix == ".npz" else None
+    table = _read_npz(path, arrays) if arrays is not None else read_table(path)
     if isinstance(table, Measurements):  # the dense NPZ layout, already in m and SI
-        sigma = _dense_sigma(path, table)
+        sigma = _dense_sigma(path, arrays, table)
         obs = Observation.entries(table, sigma)
         return _dataset(obs, table, {m: {"entries": int(np.size(getattr(table, m))),
                                          "used": obs.n_entries[m]} for m in MODALITIES},
@@ -123,7 +124,7 @@ def read_table(path: Path) -> dict[str, np.ndarray] | Measurements:
     if suffix == ".csv":
         return _read_csv(path)
     if suffix == ".npz":
-        return _read_npz(path)
+        return _read_npz(path, _open_npz(path))
     return _read_vtk(path)
 
 
@@ -187,8 +188,7 @@ def _open_npz(path: Path) -> dict[str, np.ndarray]:
         raise DataFileError(f"{path}: cannot be read as .npz ({exc})") from None
 
 
-def _read_npz(path: Path) -> dict[str, np.ndarray] | Measurements:
-    a = _open_npz(path)
+def _read_npz(path: Path, a: dict[str, np.ndarray]) -> dict[str, np.ndarray] | Measurements:
     if "modality" in a:
         check_columns(list(a), str(path))
         return a
@@ -206,10 +206,8 @@ def _read_npz(path: Path) -> dict[str, np.ndarray] | Measurements:
                         f"{', '.join(sorted(a)) or 'no arrays'}")
 
 
-def _dense_sigma(path: Path, m: Measurements) -> dict[str, np.ndarray] | None:
-    if path.suffix.lower() != ".npz":
-        return None
-    a = _open_npz(path)
+def _dense_sigma(path: Path, a: dict[str, np.ndarray], m: Measurements
+                 ) -> dict[str, np.ndarray] | None:
     out = {}
     for k in MODALITIES:
         name = f"{k}_sigma"

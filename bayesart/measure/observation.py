@@ -23,6 +23,7 @@ so every noise treatment sees one variance per modality and weighted sums.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -94,6 +95,10 @@ class Rows:
 
     def whitened(self) -> tuple[sp.csr_matrix, np.ndarray]:
         """sqrt(w) S and sqrt(w) y: plain sums of squares of these are the weighted sums."""
+        return self._whitened
+
+    @functools.cached_property
+    def _whitened(self) -> tuple[sp.csr_matrix, np.ndarray]:  # once per rows, not per user
         s = np.sqrt(self.weights)
         return sp.csr_matrix(sp.diags(s) @ self.matrix), s * self.value
 
@@ -165,13 +170,3 @@ class Observation:
         """S a of each modality: the measured scalars that ``pred`` predicts."""
         return (self.displacement.matrix @ np.asarray(pred.displacement).ravel(),
                 self.velocity.matrix @ np.asarray(pred.velocity).ravel())
-
-    def is_dense(self) -> bool:
-        """Whether every entry of every point and time is measured once, as itself."""
-        p = len(self.times)
-        for m in MODALITIES:
-            S = self.rows(m).matrix
-            n = 3 * len(getattr(self, f"{m}_points")) * p
-            if S.shape != (n, n) or S.nnz != n or (S != sp.eye(n, format="csr")).nnz:
-                return False
-        return True
