@@ -185,10 +185,13 @@ def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where:
     if len(bad):
         raise _fail(where, f"{row(bad[0])}: `value` must be finite (or empty: missing), but is "
                            f"{value[bad[0]]}")
-    bad = np.flatnonzero(~(np.isnan(sigma) | ((sigma > 0) & np.isfinite(sigma))))
+    with np.errstate(over="ignore", under="ignore"):  # its square must be a normal number
+        s2 = sigma**2
+        usable = (sigma > 0) & np.isfinite(s2) & (s2 >= np.finfo(float).tiny)
+    bad = np.flatnonzero(~(np.isnan(sigma) | usable))
     if len(bad):
-        raise _fail(where, f"{row(bad[0])}: `sigma` must be a positive finite sd (or empty: "
-                           f"unknown), but is {sigma[bad[0]]}")
+        raise _fail(where, f"{row(bad[0])}: `sigma` must be a positive finite sd whose square is "
+                           f"a normal number (or empty: unknown), but is {sigma[bad[0]]}")
     beam = col["component"] == "beam"
     direction = np.zeros((n, 3))
     for a, c in enumerate("xyz"):
@@ -294,9 +297,9 @@ def _assemble(scene, col, xyz, direction, radius, where, counts):
         rows_out[m] = Rows(S, value[keep], sigma[keep])
         points_out[m] = (np.array(pts) * scene.unit).reshape(-1, 3)
         d = np.full(3 * n_pts * p, np.nan)
-        single = np.diff(S.indptr) == 1
-        single &= (S.data[S.indptr[:-1].clip(max=max(S.nnz - 1, 0))] == 1.0) if S.nnz else single
-        d[S.indices[S.indptr[:-1][single]]] = value[keep][single]
+        one = np.flatnonzero(np.diff(S.indptr) == 1)  # rows of one entry ...
+        one = one[S.data[S.indptr[one]] == 1.0]  # ... taken as it is
+        d[S.indices[S.indptr[one]]] = value[keep][one]
         dense[m] = d.reshape(n_pts, 3, p)
     obs = Observation(times, points_out["displacement"], points_out["velocity"],
                       rows_out["displacement"], rows_out["velocity"])
