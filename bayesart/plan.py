@@ -57,6 +57,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                              doc="sample in each prior's own coordinate (log alpha for a "
                                  "log-uniform prior), or in the parameters as they are"),
         "seed": Field("int", 0, low=0),
+        "moves": Field("str", "de", choices=("de", "stretch"),
+                       doc="the walkers' proposal: differential evolution, or emcee's "
+                           "stretch move"),
         "likelihood": Field("str", "exact", choices=("exact", "interpolated"),
                             doc="the reduced operator's misfit, or its checked Chebyshev "
                                 "interpolant for the dataset"),

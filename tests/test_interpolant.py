@@ -158,7 +158,7 @@ def test_the_interpolated_chain_is_the_exact_chain(rom, data):
     priors = load_plan(ROOT / "inference" / "posterior.toml").priors
     chains = {}
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="the chain did not reach")
+        warnings.filterwarnings("ignore", message="the chain did not converge")
         for lik in ("exact", "interpolated"):
             post = sample_posterior(rom, data, priors, n_walkers=16, max_steps=300,
                                     check_every=300, likelihood=lik)

@@ -111,10 +111,12 @@ def _conjugate(toy, rng):
     return data, priors, cov @ g, cov
 
 
-def test_conjugate_posterior_equals_the_closed_form(toy, rng):
+@pytest.mark.parametrize("moves", ["de", "stretch"])
+def test_conjugate_posterior_equals_the_closed_form(toy, rng, moves):
     data, priors, mean, cov = _conjugate(toy, rng)
     post = sample_posterior(toy, data, priors, n_walkers=16, max_steps=20000, check_every=500,
-                            seed=3)
+                            seed=3, moves=moves)
+    assert post.run["moves"] == moves
     assert post.run["stopping"] == "converged", post.run["message"]
     diag = post.diagnostics()
     sd = np.sqrt(np.diag(cov))
@@ -249,7 +251,7 @@ class _Dies:
         return Dying()
 
 
-@pytest.mark.filterwarnings("ignore:the chain did not reach")
+@pytest.mark.filterwarnings("ignore:the chain did not converge")
 def test_a_killed_run_resumes_to_the_uninterrupted_chain(toy, rng, tmp_path):
     data, priors, _, _ = _conjugate(toy, rng)
     kw = {"n_walkers": 8, "max_steps": 3000, "check_every": 400, "seed": 5}
@@ -269,7 +271,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_chain(toy, rng, tmp_path):
     np.testing.assert_array_equal(again.chain, whole.chain)
 
 
-@pytest.mark.filterwarnings("ignore:the chain did not reach")
+@pytest.mark.filterwarnings("ignore:the chain did not converge")
 def test_posterior_results_write_netcdf_and_plots(toy, rng, tmp_path):
     data, priors, _, cov = _conjugate(toy, rng)
     post = sample_posterior(toy, data, priors, n_walkers=8, max_steps=2000, seed=2)
@@ -288,9 +290,17 @@ def test_posterior_results_write_netcdf_and_plots(toy, rng, tmp_path):
         post.interval(0.9, "central")
 
 
+def test_the_sampler_refuses_an_unknown_proposal_by_name(toy, rng):
+    data, priors, _, _ = _conjugate(toy, rng)
+    with pytest.raises(ValueError, match=r"`moves` must be one of \('de', 'stretch'\), but "
+                                         r"got 'snooker'"):
+        sample_posterior(toy, data, priors, moves="snooker")
+
+
 def test_a_short_chain_warns_and_says_what_was_done(toy, rng):
     data, priors, _, _ = _conjugate(toy, rng)
-    with pytest.warns(UserWarning, match="did not reach 50 autocorrelation times"):
+    with pytest.warns(UserWarning, match="did not converge in 100 steps: the chain is not 50 "
+                                         "autocorrelation times long"):
         post = sample_posterior(toy, data, priors, n_walkers=8, max_steps=100, check_every=50)
     assert post.run["stopping"] == "max_steps" and "burn-in" in post.run["message"]
     with warnings.catch_warnings():
@@ -383,7 +393,7 @@ def test_the_sampled_posterior_equals_a_dense_grid_on_the_reduced_operator(rom):
         data = simulate(truth, i)
         grid = grid_posterior(rom, data, priors, n=151)
         with warnings.catch_warnings():  # 3000 steps are ~90 tau; tau need not settle to 1 %
-            warnings.filterwarnings("ignore", message="the chain did not reach")
+            warnings.filterwarnings("ignore", message="the chain did not converge")
             post = sample_posterior(rom, data, priors, n_walkers=32, max_steps=3000,
                                     check_every=500, seed=i)
         ess = post.diagnostics(warn=False)["ess_bulk"]

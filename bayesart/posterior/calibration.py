@@ -77,7 +77,7 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
         truth = priors.sample(rng, 1)[0]
         data = simulate(truth, i)
         with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="the chain did not reach")
+            warnings.filterwarnings("ignore", message="the chain did not converge")
             post = sample_posterior(operator, data, priors, seed=i, **sampler)
         tau = int(np.ceil(np.nanmax(post.run["tau"])))
         spaced = post.chain[::max(1, 2 * tau), :, :k].reshape(-1, k)

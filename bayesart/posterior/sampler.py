@@ -5,6 +5,8 @@ The log-posterior of all walkers is one call of the batched
 one of three treatments of the noise (:mod:`bayesart.likelihood.noise`): ``"known"``,
 ``"marginal"`` (integrated out under the Jeffreys prior) or ``"sample"`` (the
 log-variances sampled with the parameters), and the exact or the interpolated misfit.
+The walkers propose by differential evolution (:func:`ensemble_moves`; emcee's stretch
+move on request), which follows the curved (G_s, alpha) ridge.
 
 A run goes in chunks of ``check_every`` steps. After each chunk the chain is
 written to the checkpoint (HDF5, through a temporary file and a rename, so a
@@ -46,7 +48,26 @@ from .density import COORDINATES, LogPosterior, SamplingCoordinates, check_likel
 from .priors import Priors
 from .results import ESS_MIN, RHAT_MAX, Posterior
 
-__all__ = ["sample_posterior"]
+__all__ = ["MOVES", "ensemble_moves", "sample_posterior"]
+
+MOVES = ("de", "stretch")
+
+
+def ensemble_moves(name: str) -> emcee.moves.Move | None:
+    """The emcee proposal for ``name``: ``"de"`` or ``"stretch"`` (emcee's default, None).
+
+    ``"de"`` is differential evolution (ter Braak 2006): a walker jumps along the
+    difference of two others, which follows a curved ridge such as (G_s, alpha) far better
+    than the stretch move. On the coarse quickstart posterior (a ridge over the whole prior
+    box) tau fell from 150-170 steps to 29-34. emcee's snooker variant is not offered: in
+    emcee 3.1.6 it normalises the direction by the square root of its length, and on a
+    Gaussian its posterior sd came out 24 of its own standard errors too small.
+    """
+    if name == "stretch":
+        return None
+    if name == "de":
+        return emcee.moves.DEMove()
+    raise ValueError(f"`moves` must be one of {MOVES}, but got {name!r}")
 
 
 def _diagnostics_pass(chain: np.ndarray) -> bool:
@@ -216,7 +237,8 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
                      tau_multiple: float = 50.0, burn_in_tau: float = 2.0,
                      checkpoint: str | Path | None = None, seed: int = 0, start=None,
                      ball: float = 1.0, progress: bool = False,
-                     likelihood: str = "exact", coordinates: str = "prior") -> Posterior:
+                     likelihood: str = "exact", coordinates: str = "prior",
+                     moves: str = "de") -> Posterior:
     """Sample the posterior of the free parameters of ``operator`` given ``data``.
 
     Parameters
@@ -263,6 +285,9 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         log-uniform prior; see :class:`SamplingCoordinates`), or in the parameters
         as they are. The returned chain is in the parameters' units either way, and
         its ``log_prob`` is the log-density of the parameters.
+    moves : {"de", "stretch"}
+        The walkers' proposal: differential evolution, or emcee's stretch move (see
+        :func:`ensemble_moves`).
 
     Returns
     -------
@@ -276,6 +301,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
     log_post = LogPosterior(operator, data, priors, noise)
     coords = SamplingCoordinates(log_post, natural=coordinates == "natural")
     ndim = log_post.ndim
+    proposal = ensemble_moves(moves)
     for name, v, low in (("n_walkers", n_walkers, 2 * ndim), ("max_steps", max_steps, 1),
                          ("check_every", check_every, 1)):
         if not isinstance(v, int | np.integer) or v < low:
@@ -289,7 +315,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
     obs = data.observed
     parts = (obs.displacement.value, obs.velocity.value, log_post.names, noise,
              n_walkers, seed, repr(sorted(priors.as_dict().items())), start, ball, check_every,
-             coords.transforms)
+             coords.transforms, *((moves,) if moves != "stretch" else ()))
     meta = {"run": _digest(*parts, *(("interpolated",) if log_post.interpolant else ()))}
     path = Path(checkpoint) if checkpoint is not None else None
     resumed = _load_checkpoint(path, meta) if path is not None else None
@@ -302,7 +328,8 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         backend = emcee.backends.Backend()
         rs = np.random.RandomState(np.random.SeedSequence(seed).generate_state(1)[0])
         state = emcee.State(X0, random_state=rs.get_state())
-    sampler = emcee.EnsembleSampler(n_walkers, ndim, coords, vectorize=True, backend=backend)
+    sampler = emcee.EnsembleSampler(n_walkers, ndim, coords, vectorize=True, backend=backend,
+                                    moves=proposal)
     if resumed is None:
         sampler.random_state = state.random_state
 
@@ -310,20 +337,24 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         chain = backend.get_chain()[:it]
         return emcee.autocorr.integrated_time(chain, tol=0, quiet=True)
 
-    def settled(tau, old_tau, it) -> bool:
-        if not (old_tau is not None and np.all(np.isfinite(tau))
-                and it >= tau_multiple * np.max(tau)
-                and np.all(np.abs(old_tau - tau) < 0.01 * tau)):
-            return False
+    def unmet(tau, old_tau, it) -> str:
+        """The first stopping criterion the chain fails at step ``it``, or "" if none."""
+        if not np.all(np.isfinite(tau)) or it < tau_multiple * np.max(tau):
+            return f"the chain is not {tau_multiple:g} autocorrelation times long"
+        if old_tau is None or not np.all(np.abs(old_tau - tau) < 0.01 * tau):
+            return "tau has not settled to 1 % between checks"
         burn = int(math.ceil(burn_in_tau * np.max(tau)))
-        return _diagnostics_pass(backend.get_chain()[burn:it])
+        if not _diagnostics_pass(backend.get_chain()[burn:it]):
+            return f"r_hat > {RHAT_MAX} or ess_bulk < {ESS_MIN} across the walkers"
+        return ""
 
-    reason, tau, old_tau = "max_steps", None, None
+    reason, tau, old_tau, failed = "max_steps", None, None, "no check was made"
     if resumed is not None:  # redo the checks an uninterrupted run made at this point
         it = backend.iteration
         tau = tau_at(it)
         old_tau = tau_at(it - check_every) if it >= 2 * check_every else None
-        if settled(tau, old_tau, it):
+        failed = unmet(tau, old_tau, it)
+        if not failed:
             reason = "converged"
         old_tau = tau
     while reason != "converged" and backend.iteration < max_steps:
@@ -332,7 +363,8 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         if path is not None:
             _save_checkpoint(path, backend, state, meta)
         tau = tau_at(backend.iteration)
-        if settled(tau, old_tau, backend.iteration):
+        failed = unmet(tau, old_tau, backend.iteration)
+        if not failed:
             reason = "converged"
             break
         old_tau = tau
@@ -351,13 +383,13 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
     message = (f"{steps} steps x {n_walkers} walkers ({why}); tau = {taus}; discarded {burn} "
                f"steps (>= {burn_in_tau:g} tau) as burn-in")
     if reason != "converged":
-        warnings.warn(f"the chain did not reach {tau_multiple:g} autocorrelation times in "
-                      f"{max_steps} steps ({message})", stacklevel=2)
+        warnings.warn(f"the chain did not converge in {max_steps} steps: {failed} ({message})",
+                      stacklevel=2)
     run = {"steps": steps, "n_walkers": n_walkers, "burn_in": burn, "tau": tau.tolist(),
            "stopping": reason, "message": message,
            "acceptance": float(np.mean(backend.accepted) / max(steps, 1)),
            "wall_time_s": time.perf_counter() - wall, "likelihood_calls": log_post.calls,
-           "noise": noise, "likelihood": log_post.likelihood_info,
+           "noise": noise, "moves": moves, "likelihood": log_post.likelihood_info,
            "coordinates": dict(zip(log_post.priors.parameters, coords.transforms, strict=True)),
            **start_info}
     return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
