@@ -20,6 +20,7 @@ from .posterior import LogPosterior, Priors
 from .reduced import ReducedOperator
 from .reduced.bound import ErrorBound
 from .reduced.offline import DEFAULT_BOX
+from .reports.figures import figure, save_png
 from .scene import Scene
 
 __all__ = ["median_time", "run_bench"]
@@ -251,12 +252,7 @@ def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: fl
 
 
 def _plot_ladder(rungs: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, ax = figure(figsize=(6.4, 4.4))
     full = [g for g in rungs if g["model"] == "full-order"]
     ax.loglog([g["time_s"] for g in full], [g["error"] for g in full], "ks-",
               label="full order (mesh size)")
@@ -272,11 +268,7 @@ def _plot_ladder(rungs: list[dict], path: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)  # atomic: a kill never leaves half a plot
+    save_png(fig, path, dpi=120)
 
 
 def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: int,

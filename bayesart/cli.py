@@ -1,14 +1,29 @@
-"""The ``bayesart`` command line."""
+"""The bayesart command line.
+
+Exit codes: 0 done; 1 a stability plan found a case that is wrong; 2 bad input (a scene,
+plan or data file, a key or an argument; the message names it); 130 interrupted (a
+posterior run or a study continues with --resume).
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
+from . import __version__
 from .scene import load_scene, parse_override
 
 __all__ = ["main"]
+
+log = logging.getLogger("bayesart")
+
+DESCRIPTION = ("Bayesian inference of arterial wall stiffness: forward model, reduced "
+               "operator, estimates, Cramér-Rao bound and posterior, from a scene file "
+               "(models/) and an inference plan (inference/).")
+EPILOG = ("exit codes: 0 done; 1 a stability plan found a wrong case; 2 bad input (named in "
+          "the message); 130 interrupted (--resume continues a posterior run or a study)")
 
 
 def _scene(args):
@@ -52,7 +67,7 @@ def _reduce(args) -> int:
     out = Path(args.out) if args.out else Path("out") / scene.name
     params = tuple(args.parameters.split(","))
     rom = ReducedOperator.build(scene, parameters=params, tol=args.tol,
-                                progress=lambda line: print(f"  {line}", flush=True))
+                                progress=lambda line: log.info(f"  {line}"))
     r = rom.report
     summary = {"scene": scene.name, "parameters": list(params), "tol": args.tol,
                "basis_size": rom.size, "affine_terms": rom.n_terms, **r}
@@ -66,26 +81,19 @@ def _reduce(args) -> int:
 
 
 def _run(args) -> int:
-    from .plan import PLAN_SCHEMA, load_plan
+    from .plan import load_plan
     from .run import run_plan
 
-    plan_sections = {"parameters", *PLAN_SCHEMA}
-    scene_sets, plan_sets = [], {}
-    for text in args.set:
-        key, value = parse_override(text)
-        if key.split(".")[0] in plan_sections:
-            plan_sets[key] = value
-        else:
-            scene_sets.append(text)
+    scene_sets, plan_sets = _split_sets(args.set)
     if args.data is not None:
         plan_sets.update({"data.source": "file", "data.file": args.data})
     plan = load_plan(args.plan, plan_sets)
     args.set = scene_sets
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name / plan.name
-    print(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
+    log.info(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
     summary = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
-                       workers=args.workers)
+                       workers=args.workers, progress=args.progress)
     if plan.values["plan"]["kind"] == "study":
         print(f"report: {out / 'report.md'}")
         return 0
@@ -102,9 +110,55 @@ def _run(args) -> int:
     return 0
 
 
+def _split_sets(sets: list[str]) -> tuple[list[str], dict[str, object]]:
+    """``--set`` overrides: the scene's (as given) and the plan's (parsed)."""
+    from .plan import PLAN_SCHEMA, plan_keys
+    from .scene.schema import did_you_mean, scene_keys
+
+    plan_sections = {"parameters", *PLAN_SCHEMA}
+    scene_sets, plan_sets = [], {}
+    for text in sets:
+        key, value = parse_override(text)
+        section = key.split(".")[0]
+        if section not in plan_sections and key not in scene_keys():  # of neither: the nearest
+            raise ValueError(f"--set {text}: unknown key `{key}`"
+                             + (did_you_mean(key, [*scene_keys(), *plan_keys()])
+                                or "; keys look like `section.key`, e.g. "
+                                   "`wall.shear_modulus.G_s` or `sampler.walkers`"))
+        if section in plan_sections:
+            plan_sets[key] = value
+        else:
+            scene_sets.append(text)
+    return scene_sets, plan_sets
+
+
+def _serve(args) -> int:
+    from .plan import load_plan
+
+    try:
+        from .serve import models_for, serve
+    except ModuleNotFoundError as exc:  # the optional dependency
+        raise ValueError(f"`bayesart serve` needs the {exc.name} package: pip install "
+                         "'bayesart[serve]'") from exc
+    scene_sets, plan_sets = _split_sets(args.set)
+    plan = load_plan(args.plan, plan_sets)
+    args.set = scene_sets
+    scene = _scene(args)
+    models = models_for(scene, plan, data=args.data, say=lambda s: log.info(f"  {s}"))
+    log.info(f"bayesart serve: scene {scene.name}, plan {plan.name}: UM-Bridge models "
+             + ", ".join(m.name for m in models) + f" on port {args.port}")
+    serve(models, port=args.port)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``bayesart`` command."""
-    parser = argparse.ArgumentParser(prog="bayesart", description=__doc__)
+    parser = argparse.ArgumentParser(prog="bayesart", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"bayesart {__version__}")
+    loud = parser.add_mutually_exclusive_group()
+    loud.add_argument("-q", "--quiet", action="store_true",
+                      help="print only warnings and errors (no progress lines or bars)")
+    loud.add_argument("-v", "--verbose", action="store_true", help="print debugging detail")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def scene_args(p):
@@ -157,17 +211,54 @@ def build_parser() -> argparse.ArgumentParser:
                    help="study plans: LocalCluster workers (default: one per core; 0 runs the "
                         "trials in this process)")
     p.set_defaults(func=_run)
+    p = sub.add_parser("serve", help="serve the reduced operator to UM-Bridge clients (needs "
+                                     "the umbridge package)")
+    p.add_argument("scene", help="scene file (TOML), e.g. models/coronary.toml")
+    p.add_argument("plan", help="inference plan (TOML): the free parameters, their priors and "
+                                "box, the noise treatment, the reduced operator's tol")
+    p.add_argument("--data", metavar="FILE",
+                   help="measured data (CSV, NPZ, VTU/VTK): the forward model predicts its rows "
+                        "and a 'posterior' model gives their log posterior density")
+    p.add_argument("--port", type=int, default=4242, help="TCP port (default 4242)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene or plan key")
+    p.set_defaults(func=_serve)
     return parser
 
 
+class _Stdout(logging.Handler):
+    """Log records as plain lines on the current ``sys.stdout``."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            print(self.format(record), file=sys.stdout, flush=True)
+        except Exception:  # noqa: BLE001 - logging must not raise
+            self.handleError(record)
+
+
+def _configure_logging(quiet: bool, verbose: bool) -> None:
+    root = logging.getLogger("bayesart")
+    for h in [h for h in root.handlers if isinstance(h, _Stdout)]:
+        root.removeHandler(h)
+    root.addHandler(_Stdout())
+    root.setLevel(logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO)
+    root.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return the exit code."""
+    """Run the command line; return the exit code (see the module notes)."""
     args = build_parser().parse_args(argv)
+    _configure_logging(args.quiet, args.verbose)
+    args.progress = not args.quiet and sys.stderr.isatty()
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"bayesart: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("bayesart: interrupted; `bayesart run ... --resume` continues a posterior run "
+              "or a study", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

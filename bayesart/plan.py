@@ -15,9 +15,9 @@ from typing import Any
 from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
 from .scene.scene import read_toml
-from .scene.schema import Field, check_value
+from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
-__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan"]
+__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
 
 PLAN_KINDS = ("posterior", "study", "stability")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
@@ -113,6 +113,13 @@ DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
 LIST_KEYS = {"stability": {"groups": STABILITY_GROUPS, "measurements": MEASUREMENT_CASES}}
 
 
+def plan_keys() -> list[str]:
+    """Every dotted plan key (the [parameters] tables aside), e.g. ``sampler.walkers``."""
+    return [f"{section}.{key}" for section, fields in PLAN_SCHEMA.items()
+            for key in (*fields, *LIST_KEYS.get(section, {}),
+                        *(("methods",) if section == "estimators" else ()))]
+
+
 @dataclass(frozen=True)
 class Plan:
     """A validated inference plan.
@@ -178,8 +185,9 @@ def _validate(data: dict[str, Any]) -> Plan:
         if unknown:
             keys = sorted(fields) + (["methods"] if section == "estimators" else []) + \
                 sorted(LIST_KEYS.get(section, {}))
-            raise ValueError(f"unknown plan key `{section}.{unknown[0]}`; allowed keys in "
-                             f"[{section}] are {', '.join(keys)}")
+            bad = f"{section}.{unknown[0]}"
+            raise ValueError(f"unknown plan key `{bad}`{did_you_mean(bad, plan_keys())} (the "
+                             f"keys of [{section}] are {', '.join(keys)})")
         out = {}
         for key, spec in fields.items():
             if key in given and given[key] is not None:
@@ -193,7 +201,8 @@ def _validate(data: dict[str, Any]) -> Plan:
         values[section] = out
     if data:
         bad = sorted(data)[0]
-        raise ValueError(f"unknown plan section `[{bad}]`; allowed sections are "
+        raise ValueError(f"unknown plan section `[{bad}]`{did_you_mean(bad, PLAN_SCHEMA)}; "
+                         "allowed sections are "
                          + ", ".join(f"[{s}]" for s in ("parameters", *PLAN_SCHEMA)))
     _check_study(values, "study" in given_sections)
     d = values["data"]
@@ -289,6 +298,11 @@ def load_plan(path: str | Path, overrides: dict[str, Any] | None = None) -> Plan
     """
     path = Path(path)
     data = read_toml(path, "plan")
+    scene_like = sorted(set(data) & {s.split(".")[0] for s in SCHEMA})
+    if scene_like:
+        raise ValueError(f"{path} is a scene (it has a [{scene_like[0]}] table), not an inference "
+                         "plan: the plan comes second, e.g. `bayesart run models/coronary.toml "
+                         "inference/posterior.toml`")
     for key, value in (overrides or {}).items():
         parts = key.split(".")
         if len(parts) < 2:

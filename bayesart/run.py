@@ -19,7 +19,9 @@ starts afresh.
 
 from __future__ import annotations
 
+import logging
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -41,29 +43,36 @@ from .study import run_study
 
 __all__ = ["run_plan"]
 
+log = logging.getLogger(__name__)
+
 
 def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
-             say: Callable[[str], None] = print, scheduler: str | None = None,
-             workers: int | None = None) -> dict[str, Any]:
+             say: Callable[[str], None] | None = None, scheduler: str | None = None,
+             workers: int | None = None, progress: bool | None = None) -> dict[str, Any]:
     """Run ``plan`` on ``scene`` and write its results to ``out`` (see the module notes).
 
     A study plan (``plan.kind = "study"``) runs its trials on dask
-    (:func:`bayesart.study.run_study`: ``scheduler``, ``workers``).
+    (:func:`bayesart.study.run_study`: ``scheduler``, ``workers``). Progress lines go to
+    ``say`` (default: this module's logger, at INFO); ``progress`` shows progress bars on
+    the sampler and the trials (default: when stderr is a terminal).
     """
+    say = say or log.info
+    progress = sys.stderr.isatty() if progress is None else progress
     if plan.values["plan"]["kind"] == "study":
 
         return run_study(scene, plan, out, resume=resume, scheduler=scheduler,
-                         workers=workers, say=say)
+                         workers=workers, say=say, progress=progress)
     if scheduler is not None or workers is not None:
         raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
                          f"a {plan.values['plan']['kind']} plan runs in this process")
     if plan.values["plan"]["kind"] == "stability":
 
         return run_stability(scene, plan, out, resume=resume, say=say)
-    return _run_posterior(scene, plan, Path(out), resume, say)
+    return _run_posterior(scene, plan, Path(out), resume, say, progress)
 
 
-def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> dict[str, Any]:
+def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
+                   progress: bool) -> dict[str, Any]:
 
     start = time.perf_counter()
     timing: dict[str, float] = {}
@@ -162,7 +171,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say) -> di
                             check_every=s["check_every"], tau_multiple=s["tau_multiple"],
                             burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
                             seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"],
-                            coordinates=s["coordinates"], moves=s["moves"])
+                            coordinates=s["coordinates"], moves=s["moves"],
+                            progress=progress)
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
     diag = post.diagnostics()

@@ -28,6 +28,7 @@ Only ``wrong`` and ``fault`` are failures. Written in ``out``:
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 import traceback
@@ -58,6 +59,8 @@ from .scene import Scene
 from .verification.lame import lame_layered_displacement
 
 __all__ = ["CASE_STATUSES", "STABILITY_GROUPS", "MEASUREMENT_CASES", "run_stability"]
+
+log = logging.getLogger(__name__)
 
 STABILITY_VERSION = "2"  # 2: "not judged" for verdicts that cannot fail
 CASE_STATUSES = ("right", "warned", "refused", "not judged", "wrong", "fault")
@@ -401,15 +404,17 @@ def _case_path(folder: Path, index: int) -> Path:
 
 
 def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
-                  say: Callable[[str], None] = print) -> dict[str, Any]:
+                  say: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the stability matrix of ``plan`` on ``scene``; write the table and report to ``out``.
 
     Returns
     -------
     dict
         The summary (also ``out/summary.json``): every case row, the count of
-        each status and ``ok`` (no case wrong or at fault).
+        each status and ``ok`` (no case wrong or at fault). Progress lines go to
+        ``say`` (default: this module's logger, at INFO).
     """
+    say = say or log.info
     start = time.perf_counter()
     out = Path(out)
     folder = out / "cases"

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterable
@@ -49,6 +51,8 @@ from .scene import Scene
 from .trials import POSTERIOR_MEAN, StudyPoint, TrialSpec, run_trial
 
 __all__ = ["POSTERIOR_MEAN", "StudyPoint", "TrialSpec", "read_table", "run_study", "run_trial"]
+
+log = logging.getLogger(__name__)
 
 SNR_SWEEPS = {"snr_db_velocity": ("velocity",), "snr_db_displacement": ("displacement",),
               "snr_db": ("velocity", "displacement")}
@@ -175,7 +179,8 @@ def _run_trials(rom: ReducedOperator, points: list[StudyPoint], todo: list[tuple
 
 def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
               scheduler: str | None = None, workers: int | None = None,
-              say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
+              say: Callable[[str], None] | None = None,
+              progress: bool | None = None) -> dict[str, Any]:
     """Run a study plan on ``scene`` and write its results to ``out`` (see the module notes).
 
     Parameters
@@ -192,16 +197,18 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     workers : int, optional
         Workers of the ``LocalCluster`` (default: one per core); 0 runs the
         trials in this process.
-    say : callable
-        Where progress lines go.
-    progress : bool
-        Show a progress bar over trials.
+    say : callable, optional
+        Where progress lines go (default: this module's logger, at INFO).
+    progress : bool, optional
+        Show a progress bar over trials (default: when stderr is a terminal).
 
     Returns
     -------
     dict
         The content of ``summary.json``.
     """
+    say = say or log.info
+    progress = sys.stderr.isatty() if progress is None else progress
     if plan.values["plan"]["kind"] != "study":
         raise ValueError(f"`plan` must be a study plan (plan.kind = 'study'), but its kind is "
                          f"{plan.values['plan']['kind']!r}")

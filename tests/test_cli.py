@@ -106,3 +106,49 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     assert (tmp_path / "ladder.png").stat().st_size > 0
     assert bench["mle_bias_point"]["displacement_points"] == 1000
     assert np.isfinite(bench["mle_bias_in_crlb_sd"])
+
+
+def test_version_help_and_python_dash_m(capsys):
+    import subprocess
+    import sys
+
+    import bayesart
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"bayesart {bayesart.__version__}"
+    r = subprocess.run([sys.executable, "-m", "bayesart", "--help"], capture_output=True,
+                       text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    assert "serve" in r.stdout and "exit codes" in r.stdout
+    assert "``" not in r.stdout and ":class:" not in r.stdout  # no reStructuredText markup
+
+
+@pytest.mark.parametrize("key, nearest", [
+    ("G_s=1e7", "wall.shear_modulus.G_s"),
+    ("walkers=64", "sampler.walkers"),
+    ("wall.shear_modulus.Gs=1e7", "wall.shear_modulus.G_s"),
+    ("sampler.walker=64", "sampler.walkers"),
+    ("samplr.walkers=64", "sampler.walkers"),
+    ("mesh.sise=1.0", "mesh.size"),
+])
+def test_an_unknown_key_suggests_the_nearest_known_one(models_dir, tmp_path, capsys, key,
+                                                       nearest):
+    rc = main(["run", str(models_dir / "coronary.toml"),
+               str(models_dir.parent / "inference" / "posterior.toml"), "--out", str(tmp_path),
+               "--set", key])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"did you mean `{nearest}`?" in err
+    assert err.count(",") < 15  # a suggestion, not the list of every key
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_plan_where_the_scene_belongs_is_named(models_dir, tmp_path, capsys):
+    scene, plan = models_dir / "coronary.toml", models_dir.parent / "inference" / "posterior.toml"
+    assert main(["run", str(plan), str(scene), "--out", str(tmp_path)]) == 2
+    assert "is a scene (it has a [" in capsys.readouterr().err
+    assert main(["run", str(plan), str(plan), "--out", str(tmp_path)]) == 2
+    assert "is an inference plan (it has a [plan] or [parameters] table), not a scene" in \
+        capsys.readouterr().err

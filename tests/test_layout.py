@@ -56,7 +56,7 @@ def _graph():
                 target = f"{name}.{a.name}" if f"{name}.{a.name}" in mods else name
                 if target in mods and target != m:
                     graph[m].add(target)
-                if a.name.startswith("_"):
+                if a.name.startswith("_") and not a.name.endswith("__"):  # dunders are public
                     private.append(f"{m} imports {name}.{a.name}")
     return graph, private
 

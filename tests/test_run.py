@@ -1,6 +1,8 @@
 """Inference plans and ``bayesart run``."""
 
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,7 @@ def test_the_default_plan_loads_with_its_priors():
     ({"noise.treatment": "guess"}, r"`noise.treatment` must be one of 'known', 'marginal', "
                                    r"'sample', but got 'guess'"),
     ({"estimators.methods": ["bfgs"]}, r"`estimators.methods` must name methods from"),
-    ({"sampler.speed": 1}, r"unknown plan key `sampler.speed`; allowed keys in \[sampler\]"),
+    ({"sampler.speed": 1}, r"unknown plan key `sampler.speed`.* \(the keys of \[sampler\] are "),
     ({"parameters.E": {"kind": "uniform", "low": 1, "high": 2}},
      r"plan key `parameters.E` is not a parameter"),
     ({"parameters.alpha": {"kind": "log-uniform", "low": -1, "high": 2}},
@@ -64,9 +66,16 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
             *sets, "--set", "reduced.tol=1e-4", "--set", "data.source=same",
             "--set", "sampler.walkers=16", "--set", "data.snr_db_velocity=50",
             "--set", "data.snr_db_displacement=50"]
-    assert main(args) == 0
+    mask = os.umask(0o022)
+    try:
+        assert main(args) == 0
+    finally:
+        os.umask(mask)
     out = capsys.readouterr().out
-    assert f"report: {tmp_path / 'report.md'}" in out
+    assert f"report: {tmp_path / 'report.md'}" in out and "posterior: " in out
+    # files get the umask's permissions (-rw-r--r-- under 022), not mkstemp's owner-only
+    modes = {f.name: stat.filemode(f.stat().st_mode) for f in tmp_path.iterdir() if f.is_file()}
+    assert set(modes.values()) == {"-rw-r--r--"}, modes
     s = json.loads((tmp_path / "summary.json").read_text())
     for key in ("truth", "estimates", "credible_intervals", "posterior_mean", "crlb",
                 "diagnostics", "timing"):
@@ -90,7 +99,10 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "![pair](pair.png)" in (tmp_path / "report.md").read_text()
     # resume: the checkpoint of the finished run is complete, so the run ends at once
-    assert main([*args, "--resume"]) == 0
+    capsys.readouterr()
+    assert main(["-q", *args, "--resume"]) == 0  # quiet: the result lines, no progress
+    quiet = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in quiet] == ["truth inside the 95 % intervals", "report"]
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["sampler"]["start"] == "checkpoint"
     assert again["posterior_mean"] == s["posterior_mean"]

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import meshio
 import numpy as np
+
+from ..cache import atomic_path
 
 __all__ = ["write_flow_vtu", "write_p2_vtu", "write_solid_vtu"]
 
@@ -29,14 +29,8 @@ def write_p2_vtu(path: str | Path, nodes: np.ndarray, element_nodes: np.ndarray,
     kind = "tetra10" if element_nodes.shape[0] == 10 else "tetra"
     mesh = meshio.Mesh(nodes.T, [(kind, element_nodes.T)], point_data=point_data,
                        cell_data={k: [v] for k, v in cell_data.items()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".vtu")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".vtu") as tmp:
         meshio.write(tmp, mesh, file_format="vtu")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
     return path
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..reports.figures import figure, save_png
+
 __all__ = ["ESS_MIN", "RHAT_MAX", "Posterior"]
 
 RHAT_MAX = 1.01
@@ -138,14 +140,11 @@ class Posterior:
         """
         import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         paths = []
         k = len(self.names)
-        fig, axes = plt.subplots(k, 1, figsize=(7, 1.8 * k), squeeze=False, sharex=True)
+        fig, axes = figure(k, 1, figsize=(7, 1.8 * k), squeeze=False, sharex=True)
         for i, n in enumerate(self.names):
             ax = axes[i, 0]
             ax.plot(self.chain[:, :, i], lw=0.3, alpha=0.4)
@@ -157,9 +156,9 @@ class Posterior:
         all_marks["posterior mean"] = self.mean
         if self.truth:
             all_marks["truth"] = self.truth
-        colors = dict(zip(all_marks, plt.rcParams["axes.prop_cycle"].by_key()["color"],
+        colors = dict(zip(all_marks, matplotlib.rcParams["axes.prop_cycle"].by_key()["color"],
                           strict=False))
-        fig, axes = plt.subplots(1, k, figsize=(3.4 * k, 3), squeeze=False)
+        fig, axes = figure(1, k, figsize=(3.4 * k, 3), squeeze=False)
         for i, n in enumerate(self.names):
             ax = axes[0, i]
             ax.hist(self.draws[:, i], bins=60, density=True, color="0.75")
@@ -172,7 +171,7 @@ class Posterior:
         paths.append(_save(fig, out / "marginals.png"))
         if len(self.parameters) >= 2:
             i, j = self._index(self.parameters[0]), self._index(self.parameters[1])
-            fig, ax = plt.subplots(figsize=(4.6, 4.2))
+            fig, ax = figure(figsize=(4.6, 4.2))
             d = self.draws
             ax.plot(d[:, i], d[:, j], ",", color="0.5", alpha=0.3)
             for label, vals in all_marks.items():
@@ -202,10 +201,4 @@ def _node(result):
 
 
 def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path)

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
-import tempfile
 import time
 import warnings
 from collections.abc import Mapping
@@ -40,7 +38,9 @@ from pathlib import Path
 
 import emcee
 import numpy as np
+from tqdm.auto import tqdm
 
+from ..cache import atomic_path
 from ..estimation import cramer_rao, estimate
 from ..measure.dataset import Dataset
 from ..operators.protocol import ForwardOperator, HasJacobian
@@ -92,10 +92,7 @@ def _save_checkpoint(path: Path, backend: emcee.backends.Backend, state: emcee.S
                      meta: dict) -> None:
     import h5py
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         it = backend.iteration
         with h5py.File(tmp, "w") as f:
             f.create_dataset("chain", data=backend.chain[:it])
@@ -106,10 +103,6 @@ def _save_checkpoint(path: Path, backend: emcee.backends.Backend, state: emcee.S
             f.attrs.update({"random_name": name, "random_pos": pos,
                             "random_has_gauss": has_gauss, "random_cached": cached,
                             "iteration": it, "complete": True, **meta})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _load_checkpoint(path: Path, meta: dict):
@@ -275,7 +268,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         (at most the prior's width); 1 starts the walkers over-dispersed, over the
         posterior's own size.
     progress : bool
-        Show a progress bar.
+        Show a progress bar over the step budget (updated after each chunk).
     likelihood : {"exact", "interpolated"}
         The reduced operator's exact misfit, or its checked Chebyshev interpolant over
         the operator's box (about 1 us per theta instead of ~70; see the module notes).
@@ -357,9 +350,12 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         if not failed:
             reason = "converged"
         old_tau = tau
+    bar = tqdm(total=max_steps, initial=backend.iteration, desc="sampling", unit="step",
+               disable=not progress)
     while reason != "converged" and backend.iteration < max_steps:
         n = min(check_every, max_steps - backend.iteration)
-        state = sampler.run_mcmc(state, n, progress=progress, skip_initial_state_check=True)
+        state = sampler.run_mcmc(state, n, skip_initial_state_check=True)
+        bar.update(n)
         if path is not None:
             _save_checkpoint(path, backend, state, meta)
         tau = tau_at(backend.iteration)
@@ -368,6 +364,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
             reason = "converged"
             break
         old_tau = tau
+    bar.close()
     steps = backend.iteration
     if tau is None or not np.all(np.isfinite(tau)):
         tau = np.full(ndim, np.nan)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from ..cache import atomic_write_bytes
+from .figures import figure, save_png
 from .markdown import markdown_table
 
 __all__ = ["study_findings", "study_plots", "study_report", "sweep_label"]
@@ -86,11 +85,6 @@ def study_findings(s: dict) -> list[str]:
 
 def study_plots(s: dict, out: Path) -> list[Path]:
     """The study's figures (PNG, written atomically to ``out``): MSE, efficiency, fit, error vs time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ps = list(s["truth"])
     pts = s["points"]
     x = np.array([p["value"] for p in pts])
@@ -107,13 +101,9 @@ def study_plots(s: dict, out: Path) -> list[Path]:
         ax.grid(alpha=0.3)
 
     def save(fig, name):
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        plt.close(fig)
-        atomic_write_bytes(out / name, buf.getvalue())
-        files.append(out / name)
+        files.append(save_png(fig, out / name))
 
-    fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 4), squeeze=False)
+    fig, axes = figure(1, len(ps), figsize=(5.2 * len(ps), 4), squeeze=False)
     for ax, q in zip(axes[0], ps, strict=True):
         for m in s["methods"]:
             have = [p for p in pts if m in p["methods"]]
@@ -128,7 +118,7 @@ def study_plots(s: dict, out: Path) -> list[Path]:
     fig.tight_layout()
     save(fig, "mse.png")
     if all(p["crlb"]["identifiable"] for p in pts):
-        fig, axes = plt.subplots(1, len(ps), figsize=(5.2 * len(ps), 3.6), squeeze=False)
+        fig, axes = figure(1, len(ps), figsize=(5.2 * len(ps), 3.6), squeeze=False)
         for ax, q in zip(axes[0], ps, strict=True):
             for m in s["methods"]:
                 have = [p for p in pts if m in p["methods"]]
@@ -141,8 +131,8 @@ def study_plots(s: dict, out: Path) -> list[Path]:
         fig.tight_layout()
         save(fig, "efficiency.png")
     if all("forward" in p for p in pts):
-        save(_error_vs_time(plt, s), "error_vs_time.png")
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+        save(_error_vs_time(s), "error_vs_time.png")
+    fig, ax = figure(figsize=(5.2, 3.6))
     for m in s["methods"]:
         have = [p for p in pts if m in p["methods"]]
         ax.plot([p["value"] for p in have], [p["methods"][m]["fit"] for p in have], marker="o",
@@ -155,11 +145,11 @@ def study_plots(s: dict, out: Path) -> list[Path]:
     return files
 
 
-def _error_vs_time(plt, s: dict):
+def _error_vs_time(s: dict):
     """Estimator error against its run time, and forward error against time, per fidelity."""
     ps = list(s["truth"])
     pts = s["points"]
-    fig, axes = plt.subplots(1, len(ps) + 1, figsize=(5.0 * (len(ps) + 1), 4), squeeze=False)
+    fig, axes = figure(1, len(ps) + 1, figsize=(5.0 * (len(ps) + 1), 4), squeeze=False)
     for ax, q in zip(axes[0], ps, strict=False):
         for m in s["methods"]:
             have = [p for p in pts if m in p["methods"]]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .schema import LENGTH_UNITS, SCHEMA, validate
+from .schema import LENGTH_UNITS, SCHEMA, did_you_mean, scene_keys, validate
 
 __all__ = ["Scene", "ShearModulusField", "load_scene", "parse_override"]
 
@@ -168,8 +168,10 @@ def _thawed(v: Any) -> Any:
 def _split(dotted: str) -> tuple[str, str]:
     section, _, key = dotted.rpartition(".")
     if section not in SCHEMA or key not in SCHEMA[section]:
-        allowed = ", ".join(f"{s}.{k}" for s, f in SCHEMA.items() for k in f)
-        raise ValueError(f"unknown scene key `{dotted}`; allowed keys are {allowed}")
+        hint = did_you_mean(dotted, scene_keys()) or (
+            "; scene keys look like `section.key` in the sections "
+            + ", ".join(f"[{s}]" for s in SCHEMA))
+        raise ValueError(f"unknown scene key `{dotted}`{hint}")
     return section, key
 
 
@@ -250,6 +252,10 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
     """
     path = Path(path)
     data = read_toml(path, "scene")
+    if "plan" in data or "parameters" in data:
+        raise ValueError(f"{path} is an inference plan (it has a [plan] or [parameters] "
+                         "table), not a scene: the scene comes first, e.g. `bayesart run "
+                         "models/coronary.toml inference/posterior.toml`")
     scene = _build(data, overrides, str(path))
     resolved = {}
     for section, key in (("geometry", "mesh_file"), ("measurements", "velocity_points_file"),

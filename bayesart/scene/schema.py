@@ -7,7 +7,9 @@ A scene file is data. :func:`validate` checks a parsed TOML mapping against
 
 from __future__ import annotations
 
+import difflib
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -231,8 +233,9 @@ def validate(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
         unknown = sorted(set(given) - set(fields))
         if unknown:
             raise ValueError(
-                f"unknown scene key `{name}.{unknown[0]}`; allowed keys in [{name}] are "
-                + ", ".join(sorted(fields))
+                f"unknown scene key `{name}.{unknown[0]}`"
+                + did_you_mean(f"{name}.{unknown[0]}", scene_keys())
+                + f" (the keys of [{name}] are " + ", ".join(sorted(fields)) + ")"
             )
         section = {}
         for key, spec in fields.items():
@@ -247,7 +250,7 @@ def validate(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
     if sections:
         bad = sorted(sections)[0]
         raise ValueError(
-            f"unknown scene section `[{bad}]`; allowed sections are "
+            f"unknown scene section `[{bad}]`{did_you_mean(bad, SCHEMA)}; allowed sections are "
             + ", ".join(f"[{s}]" for s in SCHEMA)
         )
     _check_consistency(out)
@@ -335,3 +338,25 @@ def _check_consistency(s: dict[str, dict[str, Any]]) -> None:
             "scene keys `measurements.velocity_points` and "
             "`measurements.displacement_points` cannot both be 0: nothing would be observed"
         )
+
+
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """``"; did you mean `x`?"`` for the known dotted name nearest ``name``, or ``""``.
+
+    A name whose last part is a known key's (``G_s`` for ``wall.shear_modulus.G_s``)
+    points at that key; otherwise the closest spelling (``difflib``) is suggested.
+    """
+    known = list(known)
+    tail = name.rpartition(".")[2]
+    same_tail = [k for k in known if k.rpartition(".")[2] == tail]
+    best = same_tail if len(same_tail) == 1 else difflib.get_close_matches(name, known, 1, 0.7)
+    if not best:
+        tails = {k.rpartition(".")[2]: k for k in known}
+        near = difflib.get_close_matches(tail, list(tails), 1, 0.75)
+        best = [tails[near[0]]] if near else []
+    return f"; did you mean `{best[0]}`?" if best else ""
+
+
+def scene_keys() -> list[str]:
+    """Every dotted scene key, e.g. ``wall.shear_modulus.G_s``."""
+    return [f"{section}.{key}" for section, fields in SCHEMA.items() for key in fields]
