@@ -21,6 +21,7 @@ _LAZY = {
     "Priors": "bayesart.posterior",
     "sample_posterior": "bayesart.posterior",
     "laplace": "bayesart.posterior",
+    "load_run": "bayesart.runs",
 }
 
 __all__ = ["Scene", "__version__", "load_scene", *_LAZY]

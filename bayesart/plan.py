@@ -67,6 +67,14 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
     },
+    "output": {
+        "draws": Field("int", 256, low=0, high=10**5,
+                       doc="draws (over all walkers) in posterior.nc, each with its pointwise "
+                           "log-likelihood and predictive sample; 0 writes the whole chain "
+                           "and neither"),
+        "prior_draws": Field("int", 1000, low=0, high=10**6,
+                             doc="draws of the prior in posterior.nc"),
+    },
     "study": {  # kind = "study" only: Monte-Carlo trials over a sweep
         "sweep": Field("str", None, choices=SWEEPS,
                        doc="what is swept: an SNR (dB; snr_db sets both), a number of points, "

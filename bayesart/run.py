@@ -8,7 +8,9 @@ For a posterior plan the run writes, in ``out``:
   ess_tail), the Laplace approximation and its difference to the samples,
   what the sampler did, the reduced operator used and the timing;
 - ``data.npz`` (the dataset), ``chain.h5`` (the sampler checkpoint),
-  ``posterior.nc`` (ArviZ DataTree), ``trace.png``, ``pair.png``,
+  ``posterior.nc`` (the ArviZ DataTree of :mod:`bayesart.posterior.tree`: posterior,
+  sample_stats, observed_data, log_likelihood, posterior_predictive, prior, constant_data;
+  :func:`bayesart.load_run` reads a run back), ``trace.png``, ``pair.png``,
   ``marginals.png``;
 - ``report.md``, which shows all of it with the plots.
 
@@ -29,12 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from .cache import atomic_write_bytes
+from . import __version__
+from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
 from .measure.files import load_data, scene_for
 from .plan import Plan
 from .posterior import laplace, sample_posterior
+from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
 from .reports.run import run_report
 from .scene import Scene
@@ -83,6 +87,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         checkpoint.unlink(missing_ok=True)
     priors = plan.priors
     box = priors.box()
+    given_scene = scene  # before a data file's points enter it
     d = v["data"]
     measured = None
     if d["source"] == "file":  # read and check the file before any numerics
@@ -198,7 +203,19 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     except ValueError as exc:  # a mode on the prior's bound, or a flat direction
         lap = {"message": str(exc)}
     say(lap["message"])
-    post.to_netcdf(out / "posterior.nc")
+    t = time.perf_counter()
+    o = v["output"]
+    tree = inference_tree(post, rom, data, noise=v["noise"]["treatment"], unit=scene.unit,
+                          unit_name=scene.values["scene"]["length_unit"],
+                          draws=o["draws"], prior_draws=o["prior_draws"],
+                          seed=s["seed"], attrs={
+                              "scene": scene.name, "scene_digest": scene.digest(),
+                              "plan": plan.name, "bayesart_version": __version__,
+                              "reduced_operator": f"basis {rom.size}, {rom.n_terms} affine "
+                                                  f"terms, {rep.get('cache_file')}"})
+    with atomic_path(out / "posterior.nc", suffix=".nc") as tmp:
+        tree.to_netcdf(tmp, engine="h5netcdf")
+    timing["posterior_file_s"] = time.perf_counter() - t
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
     plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
                       center=np.array([at[p] for p in plan.parameters]))
@@ -207,7 +224,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1], "eti": eti[p][0] <= truth[p] <= eti[p][1]}
         for p in plan.parameters}
     summary = {
-        "scene": scene.name, "plan": plan.as_dict(), "truth": truth,
+        "scene": scene.name, "scene_values": given_scene.to_toml_dict(),
+        "plan": plan.as_dict(), "truth": truth,
         "parameters": list(plan.parameters),
         "noise": data.noise, "snr_db": data.snr_db, "n_entries": data.n_entries,
         "data": {"source": d["source"], "file": d["file"], "counts": data.counts,

@@ -1,6 +1,7 @@
 """Inference plans and ``bayesart run``."""
 
 import json
+import math
 import os
 import stat
 from pathlib import Path
@@ -98,6 +99,7 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     for f in s["files"]:
         assert (tmp_path / f).stat().st_size > 0, f
     assert "![pair](pair.png)" in (tmp_path / "report.md").read_text()
+    _check_the_arviz_file_and_reload(tmp_path, s)
     # resume: the checkpoint of the finished run is complete, so the run ends at once
     capsys.readouterr()
     assert main(["-q", *args, "--resume"]) == 0  # quiet: the result lines, no progress
@@ -106,6 +108,52 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["sampler"]["start"] == "checkpoint"
     assert again["posterior_mean"] == s["posterior_mean"]
+
+
+def _check_the_arviz_file_and_reload(out: Path, s: dict) -> None:
+    """ArviZ's own LOO, summary and predictive plot run on posterior.nc; load_run reads it."""
+    import arviz as az
+    import arviz_plots as azp
+
+    import bayesart
+
+    dt = az.from_netcdf(out / "posterior.nc")
+    assert {"posterior", "sample_stats", "observed_data", "log_likelihood",
+            "posterior_predictive", "prior", "constant_data"} <= set(dt.children)
+    assert dt["posterior"]["G_s"].attrs["units"] == "Pa"
+    assert dt["posterior"]["alpha"].attrs["units"] == "1/mm^2"
+    assert dt["observed_data"]["velocity"].attrs["units"] == "m/s"
+    summary = az.summary(dt, var_names=["G_s", "alpha"], round_to="none")
+    # the file's draws, thinned from the chain: their mean is the chain's within their MC error
+    n_draws = dt["posterior"].sizes["chain"] * dt["posterior"].sizes["draw"]
+    for p in ("G_s", "alpha"):
+        error = abs(summary.loc[p, "mean"] - s["posterior_mean"][p])
+        assert error < 4 * s["posterior_sd"][p] / math.sqrt(n_draws), p
+    n = dt["observed_data"]["displacement"].size
+    loo = az.loo(dt, var_name="displacement")
+    assert loo.n_data_points == n and loo.n_samples == dt["posterior"].sizes["draw"] * 16
+    assert math.isfinite(loo.elpd) and np.mean(loo.pareto_k.values < 0.7) > 0.95
+    # the observed displacement predicted: its posterior-predictive distribution holds it
+    pp = dt["posterior_predictive"]["displacement"].values.reshape(-1, n)
+    inside = np.mean((np.quantile(pp, 0.025, axis=0) <= dt["observed_data"]["displacement"].values)
+                     & (dt["observed_data"]["displacement"].values <= np.quantile(pp, 0.975,
+                                                                                   axis=0)))
+    assert 0.9 < inside <= 1.0, inside
+    pc = azp.plot_ppc_dist(dt, var_names=["displacement"], backend="matplotlib")
+    pc.savefig(out / "ppc_check.png")
+    (out / "ppc_check.png").unlink()
+    run = bayesart.load_run(out)
+    assert run.summary == s
+    # the file's draws are the chain's, thinned; load_run's posterior is the whole chain
+    draws = dt["posterior"]["draw"].values
+    np.testing.assert_array_equal(run.posterior.chain[draws, :, 0],
+                                  dt["posterior"]["G_s"].values.T)
+    assert run.posterior.mean == pytest.approx(s["posterior_mean"], rel=1e-12)
+    assert run.posterior.interval(0.95, "hdi")["G_s"] == pytest.approx(
+        tuple(s["credible_intervals"]["G_s"]["hdi95"]), rel=1e-12)
+    np.testing.assert_array_equal(run.data.measurements.displacement,
+                                  bayesart.Dataset.load(out / "data.npz").measurements.displacement)
+    assert run.scene.name == s["scene"]
 
 
 def _outputs_are_whole(out: Path) -> None:

@@ -147,6 +147,11 @@ class Scene:
         """A new scene with dotted-key overrides applied and validated (None: the default)."""
         return _build(_nested(self.values), overrides, self.source)
 
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], source: str | None = None) -> Scene:
+        """A scene from nested values (as :meth:`to_toml_dict` gives), validated like a file."""
+        return _build(dict(values), None, source)
+
     def to_toml_dict(self) -> dict[str, Any]:
         """The validated values as a nested mapping (absent keys dropped)."""
         return _nested(self.values)

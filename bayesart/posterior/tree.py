@@ -1,0 +1,231 @@
+r"""The run's ArviZ DataTree: every group ArviZ's diagnostics, LOO and predictive checks read.
+
+ArviZ takes the draws of ``posterior`` and ``log_likelihood`` to be the same ones (its LOO
+divides the posterior's effective sample size by the log-likelihood's draws), and a
+pointwise log-likelihood of every draw would be large (15 000 scalars on the default
+scene). So every group holds one thinned set of draws: ``draws`` of them (every walker,
+evenly spaced steps, hundreds of autocorrelation times apart and so nearly independent).
+The full chain stays in ``chain.h5`` (:func:`bayesart.load_run` reads it), and the run's
+summary is computed from it. Groups:
+
+- ``posterior``: the draws, in the parameters' units; ``sample_stats``: ``lp`` and
+  ``acceptance`` (the fraction of steps the walker moved in the interval since the
+  previous kept draw);
+
+- ``observed_data``: the measured scalars of each modality (dims ``displacement_obs``,
+  ``velocity_obs``), with where and when each was measured as coordinates: ``x``, ``y``,
+  ``z`` (scene units; a sample volume's centre), ``time`` (s), ``reference_time`` (s, or
+  nan: the frame a displacement is measured from) and ``dir_x``, ``dir_y``, ``dir_z`` (the
+  measured direction: a component's axis or a Doppler beam). They are read off the
+  observation's rows, so synthetic and file data are described the same way;
+- ``log_likelihood``: log N(y_k | (S a(theta))_k, sigma_k^2) of every scalar (float32),
+  with sigma_k^2 = sigma_ref^2 / w_k: the dataset's variances (``noise = "known"``), the
+  sampled ones (``"sample"``), or for ``"marginal"`` the conditional maximum-likelihood
+  variance S_m(theta) / n_m at each draw (the variance itself was integrated out);
+- ``posterior_predictive``: y_rep = S a(theta) + sigma_k z (float32);
+- ``prior``: draws of the free parameters from their priors (an improper prior on the
+  sampled log-variances has no draws);
+- ``constant_data``: the points (scene units), the times, each row's sd and the
+  reference variance of each modality;
+
+and ``units`` attributes on every variable, and the run's identity (scene, plan, package
+version, reduced operator) on the root.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+import xarray as xr
+
+from ..measure.dataset import Dataset
+from ..measure.observation import Observation
+from ..operators.protocol import ForwardOperator
+from .results import Posterior
+
+__all__ = ["MODALITY_UNITS", "inference_tree", "row_coordinates", "thinned_steps"]
+
+MODALITIES = ("displacement", "velocity")
+MODALITY_UNITS = {"displacement": "m", "velocity": "m/s"}
+LOG_VARIANCE_UNITS = {"log_sigma2_u": "log(m^2)", "log_sigma2_v": "log(m^2/s^2)"}
+
+
+def row_coordinates(obs: Observation, modality: str, unit: float) -> dict[str, np.ndarray]:
+    """Where, when and in which direction each row of ``modality`` measures.
+
+    Parameters
+    ----------
+    obs : Observation
+    modality : {"displacement", "velocity"}
+    unit : float
+        The scene's length unit in m (the points are returned in it).
+
+    Returns
+    -------
+    dict
+        ``x, y, z`` (the |S|-weighted mean of the row's points), ``time`` (of its positive
+        entries), ``reference_time`` (of its negative entries, or nan) and ``dir_x, dir_y,
+        dir_z`` (the unit direction of its positive entries), each of shape (K,).
+    """
+    rows = obs.rows(modality)
+    S = rows.matrix.tocsr()
+    K, p = S.shape[0], len(obs.times)
+    points = np.asarray(getattr(obs, f"{modality}_points"))
+    row = np.repeat(np.arange(K), np.diff(S.indptr))
+    col, v = S.indices, S.data
+    point, comp, t = col // (3 * p), (col // p) % 3, obs.times[col % p]
+    a, pos, neg = np.abs(v), np.maximum(v, 0.0), np.maximum(-v, 0.0)
+
+    def mean(weight, value):
+        total = np.bincount(row, weight, minlength=K)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.bincount(row, weight * value, minlength=K) / total
+
+    out = {c: mean(a, points[point, i]) / unit for i, c in enumerate("xyz")}
+    out["time"] = mean(pos, t)
+    out["reference_time"] = mean(neg, t)
+    d = np.stack([np.bincount(row, pos * (comp == i), minlength=K) for i in range(3)], axis=1)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), np.finfo(float).tiny)
+    out.update({f"dir_{c}": d[:, i] for i, c in enumerate("xyz")})
+    return out
+
+
+def thinned_steps(steps: int, walkers: int, draws: int) -> np.ndarray:
+    """Evenly spaced steps so that every walker gives about ``draws / walkers`` draws."""
+    per = max(1, min(steps, math.ceil(draws / walkers)))
+    return np.unique(np.linspace(0, steps - 1, per).round().astype(int))
+
+
+def _variances(post: Posterior, sel: np.ndarray, noise: str, data: Dataset,
+               residual2: Mapping[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+    """sigma_ref^2 of each modality at each thinned draw, shape (walkers, draws)."""
+    out = {}
+    for m in MODALITIES:
+        if not data.n_entries[m]:
+            continue
+        if noise == "known":
+            out[m] = np.full(residual2[m].shape[:2], float(data.noise[m]))
+        elif noise == "sample":
+            name = "log_sigma2_u" if m == "displacement" else "log_sigma2_v"
+            out[m] = np.exp(post.chain[sel][:, :, post.names.index(name)].T)
+        else:  # "marginal": the conditional maximum-likelihood variance
+            w = data.observed.rows(m).weights
+            out[m] = np.sum(w * residual2[m], axis=-1) / data.n_entries[m]
+    return out
+
+
+def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
+                   noise: str = "known", unit: float = 1e-3, unit_name: str = "mm",
+                   draws: int = 256, prior_draws: int = 1000, seed: int = 0,
+                   attrs: Mapping[str, object] | None = None) -> xr.DataTree:
+    """The complete DataTree of a posterior run (see the module notes).
+
+    Parameters
+    ----------
+    post : Posterior
+    operator : ForwardOperator
+        The operator the posterior was sampled with.
+    data : Dataset
+    noise : {"known", "marginal", "sample"}
+        The noise treatment the posterior was sampled with.
+    unit, unit_name : float, str
+        The scene's length unit (m) and its name: the points' unit and alpha's.
+    draws : int
+        About how many draws (over all walkers) every group holds; 0 keeps the whole
+        chain in ``posterior`` and leaves out ``log_likelihood`` and
+        ``posterior_predictive``.
+    prior_draws : int
+        Draws of the prior (0: no ``prior`` group).
+    seed : int
+        Seeds the predictive noise and the prior draws.
+    attrs : mapping, optional
+        Attributes of the root (the run's identity).
+    """
+    rng = np.random.default_rng(seed)
+    obs = data.observed
+    k = len(post.parameters)
+    steps, walkers, _ = post.chain.shape
+    sel = thinned_steps(steps, walkers, draws) if draws else np.arange(0)
+    thetas = post.chain[sel][:, :, :k]  # (draws, walkers, k)
+    pred = {m: np.empty((walkers, len(sel), obs.n_entries[m])) for m in MODALITIES}
+    for d in range(len(sel)):
+        for w in range(walkers):
+            a = obs.predicted(operator.predict(thetas[d, w]))
+            for m, v in zip(MODALITIES, a, strict=True):
+                pred[m][w, d] = v
+    r2 = {m: (obs.rows(m).value - pred[m]) ** 2 for m in MODALITIES}
+    s2 = _variances(post, sel, noise, data, r2, k)
+    units = {p: ("Pa" if p == "G_s" else f"1/{unit_name}^2") for p in post.parameters}
+    units.update(LOG_VARIANCE_UNITS)
+
+    def dataset(values: dict[str, np.ndarray], dims: dict[str, tuple[str, ...]],
+                var_units: dict[str, str], coords: dict | None = None) -> xr.Dataset:
+        return xr.Dataset({n: xr.DataArray(v, dims=dims[n], attrs={"units": var_units[n]})
+                           for n, v in values.items()}, coords=coords)
+
+    chain_draw = ("chain", "draw")
+    keep = sel if len(sel) else np.arange(steps)
+    coords = {"chain": np.arange(walkers), "draw": keep}
+    posterior = dataset({n: post.chain[keep, :, i].T for i, n in enumerate(post.names)},
+                        dict.fromkeys(post.names, chain_draw), units, coords)
+    moved = np.ones((steps, walkers))
+    moved[1:] = np.any(post.chain[1:] != post.chain[:-1], axis=-1)
+    since = np.concatenate([[0], keep[:-1] + 1])  # the steps since the previous kept draw
+    rate = np.add.reduceat(moved, since, axis=0) / np.maximum(keep - since + 1, 1)[:, None]
+    stats = xr.Dataset({"lp": xr.DataArray(post.log_prob[keep].T, dims=chain_draw,
+                                           attrs={"units": "log density"}),
+                        "acceptance": xr.DataArray(rate.T, dims=chain_draw, attrs={
+                            "units": "", "meaning": "fraction of the steps since the previous "
+                                                    "kept draw in which the walker moved"})},
+                       coords=coords)
+    active = [m for m in MODALITIES if obs.n_entries[m]]
+    obs_dims = {m: (f"{m}_obs",) for m in active}
+    obs_coords = {}
+    for m in active:
+        for c, v in row_coordinates(obs, m, unit).items():
+            obs_coords[f"{m}_{c}"] = ((f"{m}_obs",), v, {
+                "units": unit_name if c in "xyz" else "s" if "time" in c else ""})
+    observed = dataset({m: obs.rows(m).value for m in active}, obs_dims, MODALITY_UNITS,
+                       obs_coords)
+    thin = coords
+    loglik, predictive = {}, {}
+    for m in active:
+        w = obs.rows(m).weights
+        var = s2[m][:, :, None] / w  # sigma_k^2, (walkers, draws, K)
+        # float32 keeps the file small (1e-7 relative: ample for LOO and predictive checks)
+        loglik[m] = (-0.5 * (r2[m] / var + np.log(2 * math.pi * var))).astype(np.float32)
+        predictive[m] = (pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
+                         ).astype(np.float32)
+    pred_dims = {m: (*chain_draw, f"{m}_obs") for m in active}
+    log_likelihood = dataset(loglik, pred_dims, dict.fromkeys(active, "log density"), thin)
+    posterior_predictive = dataset(predictive, pred_dims, MODALITY_UNITS, thin)
+    groups = {"posterior": posterior, "sample_stats": stats, "observed_data": observed}
+    if len(sel):
+        groups.update(log_likelihood=log_likelihood, posterior_predictive=posterior_predictive)
+    if post.priors is not None and prior_draws:
+        x = post.priors.ordered(post.parameters).sample(rng, prior_draws)
+        groups["prior"] = dataset({p: x[None, :, i] for i, p in enumerate(post.parameters)},
+                                  dict.fromkeys(post.parameters, chain_draw), units,
+                                  {"chain": [0], "draw": np.arange(prior_draws)})
+    const = {"times": (("time",), np.asarray(obs.times), "s")}
+    for m in MODALITIES:
+        const[f"{m}_points"] = ((f"{m}_point", "xyz"),
+                                np.asarray(getattr(obs, f"{m}_points")) / unit, unit_name)
+    for m in active:
+        ref = float(data.noise[m])
+        if math.isfinite(ref):  # the dataset's sds (unknown noise: none)
+            const[f"{m}_sigma"] = ((f"{m}_obs",), np.sqrt(ref / obs.rows(m).weights),
+                                   MODALITY_UNITS[m])
+            const[f"{m}_reference_variance"] = ((), ref, f"({MODALITY_UNITS[m]})^2")
+    groups["constant_data"] = xr.Dataset(
+        {n: xr.DataArray(v, dims=d, attrs={"units": u}) for n, (d, v, u) in const.items()},
+        coords={"xyz": ["x", "y", "z"]})
+    tree = xr.DataTree.from_dict(groups)
+    tree.attrs.update({"draws": int(walkers * len(keep)),
+                       "draws_note": f"{len(keep)} evenly spaced steps of each of the "
+                                     f"{walkers} walkers; the full chain is in chain.h5",
+                       "noise": noise,
+                       **(attrs or {})})
+    return tree
