@@ -74,6 +74,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                            "and neither"),
         "prior_draws": Field("int", 1000, low=0, high=10**6,
                              doc="draws of the prior in posterior.nc"),
+        "stiff_threshold": Field("float", 1.1, low=1.0, low_open=True,
+                                 doc="stiffness.vtu's P_stiff is the posterior probability "
+                                     "that G(x) > stiff_threshold G_0"),
     },
     "study": {  # kind = "study" only: Monte-Carlo trials over a sweep
         "sweep": Field("str", None, choices=SWEEPS,

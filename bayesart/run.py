@@ -35,11 +35,13 @@ from . import __version__
 from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
+from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
 from .measure.files import load_data, scene_for
 from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
+from .reports.posterior_plots import run_figures
 from .reports.run import run_report
 from .scene import Scene
 from .stability import run_stability
@@ -216,9 +218,19 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     with atomic_path(out / "posterior.nc", suffix=".nc") as tmp:
         tree.to_netcdf(tmp, engine="h5netcdf")
     timing["posterior_file_s"] = time.perf_counter() - t
+    # --- where the wall is stiff, and how well the model fits -------------------------------
+    t = time.perf_counter()
+    write_stiffness_vtu(out / "stiffness.vtu", given_scene, post,
+                        threshold=o["stiff_threshold"])
+    mean = [post.mean[p] for p in plan.parameters]
+    write_residuals_vtp(out / "points.vtp", data.observed,
+                        data.observed.predicted(rom.predict(mean)), bound_noise, scene.unit)
+    figures = run_figures(out, given_scene, post, tree, threshold=o["stiff_threshold"])
+    timing["fields_and_figures_s"] = time.perf_counter() - t
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
     plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
-                      center=np.array([at[p] for p in plan.parameters]))
+                      center=np.array([at[p] for p in plan.parameters]),
+                      unit_name=scene.values["scene"]["length_unit"]) + figures
     timing["total_s"] = time.perf_counter() - start
     inside = None if truth is None else {
         p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1], "eti": eti[p][0] <= truth[p] <= eti[p][1]}
@@ -246,7 +258,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                              "cache_file": rep.get("cache_file"),
                              "outputs_file": rep.get("outputs_file")},
         "timing": timing,
-        "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc"]
+        "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc",
+                         "stiffness.vtu", "points.vtp"]
                         + [p.name for p in plots]),
     }
     write_json(out / "summary.json", summary)

@@ -63,8 +63,8 @@ def test_truncated_scene_file_loads_or_is_refused(models_dir, tmp_path_factory, 
 
 
 @settings(max_examples=200, deadline=None)
-@given(section=st.sampled_from(sorted(SCHEMA)), key=st.text(min_size=1, max_size=12).filter(
-    lambda k: k.isidentifier()))
+@given(section=st.sampled_from(sorted(SCHEMA)),  # identifiers drawn directly: no filtering
+       key=st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,11}", fullmatch=True))
 def test_unknown_keys_are_refused_by_name(models_dir, section, key):
     if key in SCHEMA[section] or f"{section}.{key}" in SCHEMA:
         return

@@ -100,6 +100,7 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "![pair](pair.png)" in (tmp_path / "report.md").read_text()
     _check_the_arviz_file_and_reload(tmp_path, s)
+    _check_the_fields_and_figures(tmp_path, s)
     # resume: the checkpoint of the finished run is complete, so the run ends at once
     capsys.readouterr()
     assert main(["-q", *args, "--resume"]) == 0  # quiet: the result lines, no progress
@@ -154,6 +155,43 @@ def _check_the_arviz_file_and_reload(out: Path, s: dict) -> None:
     np.testing.assert_array_equal(run.data.measurements.displacement,
                                   bayesart.Dataset.load(out / "data.npz").measurements.displacement)
     assert run.scene.name == s["scene"]
+
+
+def _check_the_fields_and_figures(out: Path, s: dict) -> None:
+    """stiffness.vtu's five arrays, points.vtp's residuals, units on the pictures' axes."""
+    import meshio
+
+    import bayesart
+    from bayesart.io.stiffness import STIFFNESS_ARRAYS, read_vtp
+    from bayesart.reports.posterior_plots import predictive_figure, stiffness_profile_figure
+
+    mesh = meshio.read(out / "stiffness.vtu")
+    assert set(STIFFNESS_ARRAYS) <= set(mesh.point_data)
+    G, P = mesh.point_data["G_mean"], mesh.point_data["P_stiff"]
+    wall = np.unique(mesh.cells_dict["tetra"][mesh.cell_data_dict["layer"]["tetra"] == 0])
+    r = np.linalg.norm(mesh.points - np.array([1.5, 0.0, 6.5]), axis=1)  # mm, the centre
+    far = wall[r[wall] > 6.0]  # exp(-alpha r^2) < 1e-15 for the posterior's alpha
+    np.testing.assert_allclose(G[far], 6e6, rtol=1e-12)
+    assert np.all(P[far] == 0)
+    near = wall[np.argmin(r[wall])]  # the spot: G_s ~ 8 MPa > 1.1 G_0 = 6.6 MPa in every draw
+    assert P[near] == 1.0 and G[near] > 6.6e6
+    lo, hi, sd = (mesh.point_data[k] for k in ("G_q025", "G_q975", "G_sd"))
+    assert np.all(lo <= hi) and np.all(sd >= 0) and np.all((P >= 0) & (P <= 1))
+    points, arrays = read_vtp(out / "points.vtp")
+    n = sum(s["n_entries"].values())
+    assert points.shape == (n, 3) and arrays["direction"].shape == (n, 3)
+    z = arrays["standardized_residual"]  # data of the same operator: N(0, 1) at the mean
+    assert abs(z.mean()) < 0.15 and 0.85 < z.std() < 1.15
+    run = bayesart.load_run(out)
+    labels = [a.get_xlabel() + a.get_ylabel() for a in predictive_figure(run.tree).axes]
+    assert any("[µm]" in t for t in labels) and any("[cm/s]" in t for t in labels)
+    fig = stiffness_profile_figure(run.scene, run.posterior)
+    assert fig.axes[0].get_ylabel() == "shear modulus G [MPa]"
+    figs = run.posterior.figures()
+    assert figs["pair"].axes[0].get_xlabel() == "G_s [MPa]"
+    assert figs["pair"].axes[0].get_ylabel() == "α [mm⁻²]"
+    for name in ("predictive", "stiffness", "prior_posterior", "rank"):
+        assert f"{name}.png" in s["files"] and (out / f"{name}.png").stat().st_size > 5000
 
 
 def _outputs_are_whole(out: Path) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..reports.figures import figure, save_png
 
-__all__ = ["ESS_MIN", "RHAT_MAX", "Posterior"]
+__all__ = ["ESS_MIN", "RHAT_MAX", "Posterior", "axis_unit"]
 
 RHAT_MAX = 1.01
 ESS_MIN = 400
@@ -131,27 +131,38 @@ class Posterior:
 
     # --- plots ---------------------------------------------------------------------
     def plot(self, out: str | Path, marks: dict[str, dict[str, float]] | None = None,
-             crlb: np.ndarray | None = None, center: np.ndarray | None = None) -> list[Path]:
-        """Trace, pair and marginal plots as PNG in ``out``.
+             crlb: np.ndarray | None = None, center: np.ndarray | None = None,
+             unit_name: str = "mm") -> list[Path]:
+        """Trace, pair and marginal plots as PNG in ``out``, in the units of :func:`axis_unit`.
 
         ``marks`` maps a label (e.g. "LS", "MLE") to parameter values drawn on the
         marginals and the pair plot, with the posterior mean and the truth;
-        ``crlb`` (k x k, about ``center``) adds the Cramér-Rao 95 % ellipse.
+        ``crlb`` (k x k, about ``center``) adds the Cramér-Rao 95 % ellipse;
+        ``unit_name`` is the scene's length unit (alpha's is its inverse square).
         """
-        import matplotlib
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        paths = []
+        return [_save(fig, out / f"{name}.png") for name, fig in
+                self.figures(marks, crlb, center, unit_name).items()]
+
+    def figures(self, marks: dict[str, dict[str, float]] | None = None,
+                crlb: np.ndarray | None = None, center: np.ndarray | None = None,
+                unit_name: str = "mm") -> dict:
+        """The figures :meth:`plot` writes (``trace``, ``marginals``, ``pair``), unsaved."""
+        import matplotlib
+
         k = len(self.names)
+        scale = {n: axis_unit(n, unit_name)[0] for n in self.names}
+        label = {n: axis_unit(n, unit_name)[1] for n in self.names}
+        figs = {}
         fig, axes = figure(k, 1, figsize=(7, 1.8 * k), squeeze=False, sharex=True)
         for i, n in enumerate(self.names):
             ax = axes[i, 0]
-            ax.plot(self.chain[:, :, i], lw=0.3, alpha=0.4)
-            ax.set_ylabel(n)
+            ax.plot(self.chain[:, :, i] * scale[n], lw=0.3, alpha=0.4)
+            ax.set_ylabel(label[n])
         axes[-1, 0].set_xlabel("step after burn-in")
         fig.tight_layout()
-        paths.append(_save(fig, out / "trace.png"))
+        figs["trace"] = fig
         all_marks = dict(marks or {})
         all_marks["posterior mean"] = self.mean
         if self.truth:
@@ -161,37 +172,52 @@ class Posterior:
         fig, axes = figure(1, k, figsize=(3.4 * k, 3), squeeze=False)
         for i, n in enumerate(self.names):
             ax = axes[0, i]
-            ax.hist(self.draws[:, i], bins=60, density=True, color="0.75")
-            for label, vals in all_marks.items():
+            ax.hist(self.draws[:, i] * scale[n], bins=60, density=True, color="0.75")
+            for name, vals in all_marks.items():
                 if n in vals:
-                    ax.axvline(vals[n], color=colors[label], label=label, lw=1.3)
-            ax.set_xlabel(n)
+                    ax.axvline(vals[n] * scale[n], color=colors[name], label=name, lw=1.3)
+            ax.set_xlabel(label[n])
+            ax.set_ylabel("posterior density")
         axes[0, 0].legend(fontsize=7)
         fig.tight_layout()
-        paths.append(_save(fig, out / "marginals.png"))
+        figs["marginals"] = fig
         if len(self.parameters) >= 2:
-            i, j = self._index(self.parameters[0]), self._index(self.parameters[1])
+            a, b = self.parameters[0], self.parameters[1]
+            i, j = self._index(a), self._index(b)
             fig, ax = figure(figsize=(4.6, 4.2))
             d = self.draws
-            ax.plot(d[:, i], d[:, j], ",", color="0.5", alpha=0.3)
-            for label, vals in all_marks.items():
-                if self.parameters[0] in vals and self.parameters[1] in vals:
-                    ax.plot(vals[self.parameters[0]], vals[self.parameters[1]], "o",
-                            color=colors[label], label=label)
+            ax.plot(d[:, i] * scale[a], d[:, j] * scale[b], ",", color="0.5", alpha=0.3)
+            for name, vals in all_marks.items():
+                if a in vals and b in vals:
+                    ax.plot(vals[a] * scale[a], vals[b] * scale[b], "o", color=colors[name],
+                            label=name)
             if crlb is not None and center is not None:
                 ev, vec = np.linalg.eigh(np.asarray(crlb)[:2, :2])
                 t = np.linspace(0, 2 * math.pi, 200)
                 r = math.sqrt(5.991)  # 95 % of a chi-square with 2 degrees of freedom
                 e = (vec @ (np.sqrt(np.maximum(ev, 0))[:, None] * np.array([np.cos(t),
                                                                             np.sin(t)]))) * r
-                ax.plot(center[0] + e[0], center[1] + e[1], "k--", lw=1,
-                        label="Cramér-Rao 95 %")
-            ax.set_xlabel(self.parameters[0])
-            ax.set_ylabel(self.parameters[1])
+                ax.plot((center[0] + e[0]) * scale[a], (center[1] + e[1]) * scale[b], "k--",
+                        lw=1, label="Cramér-Rao 95 %")
+            ax.set_xlabel(label[a])
+            ax.set_ylabel(label[b])
             ax.legend(fontsize=7)
             fig.tight_layout()
-            paths.append(_save(fig, out / "pair.png"))
-        return paths
+            figs["pair"] = fig
+        return figs
+
+
+def axis_unit(name: str, unit_name: str = "mm") -> tuple[float, str]:
+    """Scale and axis label of a sampled coordinate: G_s in MPa, alpha per length unit^2."""
+    if name.startswith("G_"):
+        return 1e-6, f"{name} [MPa]"
+    if name == "alpha":
+        return 1.0, f"α [{unit_name}⁻²]"
+    if name == "log_sigma2_u":
+        return 1.0, "log σ²_u [log m²]"
+    if name == "log_sigma2_v":
+        return 1.0, "log σ²_v [log m²/s²]"
+    return 1.0, name
 
 
 def _node(result):

@@ -62,6 +62,15 @@ def run_report(s: dict) -> str:
               f"Sampler: {s['sampler']['message']}; acceptance "
               f"{s['sampler']['acceptance']:.2f}.", "",
               "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".",
-              "", "![marginals](marginals.png)", "", "![pair](pair.png)", "",
-              "![trace](trace.png)", ""]
+              ""]
+    files = set(s["files"])
+    for name, what in (("predictive", "The fit: measured against posterior-predicted values, "
+                                      "and standardized residuals along the vessel"),
+                       ("stiffness", "Where the wall is stiff: G along the wall through the "
+                                     "spot's centre (stiffness.vtu has it on the whole mesh "
+                                     "for ParaView; points.vtp the residuals)"),
+                       ("marginals", None), ("prior_posterior", "Prior against posterior"),
+                       ("pair", None), ("trace", None), ("rank", "Rank histograms")):
+        if f"{name}.png" in files:
+            lines += [f"{what}:" if what else "", "", f"![{name}]({name}.png)", ""]
     return "\n".join(lines)
