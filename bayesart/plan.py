@@ -74,6 +74,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                            "and neither"),
         "prior_draws": Field("int", 1000, low=0, high=10**6,
                              doc="draws of the prior in posterior.nc"),
+        "displacement_series": Field("bool", True,
+                                     doc="write displacement.pvd: the displacement field at "
+                                         "the posterior mean at each time, for ParaView"),
         "stiff_threshold": Field("float", 1.1, low=1.0, low_open=True,
                                  doc="stiffness.vtu's P_stiff is the posterior probability "
                                      "that G(x) > stiff_threshold G_0"),

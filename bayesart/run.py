@@ -35,6 +35,7 @@ from . import __version__
 from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
+from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
 from .measure.files import load_data, scene_for
 from .plan import Plan
@@ -225,6 +226,10 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     mean = [post.mean[p] for p in plan.parameters]
     write_residuals_vtp(out / "points.vtp", data.observed,
                         data.observed.predicted(rom.predict(mean)), bound_noise, scene.unit)
+    series = []
+    if o["displacement_series"]:
+        pvd = write_displacement_series(out, rom, mean)
+        series = [pvd.name] + [f"displacement_{j:03d}.vtu" for j in range(len(rom.times))]
     figures = run_figures(out, given_scene, post, tree, threshold=o["stiff_threshold"])
     timing["fields_and_figures_s"] = time.perf_counter() - t
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
@@ -259,7 +264,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                              "outputs_file": rep.get("outputs_file")},
         "timing": timing,
         "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc",
-                         "stiffness.vtu", "points.vtp"]
+                         "stiffness.vtu", "points.vtp", *series]
                         + [p.name for p in plots]),
     }
     write_json(out / "summary.json", summary)

@@ -315,3 +315,29 @@ def test_a_box_inside_a_cached_box_reuses_that_operator(rom_gs):
 
     assert covering_basis(rom_gs.scene, ("G_s",), {"G_s": (4e6, 1.2e7)}, 1e-6, {}) is None
     assert covering_basis(rom_gs.scene, ("G_s",), {"G_s": (2e6, 1.2e7)}, 1e-4, {}) is None
+
+
+@pytest.mark.slow
+def test_the_displacement_series_is_the_prediction_between_the_points(rom, tmp_path):
+    from xml.etree import ElementTree
+
+    import meshio
+
+    from bayesart.io.fields import displacement_field, write_displacement_series
+    from bayesart.measure.locate import observation_matrix
+    from bayesart.physics.solid import SolidModel
+
+    model = SolidModel.from_scene(rom.scene)
+    C = observation_matrix(model.spaces.u, rom.displacement_points)
+    for theta in ([4.0e6, 0.5], [1.2e7, 6.0]):
+        # the field read at the measurement points is the operator's prediction there
+        u = displacement_field(rom, theta, model)
+        pred = rom.predict(theta).displacement
+        at_points = (C @ u).reshape(pred.shape)
+        assert np.max(np.abs(at_points - pred)) <= 1e-12 * np.max(np.abs(pred))
+    pvd = write_displacement_series(tmp_path, rom, theta, model=model)
+    sets = ElementTree.parse(pvd).getroot().findall("Collection/DataSet")
+    assert [float(d.get("timestep")) for d in sets] == list(rom.times)
+    last = meshio.read(tmp_path / sets[-1].get("file"))
+    np.testing.assert_allclose(last.point_data["displacement"],
+                               model.nodal_displacement(u[:, -1]).T, rtol=0, atol=1e-20)
