@@ -85,7 +85,12 @@ class Posterior:
 
     # --- ArviZ ---------------------------------------------------------------------
     def to_datatree(self):
-        """ArviZ DataTree with the walkers as chains (``posterior`` and ``sample_stats``)."""
+        """ArviZ DataTree with the walkers as chains (``posterior`` and ``sample_stats``).
+
+        Only the draws: :func:`bayesart.posterior.tree.inference_tree` adds the data, the
+        pointwise log-likelihood, the predictive, the prior and the units (``bayesart
+        run`` writes that one).
+        """
         import arviz as az
 
         post = {n: self.chain[:, :, i].T for i, n in enumerate(self.names)}  # (chain, draw)
