@@ -327,15 +327,16 @@ def test_the_displacement_series_is_the_prediction_between_the_points(rom, tmp_p
     from bayesart.measure.locate import observation_matrix
     from bayesart.physics.solid import SolidModel
 
-    model = SolidModel.from_scene(rom.scene)
+    model = SolidModel.from_scene(rom.scene)  # the free dofs, independently of io.fields
     C = observation_matrix(model.spaces.u, rom.displacement_points)
     for theta in ([4.0e6, 0.5], [1.2e7, 6.0]):
         # the field read at the measurement points is the operator's prediction there
-        u = displacement_field(rom, theta, model)
+        u = displacement_field(rom, theta, model.spaces)
+        assert np.all(u[np.setdiff1d(np.arange(len(u)), model.free)] == 0)
         pred = rom.predict(theta).displacement
         at_points = (C @ u).reshape(pred.shape)
         assert np.max(np.abs(at_points - pred)) <= 1e-12 * np.max(np.abs(pred))
-    pvd = write_displacement_series(tmp_path, rom, theta, model=model)
+    pvd = write_displacement_series(tmp_path, rom, theta)
     sets = ElementTree.parse(pvd).getroot().findall("Collection/DataSet")
     assert [float(d.get("timestep")) for d in sets] == list(rom.times)
     last = meshio.read(tmp_path / sets[-1].get("file"))

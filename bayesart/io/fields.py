@@ -2,8 +2,10 @@
 
 The reduced operator predicts the displacement u(t) = V Z(theta) d(t) on the solid's free
 dofs (V the basis, Z the reduced states, d the waveform's coefficients), so the whole
-field costs one reduced solve. :func:`write_displacement_series` writes one P2 ``.vtu``
-per time instant and a ``.pvd`` collection that ParaView opens as a time series.
+field costs one reduced solve and the solid's function spaces (no assembly).
+:func:`write_displacement_series` writes one P2 ``.vtu`` per time instant (the
+displacement, m, at the nodes; the shear modulus, Pa, and the layer per element) and a
+``.pvd`` collection that ParaView opens as a time series.
 """
 
 from __future__ import annotations
@@ -14,35 +16,54 @@ from xml.etree import ElementTree
 import numpy as np
 
 from ..cache import atomic_write_bytes
-from ..physics.solid import SolidModel
-from .vtu import write_solid_vtu
+from ..mesh import generate_mesh, region_mesh, solid_volumes
+from ..physics.solid import fixed_dofs
+from ..physics.spaces import SolidSpaces
+from .vtu import write_p2_vtu
 
-__all__ = ["displacement_field", "write_displacement_series"]
+__all__ = ["displacement_field", "solid_spaces", "write_displacement_series"]
 
 
-def displacement_field(rom, theta, model: SolidModel) -> np.ndarray:
+def solid_spaces(scene) -> SolidSpaces:
+    """The solid's function spaces of ``scene`` (its cached mesh; nothing assembled)."""
+    raw = generate_mesh(scene)
+    return SolidSpaces.build(region_mesh(raw, solid_volumes(scene, raw)))
+
+
+def displacement_field(rom, theta, spaces: SolidSpaces) -> np.ndarray:
     """Displacement dofs (m) at each of the operator's times, shape (n_displacement, p)."""
-    Z = rom.states(theta)
-    u = np.zeros((model.spaces.n_displacement, len(rom.times)))
-    u[model.free] = rom.basis.V @ (Z @ rom.basis.disp_coef)
+    nu = spaces.n_displacement
+    free = np.setdiff1d(np.arange(nu), fixed_dofs(rom.scene, spaces))
+    if len(free) != rom.basis.V.shape[0]:
+        raise ValueError(f"the operator's basis has {rom.basis.V.shape[0]} free dofs, but the "
+                         f"scene's solid has {len(free)}: they are of different scenes")
+    u = np.zeros((nu, len(rom.times)))
+    u[free] = rom.basis.V @ (rom.states(theta) @ rom.basis.disp_coef)
     return u
 
 
 def write_displacement_series(folder: str | Path, rom, theta, name: str = "displacement",
-                              model: SolidModel | None = None) -> Path:
+                              spaces: SolidSpaces | None = None) -> Path:
     """Write ``name_000.vtu``, ... (one per time) and ``name.pvd`` in ``folder``; the .pvd."""
     folder = Path(folder)
-    model = model or SolidModel.from_scene(rom.scene)
-    u = displacement_field(rom, theta, model)
+    spaces = spaces or solid_spaces(rom.scene)
+    u = displacement_field(rom, theta, spaces)
     values = dict(zip(rom.parameters, np.atleast_1d(theta).tolist(), strict=True))
-    if "alpha" in values:  # theta's alpha is per length_unit^2, the model's per m^2
+    if "alpha" in values:  # theta's alpha is per length_unit^2, the field's per m^2
         values["alpha"] /= rom.scene.unit**2
-    G = model.shear_modulus(**values)
+    G = rom.scene.shear_modulus(spaces.quadrature_points, values.get("G_s"),
+                                values.get("alpha")).mean(axis=1)
+    layer = spaces.element_layer()
+    if "muscle" in spaces.region.volumes:
+        G[layer == spaces.region.volumes.index("muscle")] = \
+            rom.scene.values["muscle"]["shear_modulus"]
+    cells = {"layer": layer.astype(np.int32), "shear_modulus": G}
     root = ElementTree.Element("VTKFile", type="Collection", version="0.1")
     coll = ElementTree.SubElement(root, "Collection")
     for j, t in enumerate(rom.times):
         file = f"{name}_{j:03d}.vtu"
-        write_solid_vtu(folder / file, model, u[:, j], G)
+        write_p2_vtu(folder / file, spaces.scalar.doflocs, spaces.scalar.element_dofs,
+                     {"displacement": u[:, j].reshape(-1, 3)}, cells)
         ElementTree.SubElement(coll, "DataSet", timestep=repr(float(t)), group="", part="0",
                                file=file)
     path = folder / f"{name}.pvd"

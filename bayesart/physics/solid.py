@@ -30,7 +30,7 @@ from .assembly import ElasticityPattern, csr_positions, refill_numba, refill_num
 from .checks import Resolution, check_small_strain, resolution
 from .spaces import SolidSpaces, dof_components
 
-__all__ = ["SolidModel", "SolidResult", "solve_solid"]
+__all__ = ["SolidModel", "SolidResult", "fixed_dofs", "solve_solid"]
 
 END_FACES = ("wall_inlet", "wall_outlet", "muscle_inlet", "muscle_outlet")
 
@@ -145,17 +145,7 @@ class SolidModel:
 
     # --- set-up helpers -----------------------------------------------------------
     def _dirichlet_dofs(self, comp: np.ndarray) -> np.ndarray:
-        ld = self.scene.values["load"]
-        mesh = self.spaces.region.mesh
-        u = self.spaces.u
-        fixed = []
-        ends = [n for n in END_FACES if n in mesh.boundaries]
-        for name in ends:
-            dofs = u.get_dofs(mesh.boundaries[name]).flatten()
-            fixed.append(dofs if ld["ends"] == "clamped" else dofs[comp[dofs] == 2])
-        if ld["outer"] == "fixed":
-            fixed.append(u.get_dofs(mesh.boundaries["outer"]).flatten())
-        return np.unique(np.concatenate(fixed)) if fixed else np.zeros(0, dtype=np.int64)
+        return fixed_dofs(self.scene, self.spaces, comp)
 
     def _rigid_constraints(self) -> sp.csr_matrix | None:
         ld = self.scene.values["load"]
@@ -409,3 +399,22 @@ def solve_solid(scene: Scene, G_s: float | None = None, alpha: float | None = No
         wall_time_s=time.perf_counter() - start,
         model=model,
     )
+
+
+def fixed_dofs(scene: Scene, spaces: SolidSpaces, comp: np.ndarray | None = None) -> np.ndarray:
+    """The displacement dofs the scene's boundary conditions fix (sorted).
+
+    The ends slide (only the axial component fixed) or are clamped; a fixed outer surface
+    fixes all of its dofs. ``comp`` is :func:`dof_components` of ``spaces.u``.
+    """
+    ld = scene.values["load"]
+    mesh = spaces.region.mesh
+    u = spaces.u
+    comp = dof_components(u) if comp is None else comp
+    fixed = []
+    for name in (n for n in END_FACES if n in mesh.boundaries):
+        dofs = u.get_dofs(mesh.boundaries[name]).flatten()
+        fixed.append(dofs if ld["ends"] == "clamped" else dofs[comp[dofs] == 2])
+    if ld["outer"] == "fixed":
+        fixed.append(u.get_dofs(mesh.boundaries["outer"]).flatten())
+    return np.unique(np.concatenate(fixed)) if fixed else np.zeros(0, dtype=np.int64)
