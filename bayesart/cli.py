@@ -199,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "--set measurements.snr_db_velocity=20")
     p.add_argument("--out", help="output folder (default out/<scene name>/<plan name>)")
     p.add_argument("--data", metavar="FILE",
-                   help="measured data (CSV, NPZ, VTU/VTK) instead of synthetic ones: the "
+                   help="measured data (CSV, NPZ, VTU/VTK/VTP) instead of synthetic ones: the "
                         "plan's data.source = 'file', data.file = FILE")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in the output folder (the sampler's "
@@ -217,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("plan", help="inference plan (TOML): the free parameters, their priors and "
                                 "box, the noise treatment, the reduced operator's tol")
     p.add_argument("--data", metavar="FILE",
-                   help="measured data (CSV, NPZ, VTU/VTK): the forward model predicts its rows "
+                   help="measured data (CSV, NPZ, VTU/VTK/VTP): the forward model predicts its rows "
                         "and a 'posterior' model gives their log posterior density")
     p.add_argument("--port", type=int, default=4242, help="TCP port (default 4242)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -33,7 +33,7 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "source": Field("str", "finer", choices=("finer", "same", "file"),
                         doc="data from a finer full-order model, from the inverting one, or "
                             "measured (`data.file`)"),
-        "file": Field("str", None, doc="measured data (CSV, NPZ, VTU/VTK; see "
+        "file": Field("str", None, doc="measured data (CSV, NPZ, VTU/VTK/VTP; see "
                                        "bayesart.load_data); relative to the plan's folder"),
         "seed": Field("int", 1, low=0, doc="seed of the noise"),
         "snr_db_velocity": Field("float", None, doc="the scene's value when absent"),

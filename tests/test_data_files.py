@@ -1,4 +1,4 @@
-"""Measured data files: the long table, its three formats, the observation operator, bad files."""
+"""Measured data files: the long table, its four formats, the observation operator, bad files."""
 
 import math
 
@@ -63,9 +63,9 @@ def test_the_sample_volume_rule_averages_quintics_exactly():
         assert abs(w @ f - mean) < 1e-15
 
 
-def test_the_three_formats_give_the_same_observation(table, tmp_path):
+def test_the_four_formats_give_the_same_observation(table, tmp_path):
     paths = [write_csv(tmp_path / "d.csv", table), write_npz(tmp_path / "d.npz", table),
-             write_vtu(tmp_path / "d.vtu", table)]
+             write_vtu(tmp_path / "d.vtu", table), write_vtu(tmp_path / "d.vtp", table)]
     obs = [load_data(p, SCENE).observed for p in paths]
     for o in obs[1:]:
         assert np.array_equal(o.times, obs[0].times)
@@ -224,6 +224,10 @@ def test_a_non_numeric_value_names_row_and_column(table, tmp_path):
     ("d.npy", b"\x93NUMPY", "unknown data format '.npy'"),
     ("d.npz", b"not a zip", "cannot be read as .npz"),
     ("d.vtu", b"<VTKFile>", "cannot be read as VTK"),
+    ("d.vtp", b"<VTKFile>", "cannot be read as VTK point data .* not an XML VTK file"),
+    ("d.vtp", b'<VTKFile type="PolyData"><PolyData><Piece><Points><DataArray format="binary">'
+              b"AAAA</DataArray></Points></Piece></PolyData></VTKFile>",
+     "stored as 'binary'; only ASCII .vtp is read"),
     ("d.csv", b"", "empty file"),
     ("d.csv", b"1,2,3\n4,5,6\n", "the first row must be the header"),
 ])

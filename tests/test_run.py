@@ -162,7 +162,8 @@ def _check_the_fields_and_figures(out: Path, s: dict) -> None:
     import meshio
 
     import bayesart
-    from bayesart.io.stiffness import STIFFNESS_ARRAYS, read_vtp
+    from bayesart.io.stiffness import STIFFNESS_ARRAYS
+    from bayesart.io.vtp import read_vtp
     from bayesart.reports.posterior_plots import predictive_figure, stiffness_profile_figure
 
     mesh = meshio.read(out / "stiffness.vtu")

@@ -8,27 +8,27 @@ the probability that it is stiffened, P(G(x) > threshold G_0).
 :func:`write_stiffness_vtu` writes them as point arrays ``G_mean``, ``G_sd``, ``G_q025``,
 ``G_q975`` (Pa) and ``P_stiff`` on the solid's mesh (vertices; a node the wall and the
 muscle share takes the wall's value, and the cell array ``layer`` (0 wall, 1 muscle)
-separates them); :func:`write_vtp` writes measurement points with their values as VTK
-PolyData (``.vtp``).
+separates them); :func:`write_residuals_vtp` writes the measured scalars with their
+standardized residuals as VTK PolyData (``.vtp``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from xml.etree import ElementTree
 
 import meshio
 import numpy as np
 
-from ..cache import atomic_path, atomic_write_bytes
+from ..cache import atomic_path
 from ..mesh import generate_mesh, region_mesh, solid_volumes
 from ..posterior.results import Posterior
 from ..posterior.tree import row_coordinates
 from ..scene import Scene
+from .vtp import write_vtp
 
-__all__ = ["STIFFNESS_ARRAYS", "read_vtp", "stiffness_draws", "stiffness_summary",
-           "write_residuals_vtp", "write_stiffness_vtu", "write_vtp"]
+__all__ = ["STIFFNESS_ARRAYS", "stiffness_draws", "stiffness_summary", "write_residuals_vtp",
+           "write_stiffness_vtu"]
 
 STIFFNESS_ARRAYS = ("G_mean", "G_sd", "G_q025", "G_q975", "P_stiff")
 
@@ -102,57 +102,6 @@ def write_stiffness_vtu(path: str | Path, scene: Scene, post: Posterior,
     with atomic_path(path, suffix=".vtu") as tmp:
         meshio.write(tmp, out, file_format="vtu")
     return Path(path)
-
-
-def write_vtp(path: str | Path, points: np.ndarray, point_data: Mapping[str, np.ndarray]
-              ) -> Path:
-    """Write points (N, 3) with scalar or vector point arrays as VTK XML PolyData (ASCII)."""
-    points = np.asarray(points, dtype=float)
-    n = len(points)
-    root = ElementTree.Element("VTKFile", type="PolyData", version="1.0",
-                               byte_order="LittleEndian")
-    piece = ElementTree.SubElement(ElementTree.SubElement(root, "PolyData"), "Piece",
-                                   NumberOfPoints=str(n), NumberOfVerts=str(n),
-                                   NumberOfLines="0", NumberOfStrips="0", NumberOfPolys="0")
-
-    def array(parent, values, name=None, kind="Float64", components=1):
-        a = ElementTree.SubElement(parent, "DataArray", type=kind, format="ascii",
-                                   NumberOfComponents=str(components), **(
-                                       {"Name": name} if name else {}))
-        flat = np.asarray(values).ravel()
-        a.text = " ".join(repr(float(v)) if kind == "Float64" else str(int(v)) for v in flat)
-
-    pd = ElementTree.SubElement(piece, "PointData")
-    for name, values in point_data.items():
-        values = np.asarray(values, dtype=float)
-        if values.shape[0] != n:
-            raise ValueError(f"point array `{name}` has {values.shape[0]} values for {n} points")
-        array(pd, values, name,
-              components=1 if values.ndim == 1 else values.shape[1])
-    array(ElementTree.SubElement(piece, "Points"), points, components=3)
-    verts = ElementTree.SubElement(piece, "Verts")
-    array(verts, np.arange(n), "connectivity", "Int64")
-    array(verts, np.arange(1, n + 1), "offsets", "Int64")
-    text = b'<?xml version="1.0"?>\n' + ElementTree.tostring(root)
-    atomic_write_bytes(path, text)
-    return Path(path)
-
-
-def read_vtp(path: str | Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Points (N, 3) and point arrays of a ``.vtp`` written by :func:`write_vtp` (ASCII)."""
-    root = ElementTree.parse(path).getroot()
-    piece = root.find("PolyData/Piece")
-    if piece is None:
-        raise ValueError(f"{path} is not VTK PolyData (no PolyData/Piece element)")
-
-    def values(a):
-        k = int(a.get("NumberOfComponents", "1"))
-        v = np.array((a.text or "").split(), dtype=float)
-        return v if k == 1 else v.reshape(-1, k)
-
-    points = values(piece.find("Points/DataArray"))
-    data = {a.get("Name"): values(a) for a in piece.findall("PointData/DataArray")}
-    return points, data
 
 
 def write_residuals_vtp(path: str | Path, obs, predicted: tuple[np.ndarray, np.ndarray],

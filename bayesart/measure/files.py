@@ -1,4 +1,4 @@
-"""Reading and writing measured data: CSV (long format), NPZ and VTK (VTU) point data.
+"""Reading and writing measured data: CSV (long format), NPZ and VTK (VTU, VTP) point data.
 
 Every format is read into the long table of :mod:`bayesart.measure.table` and
 checked there, so a file means the same whatever its format. Errors are one line
@@ -14,9 +14,10 @@ array or row at fault. Nothing is unpickled.
   (``times``, ``displacement`` (n_u, 3, p), ``velocity`` (n_v, 3, p) and their
   ``*_points`` (n, 3) in m; ``nan``: missing), with optional per-entry sds
   ``displacement_sigma`` and ``velocity_sigma``.
-- **VTU/VTK** (meshio, which reads no VTP): one point per row of the long table; the
-  point data hold the other columns (``modality`` as 0 = displacement, 1 = velocity; ``component`` as
-  0-3 = x, y, z, beam), the points the coordinates.
+- **VTU/VTK** (meshio) and **VTP** (ASCII PolyData, :mod:`bayesart.io.vtp`): one point
+  per row of the long table; the point data hold the other columns (``modality`` as 0 =
+  displacement, 1 = velocity; ``component`` as 0-3 = x, y, z, beam), the points the
+  coordinates.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import meshio
 import numpy as np
 
 from ..cache import atomic_write_bytes, cache_dir, save_npz
+from ..io.vtp import read_vtp, write_vtp
 from ..scene import Scene
 from .dataset import Dataset, measurements_from_arrays
 from .measurements import Measurements
@@ -49,13 +51,13 @@ from .table import (
 __all__ = ["FORMATS", "load_data", "read_table", "scene_for", "write_csv", "write_npz",
            "write_vtu"]
 
-FORMATS = (".csv", ".npz", ".vtu", ".vtk")
+FORMATS = (".csv", ".npz", ".vtu", ".vtk", ".vtp")
 DENSE_ARRAYS = ("times", "displacement", "velocity", "displacement_points", "velocity_points")
 EMPTY_MEANS_NAN = ("value", "sigma", "bx", "by", "bz", "sample_radius")
 
 
 def load_data(path: str | Path, scene: Scene) -> Dataset:
-    """Measured data from ``path`` (CSV, NPZ, VTU/VTK), checked against ``scene``.
+    """Measured data from ``path`` (CSV, NPZ, VTU/VTK/VTP), checked against ``scene``.
 
     The file's points, times and components define the measurement: the returned
     dataset's :attr:`~bayesart.measure.Dataset.observation` is the operator's
@@ -226,7 +228,13 @@ def _dense_sigma(path: Path, a: dict[str, np.ndarray], m: Measurements
     return out or None
 
 
-def _read_vtk(path: Path) -> dict[str, np.ndarray]:
+def _vtk_points(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Points (N, 3) and point data of a VTU/VTK (meshio) or an ASCII VTP file."""
+    if path.suffix.lower() == ".vtp":
+        try:
+            return read_vtp(path)
+        except (OSError, ValueError) as exc:
+            raise DataFileError(f"{path}: cannot be read as VTK point data ({exc})") from None
     said = io.StringIO()
     try:  # meshio prints and exits on some bad files: keep its words for the error
         with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
@@ -235,7 +243,11 @@ def _read_vtk(path: Path) -> dict[str, np.ndarray]:
         why = str(exc) if not isinstance(exc, SystemExit) else said.getvalue().strip()
         raise DataFileError(f"{path}: cannot be read as VTK point data "
                             f"({' '.join(why.split()) or type(exc).__name__})") from None
-    pd = dict(mesh.point_data)
+    return np.asarray(mesh.points), dict(mesh.point_data)
+
+
+def _read_vtk(path: Path) -> dict[str, np.ndarray]:
+    points, pd = _vtk_points(path)
     need = [c for c in COLUMNS if c not in ("x", "y", "z")]
     missing = [c for c in need if c not in pd]
     if missing:
@@ -252,7 +264,7 @@ def _read_vtk(path: Path) -> dict[str, np.ndarray]:
                                 f"{code[np.argmin(ok)]}")
         table[c] = np.array(names)[code.astype(int)]
     for a, c in enumerate("xyz"):
-        table[c] = np.asarray(mesh.points[:, a], dtype=float)
+        table[c] = np.asarray(points[:, a], dtype=float)
     return table
 
 
@@ -289,7 +301,7 @@ def write_npz(path: str | Path, table) -> Path:
 
 
 def write_vtu(path: str | Path, table) -> Path:
-    """Write a long table as a VTU (or ``.vtk``) of vertices, the columns as point data."""
+    """Write a long table as a VTU (``.vtk``, ``.vtp``) of vertices, the columns as point data."""
     t = _check_table(table)
     points = np.column_stack([np.asarray(t[c], dtype=float) for c in "xyz"])
     pd = {}
@@ -300,8 +312,10 @@ def write_vtu(path: str | Path, table) -> Path:
             names = list(MODALITIES if c == "modality" else COMPONENTS)
             v = np.array([names.index(s) for s in np.asarray(v, dtype=str)], dtype=float)
         pd[c] = np.asarray(v, dtype=float)
-    cells = [("vertex", np.arange(len(points)).reshape(-1, 1))]
     path = Path(path)
+    if path.suffix.lower() == ".vtp":
+        return write_vtp(path, points, pd)
+    cells = [("vertex", np.arange(len(points)).reshape(-1, 1))]
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     meshio.write(tmp, meshio.Mesh(points, cells, point_data=pd))
     tmp.replace(path)
