@@ -2,8 +2,9 @@
 
 The measurements are made by a model that is not the one that inverts them:
 
-- the finer mesh (every element size x 0.75) with the finite-strain (neo-Hookean) wall
-  for the displacement, and the finer Stokes flow for the velocity;
+- the finer mesh (every element size x 0.75; with ``--coarse`` the scene's own mesh) with
+  the finite-strain (neo-Hookean) wall for the displacement, and the full-order Stokes
+  flow for the velocity;
 - Doppler: the velocity component along a beam at 60 degrees to the vessel axis,
   averaged over sample volumes of 0.5 mm radius;
 - tagged MRI: the displacement relative to end-diastole (t = 0), in-plane (x, y) only;
@@ -83,11 +84,16 @@ def _layout(scene, n_velocity: int) -> dict[str, np.ndarray]:
             for c, v in cols.items()}
 
 
-def measure(scene, truth: dict, rng, n_velocity: int) -> dict[str, np.ndarray]:
-    """The long table of the examination, measured by the finer, finite-strain model."""
+def measure(scene, truth: dict, rng, n_velocity: int, finer: bool = True
+            ) -> dict[str, np.ndarray]:
+    """The long table of the examination, measured by the finite-strain model.
+
+    ``finer``: on the finer mesh (else on the scene's own: the data still come from
+    another model than the one that inverts them, the full-order finite-strain wall).
+    """
     table = _layout(scene, n_velocity)
     obs = load_data(_tmp_csv(table), scene).observed  # the rows as the package reads them
-    model = FullOrderOperator(scene_for(finer_scene(scene), obs))
+    model = FullOrderOperator(scene_for(finer_scene(scene) if finer else scene, obs))
     pred = model.predict(truth)  # the finer FSI (linear wall): the velocity
     ld = scene.values["load"]
     solid = model.solid
@@ -123,8 +129,10 @@ def main(coarse: bool = False, out: str | Path = "out/measured_data", formats=("
                       "measurements.reference_time": REFERENCE_TIME})
     scene = bayesart.load_scene(ROOT / "models" / "coronary.toml", overrides)
     truth = {k: scene.values["wall.shear_modulus"][k] for k in ("G_s", "alpha")}
-    # each sample volume is 42 quadrature points of the flow: 200 volumes (40 coarse)
-    table = measure(scene, truth, np.random.default_rng(2026), 40 if coarse else 200)
+    # each sample volume is 42 quadrature points of the flow: 200 volumes (40 coarse); the
+    # coarse (test) mode measures on the scene's own mesh, which halves its cost
+    table = measure(scene, truth, np.random.default_rng(2026), 40 if coarse else 200,
+                    finer=not coarse)
     files = {"csv": write_csv(out / "measured.csv", table),
              "npz": write_npz(out / "measured.npz", table),
              "vtu": write_vtu(out / "measured.vtu", table)}
