@@ -420,3 +420,47 @@ def test_simulation_based_calibration_on_the_reduced_operator(rom):
                                        likelihood="interpolated")
     assert np.all(cal.rank_pvalue > 0.01), cal.counts()
     assert np.all(np.abs(cal.coverage - 0.9) <= 0.04), cal.coverage
+
+
+@pytest.mark.parametrize("noise", ["known", "marginal", "sample"])
+def test_the_trees_pointwise_log_likelihood_sums_to_the_gaussian(toy, rng, noise):
+    from bayesart.likelihood.noise import LOG_VAR_NAMES
+    from bayesart.posterior.tree import inference_tree
+
+    data, priors, _, _ = _conjugate(toy, rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a short chain: its convergence is not the point
+        post = sample_posterior(toy, data, priors, noise=noise, n_walkers=8, max_steps=400,
+                                check_every=200, seed=1)
+    tree = inference_tree(post, toy, data, noise=noise, draws=24, prior_draws=50)
+    assert {"posterior", "sample_stats", "observed_data", "log_likelihood",
+            "posterior_predictive", "prior", "constant_data"} <= set(tree.children)
+    draws = tree["posterior"]["draw"].values
+    n = data.n_entries
+    for w in (0, 5):
+        for d, step in enumerate(draws[:3]):
+            theta = post.chain[step, w, :2]
+            pred = toy.predict(theta)
+            total = 0.0
+            for m in ("displacement", "velocity"):
+                r2 = float(np.sum((getattr(data.measurements, m) - getattr(pred, m)) ** 2))
+                if noise == "known":
+                    s2 = data.noise[m]
+                elif noise == "sample":
+                    s2 = math.exp(post.chain[step, w, post.names.index(
+                        LOG_VAR_NAMES[("displacement", "velocity").index(m)])])
+                else:  # the conditional maximum-likelihood variance
+                    s2 = r2 / n[m]
+                total += -0.5 * (r2 / s2 + n[m] * math.log(2 * math.pi * s2))
+                got = float(tree["log_likelihood"][m].values[w, d].astype(float).sum())
+                assert got == pytest.approx(-0.5 * (r2 / s2 + n[m] * math.log(2 * math.pi * s2)),
+                                            rel=1e-5)  # float32 storage
+            if noise != "marginal":  # the sampler's own log-likelihood is the same Gaussian
+                lp = post.log_prob[step, w] - float(post.priors.logpdf(theta[None])[0])
+                assert total == pytest.approx(lp, rel=1e-5)
+    if noise == "known":  # the predictive scatters around each draw's prediction by the noise
+        pp = tree["posterior_predictive"]["displacement"].values
+        z = [(pp[w, d] - toy.predict(post.chain[s, w, :2]).displacement.ravel())
+             / math.sqrt(data.noise["displacement"])
+             for w in range(pp.shape[0]) for d, s in enumerate(draws)]
+        assert abs(np.std(z) - 1) < 0.1 and abs(np.mean(z)) < 0.1

@@ -218,9 +218,9 @@ def axis_unit(name: str, unit_name: str = "mm") -> tuple[float, str]:
         return 1e-6, f"{name} [MPa]"
     if name == "alpha":
         return 1.0, f"α [{unit_name}⁻²]"
-    if name == "log_sigma2_u":
+    if name == "log_var_displacement":
         return 1.0, "log σ²_u [log m²]"
-    if name == "log_sigma2_v":
+    if name == "log_var_velocity":
         return 1.0, "log σ²_v [log m²/s²]"
     return 1.0, name
 

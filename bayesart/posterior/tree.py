@@ -40,6 +40,7 @@ from collections.abc import Mapping
 import numpy as np
 import xarray as xr
 
+from ..likelihood.noise import LOG_VAR_NAMES
 from ..measure.dataset import Dataset
 from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator
@@ -49,7 +50,7 @@ __all__ = ["MODALITY_UNITS", "inference_tree", "row_coordinates", "thinned_steps
 
 MODALITIES = ("displacement", "velocity")
 MODALITY_UNITS = {"displacement": "m", "velocity": "m/s"}
-LOG_VARIANCE_UNITS = {"log_sigma2_u": "log(m^2)", "log_sigma2_v": "log(m^2/s^2)"}
+LOG_VARIANCE_UNITS = dict(zip(LOG_VAR_NAMES, ("log(m^2)", "log(m^2/s^2)"), strict=True))
 
 
 def row_coordinates(obs: Observation, modality: str, unit: float) -> dict[str, np.ndarray]:
@@ -108,7 +109,7 @@ def _variances(post: Posterior, sel: np.ndarray, noise: str, data: Dataset,
         if noise == "known":
             out[m] = np.full(residual2[m].shape[:2], float(data.noise[m]))
         elif noise == "sample":
-            name = "log_sigma2_u" if m == "displacement" else "log_sigma2_v"
+            name = LOG_VAR_NAMES[MODALITIES.index(m)]
             out[m] = np.exp(post.chain[sel][:, :, post.names.index(name)].T)
         else:  # "marginal": the conditional maximum-likelihood variance
             w = data.observed.rows(m).weights
