@@ -75,6 +75,14 @@ def _reduce(args) -> int:
              else f"built in {r['offline_build_s']:.0f} s")
     print(f"bayesart reduce: {scene.name}: basis {rom.size}, {rom.n_terms} affine term(s), "
           f"training bound {r['training_bound']:.1e} (relative energy error), {where}")
+    stages = {k[6:-2].replace("_", " "): v for k, v in r.items()
+              if k.startswith("stage_") and k.endswith("_s")}
+    if stages:
+        build = r["offline_build_s"]
+        print("offline build by stage: " + ", ".join(
+            f"{k} {v:.1f} s ({100 * v / build:.0f} %)" for k, v in stages.items())
+            + f", full-order set-up {r['full_order_setup_s']:.1f} s, output maps "
+              f"{r['output_maps_s']:.1f} s, of {build:.1f} s")
     write_json(out / "reduce.json", summary)
     print(f"wrote {out / 'reduce.json'}")
     return 0

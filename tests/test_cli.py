@@ -58,7 +58,11 @@ def test_reduce_builds_then_loads_from_the_cache(models_dir, tmp_path, capsys):
             "--set", "measurements.velocity_points=0"]
     assert main(args) == 0
     first = json.loads((tmp_path / "reduce.json").read_text())
-    assert "built in" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "built in" in out and "offline build by stage: solid factorization" in out
+    stages = [v for k, v in first.items() if k.startswith("stage_")]
+    assert len(stages) == 5 and all(v >= 0 for v in stages)
+    assert sum(stages) + first["output_maps_s"] <= first["offline_build_s"]
     assert first["affine_terms"] == 1 and first["training_bound"] <= 1e-5
     assert main(args) == 0
     assert "loaded from the cache" in capsys.readouterr().out

@@ -158,11 +158,20 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     theta = np.array([np.sqrt(lo * hi) if k == "alpha" else 0.5 * (lo + hi)
                       for k, (lo, hi) in ((k, box[k]) for k in op.parameters)])
+    stages = dict.fromkeys(("solid_factorization", "solid_solves", "responses", "riesz",
+                            "bound"), 0.0)
+
+    def timed(stage, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        stages[stage] += time.perf_counter() - t0
+        return out
+
     def add(v, size_peak):
         nonlocal V
         V = np.column_stack([V, v])
         k = V.shape[1] - 1
-        r = st.responses(v, size_peak / np.max(np.abs(v)))
+        r = timed("responses", st.responses, v, size_peak / np.max(np.abs(v)))
         for key, val in r.items():
             resp.setdefault(key, []).append(val)
         for q in range(Q):
@@ -177,12 +186,13 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
         A = solid.system(op.shear_modulus(full_theta))
-        fact = Factorized(A, symmetric=True)  # the solid's saddle point is symmetric
+        # the solid's saddle point is symmetric
+        fact = timed("solid_factorization", Factorized, A, True)
 
         def solve(R, fact=fact):
             rhs = np.zeros((pattern.shape[0], R.shape[1]))
             rhs[:nf] = R
-            return fact.solve(rhs)[:nf]
+            return timed("solid_solves", fact.solve, rhs)[:nf]
 
         a = solve(st.f1[:, None])[:, 0]
         if size_peak is None:
@@ -208,7 +218,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                 added += 1
         fact.free()
         if added:
-            z_new = riesz(np.column_stack(functionals[n_old:]))
+            z_new = timed("riesz", riesz, np.column_stack(functionals[n_old:]))
             representers.extend(z_new.T)
             cross = np.column_stack(functionals).T @ z_new  # (n, n_new)
             n = len(functionals)
@@ -219,8 +229,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             gram = 0.5 * (grown + grown.T)
         arrays = _assemble(st, V, KV, resp, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
-        bounds = np.array([_energy_bound(arrays, *coefficients(t), G_0, eim_error)
-                           for t in train])
+        bounds = timed("bound", lambda a: np.array([
+            _energy_bound(a, *coefficients(t), G_0, eim_error) for t in train]), arrays)
         worst = int(np.argmax(bounds))
         history.append(float(bounds[worst]))
         say(f"basis {V.shape[1]:3d} (+{added}): max relative energy bound {bounds[worst]:.2e} "
@@ -250,7 +260,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
               "eim_error": eim_error, "training_bound": history[-1],
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
               "output_maps_s": outputs_s,
-              "full_order_setup_s": op.setup_time_s}
+              "full_order_setup_s": op.setup_time_s,
+              **{f"stage_{k}_s": v for k, v in stages.items()}}
     return OfflineResult(arrays, report)
 
 
