@@ -37,7 +37,7 @@ from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .io import write_json
 from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
-from .measure.files import load_data, scene_for
+from .measure.files import load_for_plan
 from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .posterior.tree import inference_tree
@@ -95,14 +95,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     measured = None
     if d["source"] == "file":  # read and check the file before any numerics
         t = time.perf_counter()
-        measured = load_data(d["file"], scene)
-        unknown = [m for m, n in measured.n_entries.items()
-                   if n and not math.isfinite(measured.noise[m])]
-        if unknown and v["noise"]["treatment"] == "known":
-            raise ValueError(f"plan key `noise.treatment` = 'known' needs the noise sds, but "
-                             f"{d['file']} gives no `sigma` for the {unknown[0]}: give them, or "
-                             "use 'marginal' or 'sample'")
-        scene = scene_for(scene, measured.observed)
+        measured, scene = load_for_plan(d["file"], scene, v["noise"]["treatment"])
         timing["data_s"] = time.perf_counter() - t
         c = measured.counts
         say(f"data: {d['file']}: " + ", ".join(

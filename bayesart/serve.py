@@ -30,7 +30,7 @@ import numpy as np
 import umbridge
 
 from .measure.dataset import Dataset
-from .measure.files import load_data, scene_for
+from .measure.files import load_for_plan
 from .measure.observation import Observation
 from .plan import Plan
 from .posterior.density import LogPosterior
@@ -144,14 +144,7 @@ def models_for(scene: Scene, plan: Plan, data: str | Path | None = None,
     """
     measured: Dataset | None = None
     if data is not None:
-        measured = load_data(data, scene)
-        unknown = [m for m, n in measured.n_entries.items()
-                   if n and not math.isfinite(measured.noise[m])]
-        if unknown and plan.values["noise"]["treatment"] == "known":
-            raise ValueError(f"plan key `noise.treatment` = 'known' needs the noise sds, but "
-                             f"{data} gives no `sigma` for the {unknown[0]}: give them, or "
-                             "use 'marginal' or 'sample'")
-        scene = scene_for(scene, measured.observed)
+        measured, scene = load_for_plan(data, scene, plan.values["noise"]["treatment"])
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=plan.priors.box(),
                                 tol=plan.values["reduced"]["tol"], progress=say)
     if measured is None:

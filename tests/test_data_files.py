@@ -338,3 +338,17 @@ def test_a_bad_pressure_trace_is_refused_by_name(text, message, tmp_path):
     with pytest.raises(ValueError, match=message) as err:
         read_pressure_trace(path, 1.0)
     assert "`load.pressure_file`" in str(err.value)
+
+
+def test_known_noise_without_the_files_sds_is_refused_by_the_plan_key(rng, tmp_path):
+    from bayesart.measure.files import load_for_plan
+
+    t = valid_table(rng, n_u=3, n_v=2, times=(0.5, 1.0))
+    path = write_csv(tmp_path / "d.csv", dict(t, sigma=np.full(len(t["value"]), np.nan)))
+    with pytest.raises(ValueError, match=r"plan key `noise.treatment` = 'known' needs the noise "
+                                         r"sds, but .*d.csv gives no `sigma` for the "
+                                         r"displacement"):
+        load_for_plan(path, SCENE, "known")
+    data, scene = load_for_plan(path, SCENE, "marginal")
+    assert all(np.isnan(v) for v in data.noise.values())
+    assert scene.values["measurements"] != SCENE.values["measurements"]  # the file's points

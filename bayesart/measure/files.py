@@ -48,7 +48,7 @@ from .table import (
     observation_from_table,
 )
 
-__all__ = ["FORMATS", "load_data", "read_table", "scene_for", "write_csv", "write_npz",
+__all__ = ["FORMATS", "load_data", "load_for_plan", "read_table", "scene_for", "write_csv", "write_npz",
            "write_vtu"]
 
 FORMATS = (".csv", ".npz", ".vtu", ".vtk", ".vtp")
@@ -87,6 +87,23 @@ def load_data(path: str | Path, scene: Scene) -> Dataset:
                         where)
     obs, dense, counts = observation_from_table(table, scene, where)
     return _dataset(obs, dense, counts, where)
+
+
+def load_for_plan(path: str | Path, scene: Scene, noise_treatment: str
+                  ) -> tuple[Dataset, Scene]:
+    """A data file and the scene at its points, for a plan's noise treatment.
+
+    Read and checked before any numerics; known noise without the file's sds is refused,
+    naming the plan key and the modality.
+    """
+    measured = load_data(path, scene)
+    unknown = [m for m, n in measured.n_entries.items()
+               if n and not math.isfinite(measured.noise[m])]
+    if unknown and noise_treatment == "known":
+        raise ValueError(f"plan key `noise.treatment` = 'known' needs the noise sds, but "
+                         f"{path} gives no `sigma` for the {unknown[0]}: give them, or "
+                         "use 'marginal' or 'sample'")
+    return measured, scene_for(scene, measured.observed)
 
 
 def scene_for(scene: Scene, observation: Observation) -> Scene:
