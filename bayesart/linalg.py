@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["Factorized", "condition_number", "equilibrate", "solve_sparse"]
+__all__ = ["Factorized", "KrylovResult", "condition_number", "equilibrate", "preconditioned_solve",
+           "solve_sparse"]
 
 try:  # pragma: no cover - depends on the platform
     import pypardiso as _pardiso
@@ -43,27 +46,69 @@ class Factorized:
         factorizes the upper triangle of the equilibrated ``D A D`` (:func:`equilibrate`)
         as real symmetric indefinite, about half the work of the general LU. Without the
         equilibration its pivoting fails on the solid's SI-scaled saddle point.
+
+    Notes
+    -----
+    PARDISO's analysis (fill-reducing ordering, symbolic factorization) depends only
+    on the sparsity pattern; :meth:`refactorize` keeps it, and the scaling D, for a
+    matrix of the same pattern with new values, so that a new parameter costs only
+    the numerical factorization (about half of the first one on the solid).
     """
 
     def __init__(self, A: sp.spmatrix, symmetric: bool = False):
         self.shape = A.shape
+        self.symmetric = symmetric
         self._d = None
         if _pardiso is not None:
             if symmetric:
                 self._d = equilibrate(A, iterations=5)  # a rough scale is all pivoting needs
-                self._A = _upper_with_diagonal(sp.diags(self._d) @ A @ sp.diags(self._d))
                 self._solver = _pardiso.PyPardisoSolver(mtype=-2)
                 self._solver.set_iparm(11, 1)  # scaling and weighted matching (indefinite)
                 self._solver.set_iparm(13, 1)
             else:
-                self._A = sp.csr_matrix(A)
                 self._solver = _pardiso.PyPardisoSolver()
+            self._A = self._pardiso_matrix(A)
             self._solver.set_statistical_info_off()
-            self._solver.factorize(self._A)
+            self._phase(11)  # analysis: the ordering and the symbolic factorization
+            self._phase(22)
             self._lu = None
         else:  # pragma: no cover
             self._solver = None
             self._lu = spla.splu(sp.csc_matrix(A), permc_spec="COLAMD")
+
+    def _pardiso_matrix(self, A: sp.spmatrix) -> sp.csr_matrix:
+        if self._d is None:
+            A = sp.csr_matrix(A, dtype=float, copy=True)
+            A.sort_indices()
+            return A
+        return _upper_with_diagonal(_scaled(A, self._d))
+
+    def _phase(self, phase: int, b: np.ndarray | None = None) -> np.ndarray:
+        # pypardiso's own solve re-analyses a matrix it did not factorize; the phases are
+        # called directly to keep the analysis (11), refill the factors (22), solve (33)
+        self._solver.set_phase(phase)
+        rhs = np.zeros((self.shape[0], 1)) if b is None else np.asfortranarray(b)
+        return self._solver._call_pardiso(self._A, rhs)
+
+    def refactorize(self, A: sp.spmatrix) -> None:
+        """Factorize ``A``, of the same sparsity pattern, in place of the matrix held.
+
+        Raises
+        ------
+        ValueError
+            When the pattern of ``A`` is not the one analysed.
+        """
+        if self._lu is not None:  # pragma: no cover - SuperLU has no separate analysis
+            self._lu = spla.splu(sp.csc_matrix(A), permc_spec="COLAMD")
+            return
+        if self._solver is None:
+            raise RuntimeError("the factorization was freed")
+        M = self._pardiso_matrix(A)
+        if not (np.array_equal(M.indptr, self._A.indptr)
+                and np.array_equal(M.indices, self._A.indices)):
+            raise ValueError("`A` must have the sparsity pattern of the matrix first factorized")
+        self._A = M
+        self._phase(22)
 
     def free(self) -> None:
         """Release the factorization (MKL holds it until told to let go)."""
@@ -77,21 +122,41 @@ class Factorized:
         except Exception:  # pragma: no cover - interpreter shutdown
             pass
 
+    @property
+    def scale(self) -> np.ndarray:
+        """The diagonal of the symmetric scaling D it factorized ``D A D`` with (ones without)."""
+        return np.ones(self.shape[0]) if self._d is None else self._d
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Solve ``A x = b`` (one or several right-hand sides)."""
         if self._lu is None and self._solver is None:
             raise RuntimeError("the factorization was freed")
         b = np.asarray(b, dtype=float)
-        if self._lu is None and self._d is not None:  # x = D (D A D)^-1 D b
-            d = self._d if b.ndim == 1 else self._d[:, None]
-            x = d * self._solver.solve(self._A, np.ascontiguousarray(d * b))
-        elif self._lu is None:
-            x = self._solver.solve(self._A, b)
+        if self._lu is None:
+            B = b[:, None] if b.ndim == 1 else b
+            if self._d is not None:  # x = D (D A D)^-1 D b
+                x = self._d[:, None] * self._phase(33, self._d[:, None] * B)
+            else:
+                x = self._phase(33, B)
+            x = x[:, 0] if b.ndim == 1 else x
         else:  # pragma: no cover
             x = self._lu.solve(b)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("the linear system is singular (non-finite solution)")
         return x
+
+
+def _scaled(A: sp.spmatrix, d: np.ndarray) -> sp.csr_matrix:
+    """D A D for the diagonal D = diag(d), in the stored pattern of ``A`` (zeros kept).
+
+    A sparse product would drop entries that happen to be zero for some values, and the
+    pattern would then change with them.
+    """
+    A = sp.csr_matrix(A, dtype=float, copy=True)
+    A.sum_duplicates()
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    A.data = A.data * d[rows] * d[A.indices]
+    return A
 
 
 def _upper_with_diagonal(A: sp.spmatrix) -> sp.csr_matrix:
@@ -164,3 +229,94 @@ def condition_number(A: sp.spmatrix, factorized: Factorized | None = None) -> fl
                               matmat=F.solve, rmatmat=FT.solve, dtype=float)
     norm_inv = spla.onenormest(inv)
     return float(spla.norm(A, 1) * norm_inv)
+
+
+@dataclass(frozen=True)
+class KrylovResult:
+    """Solutions of :func:`preconditioned_solve` and what they cost."""
+
+    x: np.ndarray
+    iterations: list[int]  # GMRES iterations per right-hand side (one preconditioner solve each)
+    residuals: list[float]  # final relative residual ||D (b - A x)|| / ||D b|| per column
+
+
+def preconditioned_solve(A: sp.spmatrix, preconditioner: Factorized, b: np.ndarray,
+                         x0: np.ndarray | None = None, rtol: float = 1e-11,
+                         maxiter: int = 200) -> KrylovResult:
+    """Solve ``A x = b`` by GMRES, preconditioned by the factorization of a nearby matrix.
+
+    The iteration runs on the scaled system ``(D A D) y = D b``, x = D y, with the
+    preconditioner's scaling D (:attr:`Factorized.scale`), so that its residual weighs
+    blocks of very different units (metres and pascals in the solid) alike; the
+    preconditioner is applied on the right, so ``rtol`` bounds the true scaled residual.
+    When ``A`` and the preconditioner's matrix differ by a perturbation that is small
+    relative to either, a few iterations suffice.
+
+    Parameters
+    ----------
+    A : sparse matrix
+    preconditioner : Factorized
+        Of a matrix close to ``A`` (same shape).
+    b : ndarray, (n,) or (n, k)
+    x0 : ndarray, optional
+        Initial guesses, shaped like ``b`` (a reduced basis's prediction, say).
+    rtol : float
+        Relative residual of the scaled system at which each column stops.
+    maxiter : int
+        Largest number of iterations per column.
+
+    Raises
+    ------
+    RuntimeError
+        When a column does not reach ``rtol`` in ``maxiter`` iterations.
+    """
+    A = sp.csr_matrix(A)
+    b = np.asarray(b, dtype=float)
+    single = b.ndim == 1
+    B = b[:, None] if single else b
+    X0 = None if x0 is None else (np.asarray(x0, dtype=float).reshape(B.shape))
+    d = preconditioner.scale
+    n = A.shape[0]
+    S = sp.diags(d) @ A @ sp.diags(d)
+
+    def apply_m(c: np.ndarray) -> np.ndarray:  # (D A0 D)^-1 c = D^-1 A0^-1 D^-1 c
+        return preconditioner.solve(c / d) / d
+
+    M = spla.LinearOperator((n, n), matvec=apply_m, dtype=float)
+    out = np.zeros_like(B)
+    its, res = [], []
+    for k in range(B.shape[1]):
+        rhs = d * B[:, k]
+        norm = np.linalg.norm(rhs)
+        if norm == 0:
+            its.append(0)
+            res.append(0.0)
+            continue
+        y0 = None if X0 is None else X0[:, k] / d
+        count = [0]
+        y, x_out = _gmres_right(S, M, rhs, y0, rtol, maxiter, count)
+        r = float(np.linalg.norm(rhs - S @ y) / norm)
+        if x_out != 0 or r > 10 * rtol:
+            raise RuntimeError(f"GMRES did not reach rtol {rtol:g} in {maxiter} iterations "
+                               f"(relative residual {r:.1e})")
+        out[:, k] = d * y
+        its.append(count[0])
+        res.append(r)
+    return KrylovResult(out[:, 0] if single else out, its, res)
+
+
+def _gmres_right(S, M, rhs, y0, rtol, maxiter, count):
+    """Right-preconditioned GMRES: S M z = rhs - S y0, y = y0 + M z (its true residual)."""
+    r0 = rhs if y0 is None else rhs - S @ y0
+
+    def matvec(z):
+        return S @ M.matvec(z)
+
+    def step(_):
+        count[0] += 1
+
+    SM = spla.LinearOperator(S.shape, matvec=matvec, dtype=float)
+    z, info = spla.gmres(SM, r0, rtol=0.0, atol=rtol * np.linalg.norm(rhs), restart=maxiter,
+                         maxiter=1, callback=step, callback_type="pr_norm")
+    y = M.matvec(z) if y0 is None else y0 + M.matvec(z)
+    return y, info

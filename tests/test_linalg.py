@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from bayesart.linalg import condition_number, equilibrate
+from bayesart.linalg import Factorized, condition_number, equilibrate, preconditioned_solve
 
 
 @pytest.mark.parametrize("symmetric", [True, False])
@@ -63,3 +63,66 @@ def test_the_upper_triangle_stores_every_diagonal_entry():
     assert np.all(np.diff(U.indptr) > 0) and U.nnz == 5  # three diagonal entries, two above
     full = sp.csr_matrix(np.array([[2.0, 1.0], [1.0, 5.0]]))
     np.testing.assert_array_equal(_upper_with_diagonal(full).toarray(), [[2.0, 1.0], [0.0, 5.0]])
+
+
+def _saddle_point(rng, n=60, m=15, scale=1.0):
+    """A symmetric indefinite [[K, B^T], [B, 0]] with K SPD, in a fixed sparsity pattern."""
+    K = sp.random(n, n, density=0.1, random_state=np.random.RandomState(1))
+    pattern = (K + K.T + sp.eye(n)).tocsr()
+    pattern.data[:] = 1.0
+    B = sp.random(m, n, density=0.2, random_state=np.random.RandomState(2)).tocsr()
+    B.data[:] = rng.standard_normal(B.nnz)
+
+    def with_values(values):
+        Kv = pattern.copy()
+        Kv.data = values
+        Kv = 0.5 * (Kv + Kv.T) + n * scale * sp.eye(n)  # SPD, the same pattern for any values
+        return sp.bmat([[Kv, B.T], [B, None]], format="csr")
+
+    return with_values, pattern.nnz
+
+
+def test_refactorize_keeps_the_analysis_and_equals_a_fresh_factorization(rng):
+    with_values, nnz = _saddle_point(rng)
+    A0 = with_values(rng.standard_normal(nnz))
+    A1 = with_values(5 * rng.standard_normal(nnz))
+    # an entry pair that is zero for these values stays in the pattern (a product would drop
+    # it), and A1 stays symmetric
+    rows = np.repeat(np.arange(A1.shape[0]), np.diff(A1.indptr))
+    k = np.flatnonzero(A1.indices > rows)[0]
+    i, j = rows[k], A1.indices[k]
+    A1.data[k] = 0.0
+    A1.data[A1.indptr[j] + np.flatnonzero(A1.indices[A1.indptr[j]:A1.indptr[j + 1]] == i)] = 0.0
+    assert abs(A1 - A1.T).max() == 0
+    b = rng.standard_normal((A0.shape[0], 2))
+    for symmetric in (True, False):
+        F = Factorized(A0, symmetric=symmetric)
+        F.refactorize(A1)
+        x = F.solve(b)
+        np.testing.assert_allclose(A1 @ x, b, rtol=0, atol=1e-11 * np.abs(b).max())
+        np.testing.assert_allclose(x, Factorized(A1, symmetric=symmetric).solve(b), rtol=0,
+                                   atol=1e-11 * np.abs(x).max())
+        F.free()
+    other = sp.csr_matrix(A0 + sp.eye(A0.shape[0], k=3))  # one more stored diagonal
+    with pytest.raises(ValueError, match="sparsity pattern"):
+        Factorized(A0, symmetric=True).refactorize(other)
+
+
+def test_preconditioned_gmres_solves_a_perturbed_system_to_its_tolerance(rng):
+    with_values, nnz = _saddle_point(rng)
+    base = rng.standard_normal(nnz)
+    A0 = with_values(base)
+    A1 = with_values(base * (1 + 0.5 * rng.random(nnz)))
+    b = rng.standard_normal((A0.shape[0], 2))
+    exact = np.linalg.solve(A1.toarray(), b)
+    P = Factorized(A0, symmetric=True)
+    result = preconditioned_solve(A1, P, b, rtol=1e-12)
+    np.testing.assert_allclose(result.x, exact, rtol=0, atol=1e-9 * np.abs(exact).max())
+    assert all(r <= 1e-11 for r in result.residuals) and all(0 < k < 60 for k in result.iterations)
+    # the exact answer as the initial guess: nothing to do
+    again = preconditioned_solve(A1, P, b, x0=exact, rtol=1e-10)
+    assert again.iterations == [0, 0] or max(again.iterations) <= 1
+    # the same matrix as the preconditioner's: one iteration
+    assert max(preconditioned_solve(A0, P, b, rtol=1e-10).iterations) == 1
+    with pytest.raises(RuntimeError, match="did not reach rtol"):
+        preconditioned_solve(with_values(-20 * base), P, b, rtol=1e-14, maxiter=2)

@@ -175,7 +175,7 @@ def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
     d2 = lumen.wall_only(op.interface.to_flow(w[:, 3]))
 
     def change(d):
-        return op.mesh_derivative(d, None, p_in, p_out, base)
+        return op.mesh_derivative(d, p_in, p_out, base)
 
     def gap(a, b):
         return np.abs(a - b).max() / np.abs(a).max()
@@ -187,3 +187,55 @@ def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
     # grows as the square of the motion, the difference's truncation, with no jumps
     g10, g40 = (gap(change(s * d1)[0], s * v1) for s in (10, 40))
     assert 8 < g40 / g10 < 32
+
+
+@pytest.fixture(scope="module")
+def coarse_pair(models_dir):
+    """The coarse default scene's full-order operator with the direct and the Krylov solid."""
+    from conftest import COARSE
+
+    scene = load_scene(models_dir / "coronary.toml", COARSE)
+    return FullOrderOperator(scene), FullOrderOperator(scene, solver="krylov")
+
+
+@pytest.mark.slow
+def test_krylov_and_direct_solid_solves_agree_across_the_box(coarse_pair, rng):
+    # the corners of the box (the largest contrast to the homogeneous preconditioner: G_s
+    # from half to 2.5 times G_0, the narrowest and the widest spot) and random points
+    direct, krylov = coarse_pair
+    thetas = [(3e6, 0.2), (3e6, 10.0), (1.5e7, 0.2), (1.5e7, 10.0)]
+    thetas += [(rng.uniform(3e6, 1.5e7), np.exp(rng.uniform(np.log(0.2), np.log(10.0))))
+               for _ in range(2)]
+    base = np.stack([(direct.C_v @ v).reshape(-1, 3) for v in direct.base_flow.velocity], -1)
+    for theta in thetas:
+        a, b = direct.predict(theta), krylov.predict(theta)
+        assert krylov.last_solve["solver"] == "krylov"
+        assert max(krylov.last_solve["iterations"]) < 40
+        gap_u = np.abs(b.displacement - a.displacement).max() / np.abs(a.displacement).max()
+        # the velocity less the base flow: the part the wall's stiffness changes
+        change = a.velocity - base
+        gap_v = np.abs(b.velocity - a.velocity).max() / np.abs(change).max()
+        assert gap_u < 1e-8 and gap_v < 1e-8, (theta, gap_u, gap_v)
+    with pytest.raises(ValueError, match=r"`solver` must be one of \('direct', 'krylov'\), but "
+                                         r"got 'cg'"):
+        FullOrderOperator(direct.scene, solver="cg")
+
+
+@pytest.mark.slow
+def test_the_mesh_derivative_equals_the_difference_of_flows_on_moved_lumens(coarse_pair):
+    # the derivative from the reference lumen's factorization and the residual's change
+    # equals the central difference of flows solved (and factorized) on each moved lumen
+    op = coarse_pair[0]
+    u, _ = op.solve_displacement({"G_s": 9e6, "alpha": 2.0})
+    lumen = op.moving_lumen()
+    p_in, p_out, _, _ = op.end_pressures(1)
+    d = lumen.wall_only(op.interface.to_flow(u[:, 1]))
+    dv, motion, force = op.mesh_derivative_fields(d, p_in, p_out)
+    step = 0.1
+    (fp, sp_), (fm, sm) = (lumen.solve(h * d, None, p_in, p_out) for h in (step, -step))
+    dv_fd = (sp_.velocity - sm.velocity) / (2 * step)
+    force_fd = op.interface.to_solid(fp.wall_force(sp_) - fm.wall_force(sm))[op.solid.free] / (
+        2 * step)
+    assert np.abs(dv - dv_fd).max() < 1e-7 * np.abs(dv_fd).max()
+    assert np.abs(force - force_fd).max() < 1e-7 * np.abs(force_fd).max()
+    np.testing.assert_allclose(motion, lumen.extend(d), rtol=0, atol=0)

@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..linalg import solve_sparse
+from ..linalg import Factorized, preconditioned_solve
 from ..measure import gradient_observation_matrix, observation_matrix
 from ..measure.measurements import Measurements
 from ..measure.points import displacement_points, velocity_points
@@ -42,10 +42,14 @@ from ..physics.waveform import read_pressure_trace, waveform
 from ..scene import Scene
 from .protocol import PARAMETERS, parse_theta
 
-__all__ = ["PARAMETERS", "BaseFlow", "FullOrderOperator", "eulerian_change"]
+__all__ = ["PARAMETERS", "SOLVERS", "BaseFlow", "FullOrderOperator", "SolidSolver",
+           "eulerian_change"]
 
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
 MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
+SOLVERS = ("direct", "krylov")
+KRYLOV_RTOL = 1e-11  # relative residual of the scaled solid system (the discretization's
+# error is ~1e-3 here: the solve's error stays below the round-off of the outputs we compare)
 
 
 def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,16 +92,31 @@ class FullOrderOperator:
         (delta . grad) v0 on the wall, and the pressure's load stiffness on
         the wall: three times cheaper, first order in the load up to a
         discretization mismatch of O(h^2 |delta|).
+    solver : {"direct", "krylov"}, optional
+        How the solid system A(theta) is solved at each :meth:`predict`.
+        ``"direct"`` factorizes it (symmetric indefinite PARDISO); ``"krylov"``
+        runs GMRES preconditioned by one factorization of the homogeneous wall's
+        system (:meth:`reference_factorization`, made on first use and kept), to a
+        relative residual of :data:`KRYLOV_RTOL`. The two agree to about 1e-9
+        relative; :attr:`last_solve` says what the last prediction's solves cost.
 
     Notes
     -----
     Set-up (meshes, base flow, factorized flow perturbation, observation
-    matrices) happens once; each :meth:`predict` refills and factorizes the
-    solid system once and solves the flow perturbation for each time.
+    matrices) happens once; each :meth:`predict` refills the solid system and
+    solves it (Stokes: three solves, one for the unit load and two for the moved
+    wall's corrections), and reads the flow's change on the moved lumen from the
+    reference lumen's factorization.
     """
 
     def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS,
-                 flow_perturbation: str | None = None):
+                 flow_perturbation: str | None = None, solver: str = "direct"):
+        if solver not in SOLVERS:
+            raise ValueError(f"`solver` must be one of {SOLVERS}, but got {solver!r}")
+        self.solver = solver
+        self._reference: Factorized | None = None
+        self._factorization: Factorized | None = None
+        self.last_solve: dict = {}
         stokes = scene.values["blood"]["model"] == "stokes"
         if flow_perturbation is None:
             flow_perturbation = "mesh-derivative" if stokes else "transpiration"
@@ -251,34 +270,59 @@ class FullOrderOperator:
         p = self._theta(theta)
         return self.solid.shear_modulus(p["G_s"], p["alpha"] / self.scene.unit**2)
 
-    def _solid_solves(self, theta):
-        """The solid matrix and its solution for the reference loads and their rates."""
+    def reference_factorization(self) -> Factorized:
+        """The solid system of the homogeneous wall (G_0), factorized once per operator.
+
+        The Krylov solver's preconditioner: every A(theta) differs from it only by the
+        stiffening, (G_s - G_0) exp(-alpha |x - x0|^2) in the wall.
+        """
+        if self._reference is None:
+            G_0 = self.scene.values["wall.shear_modulus"]["G_0"]
+            self._reference = Factorized(self.solid.system(self.solid.shear_modulus(G_s=G_0)),
+                                         symmetric=True)
+        return self._reference
+
+    def solid_solver(self, theta) -> SolidSolver:
+        """The solid system A(theta), ready to solve (``self.solver``: direct or Krylov).
+
+        Direct: the operator keeps one factorization and refills it for each theta
+        (:meth:`~bayesart.linalg.Factorized.refactorize`: the pattern's analysis is
+        made once). Krylov: GMRES preconditioned by :meth:`reference_factorization`.
+        """
         A = self.solid.system(self.shear_modulus(theta))
         nf = self.solid.sizes[0]
-        rhs = np.zeros((A.shape[0], 2 * len(self.times)))
-        rhs[:nf] = np.hstack([self._loads, self._load_rates])
-        return A, rhs, solve_sparse(A, rhs)
+        if self.solver == "krylov":
+            return SolidSolver(A, nf, preconditioner=self.reference_factorization())
+        start = time.perf_counter()
+        if self._factorization is None:
+            self._factorization = Factorized(A, symmetric=True)
+        else:
+            self._factorization.refactorize(A)
+        return SolidSolver(A, nf, factorization=self._factorization,
+                           factorization_s=time.perf_counter() - start)
 
     def _dofs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        nf, p = self.solid.sizes[0], len(self.times)
+        """Free-dof solutions (n_free, 2p) as all dofs: the p states and their p rates."""
+        p = len(self.times)
         u = np.zeros((self.solid.spaces.n_displacement, x.shape[1]))
-        u[self.solid.free] = x[:nf]
+        u[self.solid.free] = x
         return u[:, :p], u[:, p:]
 
     def solve_displacement(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """Solid displacement dofs at each time and their time derivatives, (n_dofs, p) each."""
-        A, rhs, x = self._solid_solves(theta)
-        nf, p = self.solid.sizes[0], len(self.times)
+        solve = self.solid_solver(theta)
+        p = len(self.times)
+        x = solve(np.hstack([self._loads, self._load_rates]))
         # the blood's pressure acts on the moved wall: (K + D_j) u_j = f_j, to first order
-        # in D (|D u| / |f| ~ |delta| / R) with one more solve on the same factorization
+        # in D (|D u| / |f| ~ |delta| / R) with one more solve on the same system
         ratio = np.divide(self._dw, self._w)
-        corr = np.zeros_like(rhs)
+        corr = np.zeros_like(x)
         for j, D in enumerate(self._load_stiffness):
-            uj, duj = x[:nf, j], x[:nf, p + j]
-            Du = D @ uj
-            corr[:nf, j] = -Du
-            corr[:nf, p + j] = -(ratio[j] * Du + D @ duj)
-        u, du = self._dofs(x + solve_sparse(A, corr))
+            Du = D @ x[:, j]
+            corr[:, j] = -Du
+            corr[:, p + j] = -(ratio[j] * Du + D @ x[:, p + j])
+        u, du = self._dofs(x + solve(corr))
+        self.last_solve = solve.report()
         if not self._strain_checked:  # once per operator: the strain scales with the load
             self._strain_checked = True
             check_small_strain(self.solid.max_strain(u), stacklevel=3)
@@ -320,13 +364,13 @@ class FullOrderOperator:
                                                     what="velocity point")
         return self._G_v
 
-    def mesh_derivative(self, d: np.ndarray, rate: np.ndarray | None, p_in: float,
-                        p_out: float, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def mesh_derivative(self, d: np.ndarray, p_in: float, p_out: float, base: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
         """Change of the velocity at the (fixed) points and of the wall force, wall moved by d.
 
-        Central difference of the flow on the lumen moved by +-MESH_STEP d
-        (wall velocity +-MESH_STEP ``rate``), divided by the step. The
-        velocity at a fixed point x is v_h(x) = sum_i v_i(h) phi_i(xi_h(x)):
+        The derivative of the discrete Stokes flow with respect to the lumen's
+        mesh, moved by the harmonic extension of ``d`` (:meth:`mesh_derivative_fields`).
+        The velocity at a fixed point x is v_h(x) = sum_i v_i(h) phi_i(xi_h(x)):
         its derivative is C dv/dh - grad v0(x) . m(x), with m the mesh
         displacement and xi the reference coordinates in the element that
         holds x on the reference lumen. Unlike a difference of samples taken
@@ -336,8 +380,8 @@ class FullOrderOperator:
 
         Parameters
         ----------
-        d, rate : ndarray
-            Wall displacement and its rate (flow dofs, wall only).
+        d : ndarray
+            Wall displacement (flow dofs, wall only).
         p_in, p_out : float
             End pressures, Pa.
         base : ndarray
@@ -349,12 +393,18 @@ class FullOrderOperator:
         force : ndarray
             On the solid's free dofs.
         """
-        dv, motion, force = self.mesh_derivative_fields(d, rate, p_in, p_out)
+        dv, motion, force = self.mesh_derivative_fields(d, p_in, p_out)
         return eulerian_change(self.C_v, self.velocity_gradient_matrix, dv, motion, base), force
 
-    def mesh_derivative_fields(self, d: np.ndarray, rate: np.ndarray | None, p_in: float,
-                               p_out: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def mesh_derivative_fields(self, d: np.ndarray, p_in: float, p_out: float
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The fields of :meth:`mesh_derivative`, before they are read at the points.
+
+        The flow x(h) on the lumen moved by h m solves K(h) x = F(h) (no slip on the
+        wall); its derivative solves K(0) dx = -dr, with dr the derivative of the
+        residual K(h) x(0) - F(h) at fixed dofs: a central difference of two
+        residual evaluations on the meshes moved by +-MESH_STEP m, and one solve
+        on the reference lumen's factorization (no factorization of a moved mesh).
 
         Returns
         -------
@@ -365,14 +415,23 @@ class FullOrderOperator:
         force : ndarray
             The change of the wall force (solid free dofs).
         """
-        lumen = self.moving_lumen()
-        dofs, forces = [], []
-        for h in (MESH_STEP, -MESH_STEP):
-            fm, sol = lumen.solve(h * d, None if rate is None else h * rate, p_in, p_out)
-            dofs.append(sol.velocity)
-            forces.append(self.interface.to_solid(fm.wall_force(sol))[self.solid.free])
-        dv = (dofs[0] - dofs[1]) / (2 * MESH_STEP)
-        return dv, lumen.extend(d), (forces[0] - forces[1]) / (2 * MESH_STEP)
+        flow, lumen = self.flow, self.moving_lumen()
+        lu, _, keep = self._base.solvers[0]  # Stokes: the reference saddle point, shared
+        nu, n_free = flow.u.N, len(flow.free)
+        # the reference flow at these pressures, in the gauge p - p_out
+        x0 = lu.solve(np.concatenate([flow._load(p_in, p_out), np.zeros(flow.p.N)])[keep])
+        u0 = np.zeros(nu)
+        u0[flow.free] = x0[:n_free]
+        gauge, uniform = lumen.residual_derivative(d, u0, x0[n_free:], p_in, p_out, MESH_STEP)
+        dx = lu.solve(-gauge[keep])
+        dv = np.zeros(nu)
+        dv[flow.free] = dx[:n_free]
+        # the wall force is minus the momentum residual at the wall dofs, with the full
+        # pressure (a uniform pressure pushes on the wall): its derivative adds K(0) dx
+        momentum = gauge[:nu] + p_out * uniform + flow.A @ dv + flow.B.T @ dx[n_free:]
+        force = np.zeros(nu)
+        force[flow.wall_dofs] = -momentum[flow.wall_dofs]
+        return dv, lumen.extend(d), self.interface.to_solid(force)[self.solid.free]
 
     def wall_velocity_force(self, rate: np.ndarray) -> np.ndarray:
         """Force (solid free dofs) of the Stokes flow driven by the wall velocity ``rate``.
@@ -391,38 +450,41 @@ class FullOrderOperator:
         u0_j = w_j a and its rate dw_j a. The wall moved by u0_j at the pressure w_j
         changes the force by w_j^2 S(a) (S the mesh derivative at unit pressure), and
         the wall's velocity adds the viscous force dw_j V(a). The first-order
-        correction of the displacement is therefore A^-1 (w^2 S(a) + dw V(a)) and its
-        rate A^-1 (2 w dw S(a) + d2w V(a)).
+        correction of the displacement is therefore w^2 s + dw q and its rate
+        2 w dw s + d2w q, with s = A^-1 S(a) and q = A^-1 V(a): three solves of the
+        solid and one mesh derivative whatever the number of times.
         """
-        A, rhs, x = self._solid_solves(theta)
-        u0, _ = self._dofs(x)
-        lumen = self.moving_lumen()
-        nf, p = self.solid.sizes[0], len(self.times)
+        solve = self.solid_solver(theta)
+        p = len(self.times)
+        w, dw = self._w, self._dw
         d2w = waveform_second_derivative(self.scene, self.times)
-        corr = np.zeros_like(rhs)
-        vel = np.zeros((self.n_velocity, 3, p))
+        full = np.zeros((self.solid.spaces.n_displacement, 3))
+        full[self.solid.free, 0] = solve((self._loads[:, 0] / w[0])[:, None])[:, 0]
+        a = full[:, 0]
         # Stokes: the flow of the wall velocity is linear and pressure-free, so the unit-load
         # state a gives it for every time as dw_j times one response
-        a = u0[:, 0] / self._w[0]
         viscous = self.wall_velocity_force(a)
         rate_velocity = (self.C_v @ self.perturbation(0, np.zeros_like(a), a)).reshape(-1, 3)
+        p_in, p_out, _, _ = self.end_pressures(0)
+        p_in, p_out = p_in / w[0], p_out / w[0]  # the unit pressures
+        base = self._base.velocity[0] / w[0]
+        d = self.moving_lumen().wall_only(self.interface.to_flow(a))
+        dv, df = self.mesh_derivative(d, p_in, p_out, base)
+        full[self.solid.free, 1:] = solve(np.column_stack([df, viscous]))
+        s, q = full[:, 1], full[:, 2]
+        rest = np.outer(s, w**2) + np.outer(q, dw)
+        rest_rate = np.outer(s, 2 * w * dw) + np.outer(q, d2w)
+        u = np.outer(a, w) + rest
+        self.last_solve = solve.report()
+        vel = np.zeros((self.n_velocity, 3, p))
+        v0 = (self.C_v @ base).reshape(-1, 3)
         for j in range(p):
-            p_in, p_out, w, dw = self.end_pressures(j)
-            d = lumen.wall_only(self.interface.to_flow(u0[:, j]))
-            dv, df = self.mesh_derivative(d, None, p_in, p_out, self._base.velocity[j])
-            corr[:nf, j] = df + dw * viscous
-            corr[:nf, p + j] = (2 * dw / w) * df + d2w[j] * viscous
-            # the base flow, its change on the moved lumen, and the flow of the wall velocity
-            vel[:, :, j] = ((self.C_v @ self._base.velocity[j]).reshape(-1, 3) + dv
-                            + dw * rate_velocity)
-        dx = solve_sparse(A, corr)
-        u, _ = self._dofs(x + dx)
-        # the velocity's derivative was taken about u0; the small rest u - u0 (|delta| / R of
-        # u0) enters through the transpiration perturbation
-        rest, rest_rate = self._dofs(dx)
-        for j in range(p):
-            vel[:, :, j] += (self.C_v @ self.perturbation(j, rest[:, j], rest_rate[:, j])
-                             ).reshape(-1, 3)
+            # the base flow, its change on the moved lumen, and the flow of the wall velocity;
+            # the velocity's derivative was taken about w a, the small rest (|delta| / R of
+            # it) enters through the transpiration perturbation
+            vel[:, :, j] = (w[j] * v0 + w[j] ** 2 * dv + dw[j] * rate_velocity
+                            + (self.C_v @ self.perturbation(j, rest[:, j], rest_rate[:, j])
+                               ).reshape(-1, 3))
         disp = (self.C_u @ u).reshape(-1, 3, p)
         return Measurements(times=self.times, displacement=disp, velocity=vel,
                             displacement_points=self.displacement_points,
@@ -450,6 +512,60 @@ class FullOrderOperator:
         return Measurements(times=self.times, displacement=disp, velocity=vel,
                             displacement_points=self.displacement_points,
                             velocity_points=self.velocity_points)
+
+
+class SolidSolver:
+    """The solid system A(theta) of one prediction: solves on its free-dof block.
+
+    Direct with a ``factorization`` of A, else GMRES preconditioned by the
+    ``preconditioner`` (:func:`~bayesart.linalg.preconditioned_solve`). Calls take and
+    return free-displacement-dof arrays (the pressure and constraint rows of the
+    saddle point have zero load).
+    """
+
+    def __init__(self, A: sp.spmatrix, n_free: int, factorization: Factorized | None = None,
+                 preconditioner: Factorized | None = None, factorization_s: float = 0.0):
+        if (factorization is None) == (preconditioner is None):
+            raise ValueError("give one of `factorization` and `preconditioner`")
+        self.A, self.n_free = A, n_free
+        self.factorization, self.preconditioner = factorization, preconditioner
+        self.iterations: list[int] = []
+        self.seconds = 0.0
+        self.factorization_s = factorization_s
+
+    def __call__(self, R: np.ndarray) -> np.ndarray:
+        """A^-1 [R; 0] on the free displacement dofs, (n_free, k) for R (n_free, k)."""
+        start = time.perf_counter()
+        if self.factorization is not None:
+            rhs = np.zeros((self.A.shape[0], R.shape[1]))
+            rhs[:self.n_free] = R
+            x = self.factorization.solve(rhs)[:self.n_free]
+        else:
+            # Krylov: solve for an orthonormal basis of the right-hand sides' span (loads
+            # that follow one waveform are rank one), then combine
+            Q, T, rank = _column_space(R)
+            rhs = np.zeros((self.A.shape[0], rank))
+            rhs[:self.n_free] = Q
+            result = preconditioned_solve(self.A, self.preconditioner, rhs, rtol=KRYLOV_RTOL)
+            self.iterations.extend(result.iterations)
+            x = result.x[:self.n_free] @ T
+        self.seconds += time.perf_counter() - start
+        return x
+
+    def report(self) -> dict:
+        """What the solves cost: the factorization's and the solves' seconds, iterations."""
+        return {"solver": "direct" if self.factorization is not None else "krylov",
+                "factorization_s": self.factorization_s, "solve_s": self.seconds,
+                "iterations": list(self.iterations)}
+
+
+def _column_space(R: np.ndarray, rtol: float = 1e-13) -> tuple[np.ndarray, np.ndarray, int]:
+    """R = Q T with Q orthonormal of the numerical rank of R (columns below rtol dropped)."""
+    U, sv, Vt = np.linalg.svd(R, full_matrices=False)
+    rank = int(np.sum(sv > rtol * sv[0])) if sv.size and sv[0] > 0 else 0
+    if rank == 0:
+        return np.zeros((R.shape[0], 1)), np.zeros((1, R.shape[1])), 1
+    return U[:, :rank], sv[:rank, None] * Vt[:rank], rank
 
 
 def eulerian_change(C: sp.spmatrix, G: sp.spmatrix, dv: np.ndarray, motion: np.ndarray,

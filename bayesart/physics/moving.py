@@ -59,6 +59,32 @@ class MovingLumen:
         moved = dataclasses.replace(flow.region.mesh, doflocs=np.ascontiguousarray(nodes))
         return FlowModel(flow.scene, RegionMesh(moved, flow.region.volumes, flow.region.quality))
 
+    def residual_derivative(self, d: np.ndarray, velocity: np.ndarray, pressure: np.ndarray,
+                            p_in: float, p_out: float, step: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Derivative of the Stokes residual at fixed dofs as the lumen moves by h ``d``.
+
+        The residual r(h) = [A(h) u + B(h)^T p - (p_in - p_out) e_in(h); B(h) u] of the
+        flow (``velocity``, ``pressure`` in the gauge p - p_out, as the solvers use it)
+        on the mesh moved by the harmonic extension of h ``d``, differentiated at h = 0
+        by the central difference of step ``step``.
+
+        Returns
+        -------
+        gauge : ndarray, (n_velocity_dofs + n_pressure_dofs,)
+            dr/dh.
+        uniform : ndarray, (n_velocity_dofs,)
+            d/dh of B(h)^T 1 - e_in(h) - e_out(h): what a uniform unit pressure adds to the
+            momentum residual (zero but at the wall dofs, where it is the pressure's push).
+        """
+        out = []
+        for h in (step, -step):
+            fm = self.moved_model(h * d)
+            momentum = fm.A @ velocity + fm.B.T @ pressure - fm._load(p_in, p_out)
+            push = fm.B.T @ np.ones(fm.p.N) - fm.end_load["inlet"] - fm.end_load["outlet"]
+            out.append((np.concatenate([momentum, fm.B @ velocity]), push))
+        return ((out[0][0] - out[1][0]) / (2 * step), (out[0][1] - out[1][1]) / (2 * step))
+
     def solve(self, d: np.ndarray, rate: np.ndarray | None, p_in: float, p_out: float
               ) -> tuple[FlowModel, FlowSolution]:
         """Stokes flow on the moved lumen; the wall moves with velocity ``rate`` (flow dofs)."""

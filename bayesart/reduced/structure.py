@@ -106,7 +106,7 @@ class Structure:
         out["gradient"] = op.perturbation(0, u, zero) / self.grad_scale
         if self.kind == "mesh-derivative":
             d = op.moving_lumen().wall_only(op.interface.to_flow(scale * u))
-            dv, motion, df = op.mesh_derivative_fields(d, None, *self.p_unit)
+            dv, motion, df = op.mesh_derivative_fields(d, *self.p_unit)
             out["mesh"], out["mesh_motion"] = dv / scale, motion / scale
             out["P0"] = df / scale
             viscous = op.flow.wall_force(FlowSolution(rate_v, rate_p, 0.0, 0.0))
