@@ -70,9 +70,8 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     t_generic, _ = median_time(lambda: model.generic_stiffness(G), max(1, min(3, repeats)))
     scale = iter(1.0 + 1e-3 * np.arange(1, repeats + 1))  # a new matrix each time: no reused LU
     t_solve, _ = median_time(lambda: model.solve(G * next(scale)), max(1, min(3, repeats)))
-    g = scene.values["wall.shear_modulus"]
-    thetas = iter([{"G_s": g["G_s"] * (1 + 1e-3 * k), "alpha": g["alpha"]} for k in range(repeats)])
-    t_fsi, _ = median_time(lambda: op.predict(next(thetas)), max(1, min(3, repeats)))
+    solvers = _bench_solvers(op, max(1, min(3, repeats)), seed)
+    t_fsi = solvers["full_order_direct_median_s"]
     report = {
         "scene": scene.name,
         "machine": {"processor": platform.processor() or platform.machine(),
@@ -90,6 +89,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         "flow_dofs": int(op.flow.n_unknowns) if op.flow is not None else 0,
         "full_order_setup_s": setup,
         "full_order_median_s": t_fsi,
+        **{k: v for k, v in solvers.items() if k != "lines"},
     }
     report["lines"] = [
         f"solid: {report['elements']} elements, {report['dofs']} unknowns, set-up {setup:.2f} s",
@@ -101,6 +101,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         f"full-order solid solve:         {t_solve:9.2f} s (refill + factorization)",
         f"full-order FSI evaluation:      {t_fsi:9.2f} s ({report['dofs']} solid + "
         f"{report['flow_dofs']} flow unknowns; set-up {setup:.1f} s, once)",
+        *solvers["lines"],
     ]
     if rom_tests:
         rom = _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
@@ -109,6 +110,64 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         _bench_mle_bias(scene, rom, report)
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report
+
+
+def _bench_solvers(op: FullOrderOperator, repeats: int, seed: int) -> dict[str, Any]:
+    """The full-order evaluation with the direct and the Krylov solid, side by side.
+
+    The same ``repeats`` new theta of the box for both (direct first, so that its
+    one-off analysis of the pattern is timed apart), the largest gap between their
+    predictions, and the solid's first factorization against a refill of it.
+    """
+    from .linalg import Factorized
+
+    rng = np.random.default_rng(seed + 1)
+    box = DEFAULT_BOX
+    thetas = [{"G_s": rng.uniform(*box["G_s"]), "alpha": float(np.exp(rng.uniform(
+        *np.log(box["alpha"]))))} for _ in range(repeats)]
+    solver = op.solver
+    out: dict[str, Any] = {}
+    preds: dict[str, list] = {}
+    for name in ("direct", "krylov"):
+        op.solver = name
+        start = time.perf_counter()
+        op.predict(thetas[0])  # the first: the pattern's analysis or the preconditioner
+        first = time.perf_counter() - start
+        times, preds[name], iterations = [], [], []
+        for th in thetas:
+            start = time.perf_counter()
+            preds[name].append(op.predict(th))
+            times.append(time.perf_counter() - start)
+            iterations += op.last_solve["iterations"]
+        out[f"full_order_{name}_median_s"] = float(np.median(times))
+        out[f"full_order_{name}_first_s"] = first
+        if iterations:
+            out["krylov_iterations_median"] = float(np.median(iterations))
+    op.solver = solver
+    gaps = []
+    for a, b in zip(preds["direct"], preds["krylov"], strict=True):
+        gaps.append(np.abs(b.displacement - a.displacement).max() / np.abs(a.displacement).max())
+        if op.flow is not None:
+            base = np.stack([(op.C_v @ v).reshape(-1, 3) for v in op.base_flow.velocity], -1)
+            gaps.append(np.abs(b.velocity - a.velocity).max() / np.abs(a.velocity - base).max())
+    A = op.solid.system(op.shear_modulus(thetas[0]))
+    fresh, _ = median_time(lambda: Factorized(A, symmetric=True).free(), repeats)
+    F = Factorized(A, symmetric=True)
+    refill, _ = median_time(lambda: F.refactorize(A), repeats)
+    F.free()
+    d, k = out["full_order_direct_median_s"], out["full_order_krylov_median_s"]
+    out.update({"krylov_vs_direct_max_gap": float(max(gaps)),
+                "krylov_over_direct_time": k / d,
+                "solid_factorization_first_s": fresh, "solid_factorization_refill_s": refill})
+    out["lines"] = [
+        f"  solid solver, direct (pattern analysed once): {d:6.2f} s median of {repeats} new "
+        f"theta; Krylov (GMRES, homogeneous-wall preconditioner): {k:.2f} s, "
+        f"{out.get('krylov_iterations_median', float('nan')):.0f} iterations per solve; "
+        f"Krylov/direct {k / d:.2f}; largest gap {max(gaps):.1e}",
+        f"  solid factorization: first {fresh:.2f} s, refilled {refill:.2f} s "
+        f"({fresh / refill:.1f} x)",
+    ]
+    return out
 
 
 def _modality_errors(pred, ref) -> dict[str, float]:

@@ -111,8 +111,6 @@ class FullOrderOperator:
 
     def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS,
                  flow_perturbation: str | None = None, solver: str = "direct"):
-        if solver not in SOLVERS:
-            raise ValueError(f"`solver` must be one of {SOLVERS}, but got {solver!r}")
         self.solver = solver
         self._reference: Factorized | None = None
         self._factorization: Factorized | None = None
@@ -169,6 +167,17 @@ class FullOrderOperator:
             self.C_v = observation_matrix(self.flow.u, self.velocity_points, what="velocity point")
             self._setup_flow(w, dw, amp, drop)
         self.setup_time_s = time.perf_counter() - start
+
+    @property
+    def solver(self) -> str:
+        """How the solid is solved, ``"direct"`` or ``"krylov"`` (settable)."""
+        return self._solver
+
+    @solver.setter
+    def solver(self, value: str) -> None:
+        if value not in SOLVERS:
+            raise ValueError(f"`solver` must be one of {SOLVERS}, but got {value!r}")
+        self._solver = value
 
     # --- set-up --------------------------------------------------------------------
     def _wall_force(self, p_in: float, p_out: float):

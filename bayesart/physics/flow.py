@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -91,6 +92,25 @@ def _convection(v, w):
 
 
 @LinearForm
+def _stokes_momentum(v, w):
+    """Mu grad u_k : grad v - p_k div v: the rows of A u_k + B^T p_k."""
+    return w["mu"] * ddot(w["uk"].grad, grad(v)) - w["pk"] * div(v)
+
+
+@LinearForm
+def _continuity(q, w):
+    """-q div u_k: the rows of B u_k."""
+    g = w["uk"].grad
+    return -q * (g[0, 0] + g[1, 1] + g[2, 2])
+
+
+@LinearForm
+def _divergence_of_test(v, w):
+    """-div v: the rows of B^T 1."""
+    return -div(v)
+
+
+@LinearForm
 def _end_pressure(v, w):
     return -dot(w.n, v)
 
@@ -153,13 +173,54 @@ class FlowModel:
         tangential = ends[comp[ends] < 2]
         self.fixed = np.union1d(self.wall_dofs, tangential)
         self.free = np.setdiff1d(np.arange(nu), self.fixed)
-        self.A = asm(_viscous, self.u, mu=self.viscosity).tocsr()
-        self.B = asm(_divergence, self.u, self.p).tocsr()
-        self.end_load = {
-            name: asm(_end_pressure, FacetBasis(mesh, self.u.elem, facets=mesh.boundaries[name],
-                                                 intorder=self.quadrature_order))
-            for name in ("inlet", "outlet")
-        }
+
+    # the matrices are assembled on first use: a model on a moved lumen that only
+    # evaluates residuals (:meth:`stokes_residual`) never needs them
+    @cached_property
+    def A(self) -> sp.csr_matrix:
+        """The viscous block, mu grad u : grad v (velocity dofs)."""
+        return asm(_viscous, self.u, mu=self.viscosity).tocsr()
+
+    @cached_property
+    def B(self) -> sp.csr_matrix:
+        """The divergence block, -q div u (pressure rows, velocity columns)."""
+        return asm(_divergence, self.u, self.p).tocsr()
+
+    @cached_property
+    def end_load(self) -> dict[str, np.ndarray]:
+        """The load of a unit pressure on the inlet and on the outlet, -int n . v."""
+        mesh = self.region.mesh
+        return {name: asm(_end_pressure, FacetBasis(mesh, self.u.elem,
+                                                     facets=mesh.boundaries[name],
+                                                     intorder=self.quadrature_order))
+                for name in ("inlet", "outlet")}
+
+    def stokes_residual(self, velocity: np.ndarray, pressure: np.ndarray, p_in: float,
+                        p_out: float) -> tuple[np.ndarray, np.ndarray]:
+        """The Stokes residual of a flow, by linear forms (no matrix is assembled).
+
+        Parameters
+        ----------
+        velocity, pressure : ndarray
+            Dofs; the pressure in the gauge p - p_out, as the solvers use it.
+        p_in, p_out : float
+            End pressures, Pa.
+
+        Returns
+        -------
+        residual : ndarray, (n_velocity_dofs + n_pressure_dofs,)
+            [A u + B^T p - (p_in - p_out) e_in; B u].
+        push : ndarray, (n_velocity_dofs,)
+            B^T 1 - e_in - e_out: the momentum residual of a uniform unit pressure (zero
+            but at the wall dofs, where it is the pressure's push on the wall).
+        """
+        uk = self.u.interpolate(velocity)
+        pk = self.p.interpolate(pressure)
+        momentum = asm(_stokes_momentum, self.u, uk=uk, pk=pk, mu=self.viscosity)
+        continuity = asm(_continuity, self.p, uk=uk)
+        e_in, e_out = self.end_load["inlet"], self.end_load["outlet"]
+        push = asm(_divergence_of_test, self.u) - e_in - e_out
+        return np.concatenate([momentum - (p_in - p_out) * e_in, continuity]), push
 
     @property
     def n_unknowns(self) -> int:

@@ -79,10 +79,7 @@ class MovingLumen:
         """
         out = []
         for h in (step, -step):
-            fm = self.moved_model(h * d)
-            momentum = fm.A @ velocity + fm.B.T @ pressure - fm._load(p_in, p_out)
-            push = fm.B.T @ np.ones(fm.p.N) - fm.end_load["inlet"] - fm.end_load["outlet"]
-            out.append((np.concatenate([momentum, fm.B @ velocity]), push))
+            out.append(self.moved_model(h * d).stokes_residual(velocity, pressure, p_in, p_out))
         return ((out[0][0] - out[1][0]) / (2 * step), (out[0][1] - out[1][1]) / (2 * step))
 
     def solve(self, d: np.ndarray, rate: np.ndarray | None, p_in: float, p_out: float

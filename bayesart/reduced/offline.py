@@ -182,12 +182,17 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             functionals.append(r[f"P{i}"])
             labels.append(("P", i, k))
 
+    fact = None
     while True:
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
         A = solid.system(op.shear_modulus(full_theta))
-        # the solid's saddle point is symmetric
-        fact = timed("solid_factorization", Factorized, A, True)
+        # the solid's saddle point is symmetric; its pattern is analysed once, the factors
+        # refilled at each snapshot
+        if fact is None:
+            fact = timed("solid_factorization", Factorized, A, True)
+        else:
+            timed("solid_factorization", fact.refactorize, A)
 
         def solve(R, fact=fact):
             rhs = np.zeros((pattern.shape[0], R.shape[1]))
@@ -216,7 +221,6 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             if v is not None and rest > 0.1 * tol * norm_a:
                 add(v, size_peak)
                 added += 1
-        fact.free()
         if added:
             z_new = timed("riesz", riesz, np.column_stack(functionals[n_old:]))
             representers.extend(z_new.T)
@@ -248,6 +252,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     outputs_s = time.perf_counter() - outputs_start
     arrays["gamma"] = _correction_norms(st, arrays, V, X, riesz)
     reference.free()
+    fact.free()
     arrays.update({
         "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
         "G_0": np.array(G_0), "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
