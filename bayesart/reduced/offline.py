@@ -135,15 +135,15 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     Q = len(Kq)
     nb = st.n_corrections
-    # Gram matrix of the residual's pieces: functionals g_n (f, K_q v_k, P_i v_k) against
-    # their Riesz representers z_n = X^-1 g_n, grown as the basis grows
-    V = np.zeros((nf, 0))
+    # the residual's pieces g_n (f, K_q v_k, P_i v_k) as the columns of one growing array, in
+    # the order they were added (``labels``), and their Gram matrix g_m . X^-1 g_n
+    V = _Columns(nf)
+    G = _Columns(nf)
+    G.append(st.f1[:, None])
     resp: dict[str, list[np.ndarray]] = {}
-    functionals = [st.f1]
-    representers = [riesz(st.f1[:, None])[:, 0]]
     labels = [("f", -1, -1)]
-    gram = np.array([[functionals[0] @ representers[0]]])
-    KV: list[list[np.ndarray]] = [[] for _ in range(Q)]
+    gram = G.array.T @ riesz(st.f1[:, None])
+    proj = _Projections(Q, nb)
     size_peak = None
     train = training_grid(op.parameters, box, n_train)
     history = []
@@ -168,19 +168,19 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         return out
 
     def add(v, size_peak):
-        nonlocal V
-        V = np.column_stack([V, v])
-        k = V.shape[1] - 1
+        V.append(v[:, None])
+        k = V.size - 1
         r = timed("responses", st.responses, v, size_peak / np.max(np.abs(v)))
         for key, val in r.items():
             resp.setdefault(key, []).append(val)
-        for q in range(Q):
-            KV[q].append(Kq[q] @ v)
-            functionals.append(KV[q][-1])
-            labels.append(("K", q, k))
-        for i in range(nb):
-            functionals.append(r[f"P{i}"])
-            labels.append(("P", i, k))
+        KVk = np.column_stack([Kq[q] @ v for q in range(Q)])
+        Pk = np.column_stack([r[f"P{i}"] for i in range(nb)])
+        proj.add(V.array, KVk, Pk,
+                 [np.column_stack(resp[f"P{i}"][:-1]) for i in range(nb)] if k else None)
+        G.append(KVk)
+        labels.extend(("K", q, k) for q in range(Q))
+        G.append(Pk)
+        labels.extend(("P", i, k) for i in range(nb))
 
     fact = None
     while True:
@@ -204,44 +204,44 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             size_peak = float(np.max(np.abs(a))) * 2.0  # peak load: w = 2
         chosen.append(theta.tolist())
         added = 0
-        n_old = len(functionals)
+        n_old = G.size
 
-        v, _ = _orthonormalize(V, a, X)
+        v, _ = _orthonormalize(V.array, a, X)
         if v is not None:
             add(v, size_peak)
             added += 1
         # the corrections' loads P_i a from the basis vectors' responses (all linear in a;
         # a lies in the span now), then b_i = A^-1 P_i a: only the part of b_i that matters at
         # the target joins the basis (b_i enters the displacement with a factor ~ |a| / R)
-        coords = V.T @ (X @ a)
+        coords = V.array.T @ (X @ a)
         norm_a = float(np.sqrt(a @ (X @ a)))
         loads = [np.column_stack(resp[f"P{i}"]) @ coords for i in range(nb)]
         for b in solve(np.column_stack(loads)).T:
-            v, rest = _orthonormalize(V, b, X)
+            v, rest = _orthonormalize(V.array, b, X)
             if v is not None and rest > 0.1 * tol * norm_a:
                 add(v, size_peak)
                 added += 1
         if added:
-            z_new = timed("riesz", riesz, np.column_stack(functionals[n_old:]))
-            representers.extend(z_new.T)
-            cross = np.column_stack(functionals).T @ z_new  # (n, n_new)
-            n = len(functionals)
+            z_new = timed("riesz", riesz, G.array[:, n_old:])
+            cross = G.array.T @ z_new  # (n, n_new)
+            n = G.size
             grown = np.zeros((n, n))
             grown[:n_old, :n_old] = gram
             grown[:, n_old:] = cross
             grown[n_old:, :n_old] = cross[:n_old].T
             gram = 0.5 * (grown + grown.T)
-        arrays = _assemble(st, V, KV, resp, labels, gram, nb, Q)
+        arrays = _assemble(st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
         bounds = timed("bound", lambda a: np.array([
             _energy_bound(a, *coefficients(t), G_0, eim_error) for t in train]), arrays)
         worst = int(np.argmax(bounds))
         history.append(float(bounds[worst]))
-        say(f"basis {V.shape[1]:3d} (+{added}): max relative energy bound {bounds[worst]:.2e} "
+        say(f"basis {V.size:3d} (+{added}): max relative energy bound {bounds[worst]:.2e} "
             f"[{time.perf_counter() - start:.0f} s]")
-        if bounds[worst] <= tol or V.shape[1] + nb + 1 > max_size or added == 0:
+        if bounds[worst] <= tol or V.size + nb + 1 > max_size or added == 0:
             break
         theta = train[worst]
+    V = V.array
     r = V.shape[1]
     # the flow fields of the velocity maps: the outputs at any points are read from them
     fields = (np.array([np.column_stack(resp[m]) for m in st.maps]) if st.maps
@@ -270,12 +270,57 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     return OfflineResult(arrays, report)
 
 
-def _assemble(st, V, KV, resp, labels, gram, nb, Q) -> dict:
+class _Columns:
+    """A matrix that grows by columns, stored with spare capacity (appends copy rarely)."""
+
+    def __init__(self, n_rows: int, capacity: int = 64):
+        self._data = np.zeros((n_rows, capacity))
+        self.size = 0
+
+    def append(self, cols: np.ndarray) -> None:
+        need = self.size + cols.shape[1]
+        if need > self._data.shape[1]:
+            grown = np.zeros((self._data.shape[0], max(2 * self._data.shape[1], need)))
+            grown[:, :self.size] = self._data[:, :self.size]
+            self._data = grown
+        self._data[:, self.size:need] = cols
+        self.size = need
+
+    @property
+    def array(self) -> np.ndarray:
+        """The columns so far (a view)."""
+        return self._data[:, :self.size]
+
+
+class _Projections:
+    """V^T K_q V and V^T P_i V, grown by one basis vector at a time (no re-projection)."""
+
+    def __init__(self, n_terms: int, n_corrections: int):
+        self.A = np.zeros((n_terms, 0, 0))
+        self.P = np.zeros((n_corrections, 0, 0))
+
+    def add(self, V: np.ndarray, KVk: np.ndarray, Pk: np.ndarray, P_old) -> None:
+        """Basis V (the new vector last), K_q v_new as columns, P_i v_new, and the old P_i V."""
+        r = V.shape[1]
+        A = np.zeros((self.A.shape[0], r, r))
+        A[:, :r - 1, :r - 1] = self.A
+        col = V.T @ KVk  # (r, Q): v_j . K_q v_new, and by symmetry v_new . K_q v_j
+        A[:, :, r - 1] = col.T
+        A[:, r - 1, :] = col.T
+        P = np.zeros((self.P.shape[0], r, r))
+        P[:, :r - 1, :r - 1] = self.P
+        P[:, :, r - 1] = (V.T @ Pk).T
+        if P_old is not None:  # v_new . P_i v_j for the old j
+            v = V[:, -1]
+            for i, Pi in enumerate(P_old):
+                P[i, r - 1, :r - 1] = v @ Pi
+        self.A, self.P = A, P
+
+
+def _assemble(st, V, proj, labels, gram, nb, Q) -> dict:
     """Projected state matrices, and the Gram matrix ordered [f | K_0 V | ... | P_0 V | ...]."""
-    A_q = np.array([V.T @ np.column_stack(cols) for cols in KV])
-    A_q = 0.5 * (A_q + A_q.transpose(0, 2, 1))  # symmetric to round-off; make it exact
-    P = np.array([V.T @ np.column_stack(resp[f"P{i}"]) for i in range(nb)])
-    out = {"A_base": A_q[0], "A_terms": A_q[1:], "f": V.T @ st.f1, "P": P}
+    A_q = 0.5 * (proj.A + proj.A.transpose(0, 2, 1))  # symmetric to round-off; make it exact
+    out = {"A_base": A_q[0], "A_terms": A_q[1:], "f": V.T @ st.f1, "P": proj.P.copy()}
     r = V.shape[1]
     index = {lab: n for n, lab in enumerate(labels)}
     order = [0]
