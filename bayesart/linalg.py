@@ -68,6 +68,7 @@ class Factorized:
             else:
                 self._solver = _pardiso.PyPardisoSolver()
             self._A = self._pardiso_matrix(A)
+            self._fast = self._refill_map(A)
             self._solver.set_statistical_info_off()
             self._phase(11)  # analysis: the ordering and the symbolic factorization
             self._phase(22)
@@ -82,6 +83,31 @@ class Factorized:
             A.sort_indices()
             return A
         return _upper_with_diagonal(_scaled(A, self._d))
+
+    def _refill_map(self, A: sp.spmatrix):
+        """Where PARDISO's entries sit in a canonical CSR ``A`` of this pattern, and their scale.
+
+        The matrix PARDISO holds is then a fixed selection of ``A.data`` times fixed
+        factors (zero where it stores a diagonal entry that ``A`` does not). Found by
+        passing entry numbers through the same reshaping. None unless ``A`` is canonical.
+        """
+        A = sp.csr_matrix(A)
+        if not A.has_canonical_format:
+            return None
+        ids = sp.csr_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr),
+                            shape=A.shape)
+        M = _upper_with_diagonal(ids) if self._d is not None else ids
+        if not (np.array_equal(M.indptr, self._A.indptr)
+                and np.array_equal(M.indices, self._A.indices)):  # pragma: no cover
+            return None
+        pick = M.data.astype(np.int64) - 1
+        factor = np.ones(M.nnz)
+        if self._d is not None:
+            rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
+            factor = self._d[rows] * self._d[M.indices]
+        factor[pick < 0] = 0.0
+        pick[pick < 0] = 0
+        return A.indptr.copy(), A.indices.copy(), pick, factor
 
     def _phase(self, phase: int, b: np.ndarray | None = None) -> np.ndarray:
         # pypardiso's own solve re-analyses a matrix it did not factorize; the phases are
@@ -103,10 +129,19 @@ class Factorized:
             return
         if self._solver is None:
             raise RuntimeError("the factorization was freed")
-        M = self._pardiso_matrix(A)
-        if not (np.array_equal(M.indptr, self._A.indptr)
-                and np.array_equal(M.indices, self._A.indices)):
-            raise ValueError("`A` must have the sparsity pattern of the matrix first factorized")
+        A = A if sp.isspmatrix_csr(A) or isinstance(A, sp.csr_array) else sp.csr_matrix(A)
+        fast = self._fast
+        if (fast is not None and A.has_canonical_format and np.array_equal(A.indptr, fast[0])
+                and np.array_equal(A.indices, fast[1])):
+            # the same stored pattern: pick and scale the entries, no re-slicing
+            M = sp.csr_matrix((A.data[fast[2]] * fast[3], self._A.indices, self._A.indptr),
+                              shape=self.shape)
+        else:
+            M = self._pardiso_matrix(A)
+            if not (np.array_equal(M.indptr, self._A.indptr)
+                    and np.array_equal(M.indices, self._A.indices)):
+                raise ValueError("`A` must have the sparsity pattern of the matrix first "
+                                 "factorized")
         self._A = M
         self._phase(22)
 

@@ -77,3 +77,25 @@ def test_compressible_solid_is_not_affine(models_dir):
                        {"mesh.size": 1.5, "mesh.refine_radius": 0.0, "wall.poisson_ratio": 0.45})
     with pytest.raises(ValueError, match="`poisson_ratio` = 0.5"):
         AffineSolid(SolidModel.from_scene(scene))
+
+
+def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
+    # the greedy's V^T K_q V (symmetric K_q) and V^T P_i V (not symmetric), grown as
+    # each basis vector joins, equal the projections computed at once
+    from bayesart.reduced.offline import _Columns, _Projections
+
+    n, r, Q, nb = 40, 7, 3, 2
+    K = [(lambda M: M + M.T)(rng.standard_normal((n, n))) for _ in range(Q)]
+    P = [rng.standard_normal((n, n)) for _ in range(nb)]
+    V = np.linalg.qr(rng.standard_normal((n, r)))[0]
+    cols, proj = _Columns(n, capacity=2), _Projections(Q, nb)  # capacity 2: grows twice
+    for k in range(r):
+        cols.append(V[:, k:k + 1])
+        Pv_old = [Pi @ V[:, :k] for Pi in P] if k else None
+        proj.add(cols.array, np.column_stack([Kq @ V[:, k] for Kq in K]),
+                 np.column_stack([Pi @ V[:, k] for Pi in P]), Pv_old)
+    np.testing.assert_array_equal(cols.array, V)
+    for q in range(Q):
+        np.testing.assert_allclose(proj.A[q], V.T @ K[q] @ V, rtol=0, atol=1e-12)
+    for i in range(nb):
+        np.testing.assert_allclose(proj.P[i], V.T @ P[i] @ V, rtol=0, atol=1e-12)
