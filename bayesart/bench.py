@@ -19,7 +19,7 @@ from .operators import FullOrderOperator
 from .posterior import LogPosterior, Priors
 from .reduced import ReducedOperator
 from .reduced.bound import ErrorBound
-from .reduced.offline import DEFAULT_BOX
+from .reduced.offline import DEFAULT_BOX, stage_summary
 from .reports.figures import figure, save_png
 from .scene import Scene
 
@@ -409,6 +409,10 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster",
         _interpolated_line(interp),
     ]
+    stages = stage_summary(r)
+    if stages:
+        report["lines"].append("  " + stages)
+        report.update({k: v for k, v in r.items() if k.startswith("stage_")})
     return rom
 
 

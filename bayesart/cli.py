@@ -62,6 +62,7 @@ def _bench(args) -> int:
 def _reduce(args) -> int:
     from .io import write_json
     from .reduced import ReducedOperator
+    from .reduced.offline import stage_summary
 
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name
@@ -75,14 +76,9 @@ def _reduce(args) -> int:
              else f"built in {r['offline_build_s']:.0f} s")
     print(f"bayesart reduce: {scene.name}: basis {rom.size}, {rom.n_terms} affine term(s), "
           f"training bound {r['training_bound']:.1e} (relative energy error), {where}")
-    stages = {k[6:-2].replace("_", " "): v for k, v in r.items()
-              if k.startswith("stage_") and k.endswith("_s")}
-    if stages:
-        build = r["offline_build_s"]
-        print("offline build by stage: " + ", ".join(
-            f"{k} {v:.1f} s ({100 * v / build:.0f} %)" for k, v in stages.items())
-            + f", full-order set-up {r['full_order_setup_s']:.1f} s, output maps "
-              f"{r['output_maps_s']:.1f} s, of {build:.1f} s")
+    line = stage_summary(r)
+    if line:
+        print(line)
     write_json(out / "reduce.json", summary)
     print(f"wrote {out / 'reduce.json'}")
     return 0

@@ -93,8 +93,13 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
     assert bench["interpolant_error_nats"] <= 1e-6
+    # the two solid solvers side by side: the same predictions, both timed
+    assert bench["krylov_vs_direct_max_gap"] < 1e-8
+    assert bench["full_order_krylov_median_s"] > 0 and bench["krylov_iterations_median"] >= 1
+    assert bench["solid_factorization_refill_s"] > 0
     out = capsys.readouterr().out
     assert "speed-up" in out and "reduced operator: basis" in out
+    assert "Krylov/direct" in out and "offline build by stage: solid factorization" in out
     ladder = bench["ladder"]
     assert {"mesh_size", "basis_size", "eim_terms", "error", "time_s"} <= set(ladder[0])
     full = sorted((g for g in ladder if g["model"] == "full-order"), key=lambda g: -g["mesh_size"])

@@ -260,6 +260,18 @@ def test_the_run_command_refuses_a_bad_file_in_one_line(table, tmp_path, capsys)
     assert str(path) in err and "`sigma` must be a positive" in err
 
 
+def test_a_quote_in_the_header_is_refused_in_one_line(table, tmp_path):
+    # an unbalanced quote makes the CSV reader take the line break into a column name
+    # (found by the property test below): the message escapes it
+    path = write_csv(tmp_path / "d.csv", table)
+    lines = path.read_text().splitlines()
+    lines[0] = lines[0].replace("bx", '"bx', 1)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataFileError, match=r"unknown column `.*\\n") as err:
+        load_data(path, SCENE)
+    assert "\n" not in str(err.value)
+
+
 # --- property test: every mutation of a valid file either loads or is refused by name -------
 
 def _mutations():

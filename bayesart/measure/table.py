@@ -113,6 +113,14 @@ def _column(table: Mapping[str, np.ndarray], name: str, where: str, n: int) -> n
     return x.astype(float)
 
 
+def _shown(name: str) -> str:
+    """A column name as a message shows it, control characters escaped.
+
+    A quoted CSV header may hold a line break.
+    """
+    return name if name.isprintable() else repr(name)[1:-1]
+
+
 def check_columns(names, where: str, optional: bool = True) -> None:
     """Refuse a table whose columns are not :data:`COLUMNS` (plus the optional ones) by name."""
     names = list(names)
@@ -123,10 +131,10 @@ def check_columns(names, where: str, optional: bool = True) -> None:
     allowed = COLUMNS + (OPTIONAL_COLUMNS if optional else ())
     extra = [c for c in names if c not in allowed]
     if extra:
-        raise _fail(where, f"unknown column `{extra[0]}`; allowed: {', '.join(allowed)}")
+        raise _fail(where, f"unknown column `{_shown(extra[0])}`; allowed: {', '.join(allowed)}")
     dup = sorted({c for c in names if names.count(c) > 1})
     if dup:
-        raise _fail(where, f"column `{dup[0]}` appears more than once")
+        raise _fail(where, f"column `{_shown(dup[0])}` appears more than once")
 
 
 def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where: str

@@ -22,34 +22,31 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from ..linalg import Factorized, preconditioned_solve
+from ..linalg import Factorized
 from ..measure import gradient_observation_matrix, observation_matrix
 from ..measure.measurements import Measurements
 from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh, solid_volumes
 from ..physics.checks import check_small_strain
 from ..physics.coupling import LumenInterface
-from ..physics.flow import FlowModel, FlowSolution, convection_jacobian
+from ..physics.flow import FlowModel, FlowSolution
 from ..physics.moving import MovingLumen
 from ..physics.solid import SolidModel
 from ..physics.waveform import read_pressure_trace, waveform
 from ..scene import Scene
+from .base_flow import BaseFlow, base_flow, eulerian_change
 from .protocol import PARAMETERS, parse_theta
+from .solid_solver import SOLVERS, SolidSolver
 
 __all__ = ["PARAMETERS", "SOLVERS", "BaseFlow", "FullOrderOperator", "SolidSolver",
            "eulerian_change"]
 
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
 MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
-SOLVERS = ("direct", "krylov")
-KRYLOV_RTOL = 1e-11  # relative residual of the scaled solid system (the discretization's
-# error is ~1e-3 here: the solve's error stays below the round-off of the outputs we compare)
 
 
 def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,15 +57,6 @@ def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def waveform_second_derivative(scene: Scene, t: np.ndarray) -> np.ndarray:
     """d^2 w / dt^2 of the waveform of :func:`_waveform`."""
     return waveform(scene, t, 2)
-
-
-@dataclass(frozen=True)
-class BaseFlow:
-    """What the perturbation needs of the base flow at each time."""
-
-    velocity: list[np.ndarray]  # v0_j, flow dofs
-    wall_gradient: list[np.ndarray]  # grad v0_j at the wall nodes, (n_wall, 3, 3)
-    solvers: list  # factorized perturbation systems (one shared for Stokes)
 
 
 class FullOrderOperator:
@@ -136,7 +124,6 @@ class FullOrderOperator:
         self.scene = scene
         self.parameters = tuple(parameters)
         self.times = scene.times
-        self._wall_probe = None  # built on first use
         m = scene.values["measurements"]
         observes_velocity = m["velocity_points_file"] is not None or m["velocity_points"] > 0
         self.displacement_points = displacement_points(scene)
@@ -165,7 +152,9 @@ class FullOrderOperator:
             self.flow = FlowModel.from_scene(scene, region=region_mesh(raw, ("blood",)))
             self.interface = LumenInterface(self.flow, self.solid)
             self.C_v = observation_matrix(self.flow.u, self.velocity_points, what="velocity point")
-            self._setup_flow(w, dw, amp, drop)
+            (self._loads, self._load_rates, self._load_stiffness, self._base,
+             self.wall_nodes) = base_flow(self.scene, self.flow, self.solid, self.interface,
+                                          w, amp, drop)
         self.setup_time_s = time.perf_counter() - start
 
     @property
@@ -178,69 +167,6 @@ class FullOrderOperator:
         if value not in SOLVERS:
             raise ValueError(f"`solver` must be one of {SOLVERS}, but got {value!r}")
         self._solver = value
-
-    # --- set-up --------------------------------------------------------------------
-    def _wall_force(self, p_in: float, p_out: float):
-        sol = self.flow.solve(p_in, p_out)
-        return self.interface.to_solid(self.flow.wall_force(sol))[self.solid.free], sol
-
-    def _wall_pressure_stiffness(self, pressure: np.ndarray):
-        """Load stiffness of the base-flow pressure field acting on the moving wall."""
-        if self._wall_probe is None:
-            fb = self.solid.lumen_facet_basis()
-            x = fb.global_coordinates()
-            xq = np.asarray(x).reshape(3, -1)
-            self._wall_probe = (observation_matrix(self.flow.p, xq.T, what="lumen quadrature point"),
-                                fb.dx.shape)
-        probe, shape = self._wall_probe
-        return self.solid.load_stiffness((probe @ pressure).reshape(shape))
-
-    def _setup_flow(self, w, dw, amp, drop) -> None:
-        flow = self.flow
-        self.wall_nodes = np.unique(flow.wall_dofs // 3)
-        loads, rates, velocities = [], [], []
-        if self.scene.values["blood"]["model"] == "stokes":
-            # Stokes is linear in the end pressures: every time is w(t) times one flow
-            f1, s1 = self._wall_force(amp, amp - drop)
-            D1 = self._wall_pressure_stiffness(s1.pressure)
-            stiffness = []
-            for wj, dwj in zip(w, dw, strict=True):
-                loads.append(wj * f1)
-                rates.append(dwj * f1)
-                velocities.append(wj * s1.velocity)
-                stiffness.append(wj * D1)
-            K = self._perturbation_matrix(None)
-            solvers = [K] * len(w)
-        else:
-            T = self.scene.values["load"]["period"]
-            h = 1e-4 * T
-            solvers, stiffness = [], []
-            for t in self.times:
-                wj, _ = _waveform(self.scene, np.array([t, t - h, t + h]))
-                f, sol = self._wall_force(amp * wj[0], (amp - drop) * wj[0])
-                fm, _ = self._wall_force(amp * wj[1], (amp - drop) * wj[1])
-                fp, _ = self._wall_force(amp * wj[2], (amp - drop) * wj[2])
-                loads.append(f)
-                rates.append((fp - fm) / (2 * h))
-                velocities.append(sol.velocity)
-                stiffness.append(self._wall_pressure_stiffness(sol.pressure))
-                solvers.append(self._perturbation_matrix(sol.velocity))
-        self._loads = np.array(loads).T
-        self._load_rates = np.array(rates).T
-        self._load_stiffness = stiffness
-        grads = [flow.nodal_gradient(v, self.wall_nodes) for v in velocities]
-        self._base = BaseFlow(velocities, grads, solvers)
-
-    def _perturbation_matrix(self, v0: np.ndarray | None):
-        """Factorized linearized flow (Stokes, or Oseen about v0) with Dirichlet wall dofs."""
-        flow = self.flow
-        A = flow.A if v0 is None else flow.A + asm_oseen(flow, v0)
-        K = sp.bmat([[A, flow.B.T], [flow.B, None]], format="csc")
-        nu = flow.u.N
-        keep = np.concatenate([flow.free, nu + np.arange(flow.p.N)])
-        lu = spla.splu(K[keep][:, keep].tocsc(), permc_spec="COLAMD")
-        lift = K[keep][:, flow.fixed].tocsr()
-        return lu, lift, keep
 
     # --- evaluation ----------------------------------------------------------------
     # --- the structure the offline stage builds on ------------------------------
@@ -521,81 +447,3 @@ class FullOrderOperator:
         return Measurements(times=self.times, displacement=disp, velocity=vel,
                             displacement_points=self.displacement_points,
                             velocity_points=self.velocity_points)
-
-
-class SolidSolver:
-    """The solid system A(theta) of one prediction: solves on its free-dof block.
-
-    Direct with a ``factorization`` of A, else GMRES preconditioned by the
-    ``preconditioner`` (:func:`~bayesart.linalg.preconditioned_solve`). Calls take and
-    return free-displacement-dof arrays (the pressure and constraint rows of the
-    saddle point have zero load).
-    """
-
-    def __init__(self, A: sp.spmatrix, n_free: int, factorization: Factorized | None = None,
-                 preconditioner: Factorized | None = None, factorization_s: float = 0.0):
-        if (factorization is None) == (preconditioner is None):
-            raise ValueError("give one of `factorization` and `preconditioner`")
-        self.A, self.n_free = A, n_free
-        self.factorization, self.preconditioner = factorization, preconditioner
-        self.iterations: list[int] = []
-        self.seconds = 0.0
-        self.factorization_s = factorization_s
-
-    def __call__(self, R: np.ndarray) -> np.ndarray:
-        """A^-1 [R; 0] on the free displacement dofs, (n_free, k) for R (n_free, k)."""
-        start = time.perf_counter()
-        if self.factorization is not None:
-            rhs = np.zeros((self.A.shape[0], R.shape[1]))
-            rhs[:self.n_free] = R
-            x = self.factorization.solve(rhs)[:self.n_free]
-        else:
-            # Krylov: solve for an orthonormal basis of the right-hand sides' span (loads
-            # that follow one waveform are rank one), then combine
-            Q, T, rank = _column_space(R)
-            rhs = np.zeros((self.A.shape[0], rank))
-            rhs[:self.n_free] = Q
-            result = preconditioned_solve(self.A, self.preconditioner, rhs, rtol=KRYLOV_RTOL)
-            self.iterations.extend(result.iterations)
-            x = result.x[:self.n_free] @ T
-        self.seconds += time.perf_counter() - start
-        return x
-
-    def report(self) -> dict:
-        """What the solves cost: the factorization's and the solves' seconds, iterations."""
-        return {"solver": "direct" if self.factorization is not None else "krylov",
-                "factorization_s": self.factorization_s, "solve_s": self.seconds,
-                "iterations": list(self.iterations)}
-
-
-def _column_space(R: np.ndarray, rtol: float = 1e-13) -> tuple[np.ndarray, np.ndarray, int]:
-    """R = Q T with Q orthonormal of the numerical rank of R (columns below rtol dropped)."""
-    U, sv, Vt = np.linalg.svd(R, full_matrices=False)
-    rank = int(np.sum(sv > rtol * sv[0])) if sv.size and sv[0] > 0 else 0
-    if rank == 0:
-        return np.zeros((R.shape[0], 1)), np.zeros((1, R.shape[1])), 1
-    return U[:, :rank], sv[:rank, None] * Vt[:rank], rank
-
-
-def eulerian_change(C: sp.spmatrix, G: sp.spmatrix, dv: np.ndarray, motion: np.ndarray,
-                    base: np.ndarray) -> np.ndarray:
-    """C dv - grad v0(x) . m(x) at the points of the observation matrices C and G, (n, 3[, k]).
-
-    ``dv`` and ``motion`` may hold k fields as columns; G gives the gradient rows
-    ``9 i + 3 a + b`` and ``base`` is v0 (flow dofs).
-    """
-    grad = (G @ base).reshape(-1, 3, 3)
-    if np.ndim(dv) == 1:
-        m = (C @ motion).reshape(-1, 3)
-        return (C @ dv).reshape(-1, 3) - np.einsum("nab,nb->na", grad, m)
-    k = dv.shape[1]
-    m = (C @ motion).reshape(-1, 3, k)
-    return (C @ dv).reshape(-1, 3, k) - np.einsum("nab,nbk->nak", grad, m)
-
-
-def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
-    """The convection Jacobian rho [(du . grad) v0 + (v0 . grad) du] about a base flow."""
-    from skfem import asm
-
-    return asm(convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
-

@@ -35,7 +35,7 @@ from ..operators.full import FullOrderOperator
 from .affine import AffineSolid, stiffening_eim
 from .structure import Structure, output_arrays
 
-__all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "training_grid"]
+__all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "stage_summary", "training_grid"]
 
 DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0)}  # Pa; per length_unit^2
 EIM_TOL = 1e-8
@@ -47,6 +47,25 @@ class OfflineResult:
 
     arrays: dict[str, np.ndarray]
     report: dict
+
+
+def stage_summary(report: dict) -> str | None:
+    """One line: the offline build's time by stage (None for an operator loaded from cache)."""
+    stages = {k[6:-2].replace("_", " "): v for k, v in report.items()
+              if k.startswith("stage_") and k.endswith("_s")}
+    if not stages or report.get("offline_build_s") is None:
+        return None
+    build = report["offline_build_s"]
+    parts = []
+    for k, v in stages.items():
+        extra = ""
+        if k == "solid factorization" and report.get("greedy_steps"):
+            n = int(report["greedy_steps"])
+            extra = f", {n} snapshots, {v / n:.2f} s each"
+        parts.append(f"{k} {v:.1f} s ({100 * v / build:.0f} %{extra})")
+    return ("offline build by stage: " + ", ".join(parts)
+            + f", full-order set-up {report.get('full_order_setup_s', float('nan')):.1f} s, "
+              f"output maps {report.get('output_maps_s', float('nan')):.1f} s, of {build:.1f} s")
 
 
 def training_grid(parameters: tuple[str, ...], box: dict[str, tuple[float, float]],
