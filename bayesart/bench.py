@@ -133,13 +133,16 @@ def _bench_solvers(op: FullOrderOperator, repeats: int, seed: int) -> dict[str, 
         start = time.perf_counter()
         op.predict(thetas[0])  # the first: the pattern's analysis or the preconditioner
         first = time.perf_counter() - start
-        times, preds[name], iterations = [], [], []
+        times, preds[name], iterations, solid = [], [], [], []
         for th in thetas:
             start = time.perf_counter()
             preds[name].append(op.predict(th))
             times.append(time.perf_counter() - start)
             iterations += op.last_solve["iterations"]
+            solid.append(op.last_solve["factorization_s"] + op.last_solve["solve_s"])
         out[f"full_order_{name}_median_s"] = float(np.median(times))
+        # the solid's part: the three solves a snapshot of the offline greedy makes too
+        out[f"snapshot_solid_{name}_median_s"] = float(np.median(solid))
         out[f"full_order_{name}_first_s"] = first
         if iterations:
             out["krylov_iterations_median"] = float(np.median(iterations))
@@ -165,7 +168,9 @@ def _bench_solvers(op: FullOrderOperator, repeats: int, seed: int) -> dict[str, 
         f"{out.get('krylov_iterations_median', float('nan')):.0f} iterations per solve; "
         f"Krylov/direct {k / d:.2f}; largest gap {max(gaps):.1e}",
         f"  solid factorization: first {fresh:.2f} s, refilled {refill:.2f} s "
-        f"({fresh / refill:.1f} x)",
+        f"({fresh / refill:.1f} x); the solid's three solves of a snapshot: direct "
+        f"{out['snapshot_solid_direct_median_s']:.2f} s, Krylov "
+        f"{out['snapshot_solid_krylov_median_s']:.2f} s",
     ]
     return out
 
