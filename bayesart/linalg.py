@@ -15,6 +15,10 @@ try:  # pragma: no cover - depends on the platform
     import pypardiso as _pardiso
 except ImportError:  # pragma: no cover
     _pardiso = None
+# Factorized calls PARDISO's phases through pypardiso's (private) call: a pypardiso without
+# it falls back to SuperLU rather than failing
+if _pardiso is not None and not hasattr(_pardiso.PyPardisoSolver, "_call_pardiso"):  # pragma: no cover
+    _pardiso = None
 
 
 def solve_sparse(A: sp.spmatrix, b: np.ndarray) -> np.ndarray:
