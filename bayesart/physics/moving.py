@@ -14,6 +14,10 @@ from .flow import FlowModel, FlowSolution
 
 __all__ = ["MovingLumen"]
 
+# scikit-fem's cached connectivity of a mesh (index arrays only; the mapping, which
+# depends on the node locations, is not among them)
+_TOPOLOGY = ("_facets", "_t2f", "_f2t", "_edges", "_t2e")
+
 
 @BilinearForm
 def _vector_laplace(u, v, w):
@@ -56,7 +60,11 @@ class MovingLumen:
         """The flow model on the mesh moved with wall displacement ``d``."""
         flow = self.flow
         nodes = flow.node_locations() + flow.nodal_velocity(self.extend(d))
-        moved = dataclasses.replace(flow.region.mesh, doflocs=np.ascontiguousarray(nodes))
+        mesh = flow.region.mesh
+        moved = dataclasses.replace(mesh, doflocs=np.ascontiguousarray(nodes))
+        for name in _TOPOLOGY:  # the connectivity does not move: reuse what the mesh found
+            if hasattr(mesh, name):
+                setattr(moved, name, getattr(mesh, name))
         return FlowModel(flow.scene, RegionMesh(moved, flow.region.volumes, flow.region.quality))
 
     def residual_derivative(self, d: np.ndarray, velocity: np.ndarray, pressure: np.ndarray,
