@@ -17,7 +17,8 @@ except ImportError:  # pragma: no cover
     _pardiso = None
 # Factorized calls PARDISO's phases through pypardiso's (private) call: a pypardiso without
 # it falls back to SuperLU rather than failing
-if _pardiso is not None and not hasattr(_pardiso.PyPardisoSolver, "_call_pardiso"):  # pragma: no cover
+if _pardiso is not None and getattr(_pardiso.PyPardisoSolver, "_call_pardiso",
+                                    None) is None:  # pragma: no cover
     _pardiso = None
 
 

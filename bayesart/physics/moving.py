@@ -62,9 +62,10 @@ class MovingLumen:
         nodes = flow.node_locations() + flow.nodal_velocity(self.extend(d))
         mesh = flow.region.mesh
         moved = dataclasses.replace(mesh, doflocs=np.ascontiguousarray(nodes))
+        cached = vars(mesh)
         for name in _TOPOLOGY:  # the connectivity does not move: reuse what the mesh found
-            if hasattr(mesh, name):
-                setattr(moved, name, getattr(mesh, name))
+            if name in cached:
+                setattr(moved, name, cached[name])
         return FlowModel(flow.scene, RegionMesh(moved, flow.region.volumes, flow.region.quality))
 
     def residual_derivative(self, d: np.ndarray, velocity: np.ndarray, pressure: np.ndarray,
