@@ -98,7 +98,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         f"generic scikit-fem assembly:    {t_generic * 1e3:9.1f} ms",
         f"numba refill speed-up:          {t_generic / t_numba:9.1f} x vs generic, "
         f"{t_numpy / t_numba:.1f} x vs NumPy",
-        f"full-order solid solve:         {t_solve:9.2f} s (refill + factorization)",
+        f"solid alone, SolidModel.solve:  {t_solve:9.2f} s (refill + a fresh general LU)",
         f"full-order FSI evaluation:      {t_fsi:9.2f} s ({report['dofs']} solid + "
         f"{report['flow_dofs']} flow unknowns; set-up {setup:.1f} s, once)",
         *solvers["lines"],
