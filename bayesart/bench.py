@@ -148,10 +148,11 @@ def _bench_solvers(op: FullOrderOperator, repeats: int, seed: int) -> dict[str, 
             out["krylov_iterations_median"] = float(np.median(iterations))
     op.solver = solver
     gaps = []
+    base = (np.stack([(op.C_v @ v).reshape(-1, 3) for v in op.base_flow.velocity], -1)
+            if op.flow is not None else None)
     for a, b in zip(preds["direct"], preds["krylov"], strict=True):
         gaps.append(np.abs(b.displacement - a.displacement).max() / np.abs(a.displacement).max())
-        if op.flow is not None:
-            base = np.stack([(op.C_v @ v).reshape(-1, 3) for v in op.base_flow.velocity], -1)
+        if base is not None:
             gaps.append(np.abs(b.velocity - a.velocity).max() / np.abs(a.velocity - base).max())
     A = op.solid.system(op.shear_modulus(thetas[0]))
     fresh, _ = median_time(lambda: Factorized(A, symmetric=True).free(), repeats)

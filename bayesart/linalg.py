@@ -62,7 +62,6 @@ class Factorized:
 
     def __init__(self, A: sp.spmatrix, symmetric: bool = False):
         self.shape = A.shape
-        self.symmetric = symmetric
         self._d = None
         if _pardiso is not None:
             if symmetric:
@@ -317,7 +316,7 @@ def preconditioned_solve(A: sp.spmatrix, preconditioner: Factorized, b: np.ndarr
     X0 = None if x0 is None else (np.asarray(x0, dtype=float).reshape(B.shape))
     d = preconditioner.scale
     n = A.shape[0]
-    S = sp.diags(d) @ A @ sp.diags(d)
+    S = _scaled(A, d)
 
     def apply_m(c: np.ndarray) -> np.ndarray:  # (D A0 D)^-1 c = D^-1 A0^-1 D^-1 c
         return preconditioner.solve(c / d) / d
@@ -334,9 +333,9 @@ def preconditioned_solve(A: sp.spmatrix, preconditioner: Factorized, b: np.ndarr
             continue
         y0 = None if X0 is None else X0[:, k] / d
         count = [0]
-        y, x_out = _gmres_right(S, M, rhs, y0, rtol, maxiter, count)
+        y, info = _gmres_right(S, M, rhs, y0, rtol, maxiter, count)
         r = float(np.linalg.norm(rhs - S @ y) / norm)
-        if x_out != 0 or r > 10 * rtol:
+        if info != 0 or r > 10 * rtol:
             raise RuntimeError(f"GMRES did not reach rtol {rtol:g} in {maxiter} iterations "
                                f"(relative residual {r:.1e})")
         out[:, k] = d * y

@@ -88,13 +88,14 @@ def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
     K = [(lambda M: M + M.T)(rng.standard_normal((n, n))) for _ in range(Q)]
     P = [rng.standard_normal((n, n)) for _ in range(nb)]
     V = np.linalg.qr(rng.standard_normal((n, r)))[0]
-    cols, proj = _Columns(n, capacity=2), _Projections(Q, nb)  # capacity 2: grows twice
+    cols, proj = _Columns(n, capacity=2), _Projections(n, Q, nb)  # capacity 2: grows twice
     for k in range(r):
         cols.append(V[:, k:k + 1])
-        Pv_old = [Pi @ V[:, :k] for Pi in P] if k else None
         proj.add(cols.array, np.column_stack([Kq @ V[:, k] for Kq in K]),
-                 np.column_stack([Pi @ V[:, k] for Pi in P]), Pv_old)
+                 np.column_stack([Pi @ V[:, k] for Pi in P]))
     np.testing.assert_array_equal(cols.array, V)
+    for i in range(nb):  # the loads P_i v_k it keeps
+        np.testing.assert_allclose(proj.loads[i].array, P[i] @ V, rtol=0, atol=1e-12)
     for q in range(Q):
         np.testing.assert_allclose(proj.A[q], V.T @ K[q] @ V, rtol=0, atol=1e-12)
     for i in range(nb):

@@ -34,8 +34,7 @@ class BaseFlow:
     solvers: list  # factorized perturbation systems (one shared for Stokes)
 
 
-def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: LumenInterface,
-              w: np.ndarray, amp: float, drop: float):
+def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: LumenInterface):
     """The wall loads, their rates and load stiffness per time, the base flow, the wall nodes.
 
     Returns
@@ -49,6 +48,8 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
         The flow mesh's nodes on the lumen surface.
     """
     wall_nodes = np.unique(flow.wall_dofs // 3)
+    ld = scene.values["load"]
+    amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
     probe = []  # the pressure at the lumen's quadrature points, built on first use
 
     def wall_force(p_in, p_out):
@@ -67,7 +68,7 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
     loads, rates, velocities = [], [], []
     if scene.values["blood"]["model"] == "stokes":
         # Stokes is linear in the end pressures: every time is w(t) times one flow
-        dw = waveform(scene, scene.times, 1)
+        w, dw = waveform(scene, scene.times), waveform(scene, scene.times, 1)
         f1, s1 = wall_force(amp, amp - drop)
         D1 = pressure_stiffness(s1.pressure)
         stiffness = []
@@ -78,8 +79,7 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
             stiffness.append(wj * D1)
         solvers = [perturbation_matrix(flow, None)] * len(w)
     else:
-        T = scene.values["load"]["period"]
-        h = 1e-4 * T
+        h = 1e-4 * ld["period"]
         solvers, stiffness = [], []
         for t in scene.times:
             wj = waveform(scene, np.array([t, t - h, t + h]))

@@ -85,8 +85,9 @@ class FullOrderOperator:
         ``"direct"`` factorizes it (symmetric indefinite PARDISO); ``"krylov"``
         runs GMRES preconditioned by one factorization of the homogeneous wall's
         system (:meth:`reference_factorization`, made on first use and kept), to a
-        relative residual of :data:`KRYLOV_RTOL`. The two agree to about 1e-9
-        relative; :attr:`last_solve` says what the last prediction's solves cost.
+        relative residual of :data:`~bayesart.operators.solid_solver.KRYLOV_RTOL`. The
+        two agree to better than 1e-8 (5.5e-12 measured on the default scene);
+        :attr:`last_solve` says what the last prediction's solves cost.
 
     Notes
     -----
@@ -153,8 +154,7 @@ class FullOrderOperator:
             self.interface = LumenInterface(self.flow, self.solid)
             self.C_v = observation_matrix(self.flow.u, self.velocity_points, what="velocity point")
             (self._loads, self._load_rates, self._load_stiffness, self._base,
-             self.wall_nodes) = base_flow(self.scene, self.flow, self.solid, self.interface,
-                                          w, amp, drop)
+             self.wall_nodes) = base_flow(self.scene, self.flow, self.solid, self.interface)
         self.setup_time_s = time.perf_counter() - start
 
     @property

@@ -162,7 +162,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     resp: dict[str, list[np.ndarray]] = {}
     labels = [("f", -1, -1)]
     gram = G.array.T @ riesz(st.f1[:, None])
-    proj = _Projections(Q, nb)
+    proj = _Projections(nf, Q, nb)
     size_peak = None
     train = training_grid(op.parameters, box, n_train)
     history = []
@@ -191,11 +191,11 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         k = V.size - 1
         r = timed("responses", st.responses, v, size_peak / np.max(np.abs(v)))
         for key, val in r.items():
-            resp.setdefault(key, []).append(val)
+            if not key.startswith("P"):  # the correction loads are kept by ``proj``
+                resp.setdefault(key, []).append(val)
         KVk = np.column_stack([Kq[q] @ v for q in range(Q)])
         Pk = np.column_stack([r[f"P{i}"] for i in range(nb)])
-        proj.add(V.array, KVk, Pk,
-                 [np.column_stack(resp[f"P{i}"][:-1]) for i in range(nb)] if k else None)
+        proj.add(V.array, KVk, Pk)
         G.append(KVk)
         labels.extend(("K", q, k) for q in range(Q))
         G.append(Pk)
@@ -234,7 +234,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # the target joins the basis (b_i enters the displacement with a factor ~ |a| / R)
         coords = V.array.T @ (X @ a)
         norm_a = float(np.sqrt(a @ (X @ a)))
-        loads = [np.column_stack(resp[f"P{i}"]) @ coords for i in range(nb)]
+        loads = [proj.loads[i].array @ coords for i in range(nb)]
         for b in solve(np.column_stack(loads)).T:
             v, rest = _orthonormalize(V.array, b, X)
             if v is not None and rest > 0.1 * tol * norm_a:
@@ -312,14 +312,19 @@ class _Columns:
 
 
 class _Projections:
-    """V^T K_q V and V^T P_i V, grown by one basis vector at a time (no re-projection)."""
+    """V^T K_q V and V^T P_i V, grown by one basis vector at a time (no re-projection).
 
-    def __init__(self, n_terms: int, n_corrections: int):
+    Keeps the correction loads P_i v_k of the basis vectors (``loads``), which the greedy
+    also needs for the next snapshot's corrections.
+    """
+
+    def __init__(self, n_rows: int, n_terms: int, n_corrections: int):
         self.A = np.zeros((n_terms, 0, 0))
         self.P = np.zeros((n_corrections, 0, 0))
+        self.loads = [_Columns(n_rows) for _ in range(n_corrections)]
 
-    def add(self, V: np.ndarray, KVk: np.ndarray, Pk: np.ndarray, P_old) -> None:
-        """Basis V (the new vector last), K_q v_new as columns, P_i v_new, and the old P_i V."""
+    def add(self, V: np.ndarray, KVk: np.ndarray, Pk: np.ndarray) -> None:
+        """Basis V (the new vector last), K_q v_new and P_i v_new as columns."""
         r = V.shape[1]
         A = np.zeros((self.A.shape[0], r, r))
         A[:, :r - 1, :r - 1] = self.A
@@ -328,11 +333,11 @@ class _Projections:
         A[:, r - 1, :] = col.T
         P = np.zeros((self.P.shape[0], r, r))
         P[:, :r - 1, :r - 1] = self.P
+        v = V[:, -1]
+        for i, Pi in enumerate(self.loads):
+            P[i, r - 1, :r - 1] = v @ Pi.array  # v_new . P_i v_j for the old j
+            Pi.append(Pk[:, i:i + 1])
         P[:, :, r - 1] = (V.T @ Pk).T
-        if P_old is not None:  # v_new . P_i v_j for the old j
-            v = V[:, -1]
-            for i, Pi in enumerate(P_old):
-                P[i, r - 1, :r - 1] = v @ Pi
         self.A, self.P = A, P
 
 
