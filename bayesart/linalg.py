@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,11 @@ except ImportError:  # pragma: no cover
 if _pardiso is not None and getattr(_pardiso.PyPardisoSolver, "_call_pardiso",
                                     None) is None:  # pragma: no cover
     _pardiso = None
+if _pardiso is not None:  # and sets PARDISO's defaults through MKL's own pardisoinit
+    try:
+        _pardiso.PyPardisoSolver().libmkl.pardisoinit  # noqa: B018
+    except (AttributeError, OSError):  # pragma: no cover
+        _pardiso = None
 
 
 def solve_sparse(A: sp.spmatrix, b: np.ndarray) -> np.ndarray:
@@ -51,6 +57,13 @@ class Factorized:
         factorizes the upper triangle of the equilibrated ``D A D`` (:func:`equilibrate`)
         as real symmetric indefinite, about half the work of the general LU. Without the
         equilibration its pivoting fails on the solid's SI-scaled saddle point.
+    refinement : int
+        PARDISO's iterative refinement steps per solve (its ``iparm(8)``; PARDISO does
+        two whenever it had to perturb a pivot). Each one is another back-solve and a
+        product with ``A``: two of them (PARDISO's default) made a solve of the solid 2.4
+        times as long (0.156 against 0.064 s for one right-hand side, 1.61 against 0.41 s
+        for 25, default scene) and changed the solution by 8e-14 of its size, so none
+        by default.
 
     Notes
     -----
@@ -60,17 +73,22 @@ class Factorized:
     the numerical factorization (about half of the first one on the solid).
     """
 
-    def __init__(self, A: sp.spmatrix, symmetric: bool = False):
+    def __init__(self, A: sp.spmatrix, symmetric: bool = False, refinement: int = 0):
+        if refinement < 0:
+            raise ValueError(f"`refinement` must be a number of steps >= 0, but got {refinement}")
         self.shape = A.shape
         self._d = None
         if _pardiso is not None:
             if symmetric:
                 self._d = equilibrate(A, iterations=5)  # a rough scale is all pivoting needs
-                self._solver = _pardiso.PyPardisoSolver(mtype=-2)
-                self._solver.set_iparm(11, 1)  # scaling and weighted matching (indefinite)
+            self._solver = _pardiso.PyPardisoSolver(mtype=-2 if symmetric else 11)
+            _pardiso_defaults(self._solver)
+            self._solver.set_iparm(8, int(refinement))
+            if symmetric:  # scaling and weighted matching, as PARDISO advises for saddle points:
+                # without, the coarse solid's factorization perturbs a pivot, and PARDISO then
+                # refines every solve (two more back-solves) whatever ``refinement`` says
+                self._solver.set_iparm(11, 1)
                 self._solver.set_iparm(13, 1)
-            else:
-                self._solver = _pardiso.PyPardisoSolver()
             self._A = self._pardiso_matrix(A)
             self._fast = self._refill_map(A)
             self._solver.set_statistical_info_off()
@@ -183,6 +201,18 @@ class Factorized:
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("the linear system is singular (non-finite solution)")
         return x
+
+
+def _pardiso_defaults(solver) -> None:
+    """Fill a new pypardiso solver's ``iparm`` with PARDISO's defaults for its matrix type.
+
+    pypardiso leaves ``iparm`` zero, and PARDISO then overwrites every entry with its
+    defaults at the first call, so that a value set before it (the refinement steps)
+    would be lost; ``pardisoinit`` sets them first.
+    """
+    mtype = ctypes.c_int32(solver.mtype)
+    solver.libmkl.pardisoinit(solver.pt.ctypes.data_as(ctypes.c_void_p), ctypes.byref(mtype),
+                              solver.iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)))
 
 
 def _scaled(A: sp.spmatrix, d: np.ndarray) -> sp.csr_matrix:

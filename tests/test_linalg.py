@@ -49,8 +49,15 @@ def test_the_symmetric_factorization_solves_the_solids_saddle_point(models_dir, 
     np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-9 * np.abs(x0).max())
     np.testing.assert_allclose(symmetric.solve(b[:, 0]), x0[:, 0], rtol=0,
                                atol=1e-9 * np.abs(x0).max())
-    general.free()
-    symmetric.free()
+    # PARDISO's iterative refinement (two steps) changes nothing that matters: the
+    # equilibrated factorization alone is accurate to round-off
+    refined = Factorized(A, symmetric=True, refinement=2)
+    np.testing.assert_allclose(x1, refined.solve(b), rtol=0, atol=1e-12 * np.abs(x1).max())
+    with pytest.raises(ValueError, match="`refinement` must be a number of steps >= 0, but "
+                                         "got -1"):
+        Factorized(A, refinement=-1)
+    for F in (general, symmetric, refined):
+        F.free()
 
 
 def test_the_upper_triangle_stores_every_diagonal_entry():

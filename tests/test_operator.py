@@ -162,9 +162,10 @@ def test_bad_point_files_are_named(models_dir, tmp_path):
 
 @pytest.mark.slow
 def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
-    # the flow's change at fixed points, wall moved by d, is linear in d up to the central
-    # difference's O(step^2) term: the reduced operator's sum of responses to basis modes
-    # is then the response to their sum
+    # the flow's change at fixed points, wall moved by d, is linear in d (the derivative is
+    # exact, no difference quotient): the reduced operator's sum of responses to basis
+    # modes is then the response to their sum, also for walls moved 10 and 40 times as far
+    # (velocity points cross element faces)
     op = homogeneous
     u, _ = op.solve_displacement({"G_s": 9e6, "alpha": 2.0})
     w, _ = op.solve_displacement({"G_s": 4e6, "alpha": 0.5})
@@ -181,12 +182,11 @@ def test_mesh_derivative_is_linear_in_the_wall_motion(homogeneous):
         return np.abs(a - b).max() / np.abs(a).max()
 
     (v1, f1), (v2, f2), (v12, f12) = change(d1), change(d2), change(d1 + 2 * d2)
-    assert gap(v12, v1 + 2 * v2) < 1e-8
-    assert gap(f12, f1 + 2 * f2) < 1e-8
-    # walls moved 10 and 40 times as far (velocity points cross element faces): the gap
-    # grows as the square of the motion, the difference's truncation, with no jumps
-    g10, g40 = (gap(change(s * d1)[0], s * v1) for s in (10, 40))
-    assert 8 < g40 / g10 < 32
+    assert gap(v12, v1 + 2 * v2) < 1e-12
+    assert gap(f12, f1 + 2 * f2) < 1e-12
+    for s in (10, 40):
+        vs, fs = change(s * d1)
+        assert gap(vs, s * v1) < 1e-12 and gap(fs, s * f1) < 1e-12
 
 
 @pytest.fixture(scope="module")
@@ -223,8 +223,9 @@ def test_krylov_and_direct_solid_solves_agree_across_the_box(coarse_pair, rng):
 
 @pytest.mark.slow
 def test_the_mesh_derivative_equals_the_difference_of_flows_on_moved_lumens(coarse_pair):
-    # the derivative from the reference lumen's factorization and the residual's change
-    # equals the central difference of flows solved (and factorized) on each moved lumen
+    # the derivative from the reference lumen's factorization and the residual's exact
+    # change equals the central difference of flows solved (and factorized) on each moved
+    # lumen, and the residual's change equals the difference of residuals on moved meshes
     op = coarse_pair[0]
     u, _ = op.solve_displacement({"G_s": 9e6, "alpha": 2.0})
     lumen = op.moving_lumen()
@@ -239,3 +240,13 @@ def test_the_mesh_derivative_equals_the_difference_of_flows_on_moved_lumens(coar
     assert np.abs(dv - dv_fd).max() < 1e-7 * np.abs(dv_fd).max()
     assert np.abs(force - force_fd).max() < 1e-7 * np.abs(force_fd).max()
     np.testing.assert_allclose(motion, lumen.extend(d), rtol=0, atol=0)
+    flow = op.flow
+    lu, _, keep = op.base_flow.solvers[0]
+    x0 = lu.solve(np.concatenate([flow._load(p_in, p_out), np.zeros(flow.p.N)])[keep])
+    u0 = np.zeros(flow.u.N)
+    u0[flow.free] = x0[:len(flow.free)]
+    exact = lumen.residual_derivative(d, u0, x0[len(flow.free):], p_in, p_out)
+    for h, tol in ((0.1, 1e-9), (0.01, 1e-9)):
+        difference = lumen.residual_difference(d, u0, x0[len(flow.free):], p_in, p_out, h)
+        for a, b in zip(exact, difference, strict=True):
+            assert np.abs(a - b).max() < tol * np.abs(b).max()

@@ -46,7 +46,6 @@ __all__ = ["PARAMETERS", "SOLVERS", "BaseFlow", "FullOrderOperator", "SolidSolve
            "eulerian_change"]
 
 FLOW_PERTURBATIONS = ("transpiration", "mesh-derivative")
-MESH_STEP = 0.1  # central-difference step, as a fraction of the wall displacement
 
 
 def _waveform(scene: Scene, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -337,9 +336,9 @@ class FullOrderOperator:
 
         The flow x(h) on the lumen moved by h m solves K(h) x = F(h) (no slip on the
         wall); its derivative solves K(0) dx = -dr, with dr the derivative of the
-        residual K(h) x(0) - F(h) at fixed dofs: a central difference of two
-        residual evaluations on the meshes moved by +-MESH_STEP m, and one solve
-        on the reference lumen's factorization (no factorization of a moved mesh).
+        residual K(h) x(0) - F(h) at fixed dofs, assembled exactly on the reference lumen
+        (:meth:`~bayesart.physics.moving.MovingLumen.residual_derivative`), and one solve
+        on the reference lumen's factorization (no moved mesh is built or factorized).
 
         Returns
         -------
@@ -357,7 +356,7 @@ class FullOrderOperator:
         x0 = lu.solve(np.concatenate([flow._load(p_in, p_out), np.zeros(flow.p.N)])[keep])
         u0 = np.zeros(nu)
         u0[flow.free] = x0[:n_free]
-        gauge, uniform = lumen.residual_derivative(d, u0, x0[n_free:], p_in, p_out, MESH_STEP)
+        gauge, uniform = lumen.residual_derivative(d, u0, x0[n_free:], p_in, p_out)
         dx = lu.solve(-gauge[keep])
         dv = np.zeros(nu)
         dv[flow.free] = dx[:n_free]

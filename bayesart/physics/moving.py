@@ -6,8 +6,8 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse.linalg as spla
-from skfem import BilinearForm, asm
-from skfem.helpers import ddot, grad
+from skfem import BilinearForm, FacetBasis, LinearForm, asm
+from skfem.helpers import ddot, div, dot, grad
 
 from ..mesh import RegionMesh
 from .flow import FlowModel, FlowSolution
@@ -22,6 +22,50 @@ _TOPOLOGY = ("_facets", "_t2f", "_f2t", "_edges", "_t2e")
 @BilinearForm
 def _vector_laplace(u, v, w):
     return ddot(grad(u), grad(v))
+
+
+def _times(a, b):
+    """(a b)_ij = a_ik b_kj at every quadrature point."""
+    return np.einsum("ik...,kj...->ij...", a, b)
+
+
+def _trace(a):
+    return a[0, 0] + a[1, 1] + a[2, 2]
+
+
+@LinearForm
+def _momentum_shape(v, w):
+    """d/dh of mu grad u : grad v - p div v as the mesh moves by h m (u, p, v transported).
+
+    With G = grad m: grad u -> grad u - h grad u G, dx -> (1 + h div m) dx.
+    """
+    G, gu, pk = w["m"].grad, w["uk"].grad, w["pk"]
+    dm = _trace(G)
+    gv = grad(v)
+    viscous = ddot(gu, gv) * dm - ddot(_times(gu, G), gv) - ddot(gu, _times(gv, G))
+    return w["mu"] * viscous - pk * (div(v) * dm - _trace(_times(gv, G)))
+
+
+@LinearForm
+def _continuity_shape(q, w):
+    """d/dh of -q div u as the mesh moves by h m."""
+    G, gu = w["m"].grad, w["uk"].grad
+    return -q * (_trace(gu) * _trace(G) - _trace(_times(gu, G)))
+
+
+@LinearForm
+def _divergence_of_test_shape(v, w):
+    """d/dh of -div v as the mesh moves by h m."""
+    G = w["m"].grad
+    return -(div(v) * _trace(G) - _trace(_times(grad(v), G)))
+
+
+@LinearForm
+def _end_pressure_shape(v, w):
+    """d/dh of -n . v ds on a plane end that moves in its plane: ds -> (1 + h div_s m) ds."""
+    G, n = w["m"].grad, w.n
+    surface_div = _trace(G) - np.einsum("i...,ij...,j...->...", n, G, n)
+    return -dot(n, v) * surface_div
 
 
 class MovingLumen:
@@ -69,14 +113,18 @@ class MovingLumen:
         return FlowModel(flow.scene, RegionMesh(moved, flow.region.volumes, flow.region.quality))
 
     def residual_derivative(self, d: np.ndarray, velocity: np.ndarray, pressure: np.ndarray,
-                            p_in: float, p_out: float, step: float
-                            ) -> tuple[np.ndarray, np.ndarray]:
+                            p_in: float, p_out: float) -> tuple[np.ndarray, np.ndarray]:
         """Derivative of the Stokes residual at fixed dofs as the lumen moves by h ``d``.
 
         The residual r(h) = [A(h) u + B(h)^T p - (p_in - p_out) e_in(h); B(h) u] of the
         flow (``velocity``, ``pressure`` in the gauge p - p_out, as the solvers use it)
-        on the mesh moved by the harmonic extension of h ``d``, differentiated at h = 0
-        by the central difference of step ``step``.
+        on the mesh moved by the harmonic extension m of h ``d``, differentiated at
+        h = 0. The forms are integrals over the reference element of the isoparametric
+        map x(xi) + h m(xi), so the derivative is exact and assembled on the reference
+        lumen: the Jacobian's derivative turns grad u into -grad u grad m and dx into
+        div m dx (the shape derivative's volume form), and on the plane ends, which the
+        mesh motion keeps in their planes, ds into the surface divergence of m.
+        :meth:`residual_difference` is the same by moved meshes.
 
         Returns
         -------
@@ -85,6 +133,30 @@ class MovingLumen:
         uniform : ndarray, (n_velocity_dofs,)
             d/dh of B(h)^T 1 - e_in(h) - e_out(h): what a uniform unit pressure adds to the
             momentum residual (zero but at the wall dofs, where it is the pressure's push).
+        """
+        flow = self.flow
+        ub, pb = flow.u, flow.p
+        m = self.extend(d)
+        fields = {"m": ub.interpolate(m), "uk": ub.interpolate(velocity)}
+        momentum = asm(_momentum_shape, ub, pk=pb.interpolate(pressure), mu=flow.viscosity,
+                       **fields)
+        continuity = asm(_continuity_shape, pb, **fields)
+        mesh = flow.region.mesh
+        ends = {}
+        for name in ("inlet", "outlet"):
+            fb = FacetBasis(mesh, ub.elem, facets=mesh.boundaries[name],
+                            intorder=flow.quadrature_order)
+            ends[name] = asm(_end_pressure_shape, fb, m=fb.interpolate(m))
+        push = asm(_divergence_of_test_shape, ub, m=fields["m"]) - ends["inlet"] - ends["outlet"]
+        return (np.concatenate([momentum - (p_in - p_out) * ends["inlet"], continuity]), push)
+
+    def residual_difference(self, d: np.ndarray, velocity: np.ndarray, pressure: np.ndarray,
+                            p_in: float, p_out: float, step: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`residual_derivative` by the central difference of two moved meshes.
+
+        The residual evaluated on the lumen moved by +-``step`` times the extension of
+        ``d``: the plain twin of the exact derivative (its error is O(step^2)).
         """
         out = []
         for h in (step, -step):

@@ -19,6 +19,13 @@ the reference modulus field (G_0 in the wall): every piece is projected once.
 The basis is built greedily: at each step the candidate of a training grid
 with the largest a-posteriori bound on the relative energy error of ``a`` is
 solved at full order, and ``a`` and the ``b_i`` there join the basis.
+
+A snapshot's solves need no factorization of its own (``snapshot_solver =
+"krylov"``): GMRES preconditioned by the reference system's factorization, which the
+error bound's Riesz solves hold anyway, starts from the reduced basis's own
+prediction at the snapshot (the basis vectors keep their pressures for it), so that
+the iterations only remove the part the basis misses. ``"direct"`` refills one
+factorization per snapshot instead.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..linalg import Factorized
+from ..linalg import Factorized, preconditioned_solve
 from ..operators.full import FullOrderOperator
 from .affine import AffineSolid, stiffening_eim
 from .structure import Structure, output_arrays
@@ -39,6 +46,8 @@ __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "stage_summary", "tr
 
 DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0)}  # Pa; per length_unit^2
 EIM_TOL = 1e-8
+SNAPSHOT_SOLVERS = ("krylov", "direct")
+SNAPSHOT_RTOL = 1e-11  # scaled relative residual of a snapshot's Krylov solves
 
 
 @dataclass
@@ -60,8 +69,14 @@ def stage_summary(report: dict) -> str | None:
     for k, v in stages.items():
         extra = ""
         if k == "solid factorization" and report.get("greedy_steps"):
+            if v == 0:
+                continue  # Krylov snapshots: none
             n = int(report["greedy_steps"])
             extra = f", {n} snapshots, {v / n:.2f} s each"
+        if k == "solid solves" and report.get("krylov_solves"):
+            extra = (f", {int(report['krylov_solves'])} Krylov solves of "
+                     f"{report['krylov_iterations_median']:.0f} iterations (median; max "
+                     f"{int(report['krylov_iterations_max'])})")
         parts.append(f"{k} {v:.1f} s ({100 * v / build:.0f} %{extra})")
     return ("offline build by stage: " + ", ".join(parts)
             + f", full-order set-up {report.get('full_order_setup_s', float('nan')):.1f} s, "
@@ -77,22 +92,27 @@ def training_grid(parameters: tuple[str, ...], box: dict[str, tuple[float, float
     return np.column_stack([m.ravel() for m in mesh])
 
 
-def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, tol: float = 1e-9):
+def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, W: np.ndarray,
+                    t: np.ndarray, tol: float = 1e-9):
     """``s`` made X-orthogonal to the columns of V and X-normalized, and the norm of its new part.
 
-    The vector is None when the part not in span(V) is below ``tol`` of ``s``.
+    ``W`` and ``t`` are the pressure (and constraint) parts of V's columns and of ``s``:
+    they are combined alike, so that a basis vector with its part stays a combination of
+    saddle-point solutions. The vector is None when the part not in span(V) is below
+    ``tol`` of ``s``.
     """
     norm0 = np.sqrt(s @ (X @ s))
     if norm0 == 0:
         return None, 0.0
     for _ in range(2):
-        s = s - V @ (V.T @ (X @ s))
+        c = V.T @ (X @ s)
+        s, t = s - V @ c, t - W @ c
     norm = float(np.sqrt(s @ (X @ s)))
-    return (None if norm <= tol * norm0 else s / norm), norm
+    return (None if norm <= tol * norm0 else (s / norm, t / norm)), norm
 
 
 def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], tol: float,
-                  max_size: int = 150, n_train: int = 16,
+                  max_size: int = 150, n_train: int = 16, snapshot_solver: str = "krylov",
                   progress: Callable[[str], None] | None = None) -> OfflineResult:
     """Greedy reduced basis and all projected pieces for ``op`` over ``box``.
 
@@ -108,9 +128,15 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         Largest basis size.
     n_train : int
         Training grid points per free parameter.
+    snapshot_solver : {"krylov", "direct"}
+        How a snapshot's solid solves are done: GMRES preconditioned by the reference
+        factorization from the basis's prediction, or a refilled factorization.
     progress : callable, optional
         Called with a line of text after each greedy step.
     """
+    if snapshot_solver not in SNAPSHOT_SOLVERS:
+        raise ValueError(f"`snapshot_solver` must be one of {SNAPSHOT_SOLVERS}, but got "
+                         f"{snapshot_solver!r}")
     start = time.perf_counter()
     say = progress or (lambda s: None)
     sc = op.scene
@@ -157,6 +183,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     # the residual's pieces g_n (f, K_q v_k, P_i v_k) as the columns of one growing array, in
     # the order they were added (``labels``), and their Gram matrix g_m . X^-1 g_n
     V = _Columns(nf)
+    W = _Columns(pattern.shape[0] - nf)  # the basis vectors' pressures and constraints
     G = _Columns(nf)
     G.append(st.f1[:, None])
     resp: dict[str, list[np.ndarray]] = {}
@@ -177,8 +204,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     theta = np.array([np.sqrt(lo * hi) if k == "alpha" else 0.5 * (lo + hi)
                       for k, (lo, hi) in ((k, box[k]) for k in op.parameters)])
-    stages = dict.fromkeys(("solid_factorization", "solid_solves", "responses", "riesz",
-                            "bound"), 0.0)
+    stages = dict.fromkeys(("solid_system", "solid_factorization", "solid_solves",
+                            "responses", "riesz", "bound"), 0.0)
 
     def timed(stage, fn, *args):
         t0 = time.perf_counter()
@@ -187,7 +214,9 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         return out
 
     def add(v, size_peak):
+        v, rest = v
         V.append(v[:, None])
+        W.append(rest[:, None])
         k = V.size - 1
         r = timed("responses", st.responses, v, size_peak / np.max(np.abs(v)))
         for key, val in r.items():
@@ -202,30 +231,45 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         labels.extend(("P", i, k) for i in range(nb))
 
     fact = None
+    iterations = []
     while True:
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
-        A = solid.system(op.shear_modulus(full_theta))
-        # the solid's saddle point is symmetric; its pattern is analysed once, the factors
-        # refilled at each snapshot
-        if fact is None:
-            fact = timed("solid_factorization", Factorized, A, True)
-        else:
-            timed("solid_factorization", fact.refactorize, A)
+        A = timed("solid_system", solid.system, op.shear_modulus(full_theta))
+        c_theta = coefficients(theta)[0]
+        if snapshot_solver == "direct":
+            # the solid's saddle point is symmetric; its pattern is analysed once, the
+            # factors refilled at each snapshot
+            if fact is None:
+                fact = timed("solid_factorization", Factorized, A, True)
+            else:
+                timed("solid_factorization", fact.refactorize, A)
 
-        def solve(R, fact=fact):
+        def solve(R, A=A, c=c_theta):
+            """A^-1 [R; 0] (all dofs), from the basis's prediction when by Krylov."""
             rhs = np.zeros((pattern.shape[0], R.shape[1]))
             rhs[:nf] = R
-            return timed("solid_solves", fact.solve, rhs)[:nf]
+            if fact is not None:
+                return timed("solid_solves", fact.solve, rhs)
+            guess = None
+            if V.size:
+                Ar = proj.A[0] + np.tensordot(c[1:], proj.A[1:], 1)
+                y = np.linalg.solve(Ar, V.array.T @ R)
+                guess = np.vstack([V.array @ y, W.array @ y])
+            result = timed("solid_solves", preconditioned_solve, A, reference, rhs, guess,
+                           SNAPSHOT_RTOL)
+            iterations.extend(result.iterations)
+            return result.x
 
-        a = solve(st.f1[:, None])[:, 0]
+        a_full = solve(st.f1[:, None])[:, 0]
+        a = a_full[:nf]
         if size_peak is None:
             size_peak = float(np.max(np.abs(a))) * 2.0  # peak load: w = 2
         chosen.append(theta.tolist())
         added = 0
         n_old = G.size
 
-        v, _ = _orthonormalize(V.array, a, X)
+        v, _ = _orthonormalize(V.array, a, X, W.array, a_full[nf:])
         if v is not None:
             add(v, size_peak)
             added += 1
@@ -236,7 +280,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         norm_a = float(np.sqrt(a @ (X @ a)))
         loads = [proj.loads[i].array @ coords for i in range(nb)]
         for b in solve(np.column_stack(loads)).T:
-            v, rest = _orthonormalize(V.array, b, X)
+            v, rest = _orthonormalize(V.array, b[:nf], X, W.array, b[nf:])
             if v is not None and rest > 0.1 * tol * norm_a:
                 add(v, size_peak)
                 added += 1
@@ -271,7 +315,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     outputs_s = time.perf_counter() - outputs_start
     arrays["gamma"] = _correction_norms(st, arrays, V, X, riesz)
     reference.free()
-    fact.free()
+    if fact is not None:
+        fact.free()
     arrays.update({
         "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
         "G_0": np.array(G_0), "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
@@ -284,7 +329,10 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
               "eim_error": eim_error, "training_bound": history[-1],
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
               "output_maps_s": outputs_s,
-              "full_order_setup_s": op.setup_time_s,
+              "full_order_setup_s": op.setup_time_s, "snapshot_solver": snapshot_solver,
+              **({"krylov_solves": len(iterations),
+                  "krylov_iterations_median": float(np.median(iterations)),
+                  "krylov_iterations_max": int(max(iterations))} if iterations else {}),
               **{f"stage_{k}_s": v for k, v in stages.items()}}
     return OfflineResult(arrays, report)
 

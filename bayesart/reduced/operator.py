@@ -121,7 +121,7 @@ class ReducedOperator:
         progress : callable, optional
             Receives one line of text per greedy step.
         **options
-            ``max_size``, ``n_train`` of :func:`~bayesart.reduced.offline.build_offline`.
+            ``max_size``, ``n_train``, ``snapshot_solver`` of :func:`~bayesart.reduced.offline.build_offline`.
         """
         parameters = tuple(parameters)
         unknown = [p for p in parameters if p not in PARAMETERS]
@@ -131,9 +131,10 @@ class ReducedOperator:
         box = check_box(parameters, DEFAULT_BOX if box is None else box)
         if not 0 < tol < 1:
             raise ValueError(f"`tol` must be in (0, 1), but got {tol}")
-        bad = sorted(set(options) - {"max_size", "n_train"})
+        bad = sorted(set(options) - {"max_size", "n_train", "snapshot_solver"})
         if bad:
-            raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train'")
+            raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train', "
+                             "'snapshot_solver'")
         if not cache:
             return cls._build(scene, parameters, box, tol, progress, options, None, None)
         basis_path, outputs_path = cache_paths(scene, parameters, box, tol, options)

@@ -33,8 +33,8 @@ __all__ = ["ROM_VERSION", "basis_key", "cache_paths", "covering_basis", "family_
            "load_parts", "observes_velocity", "outputs_path_of", "points_key", "save_parts"]
 
 # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates; 4: basis and outputs
-# apart, the flow fields kept
-ROM_VERSION = "4"
+# apart, the flow fields kept; 5: the exact mesh derivative, Krylov snapshots
+ROM_VERSION = "5"
 
 
 def observes_velocity(scene: Scene) -> bool:
