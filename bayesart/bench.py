@@ -419,6 +419,20 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     if stages:
         report["lines"].append("  " + stages)
         report.update({k: v for k, v in r.items() if k.startswith("stage_")})
+        # a snapshot's solid in this build against a refilled factorization's three solves
+        # (the full-order direct path's solid, timed above in this run)
+        steps = r.get("greedy_steps") or 0
+        direct = report.get("snapshot_solid_direct_median_s")
+        if steps and direct:
+            own = (r.get("stage_solid_factorization_s", 0.0)
+                   + r.get("stage_solid_solves_s", 0.0)) / steps
+            report["snapshot_solid_build_s"] = own
+            report["snapshot_solid_build_over_direct"] = own / direct
+            report["lines"].append(
+                f"  a greedy snapshot's solid: {own:.2f} s in this build "
+                f"({r.get('snapshot_solver', 'cached')}; {r.get('corrections_skipped', 0):.0f} "
+                f"correction solves skipped by their bound) against {direct:.2f} s refilled "
+                f"and solved directly: {own / direct:.2f}")
     return rom
 
 

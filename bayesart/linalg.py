@@ -78,6 +78,7 @@ class Factorized:
             raise ValueError(f"`refinement` must be a number of steps >= 0, but got {refinement}")
         self.shape = A.shape
         self._d = None
+        self._scaled_pattern = None
         if _pardiso is not None:
             if symmetric:
                 self._d = equilibrate(A, iterations=5)  # a rough scale is all pivoting needs
@@ -178,6 +179,24 @@ class Factorized:
             self.free()
         except Exception:  # pragma: no cover - interpreter shutdown
             pass
+
+    def scaled(self, A: sp.spmatrix) -> sp.csr_matrix:
+        """``D A D`` with this factorization's scaling (:attr:`scale`), in A's stored pattern.
+
+        The products d_i d_j of a pattern are kept, so that matrices of the pattern seen
+        last (one per parameter, say) cost one multiplication of their entries.
+        """
+        A = A if sp.isspmatrix_csr(A) else sp.csr_matrix(A)
+        kept = self._scaled_pattern
+        if (kept is not None and A.has_canonical_format and np.array_equal(A.indptr, kept[0])
+                and np.array_equal(A.indices, kept[1])):
+            return sp.csr_matrix((A.data * kept[2], A.indices, A.indptr), shape=A.shape)
+        S = _scaled(A, self.scale)
+        if A.has_canonical_format:
+            rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+            self._scaled_pattern = (A.indptr.copy(), A.indices.copy(),
+                                    self.scale[rows] * self.scale[A.indices])
+        return S
 
     @property
     def scale(self) -> np.ndarray:
@@ -346,7 +365,7 @@ def preconditioned_solve(A: sp.spmatrix, preconditioner: Factorized, b: np.ndarr
     X0 = None if x0 is None else (np.asarray(x0, dtype=float).reshape(B.shape))
     d = preconditioner.scale
     n = A.shape[0]
-    S = _scaled(A, d)
+    S = preconditioner.scaled(A)
 
     def apply_m(c: np.ndarray) -> np.ndarray:  # (D A0 D)^-1 c = D^-1 A0^-1 D^-1 c
         return preconditioner.solve(c / d) / d

@@ -115,6 +115,22 @@ def test_refactorize_keeps_the_analysis_and_equals_a_fresh_factorization(rng):
         Factorized(A0, symmetric=True).refactorize(other)
 
 
+def test_the_kept_scaling_of_a_pattern_equals_a_fresh_one(rng):
+    from bayesart.linalg import _scaled
+
+    with_values, nnz = _saddle_point(rng)
+    F = Factorized(with_values(rng.standard_normal(nnz)), symmetric=True)
+    for _ in range(2):  # the first computes the products of the pattern, the second reuses them
+        A = with_values(rng.standard_normal(nnz))
+        # equal but for the order of the two products (round-off)
+        np.testing.assert_allclose(F.scaled(A).toarray(), _scaled(A, F.scale).toarray(),
+                                   rtol=1e-15, atol=0)
+    other = sp.csr_matrix(A + sp.eye(A.shape[0], k=3))
+    np.testing.assert_allclose(F.scaled(other).toarray(), _scaled(other, F.scale).toarray(),
+                               rtol=1e-15, atol=0)
+    F.free()
+
+
 def test_preconditioned_gmres_solves_a_perturbed_system_to_its_tolerance(rng):
     with_values, nnz = _saddle_point(rng)
     base = rng.standard_normal(nnz)

@@ -77,6 +77,8 @@ def stage_summary(report: dict) -> str | None:
             extra = (f", {int(report['krylov_solves'])} Krylov solves of "
                      f"{report['krylov_iterations_median']:.0f} iterations (median; max "
                      f"{int(report['krylov_iterations_max'])})")
+        if k == "solid solves" and report.get("corrections_skipped"):
+            extra += f", {int(report['corrections_skipped'])} correction solves skipped"
         parts.append(f"{k} {v:.1f} s ({100 * v / build:.0f} %{extra})")
     return ("offline build by stage: " + ", ".join(parts)
             + f", full-order set-up {report.get('full_order_setup_s', float('nan')):.1f} s, "
@@ -113,6 +115,7 @@ def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, W: np.ndarra
 
 def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], tol: float,
                   max_size: int = 150, n_train: int = 16, snapshot_solver: str = "krylov",
+                  skip_corrections: bool = True,
                   progress: Callable[[str], None] | None = None) -> OfflineResult:
     """Greedy reduced basis and all projected pieces for ``op`` over ``box``.
 
@@ -131,6 +134,10 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     snapshot_solver : {"krylov", "direct"}
         How a snapshot's solid solves are done: GMRES preconditioned by the reference
         factorization from the basis's prediction, or a refilled factorization.
+    skip_corrections : bool
+        Leave out the solve of a correction b_i whose reduced approximation's error
+        bound is already below the part that would let it join the basis (the basis is
+        the same either way).
     progress : callable, optional
         Called with a line of text after each greedy step.
     """
@@ -232,6 +239,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     fact = None
     iterations = []
+    skipped = 0
     while True:
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
@@ -266,25 +274,12 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         if size_peak is None:
             size_peak = float(np.max(np.abs(a))) * 2.0  # peak load: w = 2
         chosen.append(theta.tolist())
-        added = 0
-        n_old = G.size
+        n_step = V.size
 
-        v, _ = _orthonormalize(V.array, a, X, W.array, a_full[nf:])
-        if v is not None:
-            add(v, size_peak)
-            added += 1
-        # the corrections' loads P_i a from the basis vectors' responses (all linear in a;
-        # a lies in the span now), then b_i = A^-1 P_i a: only the part of b_i that matters at
-        # the target joins the basis (b_i enters the displacement with a factor ~ |a| / R)
-        coords = V.array.T @ (X @ a)
-        norm_a = float(np.sqrt(a @ (X @ a)))
-        loads = [proj.loads[i].array @ coords for i in range(nb)]
-        for b in solve(np.column_stack(loads)).T:
-            v, rest = _orthonormalize(V.array, b[:nf], X, W.array, b[nf:])
-            if v is not None and rest > 0.1 * tol * norm_a:
-                add(v, size_peak)
-                added += 1
-        if added:
+        def grow_gram(gram, n_old):
+            """The Gram matrix with the residual pieces added since column ``n_old``."""
+            if G.size == n_old:
+                return gram
             z_new = timed("riesz", riesz, G.array[:, n_old:])
             cross = G.array.T @ z_new  # (n, n_new)
             n = G.size
@@ -292,7 +287,33 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             grown[:n_old, :n_old] = gram
             grown[:, n_old:] = cross
             grown[n_old:, :n_old] = cross[:n_old].T
-            gram = 0.5 * (grown + grown.T)
+            return 0.5 * (grown + grown.T)
+
+        v, _ = _orthonormalize(V.array, a, X, W.array, a_full[nf:])
+        n_old = G.size
+        if v is not None:
+            add(v, size_peak)
+        gram = grow_gram(gram, n_old)
+        # the corrections' loads P_i a from the basis vectors' responses (all linear in a;
+        # a lies in the span now), then b_i = A^-1 P_i a: only the part of b_i that matters at
+        # the target joins the basis (b_i enters the displacement with a factor ~ |a| / R).
+        # That part is at most the reduced b_i's error, whose bound the Gram matrix gives:
+        # a b_i that could not join is not solved for
+        coords = V.array.T @ (X @ a)
+        norm_a = float(np.sqrt(a @ (X @ a)))
+        c_theta, Gs = coefficients(theta)
+        index = {lab: n for n, lab in enumerate(labels)}
+        needed = [i for i in range(nb) if not skip_corrections or _correction_bound(
+            proj, gram, index, coords, i, c_theta, Gs, G_0, eim_error) > 0.1 * tol * norm_a]
+        skipped += nb - len(needed)
+        loads = [proj.loads[i].array @ coords for i in needed]
+        n_old = G.size
+        for b in (solve(np.column_stack(loads)).T if loads else ()):
+            v, rest = _orthonormalize(V.array, b[:nf], X, W.array, b[nf:])
+            if v is not None and rest > 0.1 * tol * norm_a:
+                add(v, size_peak)
+        gram = grow_gram(gram, n_old)
+        added = V.size - n_step
         arrays = _assemble(st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
         bounds = timed("bound", lambda a: np.array([
@@ -330,6 +351,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
               "output_maps_s": outputs_s,
               "full_order_setup_s": op.setup_time_s, "snapshot_solver": snapshot_solver,
+              "corrections_skipped": skipped,
               **({"krylov_solves": len(iterations),
                   "krylov_iterations_median": float(np.median(iterations)),
                   "krylov_iterations_max": int(max(iterations))} if iterations else {}),
@@ -418,6 +440,26 @@ def _energy_bound(arrays, c, Gs, G_0, eim_error) -> float:
     beta = min(1.0, Gs / G_0)
     norm = np.linalg.norm(a)
     return (np.sqrt(res2) + abs(Gs - G_0) / G_0 * eim_error * norm) / beta / norm
+
+
+def _correction_bound(proj, gram, index, coords, i, c, Gs, G_0, eim_error) -> float:
+    """Bound on the energy error of the reduced b_i = A_r^-1 V^T P_i a at the coefficients c.
+
+    The load P_i a = sum_k coords_k P_i v_k and K_q v_k are columns of the Gram matrix
+    (``index``: their positions), so the residual's dual norm is exact, as in
+    :func:`_energy_bound`; it bounds the part of the full b_i outside the basis.
+    """
+    r = len(coords)
+    Ar = proj.A[0] + np.tensordot(c[1:], proj.A[1:], 1)
+    cb = np.linalg.solve(Ar, proj.P[i] @ coords)
+    w = np.zeros(gram.shape[0])
+    for k in range(r):
+        w[index[("P", i, k)]] = coords[k]
+        for q in range(len(c)):
+            w[index[("K", q, k)]] -= c[q] * cb[k]
+    res2 = max(float(w @ gram @ w), 0.0)
+    beta = min(1.0, Gs / G_0)
+    return (np.sqrt(res2) + abs(Gs - G_0) / G_0 * eim_error * np.linalg.norm(cb)) / beta
 
 
 def _correction_norms(st: Structure, arrays: dict, V: np.ndarray, X: sp.csr_matrix, riesz,
