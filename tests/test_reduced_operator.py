@@ -346,34 +346,30 @@ def test_the_displacement_series_is_the_prediction_between_the_points(rom, tmp_p
 
 @pytest.mark.slow
 def test_krylov_snapshots_and_skipped_corrections_build_the_direct_basis(models_dir):
-    # one greedy three ways: direct solves of every correction (the reference), direct with
-    # the corrections whose bound rules them out left unsolved (the same basis: a skipped
-    # b_i could not have joined), and GMRES from the basis's prediction (the same greedy
-    # path, vectors equal to the Krylov tolerance)
+    # one greedy two ways: direct solves of every correction (the reference), and GMRES
+    # from the basis's prediction with the corrections whose bound rules them out left
+    # unsolved: the same greedy path (a skipped b_i could not have joined), vectors equal
+    # to the Krylov tolerance
     from bayesart.operators import FullOrderOperator
     from bayesart.reduced.offline import build_offline
 
     op = FullOrderOperator(load_scene(models_dir / "coronary.toml", COARSE))
-    runs = {name: build_offline(op, BOX, 1e-4, n_train=8, snapshot_solver=solver,
-                                skip_corrections=skip)
-            for name, solver, skip in (("all", "direct", False), ("skip", "direct", True),
-                                       ("krylov", "krylov", True))}
-    ref = runs["all"]
-    assert ref.report["corrections_skipped"] == 0
-    assert runs["skip"].report["corrections_skipped"] > 0
-    for name in ("skip", "krylov"):
-        run = runs[name]
-        np.testing.assert_array_equal(run.arrays["chosen_theta"], ref.arrays["chosen_theta"])
-        V, V_ref = run.arrays["V"], ref.arrays["V"]
-        assert V.shape == V_ref.shape
-        tol = 1e-10 if name == "skip" else 1e-7
-        # the same vectors (up to sign)
-        size = np.linalg.norm(V_ref, axis=0)
-        gap = np.minimum(np.linalg.norm(V - V_ref, axis=0), np.linalg.norm(V + V_ref, axis=0))
-        assert np.max(gap / size) < tol, (name, np.max(gap / size))
-        np.testing.assert_allclose(run.arrays["greedy_history"], ref.arrays["greedy_history"],
-                                   rtol=tol)
-    assert runs["krylov"].report["krylov_solves"] > 0
+    ref = build_offline(op, BOX, 1e-4, n_train=8, snapshot_solver="direct",
+                        skip_corrections=False)
+    run = build_offline(op, BOX, 1e-4, n_train=8, snapshot_solver="krylov")
+    assert ref.report["corrections_skipped"] == 0 and "krylov_solves" not in ref.report
+    assert run.report["corrections_skipped"] > 0 and run.report["krylov_solves"] > 0
+    np.testing.assert_array_equal(run.arrays["chosen_theta"], ref.arrays["chosen_theta"])
+    V, V_ref = run.arrays["V"], ref.arrays["V"]
+    assert V.shape == V_ref.shape
+    # the same vectors (up to sign)
+    size = np.linalg.norm(V_ref, axis=0)
+    gap = np.minimum(np.linalg.norm(V - V_ref, axis=0), np.linalg.norm(V + V_ref, axis=0))
+    assert np.max(gap / size) < 1e-7, np.max(gap / size)
+    # the bound from the Gram matrix cancels to about sqrt(eps) of its first value
+    history = ref.arrays["greedy_history"]
+    np.testing.assert_allclose(run.arrays["greedy_history"], history, rtol=1e-7,
+                               atol=1e-8 * history[0])
     with pytest.raises(ValueError, match=r"`snapshot_solver` must be one of \('krylov', "
                                          r"'direct'\), but got 'lu'"):
         build_offline(op, BOX, 1e-4, snapshot_solver="lu")

@@ -253,7 +253,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             else:
                 timed("solid_factorization", fact.refactorize, A)
 
-        def solve(R, A=A, c=c_theta):
+        def solve(R, A=A, c=c_theta, fact=fact):
             """A^-1 [R; 0] (all dofs), from the basis's prediction when by Krylov."""
             rhs = np.zeros((pattern.shape[0], R.shape[1]))
             rhs[:nf] = R

@@ -121,7 +121,8 @@ class ReducedOperator:
         progress : callable, optional
             Receives one line of text per greedy step.
         **options
-            ``max_size``, ``n_train``, ``snapshot_solver`` of :func:`~bayesart.reduced.offline.build_offline`.
+            ``max_size``, ``n_train``, ``snapshot_solver`` of
+            :func:`~bayesart.reduced.offline.build_offline`.
         """
         parameters = tuple(parameters)
         unknown = [p for p in parameters if p not in PARAMETERS]
