@@ -71,9 +71,9 @@ class FullOrderOperator:
     flow_perturbation : {"mesh-derivative", "transpiration"}, optional
         How the wall motion enters the flow and the wall force.
         ``"mesh-derivative"`` (the default for Stokes flow) differentiates the
-        discrete flow on the lumen moved with the wall (central difference,
-        two flow solves per time): consistent with the partitioned FSI at the
-        discrete level, so their gap is second order in the load.
+        discrete flow with respect to the lumen's mesh as it moves with the wall
+        (exact, from the reference lumen's factorization): consistent with the
+        partitioned FSI at the discrete level, so their gap is second order in the load.
         ``"transpiration"`` (the default for Navier-Stokes) solves the
         linearized flow on the reference lumen with v1 = d(delta)/dt -
         (delta . grad) v0 on the wall, and the pressure's load stiffness on

@@ -90,8 +90,9 @@ class Structure:
         ``P0``, ``P1``: the correction loads (solid free dofs); ``rate``, ``gradient``,
         ``mesh`` and ``mesh_motion``: the flow fields (velocity dofs) of the velocity maps,
         which :func:`output_arrays` reads at the points. ``scale`` brings ``v`` to the
-        size of a physical wall displacement for the mesh derivative's finite difference
-        (the results are per unit v).
+        size of a physical wall displacement before the mesh derivative (which is exact and
+        linear: the scale only keeps its numbers at a physical size; the results are per
+        unit v).
         """
         op = self.op
         out = {}
