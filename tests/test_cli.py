@@ -59,9 +59,13 @@ def test_reduce_builds_then_loads_from_the_cache(models_dir, tmp_path, capsys):
     assert main(args) == 0
     first = json.loads((tmp_path / "reduce.json").read_text())
     out = capsys.readouterr().out
-    assert "built in" in out and "offline build by stage: solid factorization" in out
+    # the snapshots by Krylov from the basis: no factorization of their own
+    assert "built in" in out and "offline build by stage: solid system" in out
+    assert "Krylov solves of" in out and "solid factorization" not in out
+    assert first["snapshot_solver"] == "krylov" and first["krylov_solves"] >= 1
+    assert first["stage_solid_factorization_s"] == 0
     stages = [v for k, v in first.items() if k.startswith("stage_")]
-    assert len(stages) == 5 and all(v >= 0 for v in stages)
+    assert len(stages) == 6 and all(v >= 0 for v in stages)
     assert sum(stages) + first["output_maps_s"] <= first["offline_build_s"]
     assert first["affine_terms"] == 1 and first["training_bound"] <= 1e-5
     assert main(args) == 0
@@ -99,7 +103,8 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     assert bench["solid_factorization_refill_s"] > 0
     out = capsys.readouterr().out
     assert "speed-up" in out and "reduced operator: basis" in out
-    assert "Krylov/direct" in out and "offline build by stage: solid factorization" in out
+    assert "Krylov/direct" in out and "offline build by stage: solid system" in out
+    assert "a greedy snapshot's solid" in out and bench["snapshot_solid_build_s"] > 0
     ladder = bench["ladder"]
     assert {"mesh_size", "basis_size", "eim_terms", "error", "time_s"} <= set(ladder[0])
     full = sorted((g for g in ladder if g["model"] == "full-order"), key=lambda g: -g["mesh_size"])
