@@ -49,10 +49,18 @@ def test_the_symmetric_factorization_solves_the_solids_saddle_point(models_dir, 
     np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-9 * np.abs(x0).max())
     np.testing.assert_allclose(symmetric.solve(b[:, 0]), x0[:, 0], rtol=0,
                                atol=1e-9 * np.abs(x0).max())
-    # PARDISO's iterative refinement (two steps) changes nothing that matters: the
-    # equilibrated factorization alone is accurate to round-off
+    # PARDISO's iterative refinement (two steps) changes nothing that matters for the loads
+    # the package solves for (on the displacement rows; zero on the pressure and constraint
+    # rows): the equilibrated factorization alone is accurate to round-off. (A random right
+    # side on every row excites the saddle point's ill-conditioned pressure part, where
+    # two backward-stable solves may differ by 5e-12 of the largest entry.)
     refined = Factorized(A, symmetric=True, refinement=2)
-    np.testing.assert_allclose(x1, refined.solve(b), rtol=0, atol=1e-12 * np.abs(x1).max())
+    loads = np.zeros_like(b)
+    nf = model.sizes[0]
+    loads[:nf] = b[:nf]
+    x2 = symmetric.solve(loads)
+    np.testing.assert_allclose(x2[:nf], refined.solve(loads)[:nf], rtol=0,
+                               atol=1e-12 * np.abs(x2[:nf]).max())
     with pytest.raises(ValueError, match="`refinement` must be a number of steps >= 0, but "
                                          "got -1"):
         Factorized(A, refinement=-1)
