@@ -353,23 +353,31 @@ def test_krylov_snapshots_and_skipped_corrections_build_the_direct_basis(models_
     from bayesart.operators import FullOrderOperator
     from bayesart.reduced.offline import build_offline
 
-    op = FullOrderOperator(load_scene(models_dir / "coronary.toml", COARSE))
-    ref = build_offline(op, BOX, 1e-4, n_train=8, snapshot_solver="direct",
+    # G_s free (no EIM: a short build), the flow's two corrections per snapshot
+    op = FullOrderOperator(load_scene(models_dir / "coronary.toml", COARSE), parameters=("G_s",))
+    box = {"G_s": BOX["G_s"]}
+    ref = build_offline(op, box, 1e-6, n_train=8, snapshot_solver="direct",
                         skip_corrections=False)
-    run = build_offline(op, BOX, 1e-4, n_train=8, snapshot_solver="krylov")
+    run = build_offline(op, box, 1e-6, n_train=8, snapshot_solver="krylov")
     assert ref.report["corrections_skipped"] == 0 and "krylov_solves" not in ref.report
     assert run.report["corrections_skipped"] > 0 and run.report["krylov_solves"] > 0
     np.testing.assert_array_equal(run.arrays["chosen_theta"], ref.arrays["chosen_theta"])
-    V, V_ref = run.arrays["V"], ref.arrays["V"]
-    assert V.shape == V_ref.shape
-    # the same vectors (up to sign)
-    size = np.linalg.norm(V_ref, axis=0)
-    gap = np.minimum(np.linalg.norm(V - V_ref, axis=0), np.linalg.norm(V + V_ref, axis=0))
-    assert np.max(gap / size) < 1e-7, np.max(gap / size)
+    assert run.arrays["V"].shape == ref.arrays["V"].shape
+    # the same reduced unit-load state across the box (a vector's own error grows as the
+    # part of its snapshot outside the basis shrinks, so compare what the span gives)
+    G_0 = float(ref.arrays["G_0"])
+
+    def reduced_state(arrays, G_s):
+        A = arrays["A_base"] + (G_s - G_0) * arrays["A_terms"][0]
+        return arrays["V"] @ np.linalg.solve(A, arrays["f"])
+
+    for G_s in np.linspace(*box["G_s"], 7):
+        a, a_ref = reduced_state(run.arrays, G_s), reduced_state(ref.arrays, G_s)
+        assert np.abs(a - a_ref).max() < 1e-9 * np.abs(a_ref).max()
     # the bound from the Gram matrix cancels to about sqrt(eps) of its first value
     history = ref.arrays["greedy_history"]
     np.testing.assert_allclose(run.arrays["greedy_history"], history, rtol=1e-7,
                                atol=1e-8 * history[0])
     with pytest.raises(ValueError, match=r"`snapshot_solver` must be one of \('krylov', "
                                          r"'direct'\), but got 'lu'"):
-        build_offline(op, BOX, 1e-4, snapshot_solver="lu")
+        build_offline(op, box, 1e-6, snapshot_solver="lu")
