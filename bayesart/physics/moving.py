@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse.linalg as spla
@@ -88,6 +89,14 @@ class MovingLumen:
         self._lu = spla.splu(K[self.free][:, self.free].tocsc(), permc_spec="COLAMD")
         self._lift = K[self.free][:, self.fixed]
 
+    @cached_property
+    def _end_bases(self) -> dict[str, FacetBasis]:
+        """The velocity basis on the inlet and outlet facets, built once."""
+        flow, mesh = self.flow, self.flow.region.mesh
+        return {name: FacetBasis(mesh, flow.u.elem, facets=mesh.boundaries[name],
+                                 intorder=flow.quadrature_order)
+                for name in ("inlet", "outlet")}
+
     def wall_only(self, vector: np.ndarray) -> np.ndarray:
         """Keep the wall dofs of a flow-dof vector, zero the rest."""
         out = np.zeros_like(vector)
@@ -141,12 +150,8 @@ class MovingLumen:
         momentum = asm(_momentum_shape, ub, pk=pb.interpolate(pressure), mu=flow.viscosity,
                        **fields)
         continuity = asm(_continuity_shape, pb, **fields)
-        mesh = flow.region.mesh
-        ends = {}
-        for name in ("inlet", "outlet"):
-            fb = FacetBasis(mesh, ub.elem, facets=mesh.boundaries[name],
-                            intorder=flow.quadrature_order)
-            ends[name] = asm(_end_pressure_shape, fb, m=fb.interpolate(m))
+        ends = {name: asm(_end_pressure_shape, fb, m=fb.interpolate(m))
+                for name, fb in self._end_bases.items()}
         push = asm(_divergence_of_test_shape, ub, m=fields["m"]) - ends["inlet"] - ends["outlet"]
         return (np.concatenate([momentum - (p_in - p_out) * ends["inlet"], continuity]), push)
 

@@ -39,6 +39,7 @@ import scipy.sparse as sp
 
 from ..linalg import Factorized, preconditioned_solve
 from ..operators.full import FullOrderOperator
+from ..operators.solid_solver import KRYLOV_RTOL
 from .affine import AffineSolid, stiffening_eim
 from .structure import Structure, output_arrays
 
@@ -47,7 +48,6 @@ __all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "stage_summary", "tr
 DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0)}  # Pa; per length_unit^2
 EIM_TOL = 1e-8
 SNAPSHOT_SOLVERS = ("krylov", "direct")
-SNAPSHOT_RTOL = 1e-11  # scaled relative residual of a snapshot's Krylov solves
 
 
 @dataclass
@@ -220,10 +220,10 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         stages[stage] += time.perf_counter() - t0
         return out
 
-    def add(v, size_peak):
-        v, rest = v
+    def add(vector, size_peak):
+        v, pressure = vector  # the displacement part and its pressure and constraints
         V.append(v[:, None])
-        W.append(rest[:, None])
+        W.append(pressure[:, None])
         k = V.size - 1
         r = timed("responses", st.responses, v, size_peak / np.max(np.abs(v)))
         for key, val in r.items():
@@ -237,6 +237,19 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         G.append(Pk)
         labels.extend(("P", i, k) for i in range(nb))
 
+    def grow_gram(gram, n_old):
+        """The Gram matrix with the residual pieces added since column ``n_old``."""
+        if G.size == n_old:
+            return gram
+        z_new = timed("riesz", riesz, G.array[:, n_old:])
+        cross = G.array.T @ z_new  # (n, n_new)
+        n = G.size
+        grown = np.zeros((n, n))
+        grown[:n_old, :n_old] = gram
+        grown[:, n_old:] = cross
+        grown[n_old:, :n_old] = cross[:n_old].T
+        return 0.5 * (grown + grown.T)
+
     fact = None
     iterations = []
     skipped = 0
@@ -244,7 +257,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
         A = timed("solid_system", solid.system, op.shear_modulus(full_theta))
-        c_theta = coefficients(theta)[0]
+        c_theta, Gs = coefficients(theta)
         if snapshot_solver == "direct":
             # the solid's saddle point is symmetric; its pattern is analysed once, the
             # factors refilled at each snapshot
@@ -265,7 +278,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                 y = np.linalg.solve(Ar, V.array.T @ R)
                 guess = np.vstack([V.array @ y, W.array @ y])
             result = timed("solid_solves", preconditioned_solve, A, reference, rhs, guess,
-                           SNAPSHOT_RTOL)
+                           KRYLOV_RTOL)
             iterations.extend(result.iterations)
             return result.x
 
@@ -275,19 +288,6 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
             size_peak = float(np.max(np.abs(a))) * 2.0  # peak load: w = 2
         chosen.append(theta.tolist())
         n_step = V.size
-
-        def grow_gram(gram, n_old):
-            """The Gram matrix with the residual pieces added since column ``n_old``."""
-            if G.size == n_old:
-                return gram
-            z_new = timed("riesz", riesz, G.array[:, n_old:])
-            cross = G.array.T @ z_new  # (n, n_new)
-            n = G.size
-            grown = np.zeros((n, n))
-            grown[:n_old, :n_old] = gram
-            grown[:, n_old:] = cross
-            grown[n_old:, :n_old] = cross[:n_old].T
-            return 0.5 * (grown + grown.T)
 
         v, _ = _orthonormalize(V.array, a, X, W.array, a_full[nf:])
         n_old = G.size
@@ -301,7 +301,6 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # a b_i that could not join is not solved for
         coords = V.array.T @ (X @ a)
         norm_a = float(np.sqrt(a @ (X @ a)))
-        c_theta, Gs = coefficients(theta)
         index = {lab: n for n, lab in enumerate(labels)}
         needed = [i for i in range(nb) if not skip_corrections or _correction_bound(
             proj, gram, index, coords, i, c_theta, Gs, G_0, eim_error) > 0.1 * tol * norm_a]
