@@ -10,7 +10,7 @@ The measurements are made by a model that is not the one that inverts them:
 - tagged MRI: the displacement relative to end-diastole (t = 0), in-plane (x, y) only;
 - 5 % of the entries missing, and a lumen pressure trace that is not a cosine.
 
-It writes ``measured.csv`` (and the same data as ``.npz`` and ``.vtu``), runs the main job
+It writes ``measured.csv`` (and the same data as ``.npz``, ``.vtu`` and ``.vtp``), runs the main job
 on it, and prints the estimates, the 95 % intervals and whether the truth lies inside.
 
 Run: python examples/measured_data.py [--coarse] [--out FOLDER]
@@ -135,7 +135,8 @@ def main(coarse: bool = False, out: str | Path = "out/measured_data", formats=("
                     finer=not coarse)
     files = {"csv": write_csv(out / "measured.csv", table),
              "npz": write_npz(out / "measured.npz", table),
-             "vtu": write_vtu(out / "measured.vtu", table)}
+             "vtu": write_vtu(out / "measured.vtu", table),
+             "vtp": write_vtu(out / "measured.vtp", table)}
     n_missing = int(np.isnan(table["value"]).sum())
     print(f"wrote {files['csv']}: {len(table['value'])} rows, {n_missing} missing "
           f"({n_missing / len(table['value']):.1%}), SNR {SNR_DB:g} dB; truth {truth}")
@@ -175,6 +176,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--coarse", action="store_true", help="the coarse mesh of the tests")
     ap.add_argument("--out", default="out/measured_data")
-    ap.add_argument("--formats", default="csv", help="comma-separated: csv,npz,vtu")
+    ap.add_argument("--formats", default="csv", help="comma-separated: csv,npz,vtu,vtp")
     a = ap.parse_args()
     main(a.coarse, a.out, tuple(a.formats.split(",")))
