@@ -14,6 +14,8 @@ from typing import Any
 
 from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
+from .reduced.offline import REDUCED_PARAMETERS
+from .scene.parameters import PARAMETERS
 from .scene.scene import read_toml
 from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
@@ -175,15 +177,19 @@ def _validate(data: dict[str, Any]) -> Plan:
         raise ValueError(f"a plan must be a TOML table, but got {type(data).__name__}")
     data = copy.deepcopy(data)
     params = data.pop("parameters", None)
-    allowed = ("G_s", "alpha")
+    allowed = REDUCED_PARAMETERS
     if not isinstance(params, dict) or not params:
         raise ValueError("plan section [parameters] must give a prior for each free parameter "
                          f"(a subset of {allowed}), e.g. G_s = {{kind = \"uniform\", low = 3e6, "
                          "high = 1.5e7}")
     bad = [k for k in params if k not in allowed]
     if bad:
-        raise ValueError(f"plan key `parameters.{bad[0]}` is not a parameter; allowed: "
-                         f"{', '.join(allowed)}")
+        later = [p for p in PARAMETERS if p not in allowed]
+        why = (f" ({', '.join(later)} are free in the full-order model, from Python; a run "
+               "needs the reduced operator, whose spot stays where the scene puts it)"
+               if bad[0] in later else "")
+        raise ValueError(f"plan key `parameters.{bad[0]}` is not a parameter a run can free; "
+                         f"allowed: {', '.join(allowed)}{why}")
     priors = Priors({k: prior_from_dict(f"parameters.{k}", v) for k, v in params.items()})
     values: dict[str, dict[str, Any]] = {}
     given_sections = set(data)

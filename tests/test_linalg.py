@@ -41,7 +41,7 @@ def test_the_symmetric_factorization_solves_the_solids_saddle_point(models_dir, 
     from bayesart.physics import SolidModel
 
     model = SolidModel.from_scene(load_scene(models_dir / "coronary.toml", COARSE))
-    A = sp.csr_matrix(model.system(model.shear_modulus(G_s=1.2e7, alpha=1e6)))
+    A = sp.csr_matrix(model.system(model.shear_modulus({"G_s": 1.2e7, "alpha": 1})))
     assert abs(A - A.T).max() <= 1e-14 * abs(A).max()
     b = rng.standard_normal((A.shape[0], 3))
     general, symmetric = Factorized(A), Factorized(A, symmetric=True)

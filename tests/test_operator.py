@@ -250,3 +250,35 @@ def test_the_mesh_derivative_equals_the_difference_of_flows_on_moved_lumens(coar
         difference = lumen.residual_difference(d, u0, x0[len(flow.free):], p_in, p_out, h)
         for a, b in zip(exact, difference, strict=True):
             assert np.abs(a - b).max() < tol * np.abs(b).max()
+
+
+@pytest.mark.slow
+def test_a_free_centre_and_healthy_wall_predict_as_a_scene_that_fixes_them(coarse_pair):
+    # two paths that must agree: the spot moved (and the healthy wall changed) through theta,
+    # and a scene whose `wall.shear_modulus` puts them there (same mesh: the scene's
+    # `mesh.refine_center` is explicit, so the mesh does not follow the spot)
+    import math
+
+    from bayesart.operators import PARAMETERS
+
+    scene = coarse_pair[0].scene
+    op = FullOrderOperator(scene, PARAMETERS)
+    assert op.parameters == ("G_s", "alpha", "z0", "phi0", "r0", "G_0")
+    own = op.predict(scene.parameter_values)
+    ref = coarse_pair[0].predict({})
+    for k in ("displacement", "velocity"):
+        np.testing.assert_allclose(getattr(own, k), getattr(ref, k), rtol=0,
+                                   atol=1e-9 * np.abs(getattr(ref, k)).max(), err_msg=k)
+    theta = {"G_s": 1.1e7, "alpha": 1.5, "z0": 5.0, "phi0": 2.5, "r0": 1.5, "G_0": 5e6}
+    moved = FullOrderOperator(scene.with_values({
+        "wall.shear_modulus.center": [1.5 * math.cos(2.5), 1.5 * math.sin(2.5), 5.0],
+        "wall.shear_modulus.G_0": 5e6}))
+    a, b = op.predict(theta), moved.predict({"G_s": 1.1e7, "alpha": 1.5})
+    for k in ("displacement", "velocity"):
+        np.testing.assert_allclose(getattr(a, k), getattr(b, k), rtol=0,
+                                   atol=1e-9 * np.abs(getattr(b, k)).max(), err_msg=k)
+    # the move is seen: the displacement differs from the spot at the scene's centre
+    c = op.predict({**scene.parameter_values, "G_s": 1.1e7, "alpha": 1.5, "G_0": 5e6})
+    assert np.abs(a.displacement - c.displacement).max() > 1e-3 * np.abs(c.displacement).max()
+    with pytest.raises(ValueError, match=r"`theta\['z0'\]` must lie in \[0, 13\]"):
+        op.predict({**theta, "z0": -1.0})

@@ -59,7 +59,8 @@ def test_affine_system_equals_direct_refill(solid, rng):
     affine = AffineSolid(solid, e)
     for _ in range(5):
         G_s, alpha = rng.uniform(3e6, 1.5e7), np.exp(rng.uniform(np.log(0.2e6), np.log(10e6)))
-        direct = solid.stiffness_data(solid.shear_modulus(G_s, alpha))
+        direct = solid.stiffness_data(solid.shear_modulus(
+            {"G_s": G_s, "alpha": alpha * solid.scene.unit**2}))
         approx = affine.system_data(G_s, alpha)
         assert np.max(np.abs(approx - direct)) <= 1e-9 * np.max(np.abs(direct))
 
@@ -68,7 +69,7 @@ def test_fixed_alpha_needs_no_eim(solid):
     affine = AffineSolid(solid)
     assert affine.n_terms == 1
     alpha = solid.scene.shear_modulus.alpha
-    direct = solid.stiffness_data(solid.shear_modulus(1.1e7, alpha))
+    direct = solid.stiffness_data(solid.shear_modulus({"G_s": 1.1e7}))
     assert np.max(np.abs(affine.system_data(1.1e7, alpha) - direct)) <= 1e-13 * np.abs(direct).max()
 
 

@@ -54,7 +54,7 @@ def test_reduced_system_is_spd_and_the_basis_divergence_free(rom):
     fom = rom.full_order
     solid = fom.solid
     nf, npr, _ = solid.sizes
-    A = solid.system(solid.shear_modulus(G_s=6e6))
+    A = solid.system(solid.shear_modulus({"G_s": 6e6}))
     B = A[nf:nf + npr, :nf]
     V = rom.basis.V
     assert np.linalg.norm(B @ V) <= 1e-10 * abs(B).max() * np.linalg.norm(V)

@@ -30,6 +30,39 @@ def test_shear_modulus_field_peaks_at_center(models_dir):
     assert G[1] == pytest.approx(6e6 + 2e6 * math.exp(-2.0))  # alpha d^2 = 2 mm^-2 * 1 mm^2
 
 
+def test_stiffness_at_a_moved_centre_is_the_field_of_that_cartesian_centre(models_dir):
+    s = load_scene(models_dir / "coronary.toml")
+    fixed = s.parameter_values
+    assert fixed == {"G_s": 8e6, "alpha": 2.0, "z0": 6.5, "phi0": 0.0, "r0": 1.5, "G_0": 6e6}
+    assert s.stiffness() == s.shear_modulus == s.stiffness(fixed)  # the scene's own, exactly
+    theta = {"z0": 4.0, "phi0": 2.0, "r0": 1.4, "G_0": 5e6, "alpha": 3.0}
+    f = s.stiffness(theta)
+    c = (1.4 * math.cos(2.0), 1.4 * math.sin(2.0), 4.0)
+    moved = load_scene(models_dir / "coronary.toml", {"wall.shear_modulus.center": list(c),
+                                                     "wall.shear_modulus.G_0": 5e6,
+                                                     "wall.shear_modulus.alpha": 3.0})
+    x = np.random.default_rng(1).uniform(-2e-3, 2e-3, (3, 50)) + np.array([[0], [0], [5e-3]])
+    np.testing.assert_allclose(f(x), moved.shear_modulus(x), rtol=1e-13)
+    assert f(np.array(f.center)[:, None])[0] == pytest.approx(8e6)  # G_s at the centre
+    # phi0 is periodic: a turn more is the same spot
+    g = s.stiffness({**theta, "phi0": 2.0 + 2 * math.pi})
+    np.testing.assert_allclose(g(x), f(x), rtol=1e-12)
+
+
+@pytest.mark.parametrize("theta, message", [
+    ({"z0": 14.0}, r"`theta\['z0'\]` must lie in \[0, 13\] \(inside the geometry, mm\), but "
+                   r"got 14.0"),
+    ({"r0": 4.5}, r"`theta\['r0'\]` must lie in \[0, 4\]"),
+    ({"phi0": math.inf}, r"`theta\['phi0'\]` must be finite"),
+    ({"G_0": 0.0}, r"`theta\['G_0'\]` must be finite and in \(0, inf\), but got 0.0"),
+    ({"beta": 1.0}, r"`theta` has 'beta', which is not a parameter"),
+])
+def test_stiffness_parameters_are_checked_by_name(models_dir, theta, message):
+    s = load_scene(models_dir / "coronary.toml")
+    with pytest.raises(ValueError, match=message):
+        s.stiffness(theta)
+
+
 def test_shipped_scenes_load(models_dir):
     for name in ("coronary", "coronary_stenosis", "homogeneous"):
         s = load_scene(models_dir / f"{name}.toml")

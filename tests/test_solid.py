@@ -119,7 +119,8 @@ def coarse_model(models_dir):
 
 def test_numba_refill_equals_numpy_and_generic_assembly(coarse_model, rng):
     m = coarse_model
-    G = m.shear_modulus(G_s=1.1e7, alpha=5e6) * rng.uniform(0.5, 1.5, size=m.spaces.p.dx.shape)
+    G = m.shear_modulus({"G_s": 1.1e7, "alpha": 5}) * rng.uniform(0.5, 1.5,
+                                                                  size=m.spaces.p.dx.shape)
     d_numba = np.zeros(m.pattern.nnz)
     d_numpy = np.zeros(m.pattern.nnz)
     refill_numba(m.elasticity, G, d_numba)
@@ -135,19 +136,19 @@ def test_numba_refill_equals_numpy_and_generic_assembly(coarse_model, rng):
 
 def test_system_refill_matches_fresh_setup_at_other_parameters(coarse_model):
     m = coarse_model
-    u1, _ = m.solve(m.shear_modulus(G_s=1.2e7, alpha=1e6))
-    u0, _ = m.solve(m.shear_modulus(G_s=6e6))
+    u1, _ = m.solve(m.shear_modulus({"G_s": 1.2e7, "alpha": 1}))
+    u0, _ = m.solve(m.shear_modulus({"G_s": 6e6}))
     # a stiffer wall displaces less; the homogeneous field is the same for any alpha
     assert m.mean_radial_displacement(u1) < m.mean_radial_displacement(u0)
-    u0b, _ = m.solve(m.shear_modulus(G_s=6e6, alpha=9e6))
+    u0b, _ = m.solve(m.shear_modulus({"G_s": 6e6, "alpha": 9}))
     np.testing.assert_allclose(u0b, u0, rtol=0, atol=1e-12 * np.abs(u0).max())
 
 
 def test_stiffening_is_local(coarse_model):
     """The stiff spot (centre (1.5, 0, 6.5) mm) reduces the displacement most near it."""
     m = coarse_model
-    u_soft, _ = m.solve(m.shear_modulus(G_s=6e6))
-    u_stiff, _ = m.solve(m.shear_modulus(G_s=1.5e7, alpha=2e6))
+    u_soft, _ = m.solve(m.shear_modulus({"G_s": 6e6}))
+    u_stiff, _ = m.solve(m.shear_modulus({"G_s": 1.5e7, "alpha": 2}))
     nodes = m.nodal_displacement(u_soft)
     xs = m.spaces.scalar.doflocs
     lumen = np.abs(np.hypot(xs[0], xs[1]) - 1.25e-3) < 1e-9

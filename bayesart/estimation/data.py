@@ -47,7 +47,7 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
     if source not in SOURCES:
         raise ValueError(f"`source` must be one of {SOURCES}, but got {source!r}")
     truth = parse_theta({} if theta is None else theta, PARAMETERS,
-                        scene.values["wall.shear_modulus"])
+                        scene.parameter_values)
     if operator is not None:
         if source != "same":
             raise ValueError("an `operator` gives data of the model that inverts: pass "
@@ -121,7 +121,7 @@ def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "fine
         clean, truth = noise_free(scene, theta, source, operator)
     else:
         truth = parse_theta({} if theta is None else theta, PARAMETERS,
-                        scene.values["wall.shear_modulus"])
+                        scene.parameter_values)
     noise = noise_variances(clean, snr)
     data = add_noise(clean, noise, np.random.default_rng(seed))
     return Dataset(data, noise, truth, snr, "operator" if operator is not None else source,

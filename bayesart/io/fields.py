@@ -49,10 +49,7 @@ def write_displacement_series(folder: str | Path, rom, theta, name: str = "displ
     spaces = spaces or solid_spaces(rom.scene)
     u = displacement_field(rom, theta, spaces)
     values = dict(zip(rom.parameters, np.atleast_1d(theta).tolist(), strict=True))
-    if "alpha" in values:  # theta's alpha is per length_unit^2, the field's per m^2
-        values["alpha"] /= rom.scene.unit**2
-    G = rom.scene.shear_modulus(spaces.quadrature_points, values.get("G_s"),
-                                values.get("alpha")).mean(axis=1)
+    G = rom.scene.stiffness(values)(spaces.quadrature_points).mean(axis=1)
     layer = spaces.element_layer()
     if "muscle" in spaces.region.volumes:
         G[layer == spaces.region.volumes.index("muscle")] = \

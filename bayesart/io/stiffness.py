@@ -42,16 +42,25 @@ def _draw_rows(post: Posterior, draws: int) -> np.ndarray:
 
 def stiffness_draws(scene: Scene, post: Posterior, x: np.ndarray, draws: int = 1000
                     ) -> np.ndarray:
-    """G(x) (Pa) of ``draws`` posterior draws at points ``x`` (m, shape (3, N)): (D, N)."""
-    field = scene.shear_modulus
+    """G(x) (Pa) of ``draws`` posterior draws at points ``x`` (m, shape (3, N)): (D, N).
+
+    Each draw's field is :meth:`~bayesart.scene.Scene.stiffness` at its parameters:
+    the spot's stiffness, width, healthy wall and centre, whichever the run freed.
+    """
     rows = _draw_rows(post, draws)
-    value = {"G_s": np.full(len(rows), field.G_s),
-             "alpha": np.full(len(rows), field.alpha * scene.unit**2)}
+    value = {k: np.full(len(rows), v) for k, v in scene.parameter_values.items()}
     for i, p in enumerate(post.parameters):
         value[p] = rows[:, i]
-    r2 = np.sum((x - np.asarray(field.center)[:, None]) ** 2, axis=0)  # (N,)
-    alpha = value["alpha"][:, None] / scene.unit**2  # m^-2
-    return (value["G_s"][:, None] - field.G_0) * np.exp(-alpha * r2[None, :]) + field.G_0
+    u = scene.unit
+    if {"z0", "phi0", "r0"} & set(post.parameters):
+        c = np.column_stack([value["r0"] * np.cos(value["phi0"]),
+                             value["r0"] * np.sin(value["phi0"]), value["z0"]]) * u
+    else:  # the scene's own centre, exactly
+        c = np.broadcast_to(np.asarray(scene.shear_modulus.center), (len(rows), 3))
+    r2 = np.sum((x[None, :, :] - c[:, :, None]) ** 2, axis=1)  # (D, N)
+    G_0 = value["G_0"][:, None]
+    alpha = value["alpha"][:, None] / u**2  # m^-2
+    return (value["G_s"][:, None] - G_0) * np.exp(-alpha * r2) + G_0
 
 
 def stiffness_summary(scene: Scene, post: Posterior, x: np.ndarray, threshold: float = 1.1,
@@ -61,6 +70,8 @@ def stiffness_summary(scene: Scene, post: Posterior, x: np.ndarray, threshold: f
         raise ValueError(f"`threshold` must be > 1 (a multiple of G_0), but got {threshold}")
     out = {k: np.empty(x.shape[1]) for k in STIFFNESS_ARRAYS}
     G_0 = scene.shear_modulus.G_0
+    if "G_0" in post.parameters:  # each draw's own healthy wall
+        G_0 = _draw_rows(post, draws)[:, post.parameters.index("G_0")][:, None]
     for a in range(0, x.shape[1], chunk):
         G = stiffness_draws(scene, post, x[:, a:a + chunk], draws)
         out["G_mean"][a:a + chunk] = G.mean(axis=0)

@@ -2,5 +2,6 @@
 
 from ..measure.measurements import Measurements
 from .full import PARAMETERS, FullOrderOperator
+from .protocol import DEFAULT_PARAMETERS
 
-__all__ = ["PARAMETERS", "FullOrderOperator", "Measurements"]
+__all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "FullOrderOperator", "Measurements"]

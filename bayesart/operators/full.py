@@ -39,7 +39,7 @@ from ..physics.solid import SolidModel
 from ..physics.waveform import read_pressure_trace, waveform
 from ..scene import Scene
 from .base_flow import BaseFlow, base_flow, eulerian_change
-from .protocol import PARAMETERS, parse_theta
+from .protocol import DEFAULT_PARAMETERS, PARAMETERS, parse_theta
 from .solid_solver import SOLVERS, SolidSolver
 
 __all__ = ["PARAMETERS", "SOLVERS", "BaseFlow", "FullOrderOperator", "SolidSolver",
@@ -65,9 +65,11 @@ class FullOrderOperator:
     ----------
     scene : Scene
     parameters : sequence of str
-        The free parameters, in the order of an array ``theta``: a subset of
-        ``("G_s", "alpha")``. ``G_s`` is in Pa, ``alpha`` per
-        ``length_unit``^2 (as in the scene file).
+        The free parameters, in the order of an array ``theta``: any of
+        :data:`~bayesart.scene.parameters.PARAMETERS` (the spot's ``G_s``, ``alpha``,
+        centre ``z0``, ``phi0``, ``r0`` and the healthy wall's ``G_0``), in the scene
+        file's units; ``("G_s", "alpha")`` by default. The mesh stays the scene's
+        whatever the centre: a moving spot needs a mesh refined wherever it may go.
     flow_perturbation : {"mesh-derivative", "transpiration"}, optional
         How the wall motion enters the flow and the wall force.
         ``"mesh-derivative"`` (the default for Stokes flow) differentiates the
@@ -97,7 +99,7 @@ class FullOrderOperator:
     reference lumen's factorization.
     """
 
-    def __init__(self, scene: Scene, parameters: Sequence[str] = PARAMETERS,
+    def __init__(self, scene: Scene, parameters: Sequence[str] = DEFAULT_PARAMETERS,
                  flow_perturbation: str | None = None, solver: str = "direct"):
         self.solver = solver
         self._reference: Factorized | None = None
@@ -197,12 +199,12 @@ class FullOrderOperator:
         return amp * w, (amp - drop) * w, w, self._dw[j]
 
     def _theta(self, theta) -> dict[str, float]:
-        return parse_theta(theta, self.parameters, self.scene.values["wall.shear_modulus"])
+        return parse_theta(theta, self.parameters, self.scene.parameter_values)
 
     def shear_modulus(self, theta) -> np.ndarray:
         """G at the solid's quadrature points for ``theta``."""
         p = self._theta(theta)
-        return self.solid.shear_modulus(p["G_s"], p["alpha"] / self.scene.unit**2)
+        return self.solid.shear_modulus(p)
 
     def reference_factorization(self) -> Factorized:
         """The solid system of the homogeneous wall (G_0), factorized once per operator.
@@ -212,7 +214,7 @@ class FullOrderOperator:
         """
         if self._reference is None:
             G_0 = self.scene.values["wall.shear_modulus"]["G_0"]
-            self._reference = Factorized(self.solid.system(self.solid.shear_modulus(G_s=G_0)),
+            self._reference = Factorized(self.solid.system(self.solid.shear_modulus({"G_s": G_0})),
                                          symmetric=True)
         return self._reference
 

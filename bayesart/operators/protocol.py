@@ -13,9 +13,10 @@ as small protocols that code checks with ``isinstance``:
   less than a prediction.
 
 Theta is one thing everywhere: the free values in the order of ``parameters``
-(an array), or a mapping of them; G_s in Pa and alpha per length_unit^2 (the
-scene's unit; per mm^2 for the default scenes). :func:`parse_theta` and
-:func:`theta_rows` hold the one validation rule.
+(an array), or a mapping of them, in the units of
+:mod:`bayesart.scene.parameters` (G_s in Pa, alpha per length_unit^2, z0 in
+length_unit, phi0 in rad; the scene's unit, mm for the default scenes).
+:func:`parse_theta` and :func:`theta_rows` hold the one validation rule.
 """
 
 from __future__ import annotations
@@ -28,16 +29,14 @@ from numpy.typing import ArrayLike
 
 from ..measure.measurements import Measurements
 from ..measure.observation import Observation
+from ..scene.parameters import DEFAULT_PARAMETERS, PARAMETERS, PERIODIC, check_parameter
 
-__all__ = ["PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian", "Projecting",
+__all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
+           "Projecting",
            "Projection", "Theta", "check_box", "parse_theta", "theta_array", "theta_rows"]
 
-PARAMETERS = ("G_s", "alpha")
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
-
-_ALLOWED = {"G_s": "(0, inf)", "alpha": "[0, inf)"}
-
 
 @runtime_checkable
 class ForwardOperator(Protocol):
@@ -105,15 +104,9 @@ class Projecting(Protocol):
         """The :class:`Projection` of ``data``'s misfit."""
 
 
-def _check_value(name: str, v: float, where: str = "") -> None:
-    if not np.isfinite(v) or (name == "G_s" and v <= 0) or (name == "alpha" and v < 0):
-        raise ValueError(f"`theta[{name!r}]` must be finite and in {_ALLOWED.get(name)}, "
-                         f"but {where}got {v}")
-
-
 def parse_theta(theta: Theta, parameters: Sequence[str], fixed: Mapping[str, float]
                 ) -> dict[str, float]:
-    """``{"G_s": Pa, "alpha": per length_unit^2}`` from a mapping or an array of free values.
+    """Every parameter's value (:data:`PARAMETERS`) from a mapping or an array of free values.
 
     Parameters
     ----------
@@ -122,7 +115,8 @@ def parse_theta(theta: Theta, parameters: Sequence[str], fixed: Mapping[str, flo
     parameters : sequence of str
         The free parameters.
     fixed : mapping
-        The values of the parameters that are not given (the scene's).
+        The values of the parameters that are not given (the scene's:
+        :func:`~bayesart.scene.parameters.scene_parameters`).
 
     Raises
     ------
@@ -143,7 +137,7 @@ def parse_theta(theta: Theta, parameters: Sequence[str], fixed: Mapping[str, flo
                              f"{parameters}, but got shape {arr.shape}")
         values = dict(zip(parameters, arr.tolist(), strict=True))
     for k, v in values.items():
-        _check_value(k, v)
+        check_parameter(k, v)
     return {p: values.get(p, fixed[p]) for p in PARAMETERS}
 
 
@@ -171,21 +165,35 @@ def theta_rows(thetas: ArrayLike, parameters: Sequence[str]) -> np.ndarray:
         raise ValueError(f"`thetas` must have shape (n, {k}), but got {np.shape(thetas)}")
     for i, name in enumerate(parameters):
         v = T[:, i]
-        bad = ~np.isfinite(v) | ((v <= 0) if name == "G_s" else (v < 0))
+        bad = ~np.isfinite(v)
+        if name in ("G_s", "G_0"):
+            bad |= v <= 0
+        elif name in ("alpha", "r0"):
+            bad |= v < 0
         if np.any(bad):
-            _check_value(name, float(v[bad][0]), f"row {int(np.argmax(bad))} ")
+            check_parameter(name, float(v[bad][0]), f"row {int(np.argmax(bad))} ")
     return T
 
 
 def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]
               ) -> dict[str, tuple[float, float]]:
-    """Bounds 0 < low < high < inf for each of ``parameters``, as floats."""
+    """Finite bounds low < high for each of ``parameters``, as floats.
+
+    The moduli and alpha need 0 < low (their boxes are sampled in log coordinates),
+    z0 and r0 need 0 <= low, and an angle's box spans at most one turn (2 pi).
+    """
     out = {}
     for k in parameters:
         if k not in box:
             raise ValueError(f"`box` needs bounds for {k!r}, but has {sorted(box)}")
         lo, hi = (float(x) for x in box[k])
-        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-            raise ValueError(f"`box[{k!r}]` must be 0 < low < high < inf, but got {box[k]}")
+        if k in PERIODIC:
+            ok, rule = lo < hi <= lo + 2 * np.pi, "low < high <= low + 2 pi"
+        elif k in ("z0", "r0"):
+            ok, rule = 0 <= lo < hi, "0 <= low < high < inf"
+        else:
+            ok, rule = 0 < lo < hi, "0 < low < high < inf"
+        if not (np.isfinite(lo) and np.isfinite(hi) and ok):
+            raise ValueError(f"`box[{k!r}]` must be {rule}, but got {box[k]}")
         out[k] = (lo, hi)
     return out

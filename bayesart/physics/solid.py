@@ -16,6 +16,7 @@ so it is solved once per unit pressure and scaled to each time instant.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,14 +167,16 @@ class SolidModel:
         return K.tocsr()
 
     # --- the shear-modulus field ------------------------------------------------
-    def shear_modulus(self, G_s: float | None = None, alpha: float | None = None) -> np.ndarray:
+    def shear_modulus(self, theta: Mapping[str, float] | None = None) -> np.ndarray:
         """G at every quadrature point, shape (E, Q), Pa.
 
-        The wall takes the field of docs/model.md §1 at (``G_s``, ``alpha`` in m^-2;
-        the scene's values by default); the muscle its constant modulus.
+        The wall takes the field of docs/model.md §1 at ``theta`` (any of the stiffness
+        parameters, in the scene's units as everywhere: alpha per length_unit^2; the
+        scene's values for the rest, :meth:`~bayesart.scene.Scene.stiffness`); the
+        muscle its constant modulus.
         """
         x = self.spaces.quadrature_points
-        G = self.scene.shear_modulus(x, G_s, alpha)
+        G = self.scene.stiffness(theta)(x)
         names = self.spaces.region.volumes
         if "muscle" in names:
             muscle = self.spaces.region.mesh.subdomains["muscle"]
@@ -280,18 +283,20 @@ class SolidModel:
         return max(self.max_displacement(u[:, k], "wall") for k in range(u.shape[1])) / R
 
     def resolution(self, alpha: float | None = None, warn: bool = True,
-                   stacklevel: int = 2) -> Resolution:
-        """Whether the mesh resolves exp(-alpha d^2) (``alpha`` in m^-2; the scene's by default).
+                   stacklevel: int = 2, center=None) -> Resolution:
+        """Whether the mesh resolves exp(-alpha d^2) about ``center``.
 
-        Warns (:class:`~bayesart.physics.checks.UnderResolvedWarning`) with the
-        element size that would resolve it when it does not.
+        ``alpha`` in m^-2 and ``center`` in m (SI, as the field's); the scene's by
+        default. Warns (:class:`~bayesart.physics.checks.UnderResolvedWarning`) with
+        the element size that would resolve it when it does not.
         """
         field = self.scene.shear_modulus
         a = field.alpha if alpha is None else float(alpha)
         if field.G_s == field.G_0 and alpha is None:
             a = 0.0  # homogeneous: nothing to resolve
         mesh = self.spaces.region.mesh
-        return resolution(mesh.p, mesh.t, field.center, a, self.scene.unit, warn=warn,
+        c = field.center if center is None else center
+        return resolution(mesh.p, mesh.t, c, a, self.scene.unit, warn=warn,
                           stacklevel=stacklevel + 1)
 
     def max_displacement(self, u: np.ndarray, volume: str = "wall") -> float:
@@ -361,17 +366,16 @@ class SolidResult:
         return self.lumen_pressure[k] * self.unit_displacement
 
 
-def solve_solid(scene: Scene, G_s: float | None = None, alpha: float | None = None,
+def solve_solid(scene: Scene, theta: Mapping[str, float] | None = None,
                 model: SolidModel | None = None) -> SolidResult:
     """Solve the full-order solid of ``scene`` under its lumen pressure p(t).
 
     Parameters
     ----------
     scene : Scene
-    G_s : float, optional
-        Peak wall shear modulus, Pa (the scene's by default).
-    alpha : float, optional
-        Decay constant of the stiffening, m^-2 (the scene's by default).
+    theta : mapping, optional
+        Stiffness parameters in the scene's units (:meth:`~bayesart.scene.Scene.stiffness`;
+        the scene's values by default).
     model : SolidModel, optional
         A model already set up for this scene (saves meshing and set-up).
 
@@ -381,10 +385,9 @@ def solve_solid(scene: Scene, G_s: float | None = None, alpha: float | None = No
     """
     start = time.perf_counter()
     model = SolidModel.from_scene(scene) if model is None else model
-    field = scene.shear_modulus
-    homogeneous = (field.G_s if G_s is None else G_s) == field.G_0
-    model.resolution(0.0 if homogeneous else (field.alpha if alpha is None else alpha))
-    u, p = model.solve(model.shear_modulus(G_s, alpha), lumen_pressure=1.0)
+    field = scene.stiffness(theta)
+    model.resolution(0.0 if field.G_s == field.G_0 else field.alpha, center=field.center)
+    u, p = model.solve(model.shear_modulus(theta), lumen_pressure=1.0)
     peak = 2.0 * scene.values["load"]["pressure_amplitude"]
     check_small_strain(peak * model.max_strain(u))
     return SolidResult(

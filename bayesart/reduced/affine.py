@@ -66,7 +66,7 @@ class AffineSolid:
         wall, d2 = _wall_distance2(solid)
         self._wall, self.d2 = wall, d2  # d2: squared distances to the spot's centre, m^2
         shape = solid.spaces.p.dx.shape
-        base = solid.shear_modulus(G_s=self.G_0)  # G_0 in the wall, the muscle's own G
+        base = solid.shear_modulus({"G_s": self.G_0})  # G_0 in the wall, the muscle's own G
         self.base_data = solid.stiffness_data(base)
         fields = ([np.exp(-sc.shear_modulus.alpha * d2).ravel()] if eim is None
                   else list(eim.basis.T))

@@ -43,9 +43,11 @@ from ..operators.solid_solver import KRYLOV_RTOL
 from .affine import AffineSolid, stiffening_eim
 from .structure import Structure, output_arrays
 
-__all__ = ["DEFAULT_BOX", "OfflineResult", "build_offline", "stage_summary", "training_grid"]
+__all__ = ["DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline", "stage_summary",
+           "training_grid"]
 
 DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0)}  # Pa; per length_unit^2
+REDUCED_PARAMETERS = tuple(DEFAULT_BOX)  # what the reduced operator can free (its spot is fixed)
 EIM_TOL = 1e-8
 SNAPSHOT_SOLVERS = ("krylov", "direct")
 

@@ -27,7 +27,7 @@ from ..scene import Scene
 from .basis import ReducedBasis
 from .bound import ErrorBound, error_bound
 from .kernels import KERNELS, OutputMaps, cho, compress
-from .offline import DEFAULT_BOX, build_offline
+from .offline import DEFAULT_BOX, REDUCED_PARAMETERS, build_offline
 from .projection import ReducedProjection
 from .store import cache_paths, covering_basis, family_key, load_parts, outputs_path_of, save_parts
 from .structure import Structure, output_arrays
@@ -62,8 +62,7 @@ class ReducedOperator:
         self.n_velocity = len(self.velocity_points)
         self.unit2 = scene.unit**2
         self.G_0 = b.G_0
-        g = scene.values["wall.shear_modulus"]
-        self._fixed = {"G_s": g["G_s"], "alpha": g["alpha"]}
+        self._fixed = scene.parameter_values
         self._alpha_free = "alpha" in self.parameters
         self.A_base = np.ascontiguousarray(b.A_base)
         self.A_terms = np.ascontiguousarray(b.A_terms)
@@ -99,7 +98,7 @@ class ReducedOperator:
 
     # --- construction --------------------------------------------------------------
     @classmethod
-    def build(cls, scene: Scene, parameters: Sequence[str] = PARAMETERS,
+    def build(cls, scene: Scene, parameters: Sequence[str] = REDUCED_PARAMETERS,
               box: Mapping[str, tuple[float, float]] | None = None, tol: float = 1e-6,
               cache: bool = True, progress: Callable[[str], None] | None = None,
               **options) -> ReducedOperator:
@@ -125,10 +124,12 @@ class ReducedOperator:
             :func:`~bayesart.reduced.offline.build_offline`.
         """
         parameters = tuple(parameters)
-        unknown = [p for p in parameters if p not in PARAMETERS]
+        unknown = [p for p in parameters if p not in REDUCED_PARAMETERS]
         if unknown or not parameters or len(set(parameters)) != len(parameters):
-            raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
-                             f"but got {parameters}")
+            raise ValueError(f"`parameters` must be distinct names from {REDUCED_PARAMETERS}"
+                             f" (the reduced operator's spot stays where the scene puts it; "
+                             f"{', '.join(p for p in PARAMETERS if p not in REDUCED_PARAMETERS)}"
+                             f" are free in the full-order model only), but got {parameters}")
         box = check_box(parameters, DEFAULT_BOX if box is None else box)
         if not 0 < tol < 1:
             raise ValueError(f"`tol` must be in (0, 1), but got {tol}")

@@ -138,7 +138,7 @@ def output_arrays(st: Structure, V: np.ndarray, fields: np.ndarray, motion: np.n
     if own:
         solid = op.solid
         G_0 = op.scene.values["wall.shear_modulus"]["G_0"]
-        reference = Factorized(solid.system(solid.shear_modulus(G_s=G_0)), symmetric=True)
+        reference = Factorized(solid.system(solid.shear_modulus({"G_s": G_0})), symmetric=True)
     out = {"Cu": np.ascontiguousarray(op.C_u[:, op.solid.free] @ V),
            "M": np.zeros((0, 0, V.shape[1])), "v0": np.zeros(0),
            "disp_coef": st.disp_coef, "vel_coef": st.vel_coef,

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .parameters import check_parameter, scene_parameters
 from .schema import LENGTH_UNITS, SCHEMA, did_you_mean, scene_keys, validate
 
 __all__ = ["Scene", "ShearModulusField", "load_scene", "parse_override"]
@@ -95,15 +96,53 @@ class Scene:
         return self.values["geometry"]["muscle_outer_radius"] is not None
 
     @property
+    def parameter_values(self) -> dict[str, float]:
+        """Every stiffness parameter as the scene fixes it, in the scene's units."""
+        return scene_parameters(self.values)
+
+    @property
     def shear_modulus(self) -> ShearModulusField:
-        """The wall shear-modulus field (SI)."""
+        """The wall shear-modulus field (SI) the scene fixes."""
+        return self.stiffness()
+
+    def stiffness(self, theta: Mapping[str, float] | None = None) -> ShearModulusField:
+        """The wall shear-modulus field (SI) at the parameters ``theta``.
+
+        Parameters
+        ----------
+        theta : mapping, optional
+            Any of :data:`~bayesart.scene.parameters.PARAMETERS` in the scene's units
+            (alpha per length_unit^2, z0 and r0 in length_unit, phi0 in rad); the
+            others take the scene's values.
+
+        Raises
+        ------
+        ValueError
+            Naming the parameter, for a value outside its domain or a centre outside
+            the geometry (z0 outside [0, `geometry.length`], r0 beyond the outer radius).
+        """
         g = self.values["wall.shear_modulus"]
-        return ShearModulusField(
-            G_0=g["G_0"],
-            G_s=g["G_s"],
-            alpha=g["alpha"] / self.unit**2,
-            center=tuple(c * self.unit for c in g["center"]),
-        )
+        base = scene_parameters(self.values)
+        p = dict(base)
+        for k, v in (theta or {}).items():
+            check_parameter(k, v)
+            p[k] = float(v)
+        u = self.unit
+        if any(p[k] != base[k] for k in ("z0", "phi0", "r0")):
+            geo = self.values["geometry"]
+            L = geo["length"]
+            outer = geo["muscle_outer_radius"] or geo["wall_outer_radius"]
+            for k, hi in (("z0", L), ("r0", outer)):
+                if not 0.0 <= p[k] <= hi:
+                    raise ValueError(f"`theta[{k!r}]` must lie in [0, {hi:g}] (inside the "
+                                     f"geometry, {self.values['scene']['length_unit']}), "
+                                     f"but got {p[k]!r}")
+            center = (p["r0"] * math.cos(p["phi0"]) * u, p["r0"] * math.sin(p["phi0"]) * u,
+                      p["z0"] * u)
+        else:  # the scene's own centre, exactly
+            center = tuple(c * u for c in g["center"])
+        return ShearModulusField(G_0=p["G_0"], G_s=p["G_s"], alpha=p["alpha"] / u**2,
+                                 center=center)
 
     def get(self, dotted: str) -> Any:
         """Value of a dotted key, in the file's units (``"load.period"``)."""

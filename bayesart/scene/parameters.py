@@ -1,0 +1,89 @@
+r"""The parameters of the wall's stiffness that a plan may free, and their one rule.
+
+The wall's shear modulus is (docs/model.md §1)
+
+    G(x) = (G_s - G_0) exp(-alpha |x - x0|^2) + G_0,
+    x0 = (r0 cos phi0, r0 sin phi0, z0),
+
+so the stiff spot is named by six numbers:
+
+========  ==========================  ========================================
+name      unit                        meaning
+========  ==========================  ========================================
+G_s       Pa                          the modulus at the spot's centre
+alpha     per length_unit^2           the spot's concentration (width ~ 1/sqrt)
+z0        length_unit                 the centre's axial position
+phi0      rad                         the centre's angle around the axis
+r0        length_unit                 the centre's distance from the axis
+G_0       Pa                          the healthy wall's modulus
+========  ==========================  ========================================
+
+A scene fixes all six (``wall.shear_modulus``: G_0, G_s, alpha and the centre in
+Cartesian coordinates); a plan frees some of them. Theta always carries the
+scene's ``length_unit`` (mm for the default scenes): alpha per mm^2, z0 and r0 in mm.
+phi0 is periodic: any finite angle is allowed and means the same as its value
+in (-pi, pi].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+__all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "PARAMETER_UNITS", "PERIODIC",
+           "check_parameter", "location_parameters", "scene_parameters", "wrap_angle"]
+
+PARAMETERS = ("G_s", "alpha", "z0", "phi0", "r0", "G_0")
+"""Every parameter of the stiffness field, in this order wherever all of them are listed."""
+
+DEFAULT_PARAMETERS = ("G_s", "alpha")
+"""The free parameters when none are named: the spot's stiffness and width (the thesis's)."""
+
+PARAMETER_UNITS = {"G_s": "Pa", "alpha": "per length_unit^2", "z0": "length_unit",
+                   "phi0": "rad", "r0": "length_unit", "G_0": "Pa"}
+
+PERIODIC = frozenset({"phi0"})
+"""Parameters on a circle (period 2 pi)."""
+
+_ALLOWED = {"G_s": "(0, inf)", "alpha": "[0, inf)", "z0": "(-inf, inf)",
+            "phi0": "(-inf, inf) (an angle, periodic)", "r0": "[0, inf)", "G_0": "(0, inf)"}
+
+
+def wrap_angle(phi: float) -> float:
+    """The same angle in (-pi, pi]."""
+    w = math.remainder(float(phi), 2 * math.pi)
+    return math.pi if w == -math.pi else w
+
+
+def check_parameter(name: str, value: float, where: str = "") -> None:
+    """Refuse a value outside the parameter's domain, naming both.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, a value that is not finite, a modulus <= 0, or a
+        negative alpha or r0. Whether z0 and r0 lie inside the geometry is the
+        scene's to check (:meth:`~bayesart.scene.Scene.stiffness`).
+    """
+    if name not in _ALLOWED:
+        raise ValueError(f"`theta` has {name!r}, which is not a parameter (one of "
+                         f"{PARAMETERS})")
+    v = float(value)
+    bad = not math.isfinite(v) or (name in ("G_s", "G_0") and v <= 0) or (
+        name in ("alpha", "r0") and v < 0)
+    if bad:
+        raise ValueError(f"`theta[{name!r}]` must be finite and in {_ALLOWED[name]}, "
+                         f"but {where}got {value}")
+
+
+def scene_parameters(values: Mapping[str, Mapping]) -> dict[str, float]:
+    """All six parameters as a scene's ``values`` fix them (scene units)."""
+    g = values["wall.shear_modulus"]
+    x, y, z = (float(c) for c in g["center"])
+    return {"G_s": float(g["G_s"]), "alpha": float(g["alpha"]), "z0": z,
+            "phi0": math.atan2(y, x), "r0": math.hypot(x, y), "G_0": float(g["G_0"])}
+
+
+def location_parameters(parameters) -> tuple[str, ...]:
+    """Those of ``parameters`` that move the spot (z0, phi0, r0)."""
+    return tuple(p for p in parameters if p in ("z0", "phi0", "r0"))
