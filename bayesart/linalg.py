@@ -91,7 +91,7 @@ class Factorized:
                 self._solver.set_iparm(11, 1)
                 self._solver.set_iparm(13, 1)
             self._A = self._pardiso_matrix(A)
-            self._fast = self._refill_map(A)
+            self._fast = None  # the refill map, made on the first refactorize
             self._solver.set_statistical_info_off()
             self._phase(11)  # analysis: the ordering and the symbolic factorization
             self._phase(22)
@@ -153,7 +153,9 @@ class Factorized:
         if self._solver is None:
             raise RuntimeError("the factorization was freed")
         A = A if sp.isspmatrix_csr(A) or isinstance(A, sp.csr_array) else sp.csr_matrix(A)
-        fast = self._fast
+        if self._fast is None:
+            self._fast = self._refill_map(A) or False  # False: A is not canonical
+        fast = self._fast or None
         if (fast is not None and A.has_canonical_format and np.array_equal(A.indptr, fast[0])
                 and np.array_equal(A.indices, fast[1])):
             # the same stored pattern: pick and scale the entries, no re-slicing

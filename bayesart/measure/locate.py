@@ -104,13 +104,17 @@ def locate_points(mesh, mapping, x: np.ndarray, what: str = "point",
     return cells, X
 
 
-def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matrix:
+def observation_matrix(basis, x: np.ndarray, what: str = "point",
+                       located: tuple[np.ndarray, np.ndarray] | None = None) -> sp.csr_matrix:
     """Sparse matrix that evaluates a field of ``basis`` at the points ``x`` (n, 3), m.
 
     For a vector basis the rows are ordered point-major: row ``3 i + a`` is
     component ``a`` at point ``i``; for a scalar basis row ``i`` is point ``i``.
+    ``located``: the points' cells and reference coordinates, when
+    :func:`locate_points` has found them already.
     """
-    cells, X = locate_points(basis.mesh, basis.mapping, x, what)
+    cells, X = located if located is not None else locate_points(basis.mesh, basis.mapping,
+                                                                 x, what)
     n = len(cells)
     Xq = X[:, :, None]
     comp = basis.elem.dim if isinstance(basis.elem, ElementVector) else 1
@@ -128,13 +132,17 @@ def observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matr
                          shape=(comp * n, basis.N))
 
 
-def gradient_observation_matrix(basis, x: np.ndarray, what: str = "point") -> sp.csr_matrix:
+def gradient_observation_matrix(basis, x: np.ndarray, what: str = "point",
+                                located: tuple[np.ndarray, np.ndarray] | None = None
+                                ) -> sp.csr_matrix:
     """Sparse matrix that evaluates the gradient of a vector field of ``basis`` at ``x`` (n, 3).
 
     Row ``9 i + 3 a + b`` is d(component a)/d(x_b) at point ``i``, taken in the
     element that contains the point (the one :func:`observation_matrix` uses).
+    ``located`` as in :func:`observation_matrix`.
     """
-    cells, X = locate_points(basis.mesh, basis.mapping, x, what)
+    cells, X = located if located is not None else locate_points(basis.mesh, basis.mapping,
+                                                                 x, what)
     n = len(cells)
     Xq = X[:, :, None]
     rows, cols, vals = [], [], []

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..linalg import Factorized
-from ..measure import gradient_observation_matrix, observation_matrix
+from ..measure import gradient_observation_matrix, locate_points, observation_matrix
 from ..measure.measurements import Measurements
 from ..measure.points import displacement_points, velocity_points
 from ..mesh import generate_mesh, region_mesh, solid_volumes
@@ -153,7 +153,10 @@ class FullOrderOperator:
         else:
             self.flow = FlowModel.from_scene(scene, region=region_mesh(raw, ("blood",)))
             self.interface = LumenInterface(self.flow, self.solid)
-            self.C_v = observation_matrix(self.flow.u, self.velocity_points, what="velocity point")
+            self._velocity_cells = locate_points(self.flow.u.mesh, self.flow.u.mapping,
+                                                 self.velocity_points, "velocity point")
+            self.C_v = observation_matrix(self.flow.u, self.velocity_points,
+                                          located=self._velocity_cells)
             (self._loads, self._load_rates, self._load_stiffness, self._base,
              self.wall_nodes) = base_flow(self.scene, self.flow, self.solid, self.interface)
         self.setup_time_s = time.perf_counter() - start
@@ -297,7 +300,7 @@ class FullOrderOperator:
         """Gradient of a flow field at the velocity points (rows ``9 i + 3 a + b``), built once."""
         if getattr(self, "_G_v", None) is None:
             self._G_v = gradient_observation_matrix(self.flow.u, self.velocity_points,
-                                                    what="velocity point")
+                                                    located=self._velocity_cells)
         return self._G_v
 
     def mesh_derivative(self, d: np.ndarray, p_in: float, p_out: float, base: np.ndarray
