@@ -77,3 +77,26 @@ def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basi
         for k in chains[0]:
             np.testing.assert_array_equal(other[k], chains[0][k])
     assert "truth inside: yes" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_design_points_example(rom, tmp_path, capsys):  # `rom`: the coarse basis, built once
+    from conftest import COARSE
+
+    from bayesart.io.vtp import read_vtp
+    from bayesart.measure.files import read_table
+
+    overrides = {k: v for k, v in COARSE.items() if k != "measurements.displacement_points"}
+    s = runpy.run_path(str(EXAMPLES / "design_points.py"))["main"](
+        candidates=300, n=20, out=tmp_path, overrides=overrides, tol=1e-4)
+    d = s["design"]
+    out = capsys.readouterr().out
+    assert f"Cramer-Rao sd of G_s   : D-optimal {d.sd[0]:.1%}" in out
+    table = read_table(s["files"][0])  # the plan of the examination, in the data format
+    scene_unit = 1e-3
+    pts = np.column_stack([table[c] for c in "xyz"])[::12] * scene_unit  # 3 components x 4 times
+    np.testing.assert_allclose(pts, d.points, rtol=1e-12)
+    assert np.isnan(table["value"]).all() and len(table["value"]) == 20 * 12
+    points, data = read_vtp(s["files"][1])
+    np.testing.assert_allclose(points, d.points, rtol=1e-12)
+    assert s["files"][2].stat().st_size > 10_000  # the picture

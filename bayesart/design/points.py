@@ -1,0 +1,203 @@
+r"""Where to measure the wall's displacement: n tagged-MRI points out of candidates.
+
+Each candidate is a point of the operator's displacement points, measured in all
+three components at every time; its Fisher information block is
+J_i^T J_i / sigma_u^2 with J_i the derivatives of its 3 p entries. The velocity
+points (and any displacement points that are not candidates) are measured
+anyway: their information is the design's base F_0.
+
+The noise is the instrument's, not the design's: sigma_u^2 is fixed from the
+SNR per entry over *all* candidates (mean of y^2 over them / 10^(SNR/10)), so
+that a design which picks the points that move most is credited with their
+larger signal, as a real examination would be. Random placement, the baseline,
+draws n of the candidates uniformly (they are themselves drawn uniformly by
+volume in the wall and muscle, section by section, as the scene draws its points).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..measure.dataset import noise_variances
+from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta, theta_array
+from .optimal import Design, criterion_value, optimal_design
+
+__all__ = ["PointDesign", "design_displacement_points", "point_information", "sd_along",
+           "smallest_n", "snr_needed"]
+
+
+@dataclass(frozen=True)
+class PointDesign:
+    """Result of :func:`design_displacement_points`.
+
+    Attributes
+    ----------
+    design : Design
+        The chosen candidates, the criterion and its bounds.
+    points : ndarray, shape (n, 3)
+        The chosen points, m.
+    parameters : tuple of str
+    theta : ndarray, shape (m, k)
+        Where the information was taken (one row: a local design; more: prior draws).
+    noise : dict
+        Per-entry noise variances used (``displacement`` fixed over all candidates).
+    sd : ndarray, shape (k,)
+        Cramér-Rao sd of each parameter at the design (at the first theta), relative
+        to its value.
+    random_sd : ndarray, shape (n_random, k)
+        The same for random placements of n candidates.
+    random_value : ndarray, shape (n_random,)
+        The criterion of each random placement.
+    seconds : float
+        Time of the selection (greedy, exchanges and bound).
+    blocks : ndarray, shape (m, N, k, k)
+        Each candidate's information, per theta.
+    base : ndarray, shape (m, k, k)
+        The information of what is measured anyway (the velocity).
+    """
+
+    design: Design
+    points: np.ndarray
+    parameters: tuple[str, ...]
+    theta: np.ndarray
+    noise: dict
+    sd: np.ndarray
+    random_sd: np.ndarray
+    random_value: np.ndarray
+    seconds: float
+    blocks: np.ndarray = field(repr=False, default=None)
+    base: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def random_median_sd(self) -> np.ndarray:
+        """Median over the random placements of each parameter's relative sd."""
+        return np.median(self.random_sd, axis=0)
+
+
+def point_information(operator: ForwardOperator, theta, noise: Mapping[str, float]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Each displacement point's Fisher block (n_u, k, k) and the velocity's (k, k), at theta."""
+    if not isinstance(operator, HasJacobian):
+        raise TypeError("designing points needs an operator with a `jacobian` (the reduced "
+                        f"operator), but got {type(operator).__name__}")
+    Ju, Jv = operator.jacobian(theta)
+    Bu = np.einsum("natk,natl->nkl", Ju, Ju) / noise["displacement"]
+    Fv = (np.einsum("natk,natl->kl", Jv, Jv) / noise["velocity"] if Jv.size
+          else np.zeros(Bu.shape[1:]))
+    return Bu, Fv
+
+
+def _relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    d = np.sqrt(np.diag(F))
+    if np.any(d == 0):
+        return np.full(len(theta), np.inf)
+    C = np.linalg.inv(F / np.outer(d, d)) / np.outer(d, d)
+    return np.sqrt(np.clip(np.diag(C), 0, None)) / np.abs(theta)
+
+
+def design_displacement_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float],
+                               theta=None, draws=None, criterion: str = "D",
+                               target: str | None = None, n_random: int = 20, seed: int = 0,
+                               exchange: bool = True) -> PointDesign:
+    """Choose ``n`` of the operator's displacement points that make theta best determined.
+
+    Parameters
+    ----------
+    operator : ForwardOperator
+        With a jacobian (the reduced operator), whose displacement points are the
+        candidates (build it for a scene with many ``measurements.displacement_points``).
+    n : int
+        Points to choose.
+    snr_db : mapping
+        Per-entry SNR of each modality (``displacement``, ``velocity``), dB.
+    theta : array_like or mapping, optional
+        Where to design (the scene's values by default): a local design.
+    draws : array_like, shape (m, k), optional
+        Prior draws instead: a Bayesian design averages the criterion over them; the
+        noise is fixed at the first.
+    criterion : {"D", "A", "c"}
+    target : str, optional
+        The parameter whose variance ``"c"`` minimizes.
+    n_random : int
+        Random placements of ``n`` candidates to compare with.
+    seed : int
+        Of the random placements.
+    exchange : bool
+        Exchange passes after the greedy selection.
+
+    Returns
+    -------
+    PointDesign
+    """
+    params = tuple(operator.parameters)
+    if draws is None:
+        fixed = operator.scene.parameter_values
+        values = parse_theta({} if theta is None else theta, params, fixed)
+        T = np.array([[values[p] for p in params]])
+    else:
+        T = np.atleast_2d(np.asarray(draws, dtype=float))
+        if T.shape[1] != len(params):
+            raise ValueError(f"`draws` must have shape (m, {len(params)}) {params}, but got "
+                             f"{T.shape}")
+    if target is not None and target not in params:
+        raise ValueError(f"`target` must be one of the free parameters {params}, but got "
+                         f"{target!r}")
+    if not (isinstance(n_random, int) and n_random >= 0):
+        raise ValueError(f"`n_random` must be an integer >= 0, but got {n_random!r}")
+    n_cand = len(operator.displacement_points)
+    if not (isinstance(n, int | np.integer) and 1 <= n <= n_cand):
+        raise ValueError(f"`n` must be an integer in [1, {n_cand}] (the candidate points), "
+                         f"but got {n!r}")
+    noise = noise_variances(operator.predict(theta_array(dict(zip(params, T[0], strict=True)),
+                                                         params)), snr_db)
+    blocks, base = zip(*(point_information(operator, t, noise) for t in T), strict=True)
+    B, F0 = np.array(blocks), np.array(base)
+    start = time.perf_counter()
+    d = optimal_design(B, int(n), criterion, base=F0, scale=T[0],
+                       target=None if target is None else params.index(target),
+                       exchange=exchange)
+    seconds = time.perf_counter() - start
+    rng = np.random.default_rng(seed)
+    rsd, rval = [], []
+    for _ in range(n_random):
+        pick = rng.choice(n_cand, int(n), replace=False)
+        F = F0 + B[:, pick].sum(axis=1)
+        rsd.append(_relative_sd(F[0], T[0]))
+        rval.append(float(criterion_value(F, criterion, T[0], None if target is None
+                                          else params.index(target)).mean()))
+    return PointDesign(d, operator.displacement_points[d.chosen], params, T, noise,
+                       _relative_sd(d.information[0], T[0]),
+                       np.array(rsd).reshape(-1, len(params)), np.array(rval), seconds, B, F0)
+
+
+def sd_along(order: np.ndarray, blocks: np.ndarray, base: np.ndarray, theta: np.ndarray
+             ) -> np.ndarray:
+    """Relative Cramér-Rao sd after each of the candidates ``order`` is added: (len, k).
+
+    ``blocks`` (N, k, k) and ``base`` (k, k) at one theta; row j is the design of the
+    first j + 1 candidates.
+    """
+    F = base[None] + np.cumsum(blocks[np.asarray(order)], axis=0)
+    return np.array([_relative_sd(f, theta) for f in F])
+
+
+def smallest_n(sd_path: np.ndarray, target_sd: float) -> int | None:
+    """The first n (1-based) whose sd meets ``target_sd``, None when none does."""
+    ok = np.flatnonzero(np.asarray(sd_path) <= target_sd)
+    return int(ok[0]) + 1 if ok.size else None
+
+
+def snr_needed(sd: float, snr_db: float, target_sd: float) -> float:
+    """The SNR (dB) at which a Cramér-Rao sd of ``sd`` at ``snr_db`` becomes ``target_sd``.
+
+    The bound's sd is proportional to the noise sd, 10^(-SNR/20).
+    """
+    if not (sd > 0 and target_sd > 0 and math.isfinite(sd)):
+        raise ValueError(f"`sd` and `target_sd` must be positive and finite, but got {sd}, "
+                         f"{target_sd}")
+    return float(snr_db + 20 * math.log10(sd / target_sd))

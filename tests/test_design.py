@@ -1,0 +1,114 @@
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from bayesart.design import criterion_value, optimal_design
+
+
+def _regression_blocks(x, degree):
+    """Information of one observation y = sum_j theta_j x^j + noise at each x (unit noise)."""
+    a = np.vander(x, degree + 1, increasing=True)
+    return np.einsum("ni,nj->nij", a, a)
+
+
+def test_d_optimal_quadratic_regression_puts_a_third_at_each_end_and_the_middle():
+    # the D-optimal design of a quadratic on [-1, 1] is weight 1/3 at -1, 0, 1 (Kiefer);
+    # with ten copies of each grid point, 30 observations are ten at each
+    x = np.repeat(np.linspace(-1, 1, 21), 10)
+    d = optimal_design(_regression_blocks(x, 2), 30, "D")
+    assert sorted(set(np.round(x[d.chosen], 12))) == [-1.0, 0.0, 1.0]
+    assert np.bincount(np.searchsorted([-1.0, 0.0, 1.0], x[d.chosen])).tolist() == [10, 10, 10]
+    # the relaxation's optimum is this design too: the bound closes on it
+    M = sum(np.outer(v, v) for v in np.vander([-1.0, 0.0, 1.0], 3, increasing=True)) * 10
+    assert d.value == pytest.approx(math.log(np.linalg.det(M)), abs=1e-6)
+    assert 0 <= d.gap < 1e-3, d.gap
+
+
+def test_c_optimal_slope_puts_half_at_each_end():
+    x = np.repeat(np.linspace(-1, 1, 11), 8)
+    d = optimal_design(_regression_blocks(x, 1), 16, "c", target=1)
+    assert sorted(x[d.chosen].tolist()) == [-1.0] * 8 + [1.0] * 8
+    assert -d.value == pytest.approx(1 / 16)  # Var(slope) = 1 / sum x^2
+    assert d.gap < 1e-6
+
+
+@pytest.mark.parametrize("criterion", ["D", "A", "c"])
+def test_the_optimum_over_all_subsets_lies_between_the_design_and_its_bound(criterion, rng):
+    # small random problems, where every 4-subset of 12 candidates can be tried
+    for _ in range(5):
+        G = rng.standard_normal((12, 3, 2)) * rng.uniform(0.1, 2.0, (12, 1, 1))
+        B = np.einsum("nri,nrj->nij", G, G)
+        base = 0.05 * np.eye(2)
+        d = optimal_design(B, 4, criterion, base=base, scale=[2.0, 0.5], target=0)
+        best = max(criterion_value(base + B[list(S)].sum(axis=0), criterion, [2.0, 0.5], 0)
+                   for S in itertools.combinations(range(12), 4))
+        assert d.value <= best + 1e-12
+        assert best <= d.upper_bound + 1e-9
+        greedy = optimal_design(B, 4, criterion, base=base, scale=[2.0, 0.5], target=0,
+                                exchange=False)
+        assert d.value >= greedy.value - 1e-12  # exchanges never lose
+
+
+def test_a_bayesian_design_averages_the_criterion_over_the_draws(rng):
+    G = rng.standard_normal((3, 40, 2, 2))
+    B = np.einsum("mnri,mnrj->mnij", G, G)
+    d = optimal_design(B, 5, "D")
+    F = B[:, d.chosen].sum(axis=1)
+    assert d.value == pytest.approx(np.mean(np.linalg.slogdet(F)[1]), rel=1e-6)
+    np.testing.assert_allclose(d.information, F)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"n": 0}, r"`n` must be an integer in \[1, 10\]"),
+    ({"n": 3, "criterion": "E"}, r"`criterion` must be one of \('D', 'A', 'c'\), but got 'E'"),
+    ({"n": 3, "criterion": "c"}, r"the 'c' criterion needs `target`"),
+    ({"n": 3, "scale": [1.0, 0.0]}, r"`scale` must be 2 non-zero values"),
+])
+def test_bad_design_arguments_are_named(kwargs, message):
+    B = np.tile(np.eye(2), (10, 1, 1))
+    with pytest.raises(ValueError, match=message):
+        optimal_design(B, **kwargs)
+
+
+@pytest.mark.slow
+def test_point_designs_on_the_reduced_operator(rom):
+    # the coarse operator's 60 displacement points are the candidates, its velocity measured
+    from bayesart.design import (
+        design_displacement_points,
+        point_information,
+        sd_along,
+        snr_needed,
+    )
+    from bayesart.estimation.crlb import cramer_rao, fisher_information
+
+    snr = {"displacement": 15.0, "velocity": 15.0}
+    d = design_displacement_points(rom, 10, snr, n_random=20)
+    theta = d.theta[0]
+    # the blocks add up to the package's Fisher information of every point (two paths)
+    full = fisher_information(rom, theta, d.noise)
+    np.testing.assert_allclose(d.base[0] + d.blocks[0].sum(axis=0),
+                               full["displacement"] + full["velocity"], rtol=1e-10)
+    np.testing.assert_allclose(d.base[0], full["velocity"], rtol=1e-10)
+    # all candidates in any order give the bound of all points
+    every = sd_along(np.arange(60), d.blocks[0], d.base[0], theta)[-1]
+    np.testing.assert_allclose(every, np.sqrt(cramer_rao(rom, theta, d.noise).relative_crlb),
+                               rtol=1e-8)
+    # the chosen points are the operator's, the criterion beats every random placement
+    np.testing.assert_array_equal(d.points, rom.displacement_points[d.design.chosen])
+    assert d.design.value >= d.random_value.max()
+    assert d.design.value <= d.design.upper_bound
+    assert np.all(d.sd < d.random_median_sd), (d.sd, d.random_median_sd)
+    # the SNR that meets a target: the bound's sd scales with the noise's
+    target = 0.5 * d.sd[0]
+    s = snr_needed(d.sd[0], 15.0, target)
+    assert s == pytest.approx(15.0 + 20 * math.log10(2))
+    noise = {k: v * 10 ** (-(s - 15.0) / 10) for k, v in d.noise.items()}
+    Bu, Fv = point_information(rom, theta, noise)
+    sd = sd_along(d.design.chosen, Bu, Fv, theta)[-1]
+    assert sd[0] == pytest.approx(target, rel=1e-9)
+    with pytest.raises(ValueError, match=r"`n` must be an integer in \[1, 60\]"):
+        design_displacement_points(rom, 61, snr)
+    with pytest.raises(ValueError, match=r"`target` must be one of the free parameters"):
+        design_displacement_points(rom, 5, snr, criterion="c", target="z0")
