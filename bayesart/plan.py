@@ -21,7 +21,7 @@ from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
 __all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
 
-PLAN_KINDS = ("posterior", "study", "stability")
+PLAN_KINDS = ("posterior", "study", "stability", "design")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
           "displacement_points", "basis_size")
 
@@ -121,6 +121,24 @@ PLAN_SCHEMA["stability"] = {  # kind = "stability" only: the matrix of extreme c
                                  doc="SNR of the missing-modality cases, dB (high enough that "
                                      "the prior box spans more than the tolerance in sd)"),
     "seed": Field("int", 0, low=0),
+}
+PLAN_SCHEMA["design"] = {  # kind = "design" only: where to measure the displacement
+    "criterion": Field("str", "D", choices=("D", "A", "c"),
+                       doc="D: log det of the Fisher information; A: the sum of the relative "
+                           "variances; c: the relative variance of `design.target`"),
+    "target": Field("str", "G_s", doc="the parameter of the 'c' criterion and of target_sd"),
+    "target_sd": Field("float", 0.10, low=0.0, low_open=True,
+                       doc="relative Cramér-Rao sd of `design.target` to reach: the smallest n, "
+                           "or the SNR that would"),
+    "candidates": Field("int", 5000, low=2, high=10**6,
+                        doc="candidate displacement points, drawn as the scene draws its points"),
+    "n": Field("int", 250, low=1, high=10**6, doc="points to choose"),
+    "random_sets": Field("int", 20, low=0, high=10**5,
+                         doc="random placements of n candidates to compare with"),
+    "prior_draws": Field("int", 0, low=0, high=10**4,
+                         doc="0: a local design at the scene's parameters; else a Bayesian one "
+                             "averaged over this many prior draws"),
+    "seed": Field("int", 0, low=0, doc="of the random placements and the prior draws"),
 }
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
                     "snr_db", "navier_stokes", "measurements")
@@ -237,6 +255,17 @@ def _validate(data: dict[str, Any]) -> Plan:
         raise ValueError("plan keys `data.snr_db_*` set the noise of synthetic data; measured "
                          "data (`data.source` = 'file') have their own")
     kind = values["plan"]["kind"]
+    if "design" in given_sections and kind != "design":
+        raise ValueError(f"plan section [design] is for `plan.kind` = 'design', but the plan's "
+                         f"kind is {kind!r}")
+    if kind == "design":
+        dz = values["design"]
+        if dz["target"] not in priors.parameters:
+            raise ValueError(f"plan key `design.target` must be a free parameter "
+                             f"{priors.parameters}, but got {dz['target']!r}")
+        if dz["n"] > dz["candidates"]:
+            raise ValueError(f"plan key `design.n` must be at most `design.candidates` = "
+                             f"{dz['candidates']}, but got {dz['n']}")
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
                          f"plan's kind is {kind!r}")

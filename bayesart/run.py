@@ -75,6 +75,10 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     if plan.values["plan"]["kind"] == "stability":
 
         return run_stability(scene, plan, out, resume=resume, say=say)
+    if plan.values["plan"]["kind"] == "design":
+        from .design.workflow import run_design
+
+        return run_design(scene, plan, out, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say, progress)
 
 

@@ -10,6 +10,7 @@ the chosen points as a CSV in the measured-data format (values empty: to be
 measured), as a .vtp, and a picture of them on the unrolled wall.
 
 Run: python examples/design_points.py [--candidates 5000] [--n 250] [--snr 15] [--out DIR]
+(the same as a plan: bayesart run models/coronary.toml inference/design.toml)
 """
 
 from __future__ import annotations
@@ -28,44 +29,12 @@ from bayesart.design import (
     smallest_n,
     snr_needed,
 )
+from bayesart.design.workflow import design_table, unrolled_wall_figure
 from bayesart.io.vtp import write_vtp
 from bayesart.measure.files import write_csv
 from bayesart.reduced import ReducedOperator
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _table(points: np.ndarray, scene, sigma: float) -> dict[str, np.ndarray]:
-    rows = [(t, x, c) for x in points / scene.unit for t in scene.times for c in "xyz"]
-    return {"modality": np.array(["displacement"] * len(rows)),
-            "time": np.array([r[0] for r in rows]),
-            **{a: np.array([r[1][i] for r in rows]) for i, a in enumerate("xyz")},
-            "component": np.array([r[2] for r in rows]),
-            "value": np.full(len(rows), np.nan), "sigma": np.full(len(rows), sigma)}
-
-
-def _picture(path: Path, scene, candidates, chosen, random) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    def unroll(x):
-        return np.degrees(np.arctan2(x[:, 1], x[:, 0])), x[:, 2] / scene.unit
-
-    fig, ax = plt.subplots(figsize=(7.0, 3.8))
-    ax.scatter(*unroll(candidates), s=1, c="0.8", label="candidates")
-    ax.scatter(*unroll(random), s=6, marker="x", c="tab:blue", label="random")
-    ax.scatter(*unroll(chosen), s=8, c="tab:red", label="D-optimal")
-    c = np.array(scene.shear_modulus.center)[None]
-    ax.scatter(*unroll(c), s=120, marker="*", c="k", label="spot centre")
-    u = scene.values["scene"]["length_unit"]
-    ax.set_xlabel("angle around the axis [deg]")
-    ax.set_ylabel(f"axial position z [{u}]")
-    ax.legend(fontsize=7, loc="upper right", markerscale=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
 
 
 def main(candidates: int = 5000, n: int = 250, snr: float = 15.0, out="out/design_points",
@@ -109,11 +78,12 @@ def main(candidates: int = 5000, n: int = 250, snr: float = 15.0, out="out/desig
         else:
             print(f"  sd(G_s) <= {target_sd:.0%}: n = {k} with the {label}")
     sigma = float(np.sqrt(d.noise["displacement"]))
-    csv = write_csv(out / "design.csv", _table(d.points, scene, sigma))
+    csv = write_csv(out / "design.csv", design_table(d.points, scene, sigma))
     vtp = write_vtp(out / "design.vtp", d.points, {"rank": np.arange(len(d.points), dtype=float)})
     pick = np.random.default_rng(0).choice(len(rom.displacement_points), n, replace=False)
-    png = _picture(out / "design.png", scene, rom.displacement_points, d.points,
-                   rom.displacement_points[pick])
+    png = out / "design.png"
+    unrolled_wall_figure(scene, rom.displacement_points, d.points,
+                         rom.displacement_points[pick]).savefig(png, dpi=130)
     print(f"wrote {csv}, {vtp}, {png}")
     return {"design": d, "path_optimal": path_opt, "path_random": path_rnd, "smallest_n": found,
             "files": (csv, vtp, png)}

@@ -166,3 +166,31 @@ def test_a_plan_where_the_scene_belongs_is_named(models_dir, tmp_path, capsys):
     assert main(["run", str(plan), str(plan), "--out", str(tmp_path)]) == 2
     assert "is an inference plan (it has a [plan] or [parameters] table), not a scene" in \
         capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_run_a_design_plan(rom, models_dir, tmp_path, capsys):  # `rom`: the coarse basis
+    from conftest import COARSE as C
+
+    from bayesart.io.vtp import read_vtp
+    from bayesart.measure.files import read_table
+
+    sets = [x for k, v in C.items() if k != "measurements.displacement_points"
+            for x in ("--set", f"{k}={v}")]
+    root = models_dir.parent
+    rc = main(["run", str(models_dir / "coronary.toml"), str(root / "inference" / "design.toml"),
+               "--out", str(tmp_path), *sets, "--set", "design.candidates=300",
+               "--set", "design.n=20", "--set", "reduced.tol=1e-4"])
+    assert rc == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert set(s["files"]) == {"design.csv", "design.vtp", "design.png", "sd_vs_n.png"}
+    assert s["value"] <= s["upper_bound"]
+    for p in ("G_s", "alpha"):  # the chosen points beat the median random placement
+        assert s["sd"][p] < s["random_sd_median"][p]
+    table = read_table(tmp_path / "design.csv")
+    points, _ = read_vtp(tmp_path / "design.vtp")
+    np.testing.assert_allclose(np.column_stack([table[c] for c in "xyz"])[::12] * 1e-3, points,
+                               rtol=1e-12)
+    assert len(points) == 20 and "report:" in capsys.readouterr().out
+    w = s["what_it_takes"]["optimal"]  # the SNR that would meet the target at n, from the sd
+    assert w["snr_db_at_n"] == pytest.approx(15.0 + 20 * np.log10(w["sd_at_n"] / 0.10))

@@ -112,3 +112,24 @@ def test_point_designs_on_the_reduced_operator(rom):
         design_displacement_points(rom, 61, snr)
     with pytest.raises(ValueError, match=r"`target` must be one of the free parameters"):
         design_displacement_points(rom, 5, snr, criterion="c", target="z0")
+
+
+@pytest.mark.parametrize("criterion", ["D", "A", "c"])
+def test_a_design_does_not_depend_on_the_parameters_units(criterion, rng):
+    # G_s in Pa and alpha in mm^-2 put the information's entries 1e12 apart: the chosen
+    # points, the relative variances and the whole greedy order must not notice
+    G = rng.standard_normal((200, 4, 2)) * rng.uniform(0.1, 2.0, (200, 1, 1))
+    B = np.einsum("nri,nrj->nij", G, G)
+    theta = np.array([8.0, 2.0])
+    D = np.array([1e6, 1e-6])  # new units: theta' = D theta, F' = F / (D D^T)
+    a = optimal_design(B, 200, criterion, scale=theta, target=0, exchange=False,
+                       frank_wolfe=0)
+    b = optimal_design(B / np.outer(D, D), 200, criterion, scale=D * theta, target=0,
+                       exchange=False, frank_wolfe=0)
+    np.testing.assert_array_equal(a.order, b.order)
+    assert sorted(a.order.tolist()) == list(range(200))  # every candidate, once
+    c = optimal_design(B / np.outer(D, D), 20, criterion, scale=D * theta, target=0)
+    d = optimal_design(B, 20, criterion, scale=theta, target=0)
+    np.testing.assert_array_equal(c.chosen, d.chosen)
+    if criterion != "D":  # log det shifts by the constant -2 log det D
+        assert c.value == pytest.approx(d.value, rel=1e-9)

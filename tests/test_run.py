@@ -42,10 +42,23 @@ def test_the_default_plan_loads_with_its_priors():
      r"prior `parameters.alpha`: needs 0 < low < high"),
     ({"reduced.tol": 2.0}, r"plan key `reduced.tol` must be a finite number in \(0, 1\)"),
     ({"data.source": "measured"}, r"`data.source` must be one of 'finer', 'same'"),
+    ({"design.n": 10}, r"plan section \[design\] is for `plan.kind` = 'design', but the plan's "
+                       r"kind is 'posterior'"),
 ])
 def test_bad_plan_values_are_named(override, message):
     with pytest.raises(ValueError, match=message):
         load_plan(PLAN, override)
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"design.target": "z0"}, r"`design.target` must be a free parameter \('G_s', 'alpha'\), "
+                              r"but got 'z0'"),
+    ({"design.n": 6000}, r"`design.n` must be at most `design.candidates` = 5000, but got 6000"),
+    ({"design.criterion": "E"}, r"`design.criterion` must be one of 'D', 'A', 'c'"),
+])
+def test_bad_design_plan_values_are_named(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_plan(PLAN.parent / "design.toml", override)
 
 
 def test_a_plan_is_data(tmp_path):

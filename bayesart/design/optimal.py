@@ -110,10 +110,17 @@ def criterion_value(F: np.ndarray, criterion: str = "D", scale=None, target: int
     k = F.shape[-1]
     scale = np.ones(k) if scale is None else np.asarray(scale, dtype=float)
     W = _weights(criterion, scale, target)
-    eig = np.linalg.eigvalsh(0.5 * (F + np.swapaxes(F, -1, -2)))
-    ok = eig[..., 0] > 1e-12 * np.maximum(eig[..., -1], 1e-300)
-    Fs = np.where(ok[..., None, None], F, np.eye(k))
-    val = -np.einsum("ij,...ji->...", W, np.linalg.inv(Fs))
+    # singular or not is judged on F scaled to unit diagonal: the parameters' units (Pa
+    # against mm^-2) put the raw eigenvalues 1e12 apart when F is perfectly regular
+    d = np.sqrt(np.clip(np.einsum("...ii->...i", F), 0, None))
+    dd = d[..., :, None] * d[..., None, :]
+    good = np.all(d > 0, axis=-1)
+    S = np.where(good[..., None, None], F / np.where(dd > 0, dd, 1.0), np.eye(k))
+    eig = np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    ok = good & (eig[..., 0] > 1e-12 * eig[..., -1])
+    S = np.where(ok[..., None, None], S, np.eye(k))
+    inv = np.linalg.inv(S) / np.where(dd > 0, dd, 1.0)  # F^-1 = D^-1 S^-1 D^-1
+    val = -np.einsum("ij,...ji->...", W, inv)
     return np.where(ok, val, -np.inf)
 
 
@@ -170,9 +177,11 @@ def optimal_design(blocks, n: int, criterion: str = "D", base=None, scale=None,
                          f"got {scale}")
     F0 = np.zeros((m, k, k)) if base is None else np.broadcast_to(
         np.asarray(base, dtype=float), (m, k, k)).copy()
-    # a ridge far below any candidate's information: ranks the first, rank-deficient steps
-    trace = np.einsum("mnii->mn", B).mean(axis=1)  # mean candidate's trace per draw
-    ridge = 1e-9 * trace[:, None, None] * np.eye(k) / k
+    # a ridge far below any candidate's information, diagonal in the mean candidate's own
+    # diagonal (so that it does not depend on the parameters' units): it ranks the first,
+    # rank-deficient steps
+    mean_diag = np.einsum("mnii->mi", B) / N  # (m, k)
+    ridge = 1e-9 * np.einsum("mi,ij->mij", np.where(mean_diag > 0, mean_diag, 1.0), np.eye(k))
     W = None if criterion == "D" else _weights(criterion, scale, target)
 
     def phi(F):  # (..., m, k, k) -> (...,) averaged over the draws

@@ -1,0 +1,209 @@
+"""The design plan (``plan.kind = "design"``): where to put n tagged-MRI points.
+
+``bayesart run SCENE inference/design.toml --out DIR`` draws ``design.candidates``
+displacement points the way the scene draws its own, builds (or reads) the reduced
+operator at them, chooses ``design.n`` by the plan's criterion
+(:func:`~bayesart.design.points.design_displacement_points`), and writes
+
+- ``design.csv``: the chosen points at every time and component, in the
+  measured-data format (``value`` empty: to be measured; ``sigma`` the noise sd
+  the design assumed), so an examination's file can follow it row by row;
+- ``design.vtp``: the chosen points for ParaView (``rank``: the greedy's order);
+- ``design.png``: the candidates, the chosen and a random set on the unrolled wall;
+- ``sd_vs_n.png``: each parameter's relative Cramér-Rao sd against the number of
+  points, optimal (the greedy's order) and random (median of random orders);
+- ``summary.json`` and ``report.md``: the figures, and what it takes to reach
+  ``design.target_sd`` (the smallest n, or the SNR that would).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..cache import atomic_write_bytes
+from ..io import write_json
+from ..io.vtp import write_vtp
+from ..measure.files import write_csv
+from ..plan import Plan
+from ..reduced import ReducedOperator
+from ..scene import Scene
+from .optimal import optimal_design
+from .points import PointDesign, design_displacement_points, sd_along, smallest_n, snr_needed
+
+__all__ = ["design_table", "run_design", "unrolled_wall_figure"]
+
+log = logging.getLogger(__name__)
+
+
+def design_table(points: np.ndarray, scene: Scene, sigma: float) -> dict[str, np.ndarray]:
+    """The rows of an examination at ``points`` (m): every time and component, values empty."""
+    rows = [(t, x, c) for x in points / scene.unit for t in scene.times for c in "xyz"]
+    return {"modality": np.array(["displacement"] * len(rows)),
+            "time": np.array([r[0] for r in rows]),
+            **{a: np.array([r[1][i] for r in rows]) for i, a in enumerate("xyz")},
+            "component": np.array([r[2] for r in rows]),
+            "value": np.full(len(rows), np.nan), "sigma": np.full(len(rows), sigma)}
+
+
+def unrolled_wall_figure(scene: Scene, candidates: np.ndarray, chosen: np.ndarray,
+                         random: np.ndarray | None = None):
+    """Candidates, chosen (and random) points on the unrolled wall: angle against z."""
+    from ..reports.figures import figure
+
+    def unroll(x):
+        return np.degrees(np.arctan2(x[:, 1], x[:, 0])), x[:, 2] / scene.unit
+
+    fig, ax = figure(figsize=(7.0, 3.8))
+    ax.scatter(*unroll(candidates), s=1, c="0.8", label="candidates")
+    if random is not None:
+        ax.scatter(*unroll(random), s=6, marker="x", c="tab:blue", label="random")
+    ax.scatter(*unroll(chosen), s=8, c="tab:red", label="chosen")
+    ax.scatter(*unroll(np.array(scene.shear_modulus.center)[None]), s=120, marker="*", c="k",
+               label="spot centre")
+    ax.set_xlabel("angle around the axis [deg]")
+    ax.set_ylabel(f"axial position z [{scene.values['scene']['length_unit']}]")
+    ax.legend(fontsize=7, loc="upper right", markerscale=2)
+    fig.tight_layout()
+    return fig
+
+
+def _sd_figure(parameters, n_opt, sd_opt, n_rnd, sd_rnd, n: int):
+    from ..reports.figures import figure
+
+    fig, ax = figure(figsize=(6.4, 3.8))
+    for i, p in enumerate(parameters):
+        line, = ax.loglog(n_opt, sd_opt[:, i], label=f"{p}, optimal")
+        ax.loglog(n_rnd, sd_rnd[:, i], ls="--", c=line.get_color(), label=f"{p}, random")
+    ax.axvline(n, c="0.5", lw=0.8)
+    ax.set_xlabel("displacement points n [1]")
+    ax.set_ylabel("relative Cramér-Rao sd [1]")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def run_design(scene: Scene, plan: Plan, out: str | Path,
+               say: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run a design plan on ``scene``; write its files to ``out`` (module notes).
+
+    Returns
+    -------
+    dict
+        The summary (also ``out/summary.json``).
+    """
+    say = say or log.info
+    start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    v, dz = plan.values, plan.values["design"]
+    m = scene.values["measurements"]
+    snr = {k: m[f"snr_db_{k}"] if v["data"][f"snr_db_{k}"] is None else v["data"][f"snr_db_{k}"]
+           for k in ("displacement", "velocity")}
+    cand = scene.with_values({"measurements.displacement_points": dz["candidates"],
+                              "measurements.displacement_points_file": None})
+    t = time.perf_counter()
+    rom = ReducedOperator.build(cand, parameters=plan.parameters, box=plan.priors.box(),
+                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    rom_s = time.perf_counter() - t
+    say(f"reduced operator at {dz['candidates']} candidate points [{rom_s:.1f} s]")
+    rng = np.random.default_rng(dz["seed"])
+    draws = plan.priors.sample(rng, dz["prior_draws"]) if dz["prior_draws"] else None
+    d = design_displacement_points(rom, dz["n"], snr, draws=draws, criterion=dz["criterion"],
+                                   target=dz["target"], n_random=dz["random_sets"],
+                                   seed=dz["seed"])
+    say(f"{dz['criterion']}-optimal {dz['n']} of {dz['candidates']} points at "
+        f"{snr['displacement']:g} dB chosen in {d.seconds:.1f} s: criterion {d.design.value:.5g}"
+        f" (optimum at most {d.design.upper_bound:.5g})")
+    for i, p in enumerate(d.parameters):
+        say(f"  relative Cramér-Rao sd of {p}: chosen {d.sd[i]:.3g}, random "
+            f"{d.random_median_sd[i]:.3g} (median of {len(d.random_sd)})")
+    curves, takes = _what_it_takes(d, dz, snr["displacement"], rng)
+    say(f"  sd({dz['target']}) <= {dz['target_sd']:g} (greedy for it, random orders): " + "; ".join(
+        f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
+                    f"not with all {dz['candidates']} (SNR {w['snr_db_at_all']:.1f} dB would)")
+        for k, w in takes.items()))
+    files = _write(out, scene, rom, d, curves, dz["n"])
+    summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
+               "criterion": dz["criterion"], "candidates": dz["candidates"], "n": dz["n"],
+               "snr_db": snr, "noise": d.noise, "theta": d.theta.tolist(),
+               "value": d.design.value, "upper_bound": d.design.upper_bound,
+               "exchanges": d.design.exchanges,
+               "sd": dict(zip(d.parameters, d.sd.tolist(), strict=True)),
+               "random_sd_median": dict(zip(d.parameters, d.random_median_sd.tolist(),
+                                            strict=True)),
+               "random_sets": len(d.random_sd), "target": dz["target"],
+               "target_sd": dz["target_sd"], "what_it_takes": takes,
+               "timing": {"reduced_operator_s": rom_s, "selection_s": d.seconds,
+                          "total_s": time.perf_counter() - start},
+               "files": sorted(p.name for p in files)}
+    write_json(out / "summary.json", summary)
+    atomic_write_bytes(out / "report.md", _report(summary).encode())
+    say(f"report: {out / 'report.md'}")
+    return summary
+
+
+def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, dict]:
+    """The sd against n (optimal and random orders), and the n or SNR that meets the target."""
+    B, F0, theta = d.blocks[0], d.base[0], d.theta[0]
+    j = d.parameters.index(dz["target"])
+    greedy = optimal_design(d.blocks, len(B), "c", base=d.base, scale=theta, target=j,
+                            exchange=False, frank_wolfe=0)
+    path = sd_along(greedy.order, B, F0, theta)
+    rnd = np.median([sd_along(rng.permutation(len(B)), B, F0, theta)
+                     for _ in range(max(len(d.random_sd), 1))], axis=0)
+    takes = {}
+    for label, sd in (("optimal", path[:, j]), ("random", rnd[:, j])):
+        k = smallest_n(sd, dz["target_sd"])
+        takes[label] = {"n": k, "sd_at_n": float(sd[dz["n"] - 1]),
+                        "snr_db_at_n": snr_needed(float(sd[dz["n"] - 1]), snr_db,
+                                                  dz["target_sd"]),
+                        "snr_db_at_all": snr_needed(float(sd[-1]), snr_db, dz["target_sd"])}
+    ns = np.arange(1, len(B) + 1)
+    return {"n": ns, "optimal": path, "random": rnd}, takes
+
+
+def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    sigma = float(np.sqrt(d.noise["displacement"]))
+    files = [write_csv(out / "design.csv", design_table(d.points, scene, sigma)),
+             write_vtp(out / "design.vtp", d.points,
+                       {"rank": np.argsort(np.argsort(d.design.order)).astype(float)
+                        if len(d.design.order) == len(d.points) else
+                        np.arange(len(d.points), dtype=float)})]
+    pick = np.random.default_rng(0).choice(len(rom.displacement_points), n, replace=False)
+    for name, fig in (("design.png", unrolled_wall_figure(scene, rom.displacement_points,
+                                                          d.points,
+                                                          rom.displacement_points[pick])),
+                      ("sd_vs_n.png", _sd_figure(d.parameters, curves["n"], curves["optimal"],
+                                                 curves["n"], curves["random"], n))):
+        fig.savefig(out / name, dpi=130)
+        plt.close(fig)
+        files.append(out / name)
+    return files
+
+
+def _report(s: dict) -> str:
+    lines = [f"# Measurement design: {s['plan']} on {s['scene']}", "",
+             f"{s['criterion']}-optimal choice of {s['n']} displacement points out of "
+             f"{s['candidates']} candidates, at {s['snr_db']['displacement']:g} dB "
+             f"(displacement) and {s['snr_db']['velocity']:g} dB (velocity, measured anyway). "
+             f"Criterion {s['value']:.6g}; no choice of {s['n']} exceeds {s['upper_bound']:.6g}.",
+             "", "| parameter | relative sd, chosen | random (median) |", "|---|---|---|"]
+    for p in s["parameters"]:
+        lines.append(f"| {p} | {s['sd'][p]:.3g} | {s['random_sd_median'][p]:.3g} |")
+    lines += ["", f"To reach sd({s['target']}) <= {s['target_sd']:g}:", ""]
+    for k, w in s["what_it_takes"].items():
+        how = (f"the greedy for {s['target']}'s variance" if k == "optimal"
+               else "random orders (median)")
+        lines.append(f"- {how}: " + (f"n = {w['n']}" if w["n"] is not None else
+                                              f"no n up to {s['candidates']}")
+                     + f"; at n = {s['n']} it takes {w['snr_db_at_n']:.1f} dB")
+    lines += ["", "![chosen points](design.png)", "", "![sd against n](sd_vs_n.png)", ""]
+    return "\n".join(lines)
