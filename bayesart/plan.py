@@ -130,9 +130,14 @@ PLAN_SCHEMA["design"] = {  # kind = "design" only: where to measure the displace
     "target_sd": Field("float", 0.10, low=0.0, low_open=True,
                        doc="relative Cramér-Rao sd of `design.target` to reach: the smallest n, "
                            "or the SNR that would"),
+    "modality": Field("str", "displacement", choices=("displacement", "velocity"),
+                      doc="what the candidates measure (the other modality's points are "
+                          "measured anyway)"),
+    "per_time": Field("bool", False, doc="candidates are (point, time) pairs: the times are "
+                                         "chosen too"),
     "candidates": Field("int", 5000, low=2, high=10**6,
-                        doc="candidate displacement points, drawn as the scene draws its points"),
-    "n": Field("int", 250, low=1, high=10**6, doc="points to choose"),
+                        doc="candidate points, drawn as the scene draws its points"),
+    "n": Field("int", 250, low=1, high=10**6, doc="candidates to choose"),
     "random_sets": Field("int", 20, low=0, high=10**5,
                          doc="random placements of n candidates to compare with"),
     "prior_draws": Field("int", 0, low=0, high=10**4,
@@ -263,7 +268,7 @@ def _validate(data: dict[str, Any]) -> Plan:
         if dz["target"] not in priors.parameters:
             raise ValueError(f"plan key `design.target` must be a free parameter "
                              f"{priors.parameters}, but got {dz['target']!r}")
-        if dz["n"] > dz["candidates"]:
+        if dz["n"] > dz["candidates"] and not dz["per_time"]:
             raise ValueError(f"plan key `design.n` must be at most `design.candidates` = "
                              f"{dz['candidates']}, but got {dz['n']}")
     if "stability" in given_sections and kind != "stability":

@@ -23,7 +23,7 @@ import numpy as np
 
 import bayesart
 from bayesart.design import (
-    design_displacement_points,
+    design_points,
     optimal_design,
     sd_along,
     smallest_n,
@@ -47,7 +47,7 @@ def main(candidates: int = 5000, n: int = 250, snr: float = 15.0, out="out/desig
     start = time.perf_counter()
     rom = ReducedOperator.build(scene, tol=tol)
     print(f"reduced operator at {candidates} candidate points: {time.perf_counter() - start:.1f} s")
-    d = design_displacement_points(rom, n, {"displacement": snr, "velocity": snr})
+    d = design_points(rom, n, {"displacement": snr, "velocity": snr})
     names = d.parameters
     print(f"D-optimal {n} of {candidates} points at {snr:g} dB: chosen in {d.seconds:.1f} s "
           f"({d.design.exchanges} exchanges), log det {d.design.value:.4f} <= optimum <= "
@@ -77,8 +77,7 @@ def main(candidates: int = 5000, n: int = 250, snr: float = 15.0, out="out/desig
                   f"{snr_needed(path[n - 1], snr, target_sd):.1f} dB")
         else:
             print(f"  sd(G_s) <= {target_sd:.0%}: n = {k} with the {label}")
-    sigma = float(np.sqrt(d.noise["displacement"]))
-    csv = write_csv(out / "design.csv", design_table(d.points, scene, sigma))
+    csv = write_csv(out / "design.csv", design_table(d, scene))
     vtp = write_vtp(out / "design.vtp", d.points, {"rank": np.arange(len(d.points), dtype=float)})
     pick = np.random.default_rng(0).choice(len(rom.displacement_points), n, replace=False)
     png = out / "design.png"

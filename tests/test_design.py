@@ -76,7 +76,7 @@ def test_bad_design_arguments_are_named(kwargs, message):
 def test_point_designs_on_the_reduced_operator(rom):
     # the coarse operator's 60 displacement points are the candidates, its velocity measured
     from bayesart.design import (
-        design_displacement_points,
+        design_points,
         point_information,
         sd_along,
         snr_needed,
@@ -84,7 +84,7 @@ def test_point_designs_on_the_reduced_operator(rom):
     from bayesart.estimation.crlb import cramer_rao, fisher_information
 
     snr = {"displacement": 15.0, "velocity": 15.0}
-    d = design_displacement_points(rom, 10, snr, n_random=20)
+    d = design_points(rom, 10, snr, n_random=20)
     theta = d.theta[0]
     # the blocks add up to the package's Fisher information of every point (two paths)
     full = fisher_information(rom, theta, d.noise)
@@ -108,10 +108,25 @@ def test_point_designs_on_the_reduced_operator(rom):
     Bu, Fv = point_information(rom, theta, noise)
     sd = sd_along(d.design.chosen, Bu, Fv, theta)[-1]
     assert sd[0] == pytest.approx(target, rel=1e-9)
+    # (point, time) candidates: each point's blocks over the times add up to its block
+    p = len(rom.times)
+    Bt, _ = point_information(rom, theta, d.noise, per_time=True)
+    np.testing.assert_allclose(Bt.reshape(60, p, 2, 2).sum(axis=1), d.blocks[0], rtol=1e-12)
+    # Doppler points and their times, the displacement measured anyway
+    v = design_points(rom, 5, snr, modality="velocity", per_time=True, n_random=3)
+    np.testing.assert_allclose(v.base[0] + v.blocks[0].sum(axis=0),
+                               full["displacement"] + full["velocity"], rtol=1e-10)
+    np.testing.assert_allclose(v.base[0], full["displacement"], rtol=1e-10)
+    i, j = np.divmod(v.design.chosen, p)
+    np.testing.assert_array_equal(v.points, rom.velocity_points[i])
+    np.testing.assert_array_equal(v.times, np.asarray(rom.times)[j])
+    with pytest.raises(ValueError, match=r"`modality` must be one of \('displacement', "
+                                         r"'velocity'\), but got 'pressure'"):
+        design_points(rom, 5, snr, modality="pressure")
     with pytest.raises(ValueError, match=r"`n` must be an integer in \[1, 60\]"):
-        design_displacement_points(rom, 61, snr)
+        design_points(rom, 61, snr)
     with pytest.raises(ValueError, match=r"`target` must be one of the free parameters"):
-        design_displacement_points(rom, 5, snr, criterion="c", target="z0")
+        design_points(rom, 5, snr, criterion="c", target="z0")
 
 
 @pytest.mark.parametrize("criterion", ["D", "A", "c"])

@@ -1,17 +1,20 @@
-r"""Where to measure the wall's displacement: n tagged-MRI points out of candidates.
+r"""Where to measure: n tagged-MRI (or Doppler) points out of candidates.
 
-Each candidate is a point of the operator's displacement points, measured in all
-three components at every time; its Fisher information block is
-J_i^T J_i / sigma_u^2 with J_i the derivatives of its 3 p entries. The velocity
-points (and any displacement points that are not candidates) are measured
+Each candidate is a point of the operator's points of one modality, measured in
+all three components at every time (``per_time``: a point at one time, so that
+the times are chosen too); its Fisher information block is J_i^T J_i / sigma^2
+with J_i the derivatives of its entries. The other modality's points are measured
 anyway: their information is the design's base F_0.
 
-The noise is the instrument's, not the design's: sigma_u^2 is fixed from the
-SNR per entry over *all* candidates (mean of y^2 over them / 10^(SNR/10)), so
-that a design which picks the points that move most is credited with their
-larger signal, as a real examination would be. Random placement, the baseline,
-draws n of the candidates uniformly (they are themselves drawn uniformly by
-volume in the wall and muscle, section by section, as the scene draws its points).
+The noise is the instrument's, not the design's: sigma^2 is fixed from the SNR
+per entry over *all* candidates (mean of y^2 over them / 10^(SNR/10)), so that a
+design which picks the points that move most is credited with their larger
+signal, as a real examination would be. Random placement, the baseline, draws n
+of the candidates uniformly (the scene draws its displacement points uniformly by
+volume in the wall and muscle, section by section, and its velocity points in the
+lumen). A Doppler candidate here is a point velocity; the beam component and the
+sample volume of measured data (:mod:`bayesart.measure.files`) are not yet
+candidates.
 """
 
 from __future__ import annotations
@@ -27,20 +30,27 @@ from ..measure.dataset import noise_variances
 from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta, theta_array
 from .optimal import Design, criterion_value, optimal_design
 
-__all__ = ["PointDesign", "design_displacement_points", "point_information", "sd_along",
+__all__ = ["MODALITIES", "PointDesign", "design_points", "point_information", "sd_along",
            "smallest_n", "snr_needed"]
+
+MODALITIES = ("displacement", "velocity")
 
 
 @dataclass(frozen=True)
 class PointDesign:
-    """Result of :func:`design_displacement_points`.
+    """Result of :func:`design_points`.
 
     Attributes
     ----------
     design : Design
         The chosen candidates, the criterion and its bounds.
+    modality : str
+        What the candidates measure (``displacement`` or ``velocity``).
     points : ndarray, shape (n, 3)
         The chosen points, m.
+    times : ndarray, shape (n,)
+        The time each chosen candidate is measured at, s; NaN for every time (a
+        design of points, not of ``per_time`` pairs).
     parameters : tuple of str
     theta : ndarray, shape (m, k)
         Where the information was taken (one row: a local design; more: prior draws).
@@ -58,11 +68,13 @@ class PointDesign:
     blocks : ndarray, shape (m, N, k, k)
         Each candidate's information, per theta.
     base : ndarray, shape (m, k, k)
-        The information of what is measured anyway (the velocity).
+        The information of what is measured anyway (the other modality).
     """
 
     design: Design
+    modality: str
     points: np.ndarray
+    times: np.ndarray
     parameters: tuple[str, ...]
     theta: np.ndarray
     noise: dict
@@ -79,17 +91,34 @@ class PointDesign:
         return np.median(self.random_sd, axis=0)
 
 
-def point_information(operator: ForwardOperator, theta, noise: Mapping[str, float]
+def point_information(operator: ForwardOperator, theta, noise: Mapping[str, float],
+                      modality: str = "displacement", per_time: bool = False
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Each displacement point's Fisher block (n_u, k, k) and the velocity's (k, k), at theta."""
+    """Each candidate's Fisher block and the other modality's, at theta.
+
+    Returns
+    -------
+    blocks : ndarray, shape (n_points, k, k), or (n_points * p, k, k) ``per_time``
+        (candidate ``i p + j``: point i at time j).
+    base : ndarray, shape (k, k)
+        The information of the other modality's points.
+    """
+    if modality not in MODALITIES:
+        raise ValueError(f"`modality` must be one of {MODALITIES}, but got {modality!r}")
     if not isinstance(operator, HasJacobian):
         raise TypeError("designing points needs an operator with a `jacobian` (the reduced "
                         f"operator), but got {type(operator).__name__}")
-    Ju, Jv = operator.jacobian(theta)
-    Bu = np.einsum("natk,natl->nkl", Ju, Ju) / noise["displacement"]
-    Fv = (np.einsum("natk,natl->kl", Jv, Jv) / noise["velocity"] if Jv.size
-          else np.zeros(Bu.shape[1:]))
-    return Bu, Fv
+    J = dict(zip(MODALITIES, operator.jacobian(theta), strict=True))
+    other = MODALITIES[1 - MODALITIES.index(modality)]
+    Jc, Jo = J[modality], J[other]
+    k = Jc.shape[-1]
+    if per_time:
+        blocks = np.einsum("natk,natl->ntkl", Jc, Jc).reshape(-1, k, k)
+    else:
+        blocks = np.einsum("natk,natl->nkl", Jc, Jc)
+    base = (np.einsum("natk,natl->kl", Jo, Jo) / noise[other] if Jo.size
+            else np.zeros((k, k)))
+    return blocks / noise[modality], base
 
 
 def _relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -100,21 +129,26 @@ def _relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(np.diag(C), 0, None)) / np.abs(theta)
 
 
-def design_displacement_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float],
-                               theta=None, draws=None, criterion: str = "D",
-                               target: str | None = None, n_random: int = 20, seed: int = 0,
-                               exchange: bool = True) -> PointDesign:
-    """Choose ``n`` of the operator's displacement points that make theta best determined.
+def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float],
+                  modality: str = "displacement", per_time: bool = False, theta=None,
+                  draws=None, criterion: str = "D", target: str | None = None,
+                  n_random: int = 20, seed: int = 0, exchange: bool = True) -> PointDesign:
+    """Choose ``n`` of the operator's points that make theta best determined.
 
     Parameters
     ----------
     operator : ForwardOperator
-        With a jacobian (the reduced operator), whose displacement points are the
-        candidates (build it for a scene with many ``measurements.displacement_points``).
+        With a jacobian (the reduced operator), whose points of ``modality`` are the
+        candidates (build it for a scene with many ``measurements.displacement_points``,
+        or velocity points).
     n : int
-        Points to choose.
+        Candidates to choose.
     snr_db : mapping
         Per-entry SNR of each modality (``displacement``, ``velocity``), dB.
+    modality : {"displacement", "velocity"}
+        What the candidates measure; the other modality's points are measured anyway.
+    per_time : bool
+        Candidates are (point, time) pairs, so that the times are chosen too.
     theta : array_like or mapping, optional
         Where to design (the scene's values by default): a local design.
     draws : array_like, shape (m, k), optional
@@ -149,13 +183,19 @@ def design_displacement_points(operator: ForwardOperator, n: int, snr_db: Mappin
                          f"{target!r}")
     if not (isinstance(n_random, int) and n_random >= 0):
         raise ValueError(f"`n_random` must be an integer >= 0, but got {n_random!r}")
-    n_cand = len(operator.displacement_points)
+    if modality not in MODALITIES:
+        raise ValueError(f"`modality` must be one of {MODALITIES}, but got {modality!r}")
+    points = (operator.displacement_points if modality == "displacement"
+              else operator.velocity_points)
+    p = len(operator.times)
+    n_cand = len(points) * (p if per_time else 1)
     if not (isinstance(n, int | np.integer) and 1 <= n <= n_cand):
-        raise ValueError(f"`n` must be an integer in [1, {n_cand}] (the candidate points), "
+        raise ValueError(f"`n` must be an integer in [1, {n_cand}] (the candidates), "
                          f"but got {n!r}")
     noise = noise_variances(operator.predict(theta_array(dict(zip(params, T[0], strict=True)),
                                                          params)), snr_db)
-    blocks, base = zip(*(point_information(operator, t, noise) for t in T), strict=True)
+    blocks, base = zip(*(point_information(operator, t, noise, modality, per_time)
+                         for t in T), strict=True)
     B, F0 = np.array(blocks), np.array(base)
     start = time.perf_counter()
     d = optimal_design(B, int(n), criterion, base=F0, scale=T[0],
@@ -170,7 +210,10 @@ def design_displacement_points(operator: ForwardOperator, n: int, snr_db: Mappin
         rsd.append(_relative_sd(F[0], T[0]))
         rval.append(float(criterion_value(F, criterion, T[0], None if target is None
                                           else params.index(target)).mean()))
-    return PointDesign(d, operator.displacement_points[d.chosen], params, T, noise,
+    where = d.chosen // p if per_time else d.chosen
+    when = (np.asarray(operator.times)[d.chosen % p] if per_time
+            else np.full(len(d.chosen), np.nan))
+    return PointDesign(d, modality, points[where], when, params, T, noise,
                        _relative_sd(d.information[0], T[0]),
                        np.array(rsd).reshape(-1, len(params)), np.array(rval), seconds, B, F0)
 

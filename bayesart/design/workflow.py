@@ -1,13 +1,15 @@
-"""The design plan (``plan.kind = "design"``): where to put n tagged-MRI points.
+"""The design plan (``plan.kind = "design"``): where to put n tagged-MRI (or Doppler) points.
 
 ``bayesart run SCENE inference/design.toml --out DIR`` draws ``design.candidates``
-displacement points the way the scene draws its own, builds (or reads) the reduced
-operator at them, chooses ``design.n`` by the plan's criterion
-(:func:`~bayesart.design.points.design_displacement_points`), and writes
+points of ``design.modality`` the way the scene draws its own, builds (or reads) the
+reduced operator at them, chooses ``design.n`` by the plan's criterion
+(:func:`~bayesart.design.points.design_points`; with ``design.per_time`` the
+candidates are (point, time) pairs), and writes
 
-- ``design.csv``: the chosen points at every time and component, in the
-  measured-data format (``value`` empty: to be measured; ``sigma`` the noise sd
-  the design assumed), so an examination's file can follow it row by row;
+- ``design.csv``: the chosen points at their times (every time, unless the times
+  were chosen too) in every component, in the measured-data format (``value``
+  empty: to be measured; ``sigma`` the noise sd the design assumed), so an
+  examination's file can follow it row by row;
 - ``design.vtp``: the chosen points for ParaView (``rank``: the greedy's order);
 - ``design.png``: the candidates, the chosen and a random set on the unrolled wall;
 - ``sd_vs_n.png``: each parameter's relative Cramér-Rao sd against the number of
@@ -34,18 +36,20 @@ from ..plan import Plan
 from ..reduced import ReducedOperator
 from ..scene import Scene
 from .optimal import optimal_design
-from .points import PointDesign, design_displacement_points, sd_along, smallest_n, snr_needed
+from .points import PointDesign, design_points, sd_along, smallest_n, snr_needed
 
 __all__ = ["design_table", "run_design", "unrolled_wall_figure"]
 
 log = logging.getLogger(__name__)
 
 
-def design_table(points: np.ndarray, scene: Scene, sigma: float) -> dict[str, np.ndarray]:
-    """The rows of an examination at ``points`` (m): every time and component, values empty."""
-    rows = [(t, x, c) for x in points / scene.unit for t in scene.times for c in "xyz"]
-    return {"modality": np.array(["displacement"] * len(rows)),
-            "time": np.array([r[0] for r in rows]),
+def design_table(d: PointDesign, scene: Scene) -> dict[str, np.ndarray]:
+    """The rows of an examination at a design's points: values empty, ``sigma`` its noise."""
+    sigma = float(np.sqrt(d.noise[d.modality]))
+    rows = [(t, x, c) for x, when in zip(d.points / scene.unit, d.times, strict=True)
+            for t in (scene.times if np.isnan(when) else [when]) for c in "xyz"]
+    return {"modality": np.array([d.modality] * len(rows)),
+            "time": np.array([r[0] for r in rows], dtype=float),
             **{a: np.array([r[1][i] for r in rows]) for i, a in enumerate("xyz")},
             "component": np.array([r[2] for r in rows]),
             "value": np.full(len(rows), np.nan), "sigma": np.full(len(rows), sigma)}
@@ -81,7 +85,7 @@ def _sd_figure(parameters, n_opt, sd_opt, n_rnd, sd_rnd, n: int):
         line, = ax.loglog(n_opt, sd_opt[:, i], label=f"{p}, optimal")
         ax.loglog(n_rnd, sd_rnd[:, i], ls="--", c=line.get_color(), label=f"{p}, random")
     ax.axvline(n, c="0.5", lw=0.8)
-    ax.set_xlabel("displacement points n [1]")
+    ax.set_xlabel("candidates chosen n [1]")
     ax.set_ylabel("relative Cramér-Rao sd [1]")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -105,8 +109,9 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     m = scene.values["measurements"]
     snr = {k: m[f"snr_db_{k}"] if v["data"][f"snr_db_{k}"] is None else v["data"][f"snr_db_{k}"]
            for k in ("displacement", "velocity")}
-    cand = scene.with_values({"measurements.displacement_points": dz["candidates"],
-                              "measurements.displacement_points_file": None})
+    mod = dz["modality"]
+    cand = scene.with_values({f"measurements.{mod}_points": dz["candidates"],
+                              f"measurements.{mod}_points_file": None})
     t = time.perf_counter()
     rom = ReducedOperator.build(cand, parameters=plan.parameters, box=plan.priors.box(),
                                 tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
@@ -114,23 +119,25 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     say(f"reduced operator at {dz['candidates']} candidate points [{rom_s:.1f} s]")
     rng = np.random.default_rng(dz["seed"])
     draws = plan.priors.sample(rng, dz["prior_draws"]) if dz["prior_draws"] else None
-    d = design_displacement_points(rom, dz["n"], snr, draws=draws, criterion=dz["criterion"],
-                                   target=dz["target"], n_random=dz["random_sets"],
-                                   seed=dz["seed"])
-    say(f"{dz['criterion']}-optimal {dz['n']} of {dz['candidates']} points at "
-        f"{snr['displacement']:g} dB chosen in {d.seconds:.1f} s: criterion {d.design.value:.5g}"
+    d = design_points(rom, dz["n"], snr, mod, dz["per_time"], draws=draws,
+                      criterion=dz["criterion"], target=dz["target"],
+                      n_random=dz["random_sets"], seed=dz["seed"])
+    what = "(point, time) pairs" if dz["per_time"] else "points"
+    say(f"{dz['criterion']}-optimal {dz['n']} {mod} {what} of {len(d.blocks[0])} at "
+        f"{snr[mod]:g} dB chosen in {d.seconds:.1f} s: criterion {d.design.value:.5g}"
         f" (optimum at most {d.design.upper_bound:.5g})")
     for i, p in enumerate(d.parameters):
         say(f"  relative Cramér-Rao sd of {p}: chosen {d.sd[i]:.3g}, random "
             f"{d.random_median_sd[i]:.3g} (median of {len(d.random_sd)})")
-    curves, takes = _what_it_takes(d, dz, snr["displacement"], rng)
+    curves, takes = _what_it_takes(d, dz, snr[mod], rng)
     say(f"  sd({dz['target']}) <= {dz['target_sd']:g} (greedy for it, random orders): " + "; ".join(
         f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
-                    f"not with all {dz['candidates']} (SNR {w['snr_db_at_all']:.1f} dB would)")
+                    f"not with all {len(d.blocks[0])} (SNR {w['snr_db_at_all']:.1f} dB would)")
         for k, w in takes.items()))
     files = _write(out, scene, rom, d, curves, dz["n"])
     summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
-               "criterion": dz["criterion"], "candidates": dz["candidates"], "n": dz["n"],
+               "criterion": dz["criterion"], "modality": mod, "per_time": dz["per_time"],
+               "candidates": len(d.blocks[0]), "n": dz["n"],
                "snr_db": snr, "noise": d.noise, "theta": d.theta.tolist(),
                "value": d.design.value, "upper_bound": d.design.upper_bound,
                "exchanges": d.design.exchanges,
@@ -171,16 +178,14 @@ def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, 
 def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -> list[Path]:
     import matplotlib.pyplot as plt
 
-    sigma = float(np.sqrt(d.noise["displacement"]))
-    files = [write_csv(out / "design.csv", design_table(d.points, scene, sigma)),
+    files = [write_csv(out / "design.csv", design_table(d, scene)),
              write_vtp(out / "design.vtp", d.points,
                        {"rank": np.argsort(np.argsort(d.design.order)).astype(float)
                         if len(d.design.order) == len(d.points) else
                         np.arange(len(d.points), dtype=float)})]
-    pick = np.random.default_rng(0).choice(len(rom.displacement_points), n, replace=False)
-    for name, fig in (("design.png", unrolled_wall_figure(scene, rom.displacement_points,
-                                                          d.points,
-                                                          rom.displacement_points[pick])),
+    cand = rom.displacement_points if d.modality == "displacement" else rom.velocity_points
+    pick = np.random.default_rng(0).choice(len(cand), min(n, len(cand)), replace=False)
+    for name, fig in (("design.png", unrolled_wall_figure(scene, cand, d.points, cand[pick])),
                       ("sd_vs_n.png", _sd_figure(d.parameters, curves["n"], curves["optimal"],
                                                  curves["n"], curves["random"], n))):
         fig.savefig(out / name, dpi=130)
@@ -190,10 +195,12 @@ def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -
 
 
 def _report(s: dict) -> str:
+    other = "velocity" if s["modality"] == "displacement" else "displacement"
+    what = "(point, time) pairs" if s["per_time"] else "points"
     lines = [f"# Measurement design: {s['plan']} on {s['scene']}", "",
-             f"{s['criterion']}-optimal choice of {s['n']} displacement points out of "
-             f"{s['candidates']} candidates, at {s['snr_db']['displacement']:g} dB "
-             f"(displacement) and {s['snr_db']['velocity']:g} dB (velocity, measured anyway). "
+             f"{s['criterion']}-optimal choice of {s['n']} {s['modality']} {what} out of "
+             f"{s['candidates']} candidates, at {s['snr_db'][s['modality']]:g} dB "
+             f"({s['modality']}) and {s['snr_db'][other]:g} dB ({other}, measured anyway). "
              f"Criterion {s['value']:.6g}; no choice of {s['n']} exceeds {s['upper_bound']:.6g}.",
              "", "| parameter | relative sd, chosen | random (median) |", "|---|---|---|"]
     for p in s["parameters"]:
