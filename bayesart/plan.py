@@ -144,6 +144,9 @@ PLAN_SCHEMA["design"] = {  # kind = "design" only: where to measure the displace
                          doc="0: a local design at the scene's parameters; else a Bayesian one "
                              "averaged over this many prior draws"),
     "seed": Field("int", 0, low=0, doc="of the random placements and the prior draws"),
+    "monte_carlo": Field("int", 0, low=0, high=10**5,
+                         doc="datasets drawn at the chosen and at random points to check the "
+                             "design (posterior sd and MLE error against its prediction)"),
 }
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
                     "snr_db", "navier_stokes", "measurements")
@@ -268,6 +271,9 @@ def _validate(data: dict[str, Any]) -> Plan:
         if dz["target"] not in priors.parameters:
             raise ValueError(f"plan key `design.target` must be a free parameter "
                              f"{priors.parameters}, but got {dz['target']!r}")
+        if dz["monte_carlo"] and dz["per_time"]:
+            raise ValueError("plan key `design.monte_carlo` checks a design of points measured "
+                             "at every time; it needs `design.per_time` = false")
         if dz["n"] > dz["candidates"] and not dz["per_time"]:
             raise ValueError(f"plan key `design.n` must be at most `design.candidates` = "
                              f"{dz['candidates']}, but got {dz['n']}")

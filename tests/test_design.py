@@ -1,5 +1,6 @@
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,3 +149,33 @@ def test_a_design_does_not_depend_on_the_parameters_units(criterion, rng):
     np.testing.assert_array_equal(c.chosen, d.chosen)
     if criterion != "D":  # log det shifts by the constant -2 log det D
         assert c.value == pytest.approx(d.value, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_a_design_checked_by_monte_carlo(rom, tmp_path):
+    # the operator built at the chosen points predicts the design's own bound (two paths:
+    # the candidates' blocks, and a new point set's Jacobian); datasets there get estimates
+    from conftest import COARSE
+
+    from bayesart import Priors, load_scene
+    from bayesart.design import design_points
+    from bayesart.design.check import check_design
+
+    scene = load_scene(Path(__file__).parents[1] / "models" / "coronary.toml", COARSE)
+    snr = {"displacement": 20.0, "velocity": 20.0}
+    d = design_points(rom, 12, snr, n_random=0)
+    priors = Priors({"G_s": {"kind": "uniform", "low": 3e6, "high": 1.5e7},
+                     "alpha": {"kind": "log-uniform", "low": 0.2, "high": 10.0}})
+    c = check_design(scene, d, rom, priors, 3, tmp_path, tol=1e-4,
+                     sampler={"tau_multiple": 20.0})
+    np.testing.assert_allclose(c.predicted_sd["design"], d.sd, rtol=1e-8)
+    assert np.all(c.predicted_sd["random"] > d.sd)  # 12 random points know less
+    s = c.summary()
+    for place in ("design", "random"):
+        assert c.posterior_sd[place].shape == (3, 2) and np.all(c.posterior_sd[place] > 0)
+        assert np.all((c.mle[place][:, 0] >= 3e6) & (c.mle[place][:, 0] <= 1.5e7))
+        assert s[place]["G_s"]["ratio"] == pytest.approx(
+            c.posterior_sd[place][:, 0].mean() / c.predicted_sd[place][0])
+    per_time = design_points(rom, 12, snr, per_time=True, n_random=0)
+    with pytest.raises(ValueError, match="needs a design of points measured at every time"):
+        check_design(scene, per_time, rom, priors, 3, tmp_path)

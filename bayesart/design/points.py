@@ -30,8 +30,8 @@ from ..measure.dataset import noise_variances
 from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta, theta_array
 from .optimal import Design, criterion_value, optimal_design
 
-__all__ = ["MODALITIES", "PointDesign", "design_points", "point_information", "sd_along",
-           "smallest_n", "snr_needed"]
+__all__ = ["MODALITIES", "PointDesign", "design_points", "point_information", "relative_sd",
+           "sd_along", "smallest_n", "snr_needed"]
 
 MODALITIES = ("displacement", "velocity")
 
@@ -121,7 +121,8 @@ def point_information(operator: ForwardOperator, theta, noise: Mapping[str, floa
     return blocks / noise[modality], base
 
 
-def _relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
+def relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Cramér-Rao sd of each parameter from the Fisher information ``F``, relative to theta."""
     d = np.sqrt(np.diag(F))
     if np.any(d == 0):
         return np.full(len(theta), np.inf)
@@ -207,14 +208,14 @@ def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float]
     for _ in range(n_random):
         pick = rng.choice(n_cand, int(n), replace=False)
         F = F0 + B[:, pick].sum(axis=1)
-        rsd.append(_relative_sd(F[0], T[0]))
+        rsd.append(relative_sd(F[0], T[0]))
         rval.append(float(criterion_value(F, criterion, T[0], None if target is None
                                           else params.index(target)).mean()))
     where = d.chosen // p if per_time else d.chosen
     when = (np.asarray(operator.times)[d.chosen % p] if per_time
             else np.full(len(d.chosen), np.nan))
     return PointDesign(d, modality, points[where], when, params, T, noise,
-                       _relative_sd(d.information[0], T[0]),
+                       relative_sd(d.information[0], T[0]),
                        np.array(rsd).reshape(-1, len(params)), np.array(rval), seconds, B, F0)
 
 
@@ -226,7 +227,7 @@ def sd_along(order: np.ndarray, blocks: np.ndarray, base: np.ndarray, theta: np.
     first j + 1 candidates.
     """
     F = base[None] + np.cumsum(blocks[np.asarray(order)], axis=0)
-    return np.array([_relative_sd(f, theta) for f in F])
+    return np.array([relative_sd(f, theta) for f in F])
 
 
 def smallest_n(sd_path: np.ndarray, target_sd: float) -> int | None:

@@ -134,6 +134,17 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
         f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
                     f"not with all {len(d.blocks[0])} (SNR {w['snr_db_at_all']:.1f} dB would)")
         for k, w in takes.items()))
+    check = None
+    if dz["monte_carlo"]:
+        from .check import check_design
+
+        sv = v["sampler"]
+        check = check_design(
+            scene, d, rom, plan.priors, dz["monte_carlo"], out / "check", seed=dz["seed"],
+            tol=v["reduced"]["tol"], say=say,
+            sampler={"n_walkers": sv["walkers"], "max_steps": sv["max_steps"],
+                     "check_every": sv["check_every"], "tau_multiple": sv["tau_multiple"],
+                     "burn_in_tau": sv["burn_in_tau"], "moves": sv["moves"]}).summary()
     files = _write(out, scene, rom, d, curves, dz["n"])
     summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
                "criterion": dz["criterion"], "modality": mod, "per_time": dz["per_time"],
@@ -145,7 +156,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
                "random_sd_median": dict(zip(d.parameters, d.random_median_sd.tolist(),
                                             strict=True)),
                "random_sets": len(d.random_sd), "target": dz["target"],
-               "target_sd": dz["target_sd"], "what_it_takes": takes,
+               "target_sd": dz["target_sd"], "what_it_takes": takes, "check": check,
+               "design_check_datasets": dz["monte_carlo"],
                "timing": {"reduced_operator_s": rom_s, "selection_s": d.seconds,
                           "total_s": time.perf_counter() - start},
                "files": sorted(p.name for p in files)}
@@ -212,5 +224,15 @@ def _report(s: dict) -> str:
         lines.append(f"- {how}: " + (f"n = {w['n']}" if w["n"] is not None else
                                               f"no n up to {s['candidates']}")
                      + f"; at n = {s['n']} it takes {w['snr_db_at_n']:.1f} dB")
+    if s["check"]:
+        lines += ["", f"Monte-Carlo check ({s['design_check_datasets']} datasets from the reduced "
+                  "operator at the truth, the design's noise):", "",
+                  "| placement | parameter | predicted sd | mean posterior sd | ratio | MLE RMSE |",
+                  "|---|---|---|---|---|---|"]
+        for k, rows in s["check"].items():
+            for p, r in rows.items():
+                lines.append(f"| {k} | {p} | {r['predicted_sd']:.3g} | "
+                             f"{r['posterior_sd_mean']:.3g} | {r['ratio']:.3g} | "
+                             f"{r['mle_rmse']:.3g} |")
     lines += ["", "![chosen points](design.png)", "", "![sd against n](sd_vs_n.png)", ""]
     return "\n".join(lines)

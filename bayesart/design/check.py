@@ -1,0 +1,136 @@
+"""Checking a design by Monte Carlo: data at the chosen points, and what they give.
+
+Datasets are drawn from the reduced operator at a design's points (and at one
+random placement of as many points), at the truth the design was made for, with
+the noise the design assumed; each gets the maximum-likelihood estimate (the
+weighted least squares of known noise) and the posterior. What the design
+predicted, the Cramér-Rao sd at the truth, is set beside the posterior sd (its
+mean over the datasets) and the MLE's root mean squared error.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..estimation.crlb import fisher_information
+from ..estimation.estimators import estimate
+from ..measure.dataset import Dataset, add_noise
+from ..posterior.priors import Priors
+from ..posterior.sampler import sample_posterior
+from ..reduced import ReducedOperator
+from ..scene import Scene
+from .points import PointDesign, relative_sd
+
+__all__ = ["DesignCheck", "check_design"]
+
+
+@dataclass(frozen=True)
+class DesignCheck:
+    """Result of :func:`check_design`: one row per placement (``design``, ``random``).
+
+    Attributes
+    ----------
+    predicted_sd : dict
+        Placement -> relative Cramér-Rao sd at the truth, per parameter.
+    posterior_sd : dict
+        Placement -> (datasets, k) relative posterior sd of each dataset.
+    mle : dict
+        Placement -> (datasets, k) MLEs.
+    truth : ndarray, shape (k,)
+    parameters : tuple of str
+    seconds : float
+    """
+
+    predicted_sd: dict
+    posterior_sd: dict
+    mle: dict
+    truth: np.ndarray
+    parameters: tuple[str, ...]
+    seconds: float
+
+    def summary(self) -> dict:
+        """Per placement: predicted sd, mean posterior sd, their ratio, and the MLE's RMSE."""
+        out = {}
+        for k, pred in self.predicted_sd.items():
+            post = self.posterior_sd[k].mean(axis=0)
+            rmse = np.sqrt(np.mean((self.mle[k] - self.truth) ** 2, axis=0)) / np.abs(self.truth)
+            out[k] = {p: {"predicted_sd": float(pred[i]), "posterior_sd_mean": float(post[i]),
+                          "posterior_sd_median": float(np.median(self.posterior_sd[k][:, i])),
+                          "ratio": float(post[i] / pred[i]), "mle_rmse": float(rmse[i])}
+                      for i, p in enumerate(self.parameters)}
+        return out
+
+
+def _operator_at(scene: Scene, d: PointDesign, points: np.ndarray, folder: Path, name: str,
+                 rom: ReducedOperator, tol: float) -> ReducedOperator:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}_points.csv"
+    np.savetxt(path, points / scene.unit, delimiter=",", header="x,y,z", comments="")
+    key = f"measurements.{d.modality}_points_file"
+    return ReducedOperator.build(scene.with_values({key: str(path)}), parameters=d.parameters,
+                                 box=rom.box, tol=tol)
+
+
+def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Priors,
+                 datasets: int, folder: str | Path, seed: int = 0, tol: float = 1e-6,
+                 sampler: dict | None = None, say: Callable[[str], None] | None = None
+                 ) -> DesignCheck:
+    """Draw ``datasets`` datasets at the design's points and at random ones; estimate each.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene the design was made on (its other modality's points stay).
+    d : PointDesign
+        A design of points (not of (point, time) pairs).
+    rom : ReducedOperator
+        The candidates' operator (its box and tolerance are reused).
+    priors : Priors
+    datasets : int
+    folder : path
+        Where the placements' point files go.
+    seed : int
+        Of the noise, the random placement and the samplers.
+    tol : float
+        The reduced operator's tolerance (the candidates' basis is read at new points).
+    sampler : dict, optional
+        Keyword arguments of :func:`~bayesart.posterior.sampler.sample_posterior`.
+    """
+    if np.any(np.isfinite(d.times)):
+        raise ValueError("a Monte-Carlo check needs a design of points measured at every "
+                         "time (`per_time` = false)")
+    if not (isinstance(datasets, int) and datasets >= 1):
+        raise ValueError(f"`datasets` must be an integer >= 1, but got {datasets!r}")
+    say = say or (lambda s: None)
+    start = time.perf_counter()
+    folder = Path(folder)
+    theta = d.theta[0]
+    truth = dict(zip(d.parameters, theta.tolist(), strict=True))
+    cand = rom.displacement_points if d.modality == "displacement" else rom.velocity_points
+    rng = np.random.default_rng(seed)
+    placements = {"design": d.points,
+                  "random": cand[np.sort(rng.choice(len(cand), len(d.points), replace=False))]}
+    pred, post_sd, mles = {}, {}, {}
+    for name, pts in placements.items():
+        op = _operator_at(scene, d, pts, folder, name, rom, tol)
+        clean = op.predict(theta)
+        info = fisher_information(op, theta, d.noise)
+        pred[name] = relative_sd(info["displacement"] + info["velocity"], theta)
+        sds, est = [], []
+        for i in range(datasets):
+            y = add_noise(clean, d.noise, np.random.default_rng([seed, i]))
+            ds = Dataset(y, d.noise, truth, {}, "same", i, clean)
+            est.append(estimate(op, ds, method="ls-trust-region").x)
+            post = sample_posterior(op, ds, priors, seed=seed + i, **(sampler or {}))
+            sds.append([post.sd[p] for p in d.parameters])
+        post_sd[name] = np.array(sds) / np.abs(theta)
+        mles[name] = np.array(est)
+        say(f"  {name} placement: " + ", ".join(
+            f"{p} sd predicted {pred[name][j]:.3g}, posterior {post_sd[name][:, j].mean():.3g}"
+            for j, p in enumerate(d.parameters)) + f" ({datasets} datasets)")
+    return DesignCheck(pred, post_sd, mles, theta, d.parameters, time.perf_counter() - start)
