@@ -29,11 +29,17 @@ from numpy.typing import ArrayLike
 
 from ..measure.measurements import Measurements
 from ..measure.observation import Observation
-from ..scene.parameters import DEFAULT_PARAMETERS, PARAMETERS, PERIODIC, check_parameter
+from ..scene.parameters import (
+    DEFAULT_PARAMETERS,
+    PARAMETERS,
+    PERIODIC,
+    check_parameter,
+    in_domain,
+)
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
-           "Projecting",
-           "Projection", "Theta", "check_box", "parse_theta", "theta_array", "theta_rows"]
+           "Projecting", "Projection", "Theta", "check_box", "parse_theta", "theta_array",
+           "theta_rows"]
 
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
@@ -165,13 +171,13 @@ def theta_rows(thetas: ArrayLike, parameters: Sequence[str]) -> np.ndarray:
         raise ValueError(f"`thetas` must have shape (n, {k}), but got {np.shape(thetas)}")
     for i, name in enumerate(parameters):
         v = T[:, i]
-        bad = ~np.isfinite(v)
-        if name in ("G_s", "G_0"):
-            bad |= v <= 0
-        elif name in ("alpha", "r0"):
-            bad |= v < 0
+        known = name in PARAMETERS  # an operator of the verification code has its own names
+        bad = ~in_domain(name, v) if known else ~np.isfinite(v)
         if np.any(bad):
-            check_parameter(name, float(v[bad][0]), f"row {int(np.argmax(bad))} ")
+            row = int(np.argmax(bad))
+            if not known:
+                raise ValueError(f"`theta[{name!r}]` must be finite, but row {row} got {v[row]}")
+            check_parameter(name, float(v[row]), f"row {row} ")
     return T
 
 

@@ -30,8 +30,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+import numpy as np
+
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "PARAMETER_UNITS", "PERIODIC",
-           "check_parameter", "location_parameters", "scene_parameters", "wrap_angle"]
+           "check_parameter", "in_domain", "scene_parameters"]
 
 PARAMETERS = ("G_s", "alpha", "z0", "phi0", "r0", "G_0")
 """Every parameter of the stiffness field, in this order wherever all of them are listed."""
@@ -49,10 +51,18 @@ _ALLOWED = {"G_s": "(0, inf)", "alpha": "[0, inf)", "z0": "(-inf, inf)",
             "phi0": "(-inf, inf) (an angle, periodic)", "r0": "[0, inf)", "G_0": "(0, inf)"}
 
 
-def wrap_angle(phi: float) -> float:
-    """The same angle in (-pi, pi]."""
-    w = math.remainder(float(phi), 2 * math.pi)
-    return math.pi if w == -math.pi else w
+def in_domain(name: str, values) -> np.ndarray:
+    """Whether each of ``values`` lies in the parameter's domain, elementwise.
+
+    The domain: finite, and a modulus > 0, alpha and r0 >= 0.
+    """
+    v = np.asarray(values, dtype=float)
+    ok = np.isfinite(v)
+    if name in ("G_s", "G_0"):
+        ok &= v > 0
+    elif name in ("alpha", "r0"):
+        ok &= v >= 0
+    return ok
 
 
 def check_parameter(name: str, value: float, where: str = "") -> None:
@@ -68,10 +78,7 @@ def check_parameter(name: str, value: float, where: str = "") -> None:
     if name not in _ALLOWED:
         raise ValueError(f"`theta` has {name!r}, which is not a parameter (one of "
                          f"{PARAMETERS})")
-    v = float(value)
-    bad = not math.isfinite(v) or (name in ("G_s", "G_0") and v <= 0) or (
-        name in ("alpha", "r0") and v < 0)
-    if bad:
+    if not bool(in_domain(name, float(value))):
         raise ValueError(f"`theta[{name!r}]` must be finite and in {_ALLOWED[name]}, "
                          f"but {where}got {value}")
 
@@ -83,7 +90,3 @@ def scene_parameters(values: Mapping[str, Mapping]) -> dict[str, float]:
     return {"G_s": float(g["G_s"]), "alpha": float(g["alpha"]), "z0": z,
             "phi0": math.atan2(y, x), "r0": math.hypot(x, y), "G_0": float(g["G_0"])}
 
-
-def location_parameters(parameters) -> tuple[str, ...]:
-    """Those of ``parameters`` that move the spot (z0, phi0, r0)."""
-    return tuple(p for p in parameters if p in ("z0", "phi0", "r0"))
