@@ -179,3 +179,18 @@ def test_a_design_checked_by_monte_carlo(rom, tmp_path):
     per_time = design_points(rom, 12, snr, per_time=True, n_random=0)
     with pytest.raises(ValueError, match="needs a design of points measured at every time"):
         check_design(scene, per_time, rom, priors, 3, tmp_path)
+
+
+def test_the_written_rank_is_the_greedy_step_or_n_for_an_exchange():
+    from bayesart.design.workflow import _greedy_rank
+
+    for seed in range(20):  # a problem where an exchange changes the greedy's choice
+        G = np.random.default_rng(seed).standard_normal((30, 3, 2))
+        d = optimal_design(np.einsum("nri,nrj->nij", G, G), 5)
+        if d.exchanges:
+            break
+    assert d.exchanges > 0
+    rank = _greedy_rank(d)
+    order = d.order.tolist()
+    for c, r in zip(d.chosen, rank, strict=True):
+        assert r == (order.index(c) if c in order else 5)

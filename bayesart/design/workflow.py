@@ -10,7 +10,8 @@ candidates are (point, time) pairs), and writes
   were chosen too) in every component, in the measured-data format (``value``
   empty: to be measured; ``sigma`` the noise sd the design assumed), so an
   examination's file can follow it row by row;
-- ``design.vtp``: the chosen points for ParaView (``rank``: the greedy's order);
+- ``design.vtp``: the chosen points for ParaView (``rank``: the greedy step that chose
+  each, n for one that an exchange brought in);
 - ``design.png``: the candidates, the chosen and a random set on the unrolled wall;
 - ``sd_vs_n.png``: each parameter's relative Cramér-Rao sd against the number of
   points, optimal (the greedy's order) and random (median of random orders);
@@ -191,10 +192,7 @@ def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -
     import matplotlib.pyplot as plt
 
     files = [write_csv(out / "design.csv", design_table(d, scene)),
-             write_vtp(out / "design.vtp", d.points,
-                       {"rank": np.argsort(np.argsort(d.design.order)).astype(float)
-                        if len(d.design.order) == len(d.points) else
-                        np.arange(len(d.points), dtype=float)})]
+             write_vtp(out / "design.vtp", d.points, {"rank": _greedy_rank(d.design)})]
     cand = rom.displacement_points if d.modality == "displacement" else rom.velocity_points
     pick = np.random.default_rng(0).choice(len(cand), min(n, len(cand)), replace=False)
     for name, fig in (("design.png", unrolled_wall_figure(scene, cand, d.points, cand[pick])),
@@ -204,6 +202,12 @@ def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -
         plt.close(fig)
         files.append(out / name)
     return files
+
+
+def _greedy_rank(design) -> np.ndarray:
+    """Each chosen candidate's step in the greedy (n for one an exchange brought in)."""
+    step = {int(c): i for i, c in enumerate(design.order)}
+    return np.array([step.get(int(c), len(design.order)) for c in design.chosen], dtype=float)
 
 
 def _report(s: dict) -> str:
