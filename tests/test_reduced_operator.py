@@ -374,10 +374,13 @@ def test_krylov_snapshots_and_skipped_corrections_build_the_direct_basis(models_
     for G_s in np.linspace(*box["G_s"], 7):
         a, a_ref = reduced_state(run.arrays, G_s), reduced_state(ref.arrays, G_s)
         assert np.abs(a - a_ref).max() < 1e-9 * np.abs(a_ref).max()
-    # the bound from the Gram matrix cancels to about sqrt(eps) of its first value
+    # the bound from the Gram matrix cancels to about sqrt(eps) of its first value: two
+    # builds whose vectors agree to 1e-9 give bounds that agree to that, not better (seen:
+    # 1.36e-9 apart at 3.5e-7, 0.94 sqrt(eps) of the first value 0.097, with threaded
+    # PARDISO's rounding; the earlier atol of 1e-8 of the first value was below it)
     history = ref.arrays["greedy_history"]
     np.testing.assert_allclose(run.arrays["greedy_history"], history, rtol=1e-7,
-                               atol=1e-8 * history[0])
+                               atol=2 * np.sqrt(np.finfo(float).eps) * history[0])
     with pytest.raises(ValueError, match=r"`snapshot_solver` must be one of \('krylov', "
                                          r"'direct'\), but got 'lu'"):
         build_offline(op, box, 1e-6, snapshot_solver="lu")
