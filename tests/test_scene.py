@@ -178,3 +178,21 @@ def test_a_scene_cannot_be_changed_in_place_and_pickles_whole(models_dir):
     assert back.digest() == sc.digest() and back.source == sc.source
     with pytest.raises(TypeError):
         back.values["load"]["period"] = 2.0
+
+
+def test_the_stiffness_draws_of_a_free_centre_are_the_scene_s_field_at_each_draw(models_dir):
+    # the vectorized field of a run's draws (stiffness.vtu) equals Scene.stiffness draw by draw
+    from bayesart.io.stiffness import stiffness_draws
+    from bayesart.posterior.results import Posterior
+
+    s = load_scene(models_dir / "coronary.toml")
+    rng = np.random.default_rng(0)
+    names = ("G_s", "alpha", "z0", "phi0", "G_0")
+    chain = np.column_stack([rng.uniform(7e6, 9e6, 40), rng.uniform(1, 3, 40),
+                             rng.uniform(4, 9, 40), rng.uniform(-3, 3, 40),
+                             rng.uniform(5e6, 7e6, 40)]).reshape(40, 1, 5)
+    post = Posterior(chain, np.zeros((40, 1)), names, names, run={"burn_in": 0})
+    x = rng.uniform(-2e-3, 2e-3, (3, 30)) + np.array([[0.0], [0.0], [6e-3]])
+    G = stiffness_draws(s, post, x, draws=40)
+    ref = np.array([s.stiffness(dict(zip(names, d, strict=True)))(x) for d in post.draws])
+    np.testing.assert_allclose(G, ref, rtol=1e-13)

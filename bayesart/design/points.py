@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..measure.dataset import noise_variances
-from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta, theta_array
+from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta
 from .optimal import Design, criterion_value, optimal_design
 
 __all__ = ["MODALITIES", "PointDesign", "design_points", "point_information", "relative_sd",
@@ -82,8 +82,8 @@ class PointDesign:
     random_sd: np.ndarray
     random_value: np.ndarray
     seconds: float
-    blocks: np.ndarray = field(repr=False, default=None)
-    base: np.ndarray = field(repr=False, default=None)
+    blocks: np.ndarray = field(repr=False)
+    base: np.ndarray = field(repr=False)
 
     @property
     def random_median_sd(self) -> np.ndarray:
@@ -193,8 +193,7 @@ def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float]
     if not (isinstance(n, int | np.integer) and 1 <= n <= n_cand):
         raise ValueError(f"`n` must be an integer in [1, {n_cand}] (the candidates), "
                          f"but got {n!r}")
-    noise = noise_variances(operator.predict(theta_array(dict(zip(params, T[0], strict=True)),
-                                                         params)), snr_db)
+    noise = noise_variances(operator.predict(T[0]), snr_db)
     blocks, base = zip(*(point_information(operator, t, noise, modality, per_time)
                          for t in T), strict=True)
     B, F0 = np.array(blocks), np.array(base)

@@ -25,6 +25,7 @@ from ..mesh import generate_mesh, region_mesh, solid_volumes
 from ..posterior.results import Posterior
 from ..posterior.tree import row_coordinates
 from ..scene import Scene
+from ..scene.parameters import centre
 from .vtp import write_vtp
 
 __all__ = ["STIFFNESS_ARRAYS", "stiffness_draws", "stiffness_summary", "write_residuals_vtp",
@@ -53,8 +54,7 @@ def stiffness_draws(scene: Scene, post: Posterior, x: np.ndarray, draws: int = 1
         value[p] = rows[:, i]
     u = scene.unit
     if {"z0", "phi0", "r0"} & set(post.parameters):
-        c = np.column_stack([value["r0"] * np.cos(value["phi0"]),
-                             value["r0"] * np.sin(value["phi0"]), value["z0"]]) * u
+        c = centre(value["r0"], value["phi0"], value["z0"]) * u
     else:  # the scene's own centre, exactly
         c = np.broadcast_to(np.asarray(scene.shear_modulus.center), (len(rows), 3))
     r2 = np.sum((x[None, :, :] - c[:, :, None]) ** 2, axis=1)  # (D, N)

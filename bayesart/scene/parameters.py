@@ -33,7 +33,7 @@ from collections.abc import Mapping
 import numpy as np
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "PARAMETER_UNITS", "PERIODIC",
-           "check_parameter", "in_domain", "scene_parameters"]
+           "centre", "check_parameter", "in_domain", "scene_parameters"]
 
 PARAMETERS = ("G_s", "alpha", "z0", "phi0", "r0", "G_0")
 """Every parameter of the stiffness field, in this order wherever all of them are listed."""
@@ -81,6 +81,12 @@ def check_parameter(name: str, value: float, where: str = "") -> None:
     if not bool(in_domain(name, float(value))):
         raise ValueError(f"`theta[{name!r}]` must be finite and in {_ALLOWED[name]}, "
                          f"but {where}got {value}")
+
+
+def centre(r0, phi0, z0) -> np.ndarray:
+    """The spot's centre (x, y, z) from its cylindrical coordinates; shape (..., 3)."""
+    r0, phi0, z0 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (r0, phi0, z0)))
+    return np.stack([r0 * np.cos(phi0), r0 * np.sin(phi0), z0], axis=-1)
 
 
 def scene_parameters(values: Mapping[str, Mapping]) -> dict[str, float]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .parameters import check_parameter, scene_parameters
+from .parameters import centre, check_parameter, scene_parameters
 from .schema import LENGTH_UNITS, SCHEMA, did_you_mean, scene_keys, validate
 
 __all__ = ["Scene", "ShearModulusField", "load_scene", "parse_override"]
@@ -137,8 +137,7 @@ class Scene:
                     raise ValueError(f"`theta[{k!r}]` must lie in [0, {hi:g}] (inside the "
                                      f"geometry, {self.values['scene']['length_unit']}), "
                                      f"but got {p[k]!r}")
-            center = (p["r0"] * math.cos(p["phi0"]) * u, p["r0"] * math.sin(p["phi0"]) * u,
-                      p["z0"] * u)
+            center = tuple(float(c) * u for c in centre(p["r0"], p["phi0"], p["z0"]))
         else:  # the scene's own centre, exactly
             center = tuple(c * u for c in g["center"])
         return ShearModulusField(G_0=p["G_0"], G_s=p["G_s"], alpha=p["alpha"] / u**2,
