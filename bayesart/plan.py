@@ -144,6 +144,9 @@ PLAN_SCHEMA["design"] = {  # kind = "design" only: where to measure the displace
                          doc="0: a local design at the scene's parameters; else a Bayesian one "
                              "averaged over this many prior draws"),
     "seed": Field("int", 0, low=0, doc="of the random placements and the prior draws"),
+    "forecast_datasets": Field("int", 50, low=0, high=10**5,
+                               doc="simulated datasets whose grid posteriors forecast the "
+                                   "posterior sd at the chosen points (0: none)"),
     "monte_carlo": Field("int", 0, low=0, high=10**5,
                          doc="datasets drawn at the chosen and at random points to check the "
                              "design (posterior sd and MLE error against its prediction)"),

@@ -180,9 +180,15 @@ def test_run_a_design_plan(rom, models_dir, tmp_path, capsys):  # `rom`: the coa
     root = models_dir.parent
     rc = main(["run", str(models_dir / "coronary.toml"), str(root / "inference" / "design.toml"),
                "--out", str(tmp_path), *sets, "--set", "design.candidates=300",
-               "--set", "design.n=20", "--set", "reduced.tol=1e-4"])
+               "--set", "design.n=20", "--set", "reduced.tol=1e-4",
+               "--set", "design.forecast_datasets=2"])
     assert rc == 0
     s = json.loads((tmp_path / "summary.json").read_text())
+    f = s["forecast"]
+    assert f["datasets"] == 2
+    for p in ("G_s", "alpha"):  # the bound at the chosen points is the design's own sd
+        assert f[p]["cramer_rao_sd"] == pytest.approx(s["sd"][p], rel=1e-8)
+        assert f[p]["forecast_sd"] > 0
     assert set(s["files"]) == {"design.csv", "design.vtp", "design.png", "sd_vs_n.png"}
     assert s["value"] <= s["upper_bound"]
     for p in ("G_s", "alpha"):  # the chosen points beat the median random placement

@@ -151,6 +151,49 @@ def test_a_design_does_not_depend_on_the_parameters_units(criterion, rng):
         assert c.value == pytest.approx(d.value, rel=1e-9)
 
 
+def _linear_problem(rng):
+    from bayesart import Priors
+    from bayesart.verification.linear import LinearOperator
+
+    op = LinearOperator(rng.standard_normal((15, 3, 2, 2)), rng.standard_normal((4, 3, 2, 2)))
+    theta = np.array([3.0, 1.5])
+    priors = Priors({"G_s": {"kind": "uniform", "low": -40.0, "high": 50.0},
+                     "alpha": {"kind": "uniform", "low": -40.0, "high": 40.0}})
+    return op, theta, priors
+
+
+def test_a_linear_model_forecasts_the_cramer_rao_sd_for_every_dataset(rng):
+    # y = G theta + noise with a flat prior far wider than the likelihood: every
+    # posterior is Gaussian with covariance F^-1, whatever the data; the midpoint rule
+    # on the zoomed grid (about 6.4 sd each side) integrates a Gaussian's moments to
+    # exponential accuracy (seen: 4e-12)
+    from bayesart.design import forecast_posterior_sd
+
+    op, theta, priors = _linear_problem(rng)
+    noise = {"displacement": 0.3, "velocity": 0.5}
+    f = forecast_posterior_sd(op, theta, noise, priors, datasets=4, seed=3)
+    G = np.concatenate([op.Gu.reshape(-1, 2) / np.sqrt(0.3), op.Gv.reshape(-1, 2) / np.sqrt(0.5)])
+    exact = np.sqrt(np.diag(np.linalg.inv(G.T @ G))) / theta
+    np.testing.assert_allclose(f.cramer_rao_sd, exact, rtol=1e-10)
+    assert f.sd.shape == (4, 2)
+    np.testing.assert_allclose(f.sd, np.broadcast_to(exact, (4, 2)), rtol=1e-9)
+    again = forecast_posterior_sd(op, theta, noise, priors, datasets=4, seed=3)
+    np.testing.assert_array_equal(again.sd, f.sd)  # its own noise stream, seeded
+    d = f.as_dict()
+    assert d["datasets"] == 4 and d["G_s"]["forecast_sd"] == pytest.approx(f.mean[0])
+
+
+def test_a_forecast_refuses_what_its_grid_cannot_hold(rng):
+    from bayesart.design import forecast_posterior_sd
+
+    op, theta, priors = _linear_problem(rng)
+    noise = {"displacement": 0.3, "velocity": 0.5}
+    with pytest.raises(ValueError, match=r"`theta` must hold 2 finite values \('G_s', 'alpha'\)"):
+        forecast_posterior_sd(op, [3.0], noise, priors)
+    with pytest.raises(ValueError, match="`datasets` must be an integer >= 1, but got 0"):
+        forecast_posterior_sd(op, theta, noise, priors, datasets=0)
+
+
 @pytest.mark.slow
 def test_a_design_checked_by_monte_carlo(rom, tmp_path):
     # the operator built at the chosen points predicts the design's own bound (two paths:
@@ -169,6 +212,7 @@ def test_a_design_checked_by_monte_carlo(rom, tmp_path):
     c = check_design(scene, d, rom, priors, 3, tmp_path, tol=1e-4,
                      sampler={"tau_multiple": 20.0})
     np.testing.assert_allclose(c.predicted_sd["design"], d.sd, rtol=1e-8)
+    np.testing.assert_allclose(c.forecast["design"].cramer_rao_sd, d.sd, rtol=1e-8)
     assert np.all(c.predicted_sd["random"] > d.sd)  # 12 random points know less
     s = c.summary()
     for place in ("design", "random"):
@@ -176,6 +220,8 @@ def test_a_design_checked_by_monte_carlo(rom, tmp_path):
         assert np.all((c.mle[place][:, 0] >= 3e6) & (c.mle[place][:, 0] <= 1.5e7))
         assert s[place]["G_s"]["ratio"] == pytest.approx(
             c.posterior_sd[place][:, 0].mean() / c.predicted_sd[place][0])
+        assert s[place]["alpha"]["forecast_ratio"] == pytest.approx(
+            c.posterior_sd[place][:, 1].mean() / c.forecast[place].mean[1])
     per_time = design_points(rom, 12, snr, per_time=True, n_random=0)
     with pytest.raises(ValueError, match="needs a design of points measured at every time"):
         check_design(scene, per_time, rom, priors, 3, tmp_path)

@@ -3,9 +3,11 @@
 Datasets are drawn from the reduced operator at a design's points (and at one
 random placement of as many points), at the truth the design was made for, with
 the noise the design assumed; each gets the maximum-likelihood estimate (the
-weighted least squares of known noise) and the posterior. What the design
-predicted, the Cramér-Rao sd at the truth, is set beside the posterior sd (its
-mean over the datasets) and the MLE's root mean squared error.
+weighted least squares of known noise) and the posterior (emcee). What the design
+predicted is set beside the posterior sd (its mean over the datasets) and the
+MLE's root mean squared error: the Cramér-Rao sd at the truth, and the forecast of
+:mod:`bayesart.design.forecast` (grid posteriors of as many datasets of their own
+noise).
 """
 
 from __future__ import annotations
@@ -17,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..estimation.crlb import fisher_information
 from ..estimation.estimators import estimate
 from ..measure.dataset import Dataset, add_noise
 from ..posterior.priors import Priors
 from ..posterior.sampler import sample_posterior
 from ..reduced import ReducedOperator
 from ..scene import Scene
-from .points import PointDesign, relative_sd
+from .forecast import forecast_posterior_sd
+from .points import PointDesign
 
 __all__ = ["DesignCheck", "check_design"]
 
@@ -37,6 +39,8 @@ class DesignCheck:
     ----------
     predicted_sd : dict
         Placement -> relative Cramér-Rao sd at the truth, per parameter.
+    forecast : dict
+        Placement -> its :class:`~bayesart.design.forecast.PosteriorForecast`.
     posterior_sd : dict
         Placement -> (datasets, k) relative posterior sd of each dataset.
     mle : dict
@@ -47,6 +51,7 @@ class DesignCheck:
     """
 
     predicted_sd: dict
+    forecast: dict
     posterior_sd: dict
     mle: dict
     truth: np.ndarray
@@ -54,14 +59,27 @@ class DesignCheck:
     seconds: float
 
     def summary(self) -> dict:
-        """Per placement: predicted sd, mean posterior sd, their ratio, and the MLE's RMSE."""
+        """Per placement: the predictions, the mean posterior sd, their ratios, the MLE's RMSE.
+
+        ``ratio`` is the mean posterior sd over the Cramér-Rao sd at the truth,
+        ``forecast_ratio`` over the forecast; ``posterior_sd_se`` is the Monte-Carlo
+        standard error of the mean posterior sd.
+        """
         out = {}
         for k, pred in self.predicted_sd.items():
-            post = self.posterior_sd[k].mean(axis=0)
+            sd = self.posterior_sd[k]
+            post = sd.mean(axis=0)
+            se = sd.std(axis=0, ddof=1) / np.sqrt(len(sd)) if len(sd) > 1 else np.full_like(
+                post, np.nan)
+            fc = self.forecast[k]
             rmse = np.sqrt(np.mean((self.mle[k] - self.truth) ** 2, axis=0)) / np.abs(self.truth)
-            out[k] = {p: {"predicted_sd": float(pred[i]), "posterior_sd_mean": float(post[i]),
-                          "posterior_sd_median": float(np.median(self.posterior_sd[k][:, i])),
-                          "ratio": float(post[i] / pred[i]), "mle_rmse": float(rmse[i])}
+            out[k] = {p: {"predicted_sd": float(pred[i]), "forecast_sd": float(fc.mean[i]),
+                          "forecast_se": float(fc.standard_error[i]),
+                          "posterior_sd_mean": float(post[i]), "posterior_sd_se": float(se[i]),
+                          "posterior_sd_median": float(np.median(sd[:, i])),
+                          "ratio": float(post[i] / pred[i]),
+                          "forecast_ratio": float(post[i] / fc.mean[i]),
+                          "mle_rmse": float(rmse[i])}
                       for i, p in enumerate(self.parameters)}
         return out
 
@@ -115,12 +133,12 @@ def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Pri
     rng = np.random.default_rng(seed)
     placements = {"design": d.points,
                   "random": cand[np.sort(rng.choice(len(cand), len(d.points), replace=False))]}
-    pred, post_sd, mles = {}, {}, {}
+    pred, fcast, post_sd, mles = {}, {}, {}, {}
     for name, pts in placements.items():
         op = _operator_at(scene, d, pts, folder, name, rom, tol)
         clean = op.predict(theta)
-        info = fisher_information(op, theta, d.noise)
-        pred[name] = relative_sd(info["displacement"] + info["velocity"], theta)
+        fcast[name] = forecast_posterior_sd(op, theta, d.noise, priors, datasets, seed=seed)
+        pred[name] = fcast[name].cramer_rao_sd
         sds, est = [], []
         for i in range(datasets):
             y = add_noise(clean, d.noise, np.random.default_rng([seed, i]))
@@ -131,6 +149,8 @@ def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Pri
         post_sd[name] = np.array(sds) / np.abs(theta)
         mles[name] = np.array(est)
         say(f"  {name} placement: " + ", ".join(
-            f"{p} sd predicted {pred[name][j]:.3g}, posterior {post_sd[name][:, j].mean():.3g}"
+            f"{p} sd: Cramér-Rao {pred[name][j]:.3g}, forecast {fcast[name].mean[j]:.3g}, "
+            f"posterior {post_sd[name][:, j].mean():.3g}"
             for j, p in enumerate(d.parameters)) + f" ({datasets} datasets)")
-    return DesignCheck(pred, post_sd, mles, theta, d.parameters, time.perf_counter() - start)
+    return DesignCheck(pred, fcast, post_sd, mles, theta, d.parameters,
+                       time.perf_counter() - start)

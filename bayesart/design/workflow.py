@@ -15,8 +15,11 @@ candidates are (point, time) pairs), and writes
 - ``design.png``: the candidates, the chosen and a random set on the unrolled wall;
 - ``sd_vs_n.png``: each parameter's relative Cramér-Rao sd against the number of
   points, optimal (the greedy's order) and random (median of random orders);
-- ``summary.json`` and ``report.md``: the figures, and what it takes to reach
-  ``design.target_sd`` (the smallest n, or the SNR that would).
+- ``summary.json`` and ``report.md``: the figures, what it takes to reach
+  ``design.target_sd`` (the smallest n, or the SNR that would), and the posterior
+  sd the design can expect: besides the Cramér-Rao sd at the truth, the mean
+  posterior sd of ``design.forecast_datasets`` simulated datasets
+  (:mod:`bayesart.design.forecast`), which the bound underestimates at low SNR.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from ..measure.files import write_csv
 from ..plan import Plan
 from ..reduced import ReducedOperator
 from ..scene import Scene
+from .forecast import forecast_posterior_sd
 from .optimal import optimal_design
 from .points import PointDesign, design_points, sd_along, smallest_n, snr_needed
 
@@ -130,6 +134,7 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     for i, p in enumerate(d.parameters):
         say(f"  relative Cramér-Rao sd of {p}: chosen {d.sd[i]:.3g}, random "
             f"{d.random_median_sd[i]:.3g} (median of {len(d.random_sd)})")
+    forecast = _forecast(rom, d, plan, dz, say)
     curves, takes = _what_it_takes(d, dz, snr[mod], rng)
     say(f"  sd({dz['target']}) <= {dz['target_sd']:g} (greedy for it, random orders): " + "; ".join(
         f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
@@ -145,7 +150,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
             tol=v["reduced"]["tol"], say=say,
             sampler={"n_walkers": sv["walkers"], "max_steps": sv["max_steps"],
                      "check_every": sv["check_every"], "tau_multiple": sv["tau_multiple"],
-                     "burn_in_tau": sv["burn_in_tau"], "moves": sv["moves"]}).summary()
+                     "burn_in_tau": sv["burn_in_tau"], "moves": sv["moves"],
+                     "likelihood": sv["likelihood"], "coordinates": sv["coordinates"]}).summary()
     files = _write(out, scene, rom, d, curves, dz["n"])
     summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
                "criterion": dz["criterion"], "modality": mod, "per_time": dz["per_time"],
@@ -156,7 +162,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
                "sd": dict(zip(d.parameters, d.sd.tolist(), strict=True)),
                "random_sd_median": dict(zip(d.parameters, d.random_median_sd.tolist(),
                                             strict=True)),
-               "random_sets": len(d.random_sd), "target": dz["target"],
+               "random_sets": len(d.random_sd), "forecast": forecast,
+               "target": dz["target"],
                "target_sd": dz["target_sd"], "what_it_takes": takes, "check": check,
                "design_check_datasets": dz["monte_carlo"],
                "timing": {"reduced_operator_s": rom_s, "selection_s": d.seconds,
@@ -166,6 +173,24 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     atomic_write_bytes(out / "report.md", _report(summary).encode())
     say(f"report: {out / 'report.md'}")
     return summary
+
+
+def _forecast(rom, d: PointDesign, plan: Plan, dz: dict, say) -> dict | None:
+    """The design's forecast posterior sd (None when it has no grid, or none was asked for)."""
+    if not dz["forecast_datasets"]:
+        return None
+    if dz["per_time"] or len(d.parameters) > 2:
+        say("  no posterior forecast: it needs points measured at every time and at most two "
+            "free parameters")
+        return None
+    op = rom.observing(**{d.modality: d.design.chosen})
+    f = forecast_posterior_sd(op, d.theta[0], d.noise, plan.priors, dz["forecast_datasets"],
+                              seed=dz["seed"])
+    say(f"  posterior sd forecast ({len(f.sd)} simulated datasets, grid posteriors) "
+        f"[{f.seconds:.1f} s]: " + ", ".join(
+            f"{p} {f.mean[i]:.3g} ± {f.standard_error[i]:.2g} (Cramér-Rao {f.cramer_rao_sd[i]:.3g})"
+            for i, p in enumerate(d.parameters)))
+    return f.as_dict()
 
 
 def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, dict]:
@@ -221,6 +246,13 @@ def _report(s: dict) -> str:
              "", "| parameter | relative sd, chosen | random (median) |", "|---|---|---|"]
     for p in s["parameters"]:
         lines.append(f"| {p} | {s['sd'][p]:.3g} | {s['random_sd_median'][p]:.3g} |")
+    if s["forecast"]:
+        f = s["forecast"]
+        lines += ["", f"The posterior sd to expect at the chosen points, over {f['datasets']} "
+                  "simulated datasets (grid posteriors): " + "; ".join(
+                      f"{p} {f[p]['forecast_sd']:.3g} ± {f[p]['standard_error']:.2g}, against "
+                      f"the Cramér-Rao {f[p]['cramer_rao_sd']:.3g}" for p in s["parameters"])
+                  + "."]
     lines += ["", f"To reach sd({s['target']}) <= {s['target_sd']:g}:", ""]
     for k, w in s["what_it_takes"].items():
         how = (f"the greedy for {s['target']}'s variance" if k == "optimal"
@@ -231,12 +263,14 @@ def _report(s: dict) -> str:
     if s["check"]:
         lines += ["", f"Monte-Carlo check ({s['design_check_datasets']} datasets from the reduced "
                   "operator at the truth, the design's noise):", "",
-                  "| placement | parameter | predicted sd | mean posterior sd | ratio | MLE RMSE |",
-                  "|---|---|---|---|---|---|"]
+                  "| placement | parameter | Cramér-Rao sd | forecast sd | mean posterior sd "
+                  "| over Cramér-Rao | over forecast | MLE RMSE |",
+                  "|---|---|---|---|---|---|---|---|"]
         for k, rows in s["check"].items():
             for p, r in rows.items():
-                lines.append(f"| {k} | {p} | {r['predicted_sd']:.3g} | "
-                             f"{r['posterior_sd_mean']:.3g} | {r['ratio']:.3g} | "
-                             f"{r['mle_rmse']:.3g} |")
+                lines.append(f"| {k} | {p} | {r['predicted_sd']:.3g} | {r['forecast_sd']:.3g} "
+                             f"± {r['forecast_se']:.2g} | {r['posterior_sd_mean']:.3g} ± "
+                             f"{r['posterior_sd_se']:.2g} | {r['ratio']:.3g} | "
+                             f"{r['forecast_ratio']:.3g} | {r['mle_rmse']:.3g} |")
     lines += ["", "![chosen points](design.png)", "", "![sd against n](sd_vs_n.png)", ""]
     return "\n".join(lines)
