@@ -6,6 +6,8 @@ For a posterior plan the run writes, in ``out``:
   evaluations), 95 % credible intervals (HDI and equal-tailed), posterior mean,
   sd and MAP, the Cramér-Rao variances, sampler diagnostics (r_hat, ess_bulk,
   ess_tail), the Laplace approximation and its difference to the samples,
+  the posterior predictive check per modality and time
+  (:mod:`bayesart.posterior.checks`: whether the model fits the data to the noise),
   what the sampler did, the reduced operator used and the timing;
 - ``data.npz`` (the dataset), ``chain.h5`` (the sampler checkpoint),
   ``posterior.nc`` (the ArviZ DataTree of :mod:`bayesart.posterior.tree`: posterior,
@@ -40,6 +42,7 @@ from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
 from .measure.files import load_for_plan
 from .plan import Plan
 from .posterior import laplace, sample_posterior
+from .posterior.checks import predictive_check
 from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
 from .reports.posterior_plots import run_figures
@@ -216,6 +219,9 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     with atomic_path(out / "posterior.nc", suffix=".nc") as tmp:
         tree.to_netcdf(tmp, engine="h5netcdf")
     timing["posterior_file_s"] = time.perf_counter() - t
+    fit = predictive_check(tree).as_dict() if o["draws"] else None
+    if fit:
+        say(f"predictive check: {fit['message']}")
     # --- where the wall is stiff, and how well the model fits -------------------------------
     t = time.perf_counter()
     write_stiffness_vtu(out / "stiffness.vtu", given_scene, post,
@@ -252,6 +258,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         "truth_inside_95": inside,
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
         "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
+        "predictive_check": fit,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
                              "training_bound": rep.get("training_bound"),
                              "offline_build_s": rep.get("offline_build_s"),

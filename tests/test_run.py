@@ -115,6 +115,11 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     for f in s["files"]:
         assert (tmp_path / f).stat().st_size > 0, f
     assert "![pair](pair.png)" in (tmp_path / "report.md").read_text()
+    # data from the operator itself fit it to the noise, at every time and in both modalities
+    fit = s["predictive_check"]
+    assert fit["fits"] and {g["verdict"] for g in fit["groups"]} == {"fits"}, fit["message"]
+    assert f"predictive check: {fit['message']}" in out
+    assert f"Predictive check: {fit['message']}." in (tmp_path / "report.md").read_text()
     _check_the_arviz_file_and_reload(tmp_path, s)
     _check_the_fields_and_figures(tmp_path, s)
     # resume: the checkpoint of the finished run is complete, so the run ends at once

@@ -2,6 +2,7 @@
 
 from ..likelihood.noise import NOISE_MODES
 from .calibration import Calibration, simulation_based_calibration
+from .checks import FitCheck, GroupFit, predictive_check
 from .density import LogPosterior, SamplingCoordinates
 from .grid import GridPosterior, grid_posterior
 from .laplace import Laplace, laplace
@@ -9,7 +10,7 @@ from .priors import KINDS, LogNormal, LogUniform, Normal, Prior, Priors, Truncat
 from .results import Posterior
 from .sampler import sample_posterior
 
-__all__ = ["KINDS", "NOISE_MODES", "Calibration", "GridPosterior", "Laplace", "LogNormal",
-           "LogPosterior", "LogUniform", "Normal", "Posterior", "Prior", "Priors",
-           "SamplingCoordinates", "TruncatedNormal", "Uniform", "grid_posterior", "laplace",
-           "sample_posterior", "simulation_based_calibration"]
+__all__ = ["KINDS", "NOISE_MODES", "Calibration", "FitCheck", "GridPosterior", "GroupFit",
+           "Laplace", "LogNormal", "LogPosterior", "LogUniform", "Normal", "Posterior", "Prior",
+           "Priors", "SamplingCoordinates", "TruncatedNormal", "Uniform", "grid_posterior",
+           "laplace", "predictive_check", "sample_posterior", "simulation_based_calibration"]

@@ -57,6 +57,16 @@ def run_report(s: dict) -> str:
         lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
             f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
             f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + "."]
+    fit = s.get("predictive_check")
+    if fit:
+        lines += ["", f"Predictive check: {fit['message']}.", "",
+                  *markdown_table(["modality", "time [s]", "values", "mean square", "band "
+                                   f"({fit['level']:.3g})", "p", "verdict"],
+                                  [[g["modality"], "all" if g["time"] is None else
+                                    f"{g['time']:.4g}", str(g["n"]), f"{g['mean_square']:.4g}",
+                                    f"[{g['band'][0]:.4g}, {g['band'][1]:.4g}]",
+                                    f"{g['p_value']:.2g}", g["verdict"]]
+                                   for g in fit["groups"]])]
     lines += ["", f"Identifiability: {s['crlb']['message']}.",
               f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
               f"Sampler: {s['sampler']['message']}; acceptance "
