@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..likelihood.gaussian import check_matches
+from ..likelihood.model_error import RowError
 from ..measure.dataset import MODALITIES
 from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasJacobian
@@ -86,13 +87,19 @@ class CramerRao:
 
 
 def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None,
-               observation: Observation | None = None):
+               observation: Observation | None = None, error: RowError | None = None):
     Ju, Jv = _entry_jacobians(operator, theta, step)
     if observation is None:
+        if error is not None:
+            raise ValueError("an approximation-error model acts on a dataset's rows: pass its "
+                             "`observation` too")
         return Ju, Jv
     check_matches(operator, observation)
-    return (observation.displacement.whitened()[0] @ Ju,
-            observation.velocity.whitened()[0] @ Jv)
+    Ju, Jv = (observation.displacement.whitened()[0] @ Ju,
+              observation.velocity.whitened()[0] @ Jv)
+    if error is not None:  # the error-inclusive model's information: W S J
+        Ju, Jv = error.whiten("displacement", Ju), error.whiten("velocity", Jv)
+    return Ju, Jv
 
 
 def _entry_jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None):
@@ -114,18 +121,19 @@ def _entry_jacobians(operator: ForwardOperator, theta: np.ndarray, step: float |
 
 
 def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, float],
-                       step: float | None = None, observation: Observation | None = None
-                       ) -> dict[str, np.ndarray]:
+                       step: float | None = None, observation: Observation | None = None,
+                       error: RowError | None = None) -> dict[str, np.ndarray]:
     """Fisher information of each modality at ``theta`` (``"displacement"``, ``"velocity"``).
 
     Uses ``operator.jacobian`` when it has one and ``step`` is None, else
     central differences of ``predict`` with relative step ``step`` (1e-4).
     A modality without entries, or with infinite variance, carries none. With an
     ``observation`` the information is that of its rows, each with its weight
-    (``noise`` then holds the reference variances, as a dataset's ``noise`` does).
+    (``noise`` then holds the reference variances, as a dataset's ``noise`` does);
+    with an ``error`` model on its rows, that of the error-inclusive model.
     """
     theta = np.atleast_1d(np.asarray(theta, dtype=float))
-    Ju, Jv = _jacobians(operator, theta, step, observation)
+    Ju, Jv = _jacobians(operator, theta, step, observation, error)
     out = {}
     for k, J in zip(MODALITIES, (Ju, Jv), strict=True):
         s2 = float(noise[k])
@@ -177,7 +185,8 @@ def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
 
 
 def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float],
-               step: float | None = None, observation: Observation | None = None) -> CramerRao:
+               step: float | None = None, observation: Observation | None = None,
+               error: RowError | None = None) -> CramerRao:
     """Cramér-Rao bound of the free parameters of ``operator`` at ``theta``.
 
     Parameters
@@ -192,6 +201,10 @@ def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float],
     observation : Observation, optional
         What is measured (a dataset's ``observed``): its rows and weights; every entry
         of the operator's points and times by default.
+    error : RowError, optional
+        An approximation-error model on the observation's rows
+        (``dataset.model_error.on(observation, noise)``): the bound of the error-inclusive
+        model.
 
     Returns
     -------
@@ -199,7 +212,7 @@ def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float],
     """
     theta = _as_array(operator, theta)
     return _bounds(theta, operator.parameters,
-                   fisher_information(operator, theta, noise, step, observation))
+                   fisher_information(operator, theta, noise, step, observation, error))
 
 
 def van_trees(operator: ForwardOperator, noise: Mapping[str, float], priors,

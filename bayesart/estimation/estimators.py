@@ -182,7 +182,11 @@ def estimate(operator: ForwardOperator, data: Dataset | Measurements, method: st
     w = _weights(dataset, weights)
     b = _box_of(operator, box)
     k = len(operator.parameters)
-    prob = GaussianMisfit(operator, dataset.observed)
+    if dataset.model_error is not None and method == "mle":
+        raise ValueError("method 'mle' estimates the noise, but the dataset's approximation-error "
+                         "model is whitened with its known noise: use 'ls-trust-region' or "
+                         "'ls-nelder-mead' (the error-inclusive MLE of known noise)")
+    prob = GaussianMisfit.of(operator, dataset)
     start = time.perf_counter()
     if x0 is None:
         x0 = grid_start(operator, dataset.observed, w, box=dict(zip(

@@ -114,7 +114,7 @@ def misfit_ratio(operator: ForwardOperator, dataset, theta, warn: bool = True, s
     """
     import warnings
 
-    misfit = GaussianMisfit(operator, dataset.observed)
+    misfit = GaussianMisfit.of(operator, dataset)
     ss = dict(zip(MODALITIES, misfit.sum(theta), strict=True))
     out = {}
     for k, s in ss.items():

@@ -12,6 +12,11 @@ w_u S_u + w_v S_v, and the Gaussian log-likelihood with the reference variances
 An operator that projects the misfit into its own coordinates (the reduced
 operator, :class:`~bayesart.operators.protocol.Projecting`) supplies the sums in
 O(r^2) each; any other operator is evaluated entry by entry.
+
+With an approximation-error model (:mod:`bayesart.likelihood.model_error`, a
+dataset's ``model_error``) every residual is y - e_bar - S a whitened by its low-rank
+W, and W's log determinant joins the weights': the sums and the log-likelihood
+above are then those of the error-inclusive covariance.
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..measure.dataset import MODALITIES
+from ..measure.dataset import MODALITIES, Dataset
 from ..measure.measurements import Measurements
 from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasJacobian, Projecting, Projection, Theta, theta_array
+from .model_error import RowError
 
 __all__ = ["MODALITIES", "GaussianMisfit", "check_matches"]
 
@@ -78,16 +84,31 @@ class GaussianMisfit:
         Sums of squares (or predictions) computed so far, one per theta.
     """
 
-    def __init__(self, operator: ForwardOperator, data: Observation | Measurements):
+    def __init__(self, operator: ForwardOperator, data: Observation | Measurements,
+                 error: RowError | None = None):
         obs = data if isinstance(data, Observation) else Observation.entries(data)
         check_matches(operator, obs)
-        self.operator, self.observation = operator, obs
+        self.operator, self.observation, self.error = operator, obs, error
         (self.Su, self.yu), (self.Sv, self.yv) = (obs.rows(m).whitened() for m in MODALITIES)
         self.n = obs.n_entries
         self.log_weights = {m: float(np.sum(np.log(obs.rows(m).weights))) for m in MODALITIES}
-        self.projection: Projection | None = (operator.project(obs)
-                                              if isinstance(operator, Projecting) else None)
+        if error is not None:  # y - e_bar, whitened by W; W's log det joins the weights'
+            self.yu = error.whiten("displacement", self.yu - error.shift("displacement"))
+            self.yv = error.whiten("velocity", self.yv - error.shift("velocity"))
+            for m in MODALITIES:
+                self.log_weights[m] -= error.log_det(m)
+        self.projection: Projection | None = None
+        if isinstance(operator, Projecting):  # an error model's rows only where there is one
+            self.projection = (operator.project(obs) if error is None
+                               else operator.project(obs, error=error))
         self.evaluations = 0
+
+    @classmethod
+    def of(cls, operator: ForwardOperator, data: Dataset) -> GaussianMisfit:
+        """The misfit of a dataset: its observation, with its approximation-error model."""
+        error = (None if data.model_error is None
+                 else data.model_error.on(data.observed, data.noise))
+        return cls(operator, data.observed, error)
 
     @property
     def k(self) -> int:
@@ -98,8 +119,11 @@ class GaussianMisfit:
         """Y - a(theta) of the displacement and of the velocity, flat."""
         self.evaluations += 1
         pred = self.operator.predict(theta_array(theta, self.operator.parameters))
-        return (self.yu - self.Su @ np.asarray(pred.displacement).ravel(),
-                self.yv - self.Sv @ np.asarray(pred.velocity).ravel())
+        au = self.Su @ np.asarray(pred.displacement).ravel()
+        av = self.Sv @ np.asarray(pred.velocity).ravel()
+        if self.error is not None:
+            au, av = self.error.whiten("displacement", au), self.error.whiten("velocity", av)
+        return self.yu - au, self.yv - av
 
     def residual(self, theta: Theta) -> np.ndarray:
         """All residuals in one vector, displacements first (for least squares)."""
@@ -168,4 +192,7 @@ class GaussianMisfit:
             return None
         Ju, Jv = self.operator.jacobian(theta_array(theta, self.operator.parameters))
         k = Ju.shape[-1]
-        return np.vstack([self.Su @ Ju.reshape(-1, k), self.Sv @ Jv.reshape(-1, k)])
+        Ju, Jv = self.Su @ Ju.reshape(-1, k), self.Sv @ Jv.reshape(-1, k)
+        if self.error is not None:
+            Ju, Jv = self.error.whiten("displacement", Ju), self.error.whiten("velocity", Jv)
+        return np.vstack([Ju, Jv])

@@ -19,12 +19,16 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..cache import save_npz
 from .measurements import Measurements
 from .observation import Observation
+
+if TYPE_CHECKING:
+    from ..likelihood.model_error import ModelError
 
 __all__ = ["MODALITIES", "Dataset", "add_noise", "measurements_from_arrays", "noise_variances"]
 
@@ -60,6 +64,9 @@ class Dataset:
         For a file: ``{modality: {"entries": rows, "used": finite values}}``.
     file : str or None
         The file the data were read from.
+    model_error : ModelError or None
+        The approximation-error model the likelihood adds to the noise
+        (:mod:`bayesart.likelihood.model_error`; not written by :meth:`save`).
     """
 
     measurements: Measurements
@@ -72,6 +79,7 @@ class Dataset:
     observation: Observation | None = None
     counts: dict[str, dict[str, int]] | None = None
     file: str | None = None
+    model_error: ModelError | None = None
 
     @property
     def observed(self) -> Observation:

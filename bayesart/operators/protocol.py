@@ -106,8 +106,8 @@ class Projection(Protocol):
 class Projecting(Protocol):
     """An operator that projects a dataset's misfit into its own coordinates."""
 
-    def project(self, data: Observation | Measurements) -> Projection:
-        """The :class:`Projection` of ``data``'s misfit."""
+    def project(self, data: Observation | Measurements, error=None) -> Projection:
+        """The :class:`Projection` of ``data``'s misfit (with an approximation error's rows)."""
 
 
 def parse_theta(theta: Theta, parameters: Sequence[str], fixed: Mapping[str, float]

@@ -69,7 +69,10 @@ class LogPosterior:
         if noise not in NOISE_MODES:
             raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {noise!r}")
         check_likelihood(likelihood, operator)
-        self.misfit = GaussianMisfit(operator, data.observed)
+        if data.model_error is not None and noise != "known":
+            raise ValueError(f"the dataset's approximation-error model is whitened with its known "
+                             f"noise: `noise` must be 'known', but got {noise!r}")
+        self.misfit = GaussianMisfit.of(operator, data)
         self.op, self.data, self.noise = operator, data, noise
         self.priors = priors.ordered(operator.parameters)
         self.k = len(operator.parameters)
@@ -93,7 +96,7 @@ class LogPosterior:
         """
         check_likelihood("interpolated", self.op)
         try:
-            it = interpolate_misfit(self.op, self.data.observed)
+            it = interpolate_misfit(self.op, self.data.observed, error=self.misfit.error)
         except ValueError as exc:
             self._fall_back(str(exc))
             return

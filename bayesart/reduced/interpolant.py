@@ -26,6 +26,7 @@ import numpy as np
 from scipy.fft import dct
 
 from ..likelihood import GaussianMisfit
+from ..likelihood.model_error import RowError
 from ..measure.measurements import Measurements
 from ..operators.protocol import ForwardOperator, HasBox
 
@@ -235,8 +236,8 @@ def _chop(c: np.ndarray, scale: np.ndarray, tol: float) -> np.ndarray:
 
 def interpolate_misfit(operator: ForwardOperator, data: Measurements, tol: float = 1e-10,
                        max_terms: int = 257,
-                       n_check: int = 256, seed: int = 0, backend: str = "numba"
-                       ) -> MisfitInterpolant:
+                       n_check: int = 256, seed: int = 0, backend: str = "numba",
+                       error: RowError | None = None) -> MisfitInterpolant:
     """Build the Chebyshev interpolant of ``data``'s sums of squares over ``operator.box``.
 
     Parameters
@@ -279,7 +280,7 @@ def interpolate_misfit(operator: ForwardOperator, data: Measurements, tol: float
     if not isinstance(operator, HasBox):
         raise ValueError("the misfit is interpolated over the operator's box, but a "
                          f"{type(operator).__name__} has none")
-    misfit = GaussianMisfit(operator, data)
+    misfit = GaussianMisfit(operator, data, error)
     start = time.perf_counter()
     names = tuple(operator.parameters)
     if not 1 <= len(names) <= 2:

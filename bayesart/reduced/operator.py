@@ -488,12 +488,12 @@ class ReducedOperator:
         return error_bound(self, theta)
 
     # --- the misfit ---------------------------------------------------------------
-    def project(self, data: Observation | Measurements) -> ReducedProjection:
-        """The Gaussian misfit of ``data`` as quadratic forms in the reduced states.
+    def project(self, data: Observation | Measurements, error=None) -> ReducedProjection:
+        """The Gaussian misfit of ``data`` (and its error rows) as forms in the reduced states.
 
-        The projection of the last dataset is kept, so repeated calls with the
-        same ``data`` object cost nothing.
+        The projection of the last dataset is kept: repeated calls cost nothing.
         """
-        if self._projection is None or self._projection.source is not data:
-            self._projection = ReducedProjection(self, data)
+        p = self._projection
+        if p is None or p.source is not data or p.error is not error:
+            self._projection = ReducedProjection(self, data, error)
         return self._projection

@@ -26,6 +26,7 @@ from ..measure.observation import Observation
 from ..operators.protocol import Theta, theta_rows
 
 if TYPE_CHECKING:
+    from ..likelihood.model_error import RowError
     from .operator import ReducedOperator
 
 __all__ = ["CANCELLATION", "ReducedProjection"]
@@ -52,8 +53,9 @@ class ReducedProjection:
     over the predicted entries instead.
     """
 
-    def __init__(self, op: ReducedOperator, data: Observation | Measurements):
-        self.source = data  # what the caller passed (dense measurements: every entry a row)
+    def __init__(self, op: ReducedOperator, data: Observation | Measurements,
+                 error: RowError | None = None):
+        self.source, self.error = data, error  # as passed (dense measurements: every entry a row)
         data = data if isinstance(data, Observation) else Observation.entries(data)
         p = len(op.times)
         shapes = (3 * op.n_displacement * p, 3 * op.n_velocity * p)
@@ -81,6 +83,13 @@ class ReducedProjection:
                 for s in range(ns):
                     Phi_v[:, s * r:(s + 1) * r] += (_scaled(Sv, op.vel_coef[m, s], p)
                                                     @ vel.left) @ right
+        if error is not None:  # the error-inclusive covariance: W (y - e_bar), W Phi
+            yu = error.whiten("displacement", yu - error.shift("displacement"))
+            Phi_u = error.whiten("displacement", Phi_u)
+            if len(yv):
+                yv = error.whiten("velocity", yv - error.shift("velocity"))
+                Phi_v = error.whiten("velocity", Phi_v)
+        self.y0 = (yu, yv)
         cv = float(yv @ yv)
         self.H = np.ascontiguousarray(np.stack([Phi_u.T @ Phi_u, Phi_v.T @ Phi_v]))
         self.g = np.ascontiguousarray(np.stack([Phi_u.T @ yu, Phi_v.T @ yv]))
@@ -109,8 +118,15 @@ class ReducedProjection:
     def direct(self, theta: Theta) -> tuple[float, float]:
         """The two sums over the predicted entries (no projection)."""
         pred = self.op.predict(np.asarray(theta, dtype=float))
-        ru = self.y[0] - self.rows[0] @ np.asarray(pred.displacement).ravel()
-        rv = self.y[1] - self.rows[1] @ np.asarray(pred.velocity).ravel()
+        au = self.rows[0] @ np.asarray(pred.displacement).ravel()
+        av = self.rows[1] @ np.asarray(pred.velocity).ravel()
+        if self.error is None:
+            ru, rv = self.y[0] - au, self.y[1] - av
+        else:
+            e = self.error
+            ru = self.y0[0] - e.whiten("displacement", au)
+            rv = self.y0[1] - e.whiten("velocity", av - self.rows[1] @ np.outer(
+                self.op.v0, self.op.basis.w).ravel()) if len(av) else self.y0[1]
         return float(ru @ ru), float(rv @ rv)
 
     def sum(self, theta: Theta) -> tuple[float, float]:

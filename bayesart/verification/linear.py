@@ -60,9 +60,9 @@ class LinearOperator:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
-    def project(self, data: Observation | Measurements) -> LinearProjection:
-        """The misfit of ``data``, evaluated for many theta in one matrix product."""
-        return LinearProjection(self, data)
+    def project(self, data: Observation | Measurements, error=None) -> LinearProjection:
+        """The misfit of ``data`` (and its error rows), for many theta in one matrix product."""
+        return LinearProjection(self, data, error)
 
     def generalized_least_squares(self, data: Measurements, weights: tuple[float, float]
                                   ) -> np.ndarray:
@@ -78,14 +78,18 @@ class LinearOperator:
 class LinearProjection:
     """The sums of squares of one dataset under a :class:`LinearOperator`, batched."""
 
-    def __init__(self, op: LinearOperator, data: Observation | Measurements):
+    def __init__(self, op: LinearOperator, data: Observation | Measurements, error=None):
         data = data if isinstance(data, Observation) else Observation.entries(data)
         k = len(op.parameters)
         self.op = op
         self.parts = []
-        for G, b, rows in ((op.Gu, op.bu, data.displacement), (op.Gv, op.bv, data.velocity)):
+        for m, G, b, rows in (("displacement", op.Gu, op.bu, data.displacement),
+                              ("velocity", op.Gv, op.bv, data.velocity)):
             S, y = rows.whitened()  # the measured rows S a = S (G theta + b)
-            self.parts.append(((y - S @ np.ravel(b)).reshape(-1, 1), S @ G.reshape(-1, k)))
+            r0, A = y - S @ np.ravel(b), S @ G.reshape(-1, k)
+            if error is not None and len(y):  # W (y - e_bar - S b) and W S G
+                r0, A = error.whiten(m, r0 - error.shift(m)), error.whiten(m, A)
+            self.parts.append((r0.reshape(-1, 1), A))
 
     def sums(self, thetas) -> np.ndarray:
         """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""

@@ -1,0 +1,190 @@
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from bayesart import Priors
+from bayesart.likelihood import GaussianMisfit, ModelError, approximation_error
+from bayesart.measure.dataset import Dataset, add_noise
+from bayesart.measure.measurements import Measurements
+from bayesart.measure.observation import Observation
+from bayesart.verification.linear import LinearOperator
+
+NOISE = {"displacement": 0.04, "velocity": 0.09}
+
+
+def _ops(rng, shift=0.3):
+    """A linear model and a reference that differs from it (its design and offset)."""
+    Gu, Gv = rng.standard_normal((10, 3, 2, 2)), 0.5 * rng.standard_normal((6, 3, 2, 2))
+    model = LinearOperator(Gu, Gv, parameters=("G_s", "alpha"))
+    ref = LinearOperator(Gu * (1 + shift * rng.standard_normal(Gu.shape)),
+                         Gv * (1 + shift * rng.standard_normal(Gv.shape)),
+                         shift * rng.standard_normal(Gu.shape[:3]),
+                         shift * rng.standard_normal(Gv.shape[:3]), parameters=("G_s", "alpha"))
+    return model, ref
+
+
+def _dataset(op, theta, rng, error=None, drop=True):
+    """Noisy data with per-entry sds (and, with ``drop``, a few missing entries)."""
+    clean = op.predict(theta)
+    y = add_noise(clean, NOISE, rng)
+    u, v = np.array(y.displacement), np.array(y.velocity)
+    if drop:
+        u[0, 1, 0] = v[2, 0, 1] = np.nan
+    data = Measurements(y.times, u, v, y.displacement_points, y.velocity_points)
+    sigma = {m: np.sqrt(NOISE[m]) * rng.uniform(0.7, 1.4, np.shape(getattr(data, m)))
+             for m in NOISE}
+    obs = Observation.entries(data, sigma)
+    ref = {m: obs.rows(m).reference_variance for m in NOISE}
+    return Dataset(data, ref, observation=obs, model_error=error)
+
+
+def test_the_error_model_is_the_mean_and_covariance_of_the_draws(rng):
+    E = {"displacement": rng.standard_normal((9, 30)) + 2.0,
+         "velocity": rng.standard_normal((9, 12)) @ rng.standard_normal((12, 12))}
+    full = ModelError.from_discrepancies(E, energy=1.0)
+    for m, e in E.items():
+        np.testing.assert_allclose(full.mean[m], e.mean(axis=0), rtol=1e-13)
+        U, lam = full.basis[m], full.variances[m]
+        assert U.shape[1] == 8  # nine draws span eight directions
+        np.testing.assert_allclose(U.T @ U, np.eye(8), atol=1e-12)
+        np.testing.assert_allclose(U * lam @ U.T, np.cov(e.T), atol=1e-12)
+    cut = ModelError.from_discrepancies(E, energy=0.8)
+    for m in E:
+        lam = full.variances[m]
+        q = len(cut.variances[m])  # the fewest leading eigenpairs that hold 80 %
+        assert lam[:q].sum() >= 0.8 * lam.sum() > lam[:q - 1].sum()
+        assert cut.energy[m] == pytest.approx(lam[:q].sum() / lam.sum())
+    with pytest.raises(ValueError, match=r"`energy` must be in \(0, 1\], but got 0"):
+        ModelError.from_discrepancies(E, energy=0)
+
+
+def test_the_whitened_misfit_is_the_error_inclusive_gaussian(rng, tmp_path):
+    # log N(y; S (a + e_bar), diag(sigma_k^2) + S C_e S^T), per modality, against the dense
+    # density; on the projected path (the linear operator projects) and the residuals' path
+    model, ref = _ops(rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (7, 2)), energy=1.0)
+    data = _dataset(ref, np.array([1.2, 1.8]), rng, error)
+    misfit = GaussianMisfit.of(model, data)
+    T = rng.normal([1.0, 2.0], 0.5, (4, 2))
+    got = misfit.log_likelihood(T, data.noise)
+    for i, t in enumerate(T):
+        pred = model.predict(t)
+        want = 0.0
+        for m in NOISE:
+            rows = data.observed.rows(m)
+            S = rows.matrix.toarray()
+            C = np.diag(rows.sigma**2) + S @ (error.basis[m] * error.variances[m]
+                                               @ error.basis[m].T) @ S.T
+            mean = S @ (np.asarray(getattr(pred, m)).ravel() + error.mean[m])
+            want += stats.multivariate_normal(mean, C).logpdf(rows.value)
+        assert got[i] == pytest.approx(want, rel=1e-11, abs=1e-9)
+        ru, rv = misfit.residuals(t)  # the residuals' path equals the projected sums
+        np.testing.assert_allclose([ru @ ru, rv @ rv], misfit.sums(t[None])[0], rtol=1e-10)
+    error.save(tmp_path / "e.npz")
+    back = ModelError.load(tmp_path / "e.npz")
+    assert back.summary() == error.summary()
+    np.testing.assert_array_equal(back.basis["velocity"], error.basis["velocity"])
+
+
+def test_the_bound_of_the_error_inclusive_model_is_its_inverse_fisher(rng):
+    from bayesart.estimation.crlb import cramer_rao
+
+    model, ref = _ops(rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (7, 2)), energy=1.0)
+    data = _dataset(ref, np.array([1.2, 1.8]), rng, error, drop=False)
+    rows = error.on(data.observed, data.noise)
+    crb = cramer_rao(model, [1.2, 1.8], data.noise, observation=data.observed, error=rows)
+    F = 0
+    for m, G in (("displacement", model.Gu), ("velocity", model.Gv)):
+        r = data.observed.rows(m)
+        S = r.matrix.toarray()
+        C = np.diag(r.sigma**2) + S @ (error.basis[m] * error.variances[m] @ error.basis[m].T) @ S.T
+        J = S @ G.reshape(-1, 2)
+        F = F + J.T @ np.linalg.solve(C, J)
+    np.testing.assert_allclose(crb.crlb, np.linalg.inv(F), rtol=1e-9)
+    plain = cramer_rao(model, [1.2, 1.8], data.noise, observation=data.observed)
+    assert np.all(np.diag(crb.crlb) > np.diag(plain.crlb))  # the model's error costs information
+
+
+def test_an_error_model_needs_known_noise_and_least_squares(rng):
+    from bayesart.estimation import estimate
+    from bayesart.posterior.density import LogPosterior
+
+    model, ref = _ops(rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (5, 2)))
+    data = _dataset(ref, np.array([1.2, 1.8]), rng, error)
+    priors = Priors({"G_s": {"kind": "normal", "mean": 1.0, "sd": 1.0},
+                     "alpha": {"kind": "normal", "mean": 2.0, "sd": 1.0}})
+    with pytest.raises(ValueError, match="`noise` must be 'known', but got 'marginal'"):
+        LogPosterior(model, data, priors, noise="marginal")
+    with pytest.raises(ValueError, match="method 'mle' estimates the noise"):
+        estimate(model, data, method="mle", x0=[1.0, 2.0], box={"G_s": (-5, 5),
+                                                              "alpha": (-5, 5)})
+    unknown = Dataset(data.measurements, {m: math.nan for m in NOISE}, model_error=error)
+    with pytest.raises(ValueError, match=r"needs a known noise: `noise\['displacement'\]`"):
+        GaussianMisfit.of(model, unknown)
+
+
+def test_the_error_model_restores_the_coverage_of_a_misspecified_model(rng):
+    # data from a reference whose design and offset differ by 30 %, truths from the prior:
+    # the plain posterior's 90 % intervals hold the truth 7 % of the time (seen over 200);
+    # with the approximation error from 200 prior draws (rank 2: the discrepancy is affine
+    # in theta) 92 and 90.5 %. Over 100 datasets the binomial sd of 90 % is 3 %.
+    from bayesart.posterior.grid import grid_posterior
+
+    model, ref = _ops(rng)
+    mu = np.array([1.0, 2.0])
+    priors = Priors({"G_s": {"kind": "normal", "mean": 1.0, "sd": 1.0},
+                     "alpha": {"kind": "normal", "mean": 2.0, "sd": 1.0}})
+    error = approximation_error(model, ref, rng.normal(mu, 1.0, (200, 2)))
+    assert error.summary()["rank"] == {"displacement": 2, "velocity": 2}
+    hits = {"none": [], "approximation": []}
+    for _ in range(100):
+        theta = rng.normal(mu, 1.0)
+        y = add_noise(ref.predict(theta), NOISE, rng)
+        for name, e in (("none", None), ("approximation", error)):
+            iv = grid_posterior(model, Dataset(y, dict(NOISE), model_error=e), priors,
+                                n=61).interval(0.9)
+            hits[name].append([iv[p][0] <= theta[j] <= iv[p][1]
+                               for j, p in enumerate(("G_s", "alpha"))])
+    cover = {k: np.mean(v, axis=0) for k, v in hits.items()}
+    assert np.all(np.abs(cover["approximation"] - 0.9) <= 0.09), cover
+    assert np.all(cover["none"] < 0.5), cover
+
+
+@pytest.mark.slow
+def test_the_reduced_operators_projected_misfit_takes_the_error_model(rom, rng):
+    # the projected forms W Phi, W (y - e_bar) against the entries' residuals whitened by W,
+    # and the log-likelihood against the dense Gaussian of the velocity (its base flow v0
+    # is part of the projected form's offset)
+    from bayesart.reduced.projection import ReducedProjection
+
+    sizes = {m: np.asarray(getattr(rom.predict([8e6, 2.0]), m)).size for m in NOISE}
+    E = {m: rng.standard_normal((6, 3)) @ rng.standard_normal((3, n)) * 1e-8 + 1e-8
+         for m, n in sizes.items()}
+    error = ModelError.from_discrepancies(E, energy=1.0)
+    theta = np.array([8e6, 2.0])
+    clean = rom.predict(theta)
+    noise = {m: float(np.mean(np.asarray(getattr(clean, m)) ** 2)) / 100 for m in NOISE}
+    y = add_noise(clean, noise, rng)
+    data = Dataset(y, noise, model_error=error)
+    misfit = GaussianMisfit.of(rom, data)
+    assert isinstance(misfit.projection, ReducedProjection)
+    T = np.array([[6e6, 1.0], [8e6, 2.0], [1.2e7, 5.0]])
+    projected = misfit.sums(T)
+    for i, t in enumerate(T):
+        ru, rv = misfit.residuals(t)
+        np.testing.assert_allclose(projected[i], [ru @ ru, rv @ rv], rtol=1e-9)
+        np.testing.assert_allclose(misfit.projection.direct(t), projected[i], rtol=1e-9)
+    m = "velocity"
+    rows = data.observed.rows(m)
+    C = np.diag(np.full(rows.size, noise[m])) + error.basis[m] * error.variances[m] @ \
+        error.basis[m].T
+    for i, t in enumerate(T):
+        mean = np.asarray(getattr(rom.predict(t), m)).ravel() + error.mean[m]
+        want = stats.multivariate_normal(mean, C).logpdf(rows.value)
+        got = -0.5 * (projected[i, 1] / noise[m] + rows.size * math.log(2 * math.pi * noise[m])
+                      - misfit.log_weights[m])
+        assert got == pytest.approx(want, rel=1e-9)
