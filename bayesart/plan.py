@@ -66,6 +66,19 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                             doc="the reduced operator's misfit, or its checked Chebyshev "
                                 "interpolant for the dataset"),
     },
+    "likelihood": {
+        "model_error": Field("str", "none", choices=("none", "approximation"),
+                             doc="the model's own error: none, or Kaipio and Somersalo's "
+                                 "approximation error against `likelihood.reference`"),
+        "reference": Field("str", "finer", choices=("finer",),
+                           doc="the reference model: the scene's full-order model with every "
+                               "element size times 0.75"),
+        "draws": Field("int", 20, low=2, high=10**4,
+                       doc="prior draws of the discrepancy (one reference solve each, cached)"),
+        "energy": Field("float", 0.9999, low=0.0, high=1.0, low_open=True,
+                        doc="fraction of the discrepancy's variance its covariance keeps"),
+        "seed": Field("int", 0, low=0, doc="of the prior draws"),
+    },
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
     },
@@ -280,6 +293,16 @@ def _validate(data: dict[str, Any]) -> Plan:
         if dz["n"] > dz["candidates"] and not dz["per_time"]:
             raise ValueError(f"plan key `design.n` must be at most `design.candidates` = "
                              f"{dz['candidates']}, but got {dz['n']}")
+    if values["likelihood"]["model_error"] != "none":
+        if values["noise"]["treatment"] != "known":
+            raise ValueError("plan key `likelihood.model_error` = 'approximation' whitens with "
+                             "the known noise: `noise.treatment` must be 'known', but got "
+                             f"{values['noise']['treatment']!r}")
+        if "mle" in values["estimators"]["methods"]:
+            raise ValueError("plan key `estimators.methods` holds 'mle', which estimates the "
+                             "noise; with `likelihood.model_error` = 'approximation' use "
+                             "'ls-trust-region' and 'ls-nelder-mead' (the error-inclusive MLE "
+                             "of known noise)")
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
                          f"plan's kind is {kind!r}")

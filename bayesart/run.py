@@ -6,7 +6,8 @@ For a posterior plan the run writes, in ``out``:
   evaluations), 95 % credible intervals (HDI and equal-tailed), posterior mean,
   sd and MAP, the Cramér-Rao variances, sampler diagnostics (r_hat, ess_bulk,
   ess_tail), the Laplace approximation and its difference to the samples,
-  the posterior predictive check per modality and time
+  the approximation-error model when the plan has one (``likelihood.model_error``:
+  reference, draws, rank, sd, cost), the posterior predictive check per modality and time
   (:mod:`bayesart.posterior.checks`: whether the model fits the data to the noise),
   what the sampler did, the reduced operator used and the timing;
 - ``data.npz`` (the dataset), ``chain.h5`` (the sampler checkpoint),
@@ -28,6 +29,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +38,7 @@ import numpy as np
 from . import __version__
 from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
+from .estimation.reference import scene_model_error
 from .io import write_json
 from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
@@ -141,6 +144,26 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
             f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
             f"[{timing['data_s']:.1f} s]")
+    model_error = None
+    le = v["likelihood"]
+    if le["model_error"] == "approximation":
+        unknown = [m for m in ("displacement", "velocity")
+                   if data.n_entries[m] and not (data.noise[m] > 0)]
+        if unknown:  # before the reference solves
+            raise ValueError("plan key `likelihood.model_error` = 'approximation' needs the "
+                             f"noise variances, but the data's {' and '.join(unknown)} noise is "
+                             "unknown: give the file's `sigma` column")
+        t = time.perf_counter()
+        say(f"approximation error: {le['draws']} prior draws of the reference model")
+        err = scene_model_error(scene, rom, priors, le["draws"], le["seed"], le["energy"],
+                                le["reference"], say=say)
+        data = replace(data, model_error=err)
+        timing["model_error_s"] = time.perf_counter() - t
+        model_error = err.summary() | {"seconds": timing["model_error_s"]}
+        say(f"approximation error: rank {model_error['rank']['displacement']} (displacement) "
+            f"and {model_error['rank']['velocity']} (velocity); sd per entry "
+            f"{model_error['sd']['displacement']:.3g} m and {model_error['sd']['velocity']:.3g} "
+            f"m/s [{timing['model_error_s']:.1f} s]")
     # --- classical estimates and the bound -----------------------------------------------
     estimates = {}
     for method in v["estimators"]["methods"]:
@@ -163,7 +186,9 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                        (estimates.get("mle", {}).get("noise", {}).get(m) or math.nan))
                    for m, s2 in data.noise.items()}
     crb = cramer_rao(rom, [at[p] for p in plan.parameters], bound_noise,
-                     observation=data.observed)
+                     observation=data.observed,
+                     error=None if data.model_error is None else
+                     data.model_error.on(data.observed, bound_noise))
     crlb = {"at": "truth" if truth is not None else "mle", "identifiable": crb.identifiable,
             "message": crb.message,
             "condition": crb.condition if math.isfinite(crb.condition) else None,
@@ -258,7 +283,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         "truth_inside_95": inside,
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
         "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
-        "predictive_check": fit,
+        "predictive_check": fit, "model_error": model_error,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
                              "training_bound": rep.get("training_bound"),
                              "offline_build_s": rep.get("offline_build_s"),

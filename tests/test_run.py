@@ -44,6 +44,14 @@ def test_the_default_plan_loads_with_its_priors():
     ({"data.source": "measured"}, r"`data.source` must be one of 'finer', 'same'"),
     ({"design.n": 10}, r"plan section \[design\] is for `plan.kind` = 'design', but the plan's "
                        r"kind is 'posterior'"),
+    ({"likelihood.model_error": "bias"}, r"`likelihood.model_error` must be one of 'none', "
+                                         r"'approximation', but got 'bias'"),
+    ({"likelihood.model_error": "approximation"}, r"`estimators.methods` holds 'mle', which "
+                                                  r"estimates the noise"),
+    ({"likelihood.model_error": "approximation", "noise.treatment": "marginal",
+      "estimators.methods": ["ls-trust-region"]}, r"`noise.treatment` must be 'known', but got "
+                                                  r"'marginal'"),
+    ({"likelihood.draws": 1}, r"plan key `likelihood.draws` must be an integer in \[2, 10000\]"),
 ])
 def test_bad_plan_values_are_named(override, message):
     with pytest.raises(ValueError, match=message):

@@ -21,8 +21,11 @@ summary is computed from it. Groups:
 - ``log_likelihood``: log N(y_k | (S a(theta))_k, sigma_k^2) of every scalar (float32),
   with sigma_k^2 = sigma_ref^2 / w_k: the dataset's variances (``noise = "known"``), the
   sampled ones (``"sample"``), or for ``"marginal"`` the conditional maximum-likelihood
-  variance S_m(theta) / n_m at each draw (the variance itself was integrated out);
-- ``posterior_predictive``: y_rep = S a(theta) + sigma_k z (float32);
+  variance S_m(theta) / n_m at each draw (the variance itself was integrated out).
+  Left out with an approximation-error model (the dataset's ``model_error``): its
+  covariance correlates the scalars, so their log-likelihoods do not factor;
+- ``posterior_predictive``: y_rep = S a(theta) + sigma_k z (float32), plus S e with e
+  drawn from the approximation-error model when the dataset has one;
 - ``prior``: draws of the free parameters from their priors (an improper prior on the
   sampled log-variances has no draws);
 - ``constant_data``: the points (scene units), the times, each row's sd and the
@@ -197,14 +200,21 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
         var = s2[m][:, :, None] / w  # sigma_k^2, (walkers, draws, K)
         # float32 keeps the file small (1e-7 relative: ample for LOO and predictive checks)
         loglik[m] = (-0.5 * (r2[m] / var + np.log(2 * math.pi * var))).astype(np.float32)
-        predictive[m] = (pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
-                         ).astype(np.float32)
+        rep = pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
+        err = data.model_error
+        if err is not None and len(err.variances[m]):  # y_rep = S (a + e) + noise
+            S = obs.rows(m).matrix
+            B = S @ (err.basis[m] * np.sqrt(err.variances[m]))
+            rep += S @ err.mean[m] + rng.standard_normal((*var.shape[:2], B.shape[1])) @ B.T
+        predictive[m] = rep.astype(np.float32)
     pred_dims = {m: (*chain_draw, f"{m}_obs") for m in active}
     log_likelihood = dataset(loglik, pred_dims, dict.fromkeys(active, "log density"), thin)
     posterior_predictive = dataset(predictive, pred_dims, MODALITY_UNITS, thin)
     groups = {"posterior": posterior, "sample_stats": stats, "observed_data": observed}
     if len(sel):
-        groups.update(log_likelihood=log_likelihood, posterior_predictive=posterior_predictive)
+        groups["posterior_predictive"] = posterior_predictive
+        if data.model_error is None:  # with one, the entries' log-likelihoods do not factor
+            groups["log_likelihood"] = log_likelihood
     if post.priors is not None and prior_draws:
         x = post.priors.ordered(post.parameters).sample(rng, prior_draws)
         groups["prior"] = dataset({p: x[None, :, i] for i, p in enumerate(post.parameters)},

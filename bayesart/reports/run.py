@@ -31,6 +31,13 @@ def run_report(s: dict) -> str:
              f"{data}; noise {s['plan']['noise']['treatment']}. Reduced operator: basis "
              f"{s['reduced_operator']['basis_size']}, {s['reduced_operator']['affine_terms']} "
              "affine terms.", ""]
+    me = s.get("model_error")
+    if me:
+        lines += [f"Likelihood with the approximation error against the {me['reference']}: "
+                  f"{me['draws']} prior draws, rank {me['rank']['displacement']} (displacement) "
+                  f"and {me['rank']['velocity']} (velocity), sd per entry "
+                  f"{me['sd']['displacement']:.3g} m and {me['sd']['velocity']:.3g} m/s, "
+                  f"built in {me['seconds']:.1f} s.", ""]
     rows = [["truth", *(_fmt(s["truth"][p]) for p in ps)]] if s["truth"] else []
     rows += [[f"{m} ({e['wall_time_s'] * 1e3:.0f} ms)", *(_fmt(e["value"][p]) for p in ps)]
              for m, e in s["estimates"].items()]
