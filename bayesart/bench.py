@@ -13,7 +13,7 @@ import numpy as np
 from .estimation import cramer_rao, estimate
 from .estimation.data import finer_scene
 from .io import write_json
-from .likelihood import GaussianMisfit
+from .likelihood import GaussianMisfit, ModelError
 from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators import FullOrderOperator
 from .posterior import LogPosterior, Priors
@@ -377,6 +377,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     t_ll = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
     t_ll1 = med(lambda: misfit.log_likelihood(theta[None], noise), number)
     interp = _bench_interpolated(rom, data, noise, batch, med)
+    interp.update(_bench_model_error(rom, data, noise, batch, thetas, med, t_ll))
     r = rom.report
     report.update({
         "rom_basis_size": rom.size, "rom_affine_terms": rom.n_terms,
@@ -414,6 +415,10 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"  predict {t_predict * 1e6:.1f} us, log-likelihood {t_ll1 * 1e6:.1f} us, batched "
         f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster",
         _interpolated_line(interp),
+        f"  with an approximation-error model of rank {interp['model_error_rank']} per "
+        f"modality: projection {interp['model_error_projection_s'] * 1e3:.0f} ms per dataset, "
+        f"log-likelihood batched {interp['loglik_model_error_batched_median_s_per_theta'] * 1e6:.2f}"
+        f" us per theta ({interp['loglik_model_error_ratio']:.2f} x without)",
     ]
     stages = stage_summary(r)
     if stages:
@@ -434,6 +439,28 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
                 f"correction solves skipped by their bound) against {direct:.2f} s refilled "
                 f"and solved directly: {own / direct:.2f}")
     return rom
+
+
+def _bench_model_error(rom, data, noise, batch, thetas, med, plain: float) -> dict:
+    """The misfit's cost with an error model: its shape, not its physics (for timing only).
+
+    The discrepancy draws are the reduced predictions at the test thetas less their mean
+    (rank draws - 1), so the whitening has the rank a real error model of as many draws has.
+    """
+    preds = [rom.predict(t) for t in thetas[:20]]
+    E = {m: np.array([np.ravel(getattr(p, m)) for p in preds]) for m in ("displacement",
+                                                                          "velocity")}
+    E = {m: e - e.mean(axis=0) for m, e in E.items()}
+    err = ModelError.from_discrepancies(E, "timing only", energy=1.0)
+    ds = Dataset(data, noise, model_error=err)
+    start = time.perf_counter()
+    misfit = GaussianMisfit.of(rom, ds)
+    build = time.perf_counter() - start
+    t = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
+    return {"model_error_rank": max(len(v) for v in err.variances.values()),
+            "model_error_projection_s": build,
+            "loglik_model_error_batched_median_s_per_theta": t,
+            "loglik_model_error_ratio": t / plain}
 
 
 def _interpolated_line(f: dict) -> str:

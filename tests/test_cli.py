@@ -93,10 +93,12 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
                 "predict_median_s", "loglik_batched_median_s_per_theta", "full_order_median_s",
                 "offline_build_s", "cached_load_s", "loglik_interpolated_batched_median_s_per_theta",
                 "logpost_exact_batched_median_s_per_theta",
-                "logpost_interpolated_batched_median_s_per_theta", "interpolant_build_s"):
+                "logpost_interpolated_batched_median_s_per_theta", "interpolant_build_s",
+                "loglik_model_error_batched_median_s_per_theta", "model_error_projection_s"):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
     assert bench["interpolant_error_nats"] <= 1e-6
+    assert bench["model_error_rank"] == 2  # three test thetas less their mean span two
     # the two solid solvers side by side: the same predictions, both timed
     assert bench["krylov_vs_direct_max_gap"] < 1e-8
     assert bench["full_order_krylov_median_s"] > 0 and bench["krylov_iterations_median"] >= 1
