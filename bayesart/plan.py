@@ -70,9 +70,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "model_error": Field("str", "none", choices=("none", "approximation"),
                              doc="the model's own error: none, or Kaipio and Somersalo's "
                                  "approximation error against `likelihood.reference`"),
-        "reference": Field("str", "finer", choices=("finer",),
-                           doc="the reference model: the scene's full-order model with every "
-                               "element size times 0.75"),
+        "reference": Field("str", "finer", choices=("finer", "finer-reduced"),
+                           doc="the reference model: the full-order model of the scene with "
+                               "every element size times 0.75, or its reduced operator"),
         "draws": Field("int", 20, low=2, high=10**4,
                        doc="prior draws of the discrepancy (one reference solve each, cached)"),
         "energy": Field("float", 0.9999, low=0.0, high=1.0, low_open=True,

@@ -156,7 +156,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         t = time.perf_counter()
         say(f"approximation error: {le['draws']} prior draws of the reference model")
         err = scene_model_error(scene, rom, priors, le["draws"], le["seed"], le["energy"],
-                                le["reference"], say=say)
+                                le["reference"], say=say, tol=v["reduced"]["tol"])
         data = replace(data, model_error=err)
         timing["model_error_s"] = time.perf_counter() - t
         model_error = err.summary() | {"seconds": timing["model_error_s"]}

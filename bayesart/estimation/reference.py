@@ -1,10 +1,15 @@
 """The approximation-error model of a scene's reduced operator against a reference model.
 
-The reference is the data-generating model of ``data.source = "finer"``: the
-scene's full-order model with every element size times ``FINER_FACTOR``. Each
-prior draw costs one reference solve, cached on disk by scene and draw as the
-synthetic data are (:func:`~bayesart.estimation.data.noise_free`), so an
-interrupted build resumes and a second run costs only the reduced predictions.
+Two references, both of the finer scene (every element size times ``FINER_FACTOR``,
+the data-generating model of ``data.source = "finer"``):
+
+- ``"finer"``: its full-order model. Each prior draw costs one solve (about 50 s on
+  the default scene), cached on disk by scene and draw as the synthetic data are
+  (:func:`~bayesart.estimation.data.noise_free`), so an interrupted build resumes
+  and a second run costs only the reduced predictions;
+- ``"finer-reduced"``: its reduced operator, built once at the run's tolerance and
+  cached like any other, whose own error (the greedy's target) is small against the
+  gap it measures; then a draw costs two reduced predictions, and hundreds are cheap.
 """
 
 from __future__ import annotations
@@ -17,20 +22,22 @@ import numpy as np
 
 from ..likelihood.model_error import MODALITIES, ModelError
 from ..operators.protocol import ForwardOperator
+from ..reduced import ReducedOperator
 from ..scene import Scene
-from .data import FINER_FACTOR, noise_free
+from .data import FINER_FACTOR, finer_scene, noise_free
 
 if TYPE_CHECKING:  # posterior imports estimation
     from ..posterior.priors import Priors
 
 __all__ = ["REFERENCES", "scene_model_error"]
 
-REFERENCES = ("finer",)
+REFERENCES = ("finer", "finer-reduced")
 
 
 def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draws: int = 20,
                       seed: int = 0, energy: float = 0.9999, reference: str = "finer",
-                      say: Callable[[str], None] | None = None) -> ModelError:
+                      say: Callable[[str], None] | None = None, tol: float = 1e-6
+                      ) -> ModelError:
     """The discrepancy of ``model`` to the scene's reference model over ``draws`` prior draws.
 
     Parameters
@@ -44,9 +51,11 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
     draws, seed : int
     energy : float
         Fraction of the discrepancy's variance the covariance keeps.
-    reference : {"finer"}
+    reference : {"finer", "finer-reduced"}
     say : callable, optional
         Progress lines.
+    tol : float
+        The finer reduced operator's tolerance (``"finer-reduced"``).
 
     Returns
     -------
@@ -61,13 +70,23 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
     params = tuple(model.parameters)
     T = priors.ordered(params).sample(np.random.default_rng(seed), draws)
     E = {m: [] for m in MODALITIES}
+    if reference == "finer-reduced":
+        finer = ReducedOperator.build(finer_scene(scene), parameters=params, box=priors.box(),
+                                      tol=tol, progress=lambda s: say(f"  finer: {s}"))
+        predict = finer.predict
+        name = (f"finer reduced operator (element sizes x {FINER_FACTOR}, basis "
+                f"{finer.size}, tol {tol:g})")
+    else:
+        def predict(t):
+            return noise_free(scene, dict(zip(params, t.tolist(), strict=True)),
+                              source="finer")[0]
+        name = f"finer full-order model (element sizes x {FINER_FACTOR})"
     for i, t in enumerate(T):
         t0 = time.perf_counter()
-        ref, _ = noise_free(scene, dict(zip(params, t.tolist(), strict=True)), source="finer")
-        own = model.predict(t)
+        ref, own = predict(t), model.predict(t)
         for m in MODALITIES:
             E[m].append(np.asarray(getattr(ref, m)).ravel() - np.asarray(getattr(own, m)).ravel())
-        say(f"  reference draw {i + 1}/{draws} [{time.perf_counter() - t0:.1f} s]")
-    name = f"finer full-order model (element sizes x {FINER_FACTOR})"
+        if reference == "finer":
+            say(f"  reference draw {i + 1}/{draws} [{time.perf_counter() - t0:.1f} s]")
     return ModelError.from_discrepancies({m: np.array(E[m]) for m in MODALITIES}, name, energy,
                                          seconds=time.perf_counter() - start)
