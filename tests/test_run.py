@@ -140,6 +140,39 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     assert again["posterior_mean"] == s["posterior_mean"]
 
 
+@pytest.mark.slow
+def test_a_run_with_the_approximation_error(rom, tmp_path, capsys):
+    # data from the finer model at 60 dB on the coarse scene, three reference draws: the
+    # run names the error model, its bound is the error-inclusive one (wider than the
+    # plain bound of the same rows), and posterior.nc has no factorized log-likelihood
+    import bayesart
+    from bayesart.likelihood import GaussianMisfit
+
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    assert main(["run", str(ROOT / "models" / "coronary.toml"), str(PLAN), "--out",
+                 str(tmp_path), *sets, "--set", "reduced.tol=1e-4", "--set",
+                 "data.snr_db_velocity=60", "--set", "data.snr_db_displacement=60",
+                 "--set", "likelihood.model_error=approximation", "--set", "likelihood.draws=3",
+                 "--set", 'estimators.methods=["ls-trust-region"]', "--set",
+                 "output.displacement_series=false"]) == 0
+    out = capsys.readouterr().out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    me = s["model_error"]
+    assert me["draws"] == 3 and me["rank"] == {"displacement": 2, "velocity": 2}
+    assert me["reference"].startswith("finer full-order model") and me["seconds"] > 0
+    assert "approximation error: rank 2 (displacement) and 2 (velocity)" in out
+    assert "Likelihood with the approximation error against the finer" in (
+        tmp_path / "report.md").read_text()
+    run = bayesart.load_run(tmp_path)
+    assert "log_likelihood" not in run.tree.children
+    assert "posterior_predictive" in run.tree.children
+    theta = [s["truth"]["G_s"], s["truth"]["alpha"]]
+    plain = bayesart.cramer_rao(rom, theta, run.data.noise, observation=run.data.observed)
+    for i, p in enumerate(("G_s", "alpha")):
+        assert s["crlb"]["variance"][p] > plain.crlb[i, i]
+    assert isinstance(GaussianMisfit.of(rom, run.data).error, type(None))  # not in data.npz
+
+
 def _check_the_arviz_file_and_reload(out: Path, s: dict) -> None:
     """ArviZ's own LOO, summary and predictive plot run on posterior.nc; load_run reads it."""
     import arviz as az
