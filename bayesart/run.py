@@ -38,7 +38,7 @@ import numpy as np
 from . import __version__
 from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
-from .estimation.reference import scene_model_error
+from .estimation.reference import plan_model_error
 from .io import write_json
 from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
@@ -144,26 +144,17 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
             f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
             f"[{timing['data_s']:.1f} s]")
-    model_error = None
-    le = v["likelihood"]
-    if le["model_error"] == "approximation":
+    if v["likelihood"]["model_error"] != "none":
         unknown = [m for m in ("displacement", "velocity")
                    if data.n_entries[m] and not (data.noise[m] > 0)]
         if unknown:  # before the reference solves
             raise ValueError("plan key `likelihood.model_error` = 'approximation' needs the "
                              f"noise variances, but the data's {' and '.join(unknown)} noise is "
                              "unknown: give the file's `sigma` column")
-        t = time.perf_counter()
-        say(f"approximation error: {le['draws']} prior draws of the reference model")
-        err = scene_model_error(scene, rom, priors, le["draws"], le["seed"], le["energy"],
-                                le["reference"], say=say, tol=v["reduced"]["tol"])
+    err, model_error = plan_model_error(scene, rom, v, priors, say)
+    if err is not None:
         data = replace(data, model_error=err)
-        timing["model_error_s"] = time.perf_counter() - t
-        model_error = err.summary() | {"seconds": timing["model_error_s"]}
-        say(f"approximation error: rank {model_error['rank']['displacement']} (displacement) "
-            f"and {model_error['rank']['velocity']} (velocity); sd per entry "
-            f"{model_error['sd']['displacement']:.3g} m and {model_error['sd']['velocity']:.3g} "
-            f"m/s [{timing['model_error_s']:.1f} s]")
+        timing["model_error_s"] = model_error["seconds"]
     # --- classical estimates and the bound -----------------------------------------------
     estimates = {}
     for method in v["estimators"]["methods"]:

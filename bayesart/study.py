@@ -41,8 +41,10 @@ import numpy as np
 from .cache import atomic_write_bytes
 from .estimation import cramer_rao, performance
 from .estimation.data import noise_free
+from .estimation.reference import plan_model_error
 from .io import write_json
 from .measure.dataset import noise_variances
+from .measure.observation import Observation
 from .outputs import csv_text, prepare_output, read_table, run_identity
 from .plan import Plan
 from .reduced import ReducedOperator
@@ -236,9 +238,10 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     timing["data_s"] = time.perf_counter() - t
     points = _points(scene, plan, rom, clean)
     theta = [truth[p] for p in plan.parameters]
-    # the bound of the data, by the full reduced operator (a truncated one is what is tested)
-    bounds = [cramer_rao(dataclasses.replace(p, basis_size=None).operator(rom), theta, p.noise)
-              for p in points]
+    err, model_error = plan_model_error(scene, rom, v, plan.priors, say)
+    # the bound of the data, by the full reduced operator (a truncated one is what is tested);
+    # with an error model, that of the error-inclusive model
+    bounds = [_bound(rom, p, theta, err) for p in points]
     fidelity = _fidelity(rom, points, plan) if st["sweep"] == "basis_size" else None
     methods = list(v["estimators"]["methods"]) + ([POSTERIOR_MEAN] if st["posterior_mean"]
                                                   else [])
@@ -248,7 +251,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
                      posterior_mean=st["posterior_mean"], posterior_steps=st["posterior_steps"],
                      posterior_walkers=st["posterior_walkers"],
                      tau_multiple=v["sampler"]["tau_multiple"],
-                     likelihood=v["sampler"]["likelihood"])
+                     likelihood=v["sampler"]["likelihood"], model_error=err)
     done = _done(folder, len(points), st["trials"]) if resume else {}
     todo = [(i, k) for i in range(len(points)) for k in range(st["trials"]) if (i, k) not in done]
     say(f"study {plan.name}: {st['sweep']} over {st['values']}, {st['trials']} trials each, "
@@ -267,6 +270,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         for entry, f in zip(summary["points"], fidelity, strict=True):
             entry["forward"] = f
     summary["n_trials_run"] = len(todo)
+    summary["model_error"] = model_error
     timing["total_s"] = time.perf_counter() - start
     summary["timing"] = timing
     summary["reduced_operator"] = {"basis_size": rom.size, "affine_terms": rom.n_terms,
@@ -280,6 +284,15 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         say(line)
     say(f"wrote {out / 'summary.json'}; report: {out / 'report.md'}")
     return summary
+
+
+def _bound(rom: ReducedOperator, p: StudyPoint, theta, err):
+    op = dataclasses.replace(p, basis_size=None).operator(rom)
+    if err is None:
+        return cramer_rao(op, theta, p.noise)
+    obs = Observation.entries(p.clean)
+    return cramer_rao(op, theta, p.noise, observation=obs,
+                      error=p.model_error(rom, err).on(obs, p.noise))
 
 
 def _fidelity(rom: ReducedOperator, points: list[StudyPoint], plan: Plan, n_theta: int = 20,

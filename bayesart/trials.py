@@ -58,6 +58,13 @@ class StudyPoint:
     basis_size: int | None = None
     noise_stream: int | None = None  # trials of points with the same stream share their noise
 
+    def model_error(self, rom: ReducedOperator, error):
+        """``error`` (a ModelError at the operator's points) at this point's, or None."""
+        if error is None:
+            return None
+        return error.observing({"displacement": (rom.n_displacement, self.displacement),
+                                "velocity": (rom.n_velocity, self.velocity)})
+
     def operator(self, rom: ReducedOperator) -> ReducedOperator:
         """The reduced operator this point's trials use."""
         if self.basis_size is not None and self.basis_size < rom.size:
@@ -89,6 +96,9 @@ class TrialSpec:
     posterior_mean : bool
         Whether the posterior mean is estimated too (emcee), and then
         ``posterior_steps``, ``posterior_walkers``, ``tau_multiple`` and ``likelihood``.
+    model_error : ModelError or None
+        The approximation-error model every trial's likelihood adds (at the operator's
+        points; each point of the sweep observes its own).
     """
 
     seed: int
@@ -104,6 +114,7 @@ class TrialSpec:
     posterior_walkers: int = 16
     tau_multiple: float = 50.0
     likelihood: str = "exact"
+    model_error: Any = None  # a ModelError of the full operator's points, or None
 
 
 def _trial_seed(seed: int, index: int, trial: int) -> list[int]:
@@ -128,7 +139,7 @@ def run_trial(rom: ReducedOperator, point: StudyPoint, trial: int, spec: TrialSp
     rng = np.random.default_rng(_trial_seed(spec.seed, stream, trial))
     noisy = add_noise(point.clean, point.noise, rng)
     data = Dataset(noisy, dict(point.noise), dict(spec.truth), dict(point.snr_db), "study",
-                   None, point.clean)
+                   None, point.clean, model_error=point.model_error(rom, spec.model_error))
     base = {"index": point.index, "value": point.value, "trial": trial}
     rows, mle = [], None
     for method in spec.methods:

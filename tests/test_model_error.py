@@ -188,3 +188,29 @@ def test_the_reduced_operators_projected_misfit_takes_the_error_model(rom, rng):
         got = -0.5 * (projected[i, 1] / noise[m] + rows.size * math.log(2 * math.pi * noise[m])
                       - misfit.log_weights[m])
         assert got == pytest.approx(want, rel=1e-9)
+
+
+def test_the_error_at_a_subset_of_the_points_is_the_subset_of_its_covariance(rng):
+    # 5 displacement and 4 velocity points, 2 times: 30 and 24 dense entries
+    E = {"displacement": rng.standard_normal((8, 30)), "velocity": rng.standard_normal((8, 24))}
+    err = ModelError.from_discrepancies(E, energy=1.0)
+    keep = {"displacement": np.array([0, 3]), "velocity": None}
+    sub = err.observing({"displacement": (5, keep["displacement"]), "velocity": (4, None)})
+    rows = (keep["displacement"][:, None] * 6 + np.arange(6)).ravel()
+    C = err.basis["displacement"] * err.variances["displacement"] @ err.basis["displacement"].T
+    Cs = sub.basis["displacement"] * sub.variances["displacement"] @ sub.basis["displacement"].T
+    np.testing.assert_allclose(Cs, C[np.ix_(rows, rows)], atol=1e-13)
+    np.testing.assert_array_equal(sub.mean["displacement"], err.mean["displacement"][rows])
+    np.testing.assert_array_equal(sub.basis["velocity"], err.basis["velocity"])
+    # on the rows of the subset, the whitening still gives the dense Gaussian's quadratic form
+    data = Measurements(np.array([0.5, 1.0]), rng.standard_normal((2, 3, 2)),
+                        rng.standard_normal((4, 3, 2)), np.zeros((2, 3)), np.zeros((4, 3)))
+    obs = Observation.entries(data)
+    r = sub.on(obs, NOISE)
+    y = obs.rows("displacement").value
+    w = r.whiten("displacement", y - r.shift("displacement"))
+    full = np.eye(12) * NOISE["displacement"] + Cs
+    z = y - sub.mean["displacement"]
+    assert w @ w / NOISE["displacement"] == pytest.approx(z @ np.linalg.solve(full, z), rel=1e-10)
+    assert r.log_det("displacement") == pytest.approx(
+        np.linalg.slogdet(full)[1] - 12 * math.log(NOISE["displacement"]), rel=1e-10)

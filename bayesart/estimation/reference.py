@@ -29,7 +29,7 @@ from .data import FINER_FACTOR, finer_scene, noise_free
 if TYPE_CHECKING:  # posterior imports estimation
     from ..posterior.priors import Priors
 
-__all__ = ["REFERENCES", "scene_model_error"]
+__all__ = ["REFERENCES", "plan_model_error", "scene_model_error"]
 
 REFERENCES = ("finer", "finer-reduced")
 
@@ -90,3 +90,23 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
             say(f"  reference draw {i + 1}/{draws} [{time.perf_counter() - t0:.1f} s]")
     return ModelError.from_discrepancies({m: np.array(E[m]) for m in MODALITIES}, name, energy,
                                          seconds=time.perf_counter() - start)
+
+
+def plan_model_error(scene: Scene, model: ForwardOperator, values: dict, priors: Priors,
+                     say: Callable[[str], None]) -> tuple[ModelError | None, dict | None]:
+    """The plan's ``[likelihood]`` error model (None when ``model_error = "none"``) and its summary.
+
+    ``values`` are the plan's values (its ``likelihood`` and ``reduced`` sections).
+    """
+    le = values["likelihood"]
+    if le["model_error"] == "none":
+        return None, None
+    start = time.perf_counter()
+    say(f"approximation error: {le['draws']} prior draws of the {le['reference']} reference")
+    err = scene_model_error(scene, model, priors, le["draws"], le["seed"], le["energy"],
+                            le["reference"], say=say, tol=values["reduced"]["tol"])
+    info = err.summary() | {"seconds": time.perf_counter() - start}
+    say(f"approximation error: rank {info['rank']['displacement']} (displacement) and "
+        f"{info['rank']['velocity']} (velocity); sd per entry {info['sd']['displacement']:.3g} m "
+        f"and {info['sd']['velocity']:.3g} m/s [{info['seconds']:.1f} s]")
+    return err, info

@@ -122,13 +122,30 @@ class ModelError:
                 raise ValueError(f"the error model's {m} has {len(self.mean[m])} entries, but "
                                  f"the data's rows act on {Sw.shape[1]}")
             shift = Sw @ self.mean[m]
-            B = Sw @ (self.basis[m] * np.sqrt(self.variances[m]))
+            B = Sw @ (self.basis[m] * np.sqrt(self.variances[m]))  # any directions, not only
+            # orthonormal ones (a subset of the points' rows)
             Q, sv, _ = np.linalg.svd(B, full_matrices=False) if B.size else (
                 np.zeros((rows.size, 0)), np.zeros(0), None)
             mu = sv**2
             d = 1.0 - np.sqrt(s2 / (s2 + mu))
             parts[m] = (shift, np.ascontiguousarray(Q), d, float(np.sum(np.log1p(mu / s2))))
         return RowError(parts)
+
+    def observing(self, points: Mapping[str, tuple[int, np.ndarray | None]]) -> ModelError:
+        """The error at a subset of the points: ``{modality: (n_points, indices or None)}``.
+
+        Rows of the mean and of the scaled directions are selected (the directions are
+        no longer orthonormal; :meth:`on` re-orthonormalizes what it is given).
+        """
+        mean, basis = dict(self.mean), dict(self.basis)
+        for m, (n, idx) in points.items():
+            if idx is None or len(self.mean[m]) == 0:
+                continue
+            per = len(self.mean[m]) // n  # 3 p entries per point
+            rows = (np.asarray(idx, dtype=int)[:, None] * per + np.arange(per)).ravel()
+            mean[m], basis[m] = self.mean[m][rows], self.basis[m][rows]
+        return type(self)(mean, basis, dict(self.variances), self.draws, self.reference,
+                          dict(self.energy), self.seconds)
 
     def summary(self) -> dict:
         """What the error model is, JSON-ready."""
