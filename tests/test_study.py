@@ -13,6 +13,7 @@ import pytest
 from conftest import COARSE
 
 from bayesart import load_scene
+from bayesart.cli import main
 from bayesart.likelihood import GaussianMisfit
 from bayesart.plan import load_plan
 from bayesart.study import TIMING_COLUMNS, read_table, run_study
@@ -286,3 +287,25 @@ def test_a_study_on_a_cluster_with_an_operator_built_in_the_run(small_plan, mode
     rows = _table(tmp_path / "there" / "trials.csv")
     assert len(rows) == 2 * 2 and all(r["success"] for r in rows)
     assert s["points"][0]["crlb"]["identifiable"]
+
+
+@pytest.mark.slow
+def test_a_study_with_the_approximation_error(rom, small_plan, tmp_path):
+    # data from the finer model, two reference draws: the study names its error model and
+    # bounds every point by the error-inclusive model, wider than the plain study's bound
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    base = ["run", str(ROOT / "models" / "coronary.toml"), str(small_plan), *sets,
+            "--workers", "0", "--set", "data.source=finer",
+            "--set", 'estimators.methods=["ls-trust-region"]']
+    assert main([*base, "--out", str(tmp_path / "plain")]) == 0
+    assert main([*base, "--out", str(tmp_path / "error"), "--set",
+                 "likelihood.model_error=approximation", "--set", "likelihood.draws=2"]) == 0
+    plain, error = (json.loads((tmp_path / k / "summary.json").read_text())
+                    for k in ("plain", "error"))
+    assert plain["model_error"] is None
+    assert error["model_error"]["draws"] == 2
+    assert error["model_error"]["rank"] == {"displacement": 1, "velocity": 1}
+    for a, b in zip(plain["points"], error["points"], strict=True):
+        for p in ("G_s", "alpha"):
+            assert b["crlb"]["variance"][p] > a["crlb"]["variance"][p]
+    assert _table(tmp_path / "plain" / "trials.csv") != _table(tmp_path / "error" / "trials.csv")
