@@ -1,90 +1,98 @@
-import math
-import warnings
+"""Range checks: small strain, and a stiffening narrower than the mesh resolves."""
 
 import numpy as np
 import pytest
+from skfem import MeshTet
 
-from bayesart import Priors
-from bayesart.measure.dataset import Dataset, add_noise
-from bayesart.measure.measurements import Measurements
-from bayesart.posterior import sample_posterior
-from bayesart.posterior.checks import predictive_check
-from bayesart.posterior.tree import inference_tree
-from bayesart.verification.linear import LinearOperator
+from bayesart import load_scene
+from bayesart.physics import solve_solid
+from bayesart.physics.checks import (
+    SmallStrainWarning,
+    UnderResolvedWarning,
+    check_small_strain,
+    local_element_size,
+    resolution,
+)
 
-NOISE = {"displacement": 0.04, "velocity": 0.25}
-TRUTH = np.array([2.0, -1.0])
-PRIORS = Priors({"a": {"kind": "uniform", "low": -10.0, "high": 10.0},
-                 "b": {"kind": "uniform", "low": -10.0, "high": 10.0}})
-
-
-@pytest.fixture
-def op(rng):
-    """200 displacement and 100 velocity points, 3 times: 600 and 300 scalars per time."""
-    return LinearOperator(0.3 * rng.standard_normal((200, 3, 3, 2)),
-                          0.4 * rng.standard_normal((100, 3, 3, 2)), parameters=("a", "b"))
+COARSE = {"mesh.size": 2.0, "mesh.refine_size": 0.7, "measurements.velocity_points": 0}
 
 
-def _tree(op, y, noise=NOISE, seed=0):
-    data = Dataset(y, dict(noise))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a short chain: its convergence is not the point
-        post = sample_posterior(op, data, PRIORS, n_walkers=8, max_steps=600, check_every=300,
-                                seed=seed)
-    return inference_tree(post, op, data, draws=400, prior_draws=0, seed=seed)
+@pytest.fixture(scope="module")
+def cube():
+    """A unit cube of tetrahedra with edges of 1/8 along the axes (longest edge sqrt(3)/8)."""
+    m = MeshTet.init_tensor(*(np.linspace(0.0, 1.0, 9),) * 3)
+    return m.p, m.t
 
 
-def test_data_from_the_model_fit_to_the_noise(op):
-    # with the model right, each group's n * mean square is chi^2_n; averaged over 8
-    # datasets the mean square is 1 within a few of its standard errors sqrt(2 / (8 n))
-    ms = {}
-    for seed in range(8):
-        y = add_noise(op.predict(TRUTH), NOISE, np.random.default_rng([5, seed]))
-        check = predictive_check(_tree(op, y, seed=seed))
-        assert check.fits, check.message()
-        assert check.message().startswith("the model fits the data to the noise")
-        for g in check.groups:
-            ms.setdefault((g.modality, g.time), []).append(g.mean_square)
-            assert g.p_value > 1e-3
-    assert len(ms) == 8  # two modalities, all times and each of 3
-    for (m, t), v in ms.items():
-        n = (600 if m == "displacement" else 300) * (3 if math.isnan(t) else 1)
-        assert abs(np.mean(v) - 1) < 4 * math.sqrt(2 / (8 * n)), (m, t, np.mean(v))
+def test_local_element_size_is_the_longest_edge(cube):
+    p, t = cube
+    h = local_element_size(p, t, np.array([0.5, 0.5, 0.5]), 0.1)
+    assert h == pytest.approx(np.sqrt(3) / 8, rel=1e-12)
 
 
-def test_a_model_error_at_one_time_is_found_there(op, rng):
-    clean = op.predict(TRUTH)
-    v = np.array(clean.velocity)
-    v[:, :, 1] *= 1.5  # the velocity at the second time is not what the model says
-    wrong = Measurements(clean.times, clean.displacement, v, clean.displacement_points,
-                         clean.velocity_points)
-    check = predictive_check(_tree(op, add_noise(wrong, NOISE, rng)))
-    verdict = {(g.modality, g.time): g.verdict for g in check.groups}
-    t = op.times
-    assert verdict[("velocity", t[1])] == "misfit"
-    assert all(verdict[("displacement", x)] == "fits" for x in t)
-    assert not check.fits
-    msg = check.message()
-    assert msg.startswith("the model does not fit") and "the velocity at" in msg
-    assert f"t = {t[1]:.4g} s" in msg and "displacement" not in msg
-    g = next(g for g in check.groups if g.modality == "velocity" and g.time == t[1])
-    assert g.p_value < 1e-12 and f"p = {g.p_value:.2g}" in msg
+def test_a_narrow_stiffening_warns_with_the_size_that_resolves_it(cube):
+    p, t = cube
+    h = np.sqrt(3) / 8
+    wide = resolution(p, t, [0.5, 0.5, 0.5], alpha=(2.0 / h) ** 2 * 0.9)  # radius > h / 2
+    assert wide.resolved
+    with pytest.warns(UnderResolvedWarning, match=r"refine_size` <= 0\.0632") as record:
+        narrow = resolution(p, t, [0.5, 0.5, 0.5], alpha=1e3, unit=1.0)
+    assert not narrow.resolved and narrow.suggested_size == pytest.approx(2 / np.sqrt(1e3))
+    assert len(record) == 1
+    assert resolution(p, t, [0.5, 0.5, 0.5], alpha=0.0).resolved  # homogeneous
+    with pytest.raises(ValueError, match="`alpha`"):
+        resolution(p, t, [0.5, 0.5, 0.5], alpha=float("nan"))
 
 
-def test_an_overstated_noise_is_said(op, rng):
-    y = add_noise(op.predict(TRUTH), NOISE, rng)
-    check = predictive_check(_tree(op, y, noise={k: 4 * s for k, s in NOISE.items()}))
-    assert check.fits  # not a misfit, but every group lies below its band (mean square ~1/4)
-    assert all(g.verdict == "overfit" for g in check.groups)
-    assert "its noise is overstated" in check.message()
-    d = check.as_dict()
-    assert d["fits"] and d["groups"][0]["time"] is None and len(d["groups"]) == 8
+def test_small_strain_limit():
+    assert check_small_strain(0.01)
+    with pytest.warns(SmallStrainWarning, match="finite-strain solver"):
+        assert not check_small_strain(0.2)
 
 
-def test_a_check_needs_the_predictive_group(op, rng):
-    y = add_noise(op.predict(TRUTH), NOISE, rng)
-    tree = _tree(op, y)
-    with pytest.raises(ValueError, match="`level` must be in"):
-        predictive_check(tree, level=1.0)
-    with pytest.raises(ValueError, match="needs the tree's 'posterior_predictive' group"):
-        predictive_check(tree.drop_nodes("posterior_predictive"))
+@pytest.mark.slow
+def test_a_soft_wall_is_out_of_the_linear_range(models_dir):
+    """Strain scales as 1/G: 16 kPa strains a G = 6e6 wall by ~1e-3, a G = 1e4 wall by ~0.5."""
+    stiff = load_scene(models_dir / "homogeneous.toml", COARSE)
+    res = solve_solid(stiff)
+    strain = res.max_wall_displacement / stiff.radii[0]
+    assert 1e-4 < strain < 1e-2
+    soft = stiff.with_values({"wall.shear_modulus.G_0": 1e4, "wall.shear_modulus.G_s": 1e4,
+                              "muscle.shear_modulus": 7e5 / 600})
+    with pytest.warns(SmallStrainWarning, match="out of its range"):
+        soft_res = solve_solid(soft)
+    # every modulus divided by 600: the displacement grows by the same factor
+    assert soft_res.max_wall_displacement == pytest.approx(600 * res.max_wall_displacement,
+                                                           rel=1e-6)
+
+
+def test_the_full_order_operator_says_when_the_scene_is_under_resolved(models_dir):
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "wall.shear_modulus.alpha": 50.0})
+    from bayesart.operators import FullOrderOperator
+
+    with pytest.warns(UnderResolvedWarning, match="under-resolved"):
+        op = FullOrderOperator(scene)
+    assert not op.resolution.resolved
+
+
+@pytest.mark.slow
+def test_navier_stokes_at_a_high_cell_reynolds_number_says_it_is_under_resolved(models_dir):
+    """Straight lumen, Poiseuille exact: at Re ~240 the default lumen mesh is 1 % off."""
+    import math
+
+    from bayesart.physics.flow import CELL_REYNOLDS_LIMIT, FlowModel, FlowResolutionWarning
+
+    scene = load_scene(models_dir / "coronary.toml",
+                       {**COARSE, "blood.model": "navier-stokes"})
+    flow = FlowModel.from_scene(scene)
+    calm = flow.solve_navier_stokes(50.0, 0.0)  # Re ~80: no warning (warnings are errors here)
+    assert flow.cell_reynolds_number(calm) < CELL_REYNOLDS_LIMIT
+    with pytest.warns(FlowResolutionWarning, match="wall_layers"):
+        fast = flow.solve_navier_stokes(150.0, 0.0)
+    R, L = scene.radii[0], scene.length("length")
+
+    def error(sol, drop):  # relative error of the flow rate against Poiseuille
+        return abs(flow.flow_rate(sol) / (math.pi * R**4 * drop / (8 * flow.viscosity * L)) - 1)
+
+    # the error the warning is about: far larger than at Re ~80
+    assert error(fast, 150.0) > 10 * error(calm, 50.0)
