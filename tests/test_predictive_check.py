@@ -1,3 +1,5 @@
+"""Posterior predictive checks: data from the model fit, a model error is found where it is."""
+
 import math
 import warnings
 
