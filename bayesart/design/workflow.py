@@ -19,7 +19,9 @@ candidates are (point, time) pairs), and writes
   ``design.target_sd`` (the smallest n, or the SNR that would), and the posterior
   sd the design can expect: besides the Cramér-Rao sd at the truth, the mean
   posterior sd of ``design.forecast_datasets`` simulated datasets
-  (:mod:`bayesart.design.forecast`), which the bound underestimates at low SNR.
+  (:mod:`bayesart.design.forecast`), which the bound underestimates at low SNR. Both
+  are taken at the design's first theta: the scene's values, or for a Bayesian design
+  its first prior draw (where its noise was fixed).
 """
 
 from __future__ import annotations
