@@ -127,31 +127,32 @@ def test_an_error_model_needs_known_noise_and_least_squares(rng):
         GaussianMisfit.of(model, unknown)
 
 
-def test_the_error_model_restores_the_coverage_of_a_misspecified_model(rng):
-    # data from a reference whose design and offset differ by 30 %, truths from the prior:
-    # the plain posterior's 90 % intervals hold the truth 7 % of the time (seen over 200);
-    # with the approximation error from 200 prior draws (rank 2: the discrepancy is affine
-    # in theta) 92 and 90.5 %. Over 100 datasets the binomial sd of 90 % is 3 %.
-    from bayesart.posterior.grid import grid_posterior
+def test_the_error_model_restores_the_calibration_of_a_misspecified_model(rng):
+    # data from a reference whose design and offset differ by 30 %, truths from the prior,
+    # 200 grid posteriors: the plain posterior's 90 % intervals hold the truth 19 % and 2 %
+    # of the time and its ranks are far from uniform; with the approximation error from
+    # 200 prior draws (rank 2: the discrepancy is affine in theta) 91 and 91.5 %, uniform
+    # ranks (seen: p 0.97 and 0.23; 0.88-0.915 and p >= 0.23 on two other seeds). The
+    # binomial sd of 90 % over 200 datasets is 2.1 %.
+    from bayesart.posterior.calibration import grid_calibration
 
     model, ref = _ops(rng)
-    mu = np.array([1.0, 2.0])
     priors = Priors({"G_s": {"kind": "normal", "mean": 1.0, "sd": 1.0},
                      "alpha": {"kind": "normal", "mean": 2.0, "sd": 1.0}})
-    error = approximation_error(model, ref, rng.normal(mu, 1.0, (200, 2)))
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (200, 2)))
     assert error.summary()["rank"] == {"displacement": 2, "velocity": 2}
-    hits = {"none": [], "approximation": []}
-    for _ in range(100):
-        theta = rng.normal(mu, 1.0)
-        y = add_noise(ref.predict(theta), NOISE, rng)
-        for name, e in (("none", None), ("approximation", error)):
-            iv = grid_posterior(model, Dataset(y, dict(NOISE), model_error=e), priors,
-                                n=61).interval(0.9)
-            hits[name].append([iv[p][0] <= theta[j] <= iv[p][1]
-                               for j, p in enumerate(("G_s", "alpha"))])
-    cover = {k: np.mean(v, axis=0) for k, v in hits.items()}
-    assert np.all(np.abs(cover["approximation"] - 0.9) <= 0.09), cover
-    assert np.all(cover["none"] < 0.5), cover
+
+    def data(e):
+        return lambda theta, i: Dataset(add_noise(ref.predict(theta), NOISE,
+                                                  np.random.default_rng([4, i])), dict(NOISE),
+                                        model_error=e)
+
+    plain = grid_calibration(model, priors, data(None), n_datasets=200, seed=5)
+    fixed = grid_calibration(model, priors, data(error), n_datasets=200, seed=5)
+    assert np.all(plain.coverage < 0.5) and np.all(plain.rank_pvalue < 1e-6), plain
+    assert np.all(np.abs(fixed.coverage - 0.9) <= 3 * math.sqrt(0.09 / 200)), fixed.coverage
+    assert np.all(fixed.rank_pvalue > 1e-3), fixed.rank_pvalue
+    assert fixed.counts().sum(axis=0).tolist() == [200, 200]
 
 
 @pytest.mark.slow

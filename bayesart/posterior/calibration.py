@@ -1,4 +1,11 @@
-"""Simulation-based calibration: truths drawn from the prior, ranks of the truth, coverage."""
+"""Simulation-based calibration: truths drawn from the prior, ranks of the truth, coverage.
+
+:func:`simulation_based_calibration` samples each posterior with emcee (it checks the
+sampler too); :func:`grid_calibration` computes each on the zoomed grid of
+:func:`~bayesart.posterior.grid.grid_posterior` (one or two free parameters), where the
+truth's rank is its posterior distribution function, so that hundreds of datasets per
+setting are cheap: the calibration of the model, for data from another one.
+"""
 
 from __future__ import annotations
 
@@ -9,10 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..operators.protocol import ForwardOperator
+from .grid import grid_posterior
 from .priors import Priors
 from .sampler import sample_posterior
 
-__all__ = ["Calibration", "simulation_based_calibration"]
+__all__ = ["Calibration", "grid_calibration", "simulation_based_calibration"]
 
 
 @dataclass(frozen=True)
@@ -95,3 +103,39 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
     return Calibration(parameters=tuple(operator.parameters), truths=np.array(truths),
                        rank_deciles=deciles, rank_pvalue=pvalues,
                        coverage=np.array(covered).mean(axis=0), prob=prob)
+
+
+def grid_calibration(operator: ForwardOperator, priors: Priors, simulate: Callable,
+                     n_datasets: int = 200, prob: float = 0.9, seed: int = 7, cells: int = 61
+                     ) -> Calibration:
+    """Truths from the prior, data from ``simulate(truth, i)``, posteriors on the grid.
+
+    The rank decile of the truth is floor(10 F(truth)) with F its marginal posterior
+    distribution function (uniform for a calibrated posterior); the coverage counts the
+    equal-tailed intervals of probability ``prob`` that hold it. ``simulate`` may draw
+    the data from another model than ``operator`` (and give the dataset a
+    ``model_error``): the calibration under misspecification.
+    """
+    from scipy import stats
+
+    if not (isinstance(n_datasets, int) and n_datasets >= 1):
+        raise ValueError(f"`n_datasets` must be an integer >= 1, but got {n_datasets!r}")
+    if not 0 < prob < 1:
+        raise ValueError(f"`prob` must be in (0, 1), but got {prob}")
+    names = tuple(operator.parameters)
+    priors = priors.ordered(names)
+    rng = np.random.default_rng(seed)
+    truths, deciles, covered = [], [], []
+    for i in range(n_datasets):
+        truth = priors.sample(rng, 1)[0]
+        g = grid_posterior(operator, simulate(truth, i), priors, n=cells)
+        iv = g.interval(prob)
+        F = np.array([g.cdf(p, truth[j]) for j, p in enumerate(names)])
+        deciles.append(np.minimum((10 * F).astype(int), 9))
+        covered.append([iv[p][0] <= truth[j] <= iv[p][1] for j, p in enumerate(names)])
+        truths.append(truth)
+    deciles = np.array(deciles)
+    pvalues = np.array([stats.chisquare(np.bincount(deciles[:, j], minlength=10)).pvalue
+                        for j in range(len(names))])
+    return Calibration(parameters=names, truths=np.array(truths), rank_deciles=deciles,
+                       rank_pvalue=pvalues, coverage=np.array(covered).mean(axis=0), prob=prob)
