@@ -96,8 +96,8 @@ def _operator_at(scene: Scene, d: PointDesign, points: np.ndarray, folder: Path,
 
 def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Priors,
                  datasets: int, folder: str | Path, seed: int = 0, tol: float = 1e-6,
-                 sampler: dict | None = None, say: Callable[[str], None] | None = None
-                 ) -> DesignCheck:
+                 sampler: dict | None = None, say: Callable[[str], None] | None = None,
+                 forecasts: dict | None = None) -> DesignCheck:
     """Draw ``datasets`` datasets at the design's points and at random ones; estimate each.
 
     Parameters
@@ -118,6 +118,9 @@ def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Pri
         The reduced operator's tolerance (the candidates' basis is read at new points).
     sampler : dict, optional
         Keyword arguments of :func:`~bayesart.posterior.sampler.sample_posterior`.
+    forecasts : dict, optional
+        Placement -> a :class:`~bayesart.design.forecast.PosteriorForecast` already made
+        with ``seed`` at those points (used when it has ``datasets`` datasets).
     """
     if np.any(np.isfinite(d.times)):
         raise ValueError("a Monte-Carlo check needs a design of points measured at every "
@@ -137,7 +140,9 @@ def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Pri
     for name, pts in placements.items():
         op = _operator_at(scene, d, pts, folder, name, rom, tol)
         clean = op.predict(theta)
-        fcast[name] = forecast_posterior_sd(op, theta, d.noise, priors, datasets, seed=seed)
+        given = (forecasts or {}).get(name)
+        fcast[name] = (given if given is not None and len(given.sd) == datasets else
+                       forecast_posterior_sd(op, theta, d.noise, priors, datasets, seed=seed))
         pred[name] = fcast[name].cramer_rao_sd
         sds, est = [], []
         for i in range(datasets):

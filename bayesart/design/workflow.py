@@ -41,7 +41,7 @@ from ..measure.files import write_csv
 from ..plan import Plan
 from ..reduced import ReducedOperator
 from ..scene import Scene
-from .forecast import forecast_posterior_sd
+from .forecast import PosteriorForecast, forecast_posterior_sd
 from .optimal import optimal_design
 from .points import PointDesign, design_points, sd_along, smallest_n, snr_needed
 
@@ -136,7 +136,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     for i, p in enumerate(d.parameters):
         say(f"  relative Cramér-Rao sd of {p}: chosen {d.sd[i]:.3g}, random "
             f"{d.random_median_sd[i]:.3g} (median of {len(d.random_sd)})")
-    forecast = _forecast(rom, d, plan, dz, say)
+    fc = _forecast(rom, d, plan, dz, say)
+    forecast = None if fc is None else fc.as_dict()
     curves, takes = _what_it_takes(d, dz, snr[mod], rng)
     say(f"  sd({dz['target']}) <= {dz['target_sd']:g} (greedy for it, random orders): " + "; ".join(
         f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
@@ -153,7 +154,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
             sampler={"n_walkers": sv["walkers"], "max_steps": sv["max_steps"],
                      "check_every": sv["check_every"], "tau_multiple": sv["tau_multiple"],
                      "burn_in_tau": sv["burn_in_tau"], "moves": sv["moves"],
-                     "likelihood": sv["likelihood"], "coordinates": sv["coordinates"]}).summary()
+                     "likelihood": sv["likelihood"], "coordinates": sv["coordinates"]},
+            forecasts=None if fc is None else {"design": fc}).summary()
     files = _write(out, scene, rom, d, curves, dz["n"])
     summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
                "criterion": dz["criterion"], "modality": mod, "per_time": dz["per_time"],
@@ -177,7 +179,7 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     return summary
 
 
-def _forecast(rom, d: PointDesign, plan: Plan, dz: dict, say) -> dict | None:
+def _forecast(rom, d: PointDesign, plan: Plan, dz: dict, say) -> PosteriorForecast | None:
     """The design's forecast posterior sd (None when it has no grid, or none was asked for)."""
     if not dz["forecast_datasets"]:
         return None
@@ -192,7 +194,7 @@ def _forecast(rom, d: PointDesign, plan: Plan, dz: dict, say) -> dict | None:
         f"[{f.seconds:.1f} s]: " + ", ".join(
             f"{p} {f.mean[i]:.3g} ± {f.standard_error[i]:.2g} (Cramér-Rao {f.cramer_rao_sd[i]:.3g})"
             for i, p in enumerate(d.parameters)))
-    return f.as_dict()
+    return f
 
 
 def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, dict]:
