@@ -56,6 +56,17 @@ def test_priors_are_normalized_and_their_quantiles_invert_the_density(prior, rng
     h = 1e-4 * max(abs(x0), 1.0)
     fd = -(prior.logpdf(x0 + h) - 2 * prior.logpdf(x0) + prior.logpdf(x0 - h)) / h**2
     assert prior.curvature(x0) == pytest.approx(float(fd), rel=1e-4, abs=1e-6)
+    # from_score(z) = F^-1(Phi(z)): equal to the quantile in the bulk; in the far tails
+    # (Phi(-9) = 1e-19, beyond a double's resolution of 1 - q) it stays on the right side
+    from scipy import stats
+
+    z = np.array([-2.0, -0.3, 0.0, 0.3, 2.0])
+    np.testing.assert_allclose(prior.from_score(z), prior.ppf(stats.norm.cdf(z)), rtol=1e-12)
+    tails = prior.from_score(np.array([-9.0, 9.0]))
+    assert np.all(prior.contains(tails))
+    assert tails[0] <= prior.ppf(1e-12) and tails[1] >= prior.ppf(1 - 1e-12)
+    if not math.isfinite(prior.support[1]):  # an unbounded side keeps its far tail
+        assert tails[1] > prior.ppf(1 - 1e-15)
 
 
 @pytest.mark.parametrize("prior", [Normal(1.0, 2.0), LogNormal(0.5, 0.4), LogNormal(-1.0, 1.3)])
@@ -156,10 +167,44 @@ def test_grid_posterior_equals_the_closed_form(toy, rng):
         x = mean[i] + 0.7 * sd[i]
         assert grid.cdf(p, x) == pytest.approx(stats.norm.cdf(0.7), abs=1e-4)
     # the correlation, from the joint mass
-    A, B = np.meshgrid(*grid.axes, indexing="ij")
+    A, B = grid.points[..., 0], grid.points[..., 1]
     m = grid.mean
     c = np.sum(grid.mass * (A - m["a"]) * (B - m["b"]))
     assert c == pytest.approx(cov[0, 1], rel=1e-3, abs=1e-6 * sd.prod())
+
+
+@pytest.mark.parametrize("where", ["ridge", "tail"])
+def test_grid_posterior_resolves_a_thin_ridge_and_a_far_tail(rng, where):
+    """Closed-form Gaussian posteriors the old rectangle-in-quantiles grid got wrong.
+
+    "ridge": correlation 0.9998 and an sd across the ridge 6e-4 of the prior's width (a
+    high-SNR posterior of two nearly confounded parameters); "tail": the posterior 9
+    prior sd out, where a quantile 1 - 1e-19 is not a double. Both marginals' sds to
+    1e-3 and their 5 % and 95 % quantiles to 1e-2 sd, with 61 cells.
+    """
+    from bayesart.posterior.priors import Uniform
+
+    if where == "ridge":
+        G = np.array([[1.0, 1.0], [1.0, 1.04]])
+        scale, center = 3e-3, np.array([0.3, -0.2])
+        priors = Priors({"a": Uniform(-1.0, 1.0), "b": Uniform(-1.0, 1.0)})
+    else:
+        G, scale, center = np.eye(2), 0.3, np.array([9.0, -9.5])
+        priors = Priors({"a": Normal(0.0, 1.0), "b": Normal(0.0, 1.0)})
+    op = LinearOperator(G.reshape(1, 1, 2, 2).repeat(3, 1), np.zeros((0, 3, 2, 2)),
+                        parameters=("a", "b"))
+    noise = {"displacement": scale**2, "velocity": 1.0}
+    y = add_noise(op.predict(center), noise, rng)
+    grid = grid_posterior(op, Dataset(y, noise), priors, n=61)
+    J = np.tile(G, (3, 1)) / scale  # the whitened design: each of the 3 points at 2 times
+    Y = np.asarray(y.displacement).reshape(3, 2) / scale
+    H = J.T @ J + (np.eye(2) if where == "tail" else 0)
+    mean = np.linalg.solve(H, J.T @ Y.ravel())
+    sd = np.sqrt(np.diag(np.linalg.inv(H)))
+    for i, p in enumerate(("a", "b")):
+        assert grid.sd[p] == pytest.approx(sd[i], rel=1e-3), p
+        for q, zq in ((0.05, -1.644854), (0.95, 1.644854)):
+            assert grid.quantile(p, q) == pytest.approx(mean[i] + zq * sd[i], abs=1e-2 * sd[i])
 
 
 def test_grid_posterior_refuses_what_it_cannot_grid(toy, rng):

@@ -84,7 +84,7 @@ class PosteriorForecast:
 
 def forecast_posterior_sd(operator: ForwardOperator, theta, noise: Mapping[str, float],
                           priors: Priors | Mapping, datasets: int = 50, seed: int = 0,
-                          cells: int = 61, zoom: int = 2) -> PosteriorForecast:
+                          cells: int = 61, zoom: int = 12) -> PosteriorForecast:
     """The posterior sd expected at ``operator``'s points: its mean over simulated datasets.
 
     Parameters

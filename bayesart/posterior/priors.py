@@ -54,6 +54,16 @@ class Prior:
         """``n`` independent draws."""
         return self.ppf(rng.uniform(size=n))
 
+    def from_score(self, z) -> np.ndarray:
+        """The value whose prior probability below is Phi(z) (z a normal score), F^-1(Phi(z)).
+
+        Taken from the nearer tail, so that a score far out on either side keeps its
+        digits (exact for the normal and log-normal priors).
+        """
+        z = np.asarray(z, dtype=float)
+        upper = self._ppf(-special.ndtr(-z) + 1.0)  # 1 - Phi(-z): bounded priors lose no digits
+        return np.clip(np.where(z <= 0, self._ppf(special.ndtr(z)), upper), *self.support)
+
     def curvature(self, x: float) -> float:
         """-d^2 log pi / dx^2 at ``x`` (0 for flat priors), a pointwise value."""
         return self._curvature(float(x))
@@ -164,6 +174,9 @@ class Normal(Prior):
     def _ppf(self, q):
         return self.mean + self.sd * special.ndtri(np.asarray(q))
 
+    def from_score(self, z) -> np.ndarray:  # noqa: D102 (the base class's)
+        return self.mean + self.sd * np.asarray(z, dtype=float)
+
     def _curvature(self, x):
         return 1.0 / self.sd**2
 
@@ -197,6 +210,9 @@ class LogNormal(Prior):
 
     def _ppf(self, q):
         return np.exp(self.mu + self.sigma * special.ndtri(np.asarray(q)))
+
+    def from_score(self, z) -> np.ndarray:  # noqa: D102 (the base class's)
+        return np.exp(self.mu + self.sigma * np.asarray(z, dtype=float))
 
     def _curvature(self, x):
         # log pi = -(log x - mu)^2 / (2 sigma^2) - log x + const
