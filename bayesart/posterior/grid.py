@@ -21,10 +21,12 @@ grid is computed once with each parameter outside, for both marginals.
 
 A pass whose mass lies in fewer cells than the grid has along an axis
 (1 / sum w^2 < n) zooms on the tempered posterior p^(1/T), T the least that spreads
-it so: a ridge thinner than a cell is then kept whole. The passes stop when the
-untempered mass is spread and no zoom would narrow the outer range below
-``RESOLVED`` of its width nor a column's below ``RESOLVED_INNER`` of its own, or
-after ``zoom`` of them (with a warning if the mass is still not spread). The mass
+it so: a ridge thinner than a cell is then kept whole. The passes stop when no zoom
+would narrow the outer range below ``RESOLVED`` of its width nor a column's below
+``RESOLVED_INNER`` of its own, or after ``zoom`` of them. A posterior with long tails
+to the prior's bounds cannot be narrowed: when its mass is still in fewer than n / 4
+cells (4 with one parameter), the cells are halved instead (up to ``REFINE`` times
+finer); a final mass in fewer cells warns. The mass
 left outside is at most ``tail`` per side per range per pass (reported).
 """
 
@@ -42,10 +44,11 @@ from ..operators.protocol import ForwardOperator
 from .density import LogPosterior
 from .priors import Priors
 
-__all__ = ["RESOLVED", "RESOLVED_INNER", "GridPosterior", "grid_posterior"]
+__all__ = ["REFINE", "RESOLVED", "RESOLVED_INNER", "GridPosterior", "grid_posterior"]
 
 RESOLVED = 0.9  # a zoom that keeps more than this fraction of the outer range is not taken
 RESOLVED_INNER = 0.5  # nor one that keeps more than this of every column's (padded) range
+REFINE = 4  # a posterior no zoom can narrow has its cells halved, up to this factor
 SCORE = 12.0  # the first grid's normal scores: a prior mass 2e-33 beyond each side
 
 
@@ -214,6 +217,8 @@ def _columns(log_lik, coords: list[_Coordinate], outer: int, n: int, zoom: int, 
     if k == 2:
         inner = np.tile(np.linspace(*ci.range, n + 1), (n, 1))  # each column's inner edges
     neglected = sum(c.beyond for c in coords)
+    n0 = n
+    need = n0 / 4 if k == 2 else 4  # cells the final mass must spread over
     for step in range(zoom + 1):
         oedges = np.linspace(lo, hi, n + 1)
         omid = 0.5 * (oedges[1:] + oedges[:-1])
@@ -244,15 +249,22 @@ def _columns(log_lik, coords: list[_Coordinate], outer: int, n: int, zoom: int, 
         # with room (a Gaussian's 3.1 sqrt(T) sd against its 6.4 sd)
         tail_t = max(tail, 1e-3) if temperature >= 5.0 else tail
         a, b, left = _zoomed(oedges, colt, tail_t)
-        narrower = b - a < RESOLVED * (hi - lo) or temperature > 1.0
+        narrower = b - a < RESOLVED * (hi - lo)
         if k == 2:  # each column's own inner range
             ranges = np.array([_zoomed(inner[j], wt[j], tail_t) for j in range(n)])
             left += float(colt @ ranges[:, 2])
             span = inner[:, -1] - inner[:, 0]
             narrower |= bool(np.any((ranges[:, 1] - ranges[:, 0] < RESOLVED_INNER * span)
                                     & (colt > tail)))
-        if not narrower:
-            break  # resolved: this pass is the last
+        if not narrower:  # as resolved as a zoom can make it
+            if 1.0 / float(np.sum(w**2)) >= need or n >= REFINE * n0:
+                break  # this pass is the last
+            # its tails reach the prior's bounds, but its core is in a few cells: finer cells
+            n *= 2
+            if k == 2:
+                inner = np.linspace(np.repeat(inner[:, 0], 2), np.repeat(inner[:, -1], 2), n + 1,
+                                    axis=1)
+            continue
         neglected += left if temperature == 1.0 else 0.0  # tempered: the posterior's is less
         if k == 2:
             # each new column's inner range: the old columns' ranges interpolated to its
@@ -266,10 +278,10 @@ def _columns(log_lik, coords: list[_Coordinate], outer: int, n: int, zoom: int, 
             rlo, rhi = np.maximum(rlo - pad, ci.range[0]), np.minimum(rhi + pad, ci.range[1])
             inner = np.linspace(rlo, rhi, n + 1, axis=1)
         lo, hi = a, b
-    if temperature > 1.0:
-        warnings.warn(f"the grid posterior is not resolved after {zoom} zooms (its mass is in "
-                      f"fewer than {n if k == 2 else n // 4} cells): raise `zoom` or `n`",
-                      RuntimeWarning, stacklevel=3)
+    spread = 1.0 / float(np.sum(w**2))
+    if spread < need:
+        warnings.warn(f"the grid posterior is not resolved after {step} zooms (its mass is in "
+                      f"{spread:.1f} cells): raise `zoom` or `n`", RuntimeWarning, stacklevel=3)
     return oedges, col, U, w, top, neglected
 
 
