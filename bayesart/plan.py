@@ -19,9 +19,9 @@ from .scene.parameters import PARAMETERS
 from .scene.scene import read_toml
 from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
-__all__ = ["PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
+__all__ = ["ERROR_MODELS", "PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
 
-PLAN_KINDS = ("posterior", "study", "stability", "design")
+PLAN_KINDS = ("posterior", "study", "stability", "design", "calibration")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
           "displacement_points", "basis_size")
 
@@ -67,9 +67,10 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                                 "interpolant for the dataset"),
     },
     "likelihood": {
-        "model_error": Field("str", "none", choices=("none", "approximation"),
-                             doc="the model's own error: none, or Kaipio and Somersalo's "
-                                 "approximation error against `likelihood.reference`"),
+        "model_error": Field("str", "none", choices=("none", "approximation", "conditional"),
+                             doc="the model's own error: none, Kaipio and Somersalo's "
+                                 "approximation error against `likelihood.reference`, or its "
+                                 "conditional version (a mean that follows the predictions)"),
         "reference": Field("str", "finer", choices=("finer", "finer-reduced"),
                            doc="the reference model: the full-order model of the scene with "
                                "every element size times 0.75, or its reduced operator"),
@@ -164,11 +165,28 @@ PLAN_SCHEMA["design"] = {  # kind = "design" only: where to measure the displace
                          doc="datasets drawn at the chosen and at random points to check the "
                              "design (posterior sd and MLE error against its prediction)"),
 }
+PLAN_SCHEMA["calibration"] = {  # kind = "calibration" only: calibration under misspecification
+    "snr_db": Field("floats", [15.0, 30.0, 40.0, 60.0],
+                    doc="SNRs of the datasets (both modalities), dB"),
+    "datasets": Field("int", 200, low=1, high=10**6,
+                      doc="datasets per SNR, each at a truth drawn from the priors"),
+    "source": Field("str", "finer-reduced", choices=("finer-reduced", "same"),
+                    doc="where the data come from: the finer scene's reduced operator (the "
+                        "model is misspecified), or the model itself (a check of the grid)"),
+    "cells": Field("int", 61, low=11, high=2001,
+                   doc="cells per parameter of each grid posterior"),
+    "probabilities": Field("floats", [0.5, 0.9], low=0.0, high=1.0, low_open=True,
+                           high_open=True, doc="of the equal-tailed intervals whose coverage "
+                                               "is counted"),
+    "seed": Field("int", 0, low=0, doc="of the truths and the noise"),
+}
+ERROR_MODELS = ("none", "approximation", "conditional")
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
                     "snr_db", "navier_stokes", "measurements")
 MEASUREMENT_CASES = ("no-velocity", "no-displacement", "none", "one-time")
 DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
-LIST_KEYS = {"stability": {"groups": STABILITY_GROUPS, "measurements": MEASUREMENT_CASES}}
+LIST_KEYS = {"stability": {"groups": STABILITY_GROUPS, "measurements": MEASUREMENT_CASES},
+             "calibration": {"error_models": ERROR_MODELS}}
 
 
 def plan_keys() -> list[str]:
@@ -295,14 +313,27 @@ def _validate(data: dict[str, Any]) -> Plan:
                              f"{dz['candidates']}, but got {dz['n']}")
     if values["likelihood"]["model_error"] != "none":
         if values["noise"]["treatment"] != "known":
-            raise ValueError("plan key `likelihood.model_error` = 'approximation' whitens with "
+            raise ValueError(f"plan key `likelihood.model_error` = "
+                             f"{values['likelihood']['model_error']!r} whitens with "
                              "the known noise: `noise.treatment` must be 'known', but got "
                              f"{values['noise']['treatment']!r}")
         if "mle" in values["estimators"]["methods"]:
             raise ValueError("plan key `estimators.methods` holds 'mle', which estimates the "
-                             "noise; with `likelihood.model_error` = 'approximation' use "
+                             "noise; with an error model (`likelihood.model_error`) use "
                              "'ls-trust-region' and 'ls-nelder-mead' (the error-inclusive MLE "
                              "of known noise)")
+    if "calibration" in given_sections and kind != "calibration":
+        raise ValueError(f"plan section [calibration] is for `plan.kind` = 'calibration', but the "
+                         f"plan's kind is {kind!r}")
+    if kind == "calibration":
+        if len(priors.parameters) > 2:
+            raise ValueError(f"a calibration plan computes grid posteriors of 1 or 2 free "
+                             f"parameters, but [parameters] frees {len(priors.parameters)}: "
+                             f"{', '.join(priors.parameters)}")
+        if values["noise"]["treatment"] != "known":
+            raise ValueError("a calibration plan's grid posteriors (and its error models) take "
+                             "the known noise: `noise.treatment` must be 'known', but got "
+                             f"{values['noise']['treatment']!r}")
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
                          f"plan's kind is {kind!r}")

@@ -85,6 +85,10 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         from .design.workflow import run_design
 
         return run_design(scene, plan, out, say=say)
+    if plan.values["plan"]["kind"] == "calibration":
+        from .calibration import run_calibration
+
+        return run_calibration(scene, plan, out, resume=resume, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say, progress)
 
 
@@ -148,9 +152,10 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         unknown = [m for m in ("displacement", "velocity")
                    if data.n_entries[m] and not (data.noise[m] > 0)]
         if unknown:  # before the reference solves
-            raise ValueError("plan key `likelihood.model_error` = 'approximation' needs the "
-                             f"noise variances, but the data's {' and '.join(unknown)} noise is "
-                             "unknown: give the file's `sigma` column")
+            raise ValueError(f"plan key `likelihood.model_error` = "
+                             f"{v['likelihood']['model_error']!r} needs the noise variances, "
+                             f"but the data's {' and '.join(unknown)} noise is unknown: give "
+                             "the file's `sigma` column")
     err, model_error = plan_model_error(scene, rom, v, priors, say)
     if err is not None:
         data = replace(data, model_error=err)

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -215,3 +216,148 @@ def test_the_error_at_a_subset_of_the_points_is_the_subset_of_its_covariance(rng
     assert w @ w / NOISE["displacement"] == pytest.approx(z @ np.linalg.solve(full, z), rel=1e-10)
     assert r.log_det("displacement") == pytest.approx(
         np.linalg.slogdet(full)[1] - 12 * math.log(NOISE["displacement"]), rel=1e-10)
+
+
+class _Curved:
+    """A reference that adds to a linear model a term quadratic in theta (not in its span)."""
+
+    def __init__(self, base, rng, scale=0.2):
+        self.base, self.parameters, self.times = base, base.parameters, base.times
+        self.displacement_points, self.velocity_points = (base.displacement_points,
+                                                          base.velocity_points)
+        self.Qu = scale * rng.standard_normal(base.Gu.shape[:3])
+        self.Qv = scale * rng.standard_normal(base.Gv.shape[:3])
+
+    def predict(self, theta):
+        a = self.base.predict(theta)
+        q = float(theta[0] * theta[1])
+        return Measurements(a.times, a.displacement + q * self.Qu, a.velocity + q * self.Qv,
+                            a.displacement_points, a.velocity_points)
+
+
+def test_the_conditional_error_of_an_affine_discrepancy_is_the_reference(rng):
+    # the model and the reference are both affine in theta, so is their discrepancy, and the
+    # model's predictions span theta: two features explain it to rounding, and the
+    # conditional model's misfit is the reference's own
+    model, ref = _ops(rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (30, 2)),
+                                conditional=True)
+    assert error.conditional and error.n_features == {"displacement": 2, "velocity": 2}
+    for m in NOISE:
+        assert np.sum(error.variances[m]) < 1e-24 * np.sum(error.mean[m] ** 2 + 1), m
+    data = _dataset(ref, np.array([1.2, 1.8]), rng, error)
+    T = rng.normal([1.0, 2.0], 0.5, (5, 2))
+    plain = GaussianMisfit(ref, data.observed).sums(T)
+    np.testing.assert_allclose(GaussianMisfit.of(model, data).sums(T), plain, rtol=1e-8)
+
+
+def test_the_conditional_misfit_is_the_dense_gaussian(rng, tmp_path):
+    # e | theta ~ N(e_bar + C (F a(theta) - c), C_r): the log-likelihood against the dense
+    # density on the projected path, the residuals' path, the Jacobian against central
+    # differences of the residuals, the Cramér-Rao bound against the dense Fisher matrix
+    from bayesart.estimation.crlb import cramer_rao
+
+    model, _ = _ops(rng)
+    ref = _Curved(model, rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (40, 2)),
+                                conditional=True)
+    assert error.n_features == {"displacement": 2, "velocity": 2}  # theta's span, no more
+    assert all(len(error.variances[m]) >= 1 for m in NOISE)  # theta_0 theta_1 is left over
+    data = _dataset(ref, np.array([1.2, 1.8]), rng, error)
+    misfit = GaussianMisfit.of(model, data)
+    T = rng.normal([1.0, 2.0], 0.5, (4, 2))
+    got = misfit.log_likelihood(T, data.noise)
+
+    def dense(t):
+        pred, mean = model.predict(t), error.mean_at(model.predict(t))
+        out = []
+        for m in NOISE:
+            rows = data.observed.rows(m)
+            S = rows.matrix.toarray()
+            C = np.diag(rows.sigma**2) + S @ (error.basis[m] * error.variances[m]
+                                               @ error.basis[m].T) @ S.T
+            out.append((S @ (np.asarray(getattr(pred, m)).ravel() + mean[m]), C, rows.value))
+        return out
+
+    for i, t in enumerate(T):
+        want = sum(stats.multivariate_normal(mu, C).logpdf(y) for mu, C, y in dense(t))
+        assert got[i] == pytest.approx(want, rel=1e-11, abs=1e-9)
+        ru, rv = misfit.residuals(t)
+        np.testing.assert_allclose([ru @ ru, rv @ rv], misfit.sums(t[None])[0], rtol=1e-10)
+    t, h = T[0], 1e-6
+    fd = np.column_stack([(misfit.residual(t - h * e) - misfit.residual(t + h * e)) / (2 * h)
+                          for e in np.eye(2)])  # residual = y - prediction: J = -d r
+    np.testing.assert_allclose(misfit.jacobian(t), fd, rtol=1e-7, atol=1e-9)
+    crb = cramer_rao(model, t, data.noise, observation=data.observed,
+                     error=error.on(data.observed, data.noise))
+    F = 0
+    for m, G in (("displacement", model.Gu), ("velocity", model.Gv)):
+        _, C, _ = dense(t)[0 if m == "displacement" else 1]
+        S = data.observed.rows(m).matrix.toarray()
+        # d mean / d theta = S (G + C F G_all): the features see both modalities
+        J = S @ (G.reshape(-1, 2) + error.coefficients[m] @ (
+            error.features["displacement"] @ model.Gu.reshape(-1, 2)
+            + error.features["velocity"] @ model.Gv.reshape(-1, 2)))
+        F = F + J.T @ np.linalg.solve(C, J)
+    np.testing.assert_allclose(crb.crlb, np.linalg.inv(F), rtol=1e-9)
+    error.save(tmp_path / "e.npz")
+    back = ModelError.load(tmp_path / "e.npz")
+    assert back.summary() == error.summary() and back.options == error.options
+    np.testing.assert_array_equal(back.coefficients["velocity"], error.coefficients["velocity"])
+    np.testing.assert_allclose(GaussianMisfit.of(model, replace(data, model_error=back)).sums(T),
+                               misfit.sums(T), rtol=1e-13)
+
+
+def test_the_conditional_error_at_a_subset_of_the_points_is_fitted_there(rng):
+    # its features are the predictions at the points it sees: at a subset it is the fit of
+    # the draws' subset, and still the dense Gaussian there
+    model, _ = _ops(rng)
+    ref = _Curved(model, rng)
+    error = approximation_error(model, ref, rng.normal([1.0, 2.0], 1.0, (40, 2)),
+                                conditional=True)
+    keep = np.array([1, 4, 7])
+    sub = error.observing({"displacement": (10, keep), "velocity": (6, None)})
+    rows = (keep[:, None] * 6 + np.arange(6)).ravel()
+    A, E = error.samples["displacement"]
+    want = ModelError.fit({"displacement": A[:, rows], "velocity": error.samples["velocity"][0]},
+                          {"displacement": E[:, rows], "velocity": error.samples["velocity"][1]},
+                          error.reference, **error.options)
+    for m in NOISE:
+        np.testing.assert_allclose(sub.coefficients[m], want.coefficients[m], rtol=1e-12)
+        np.testing.assert_allclose(sub.variances[m], want.variances[m], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"`max_features` must be an integer >= 0, but got -1"):
+        ModelError.fit(error.samples and {m: error.samples[m][0] for m in NOISE},
+                       {m: error.samples[m][1] for m in NOISE}, max_features=-1)
+
+
+@pytest.mark.slow
+def test_the_reduced_operators_projected_misfit_takes_the_conditional_error(rom, rng):
+    # the conditional mean's part C F a = C F (Psi z + v0 w^T) folded into the projected
+    # forms: their sums against the entries' residuals and the direct path, at three theta
+    from bayesart.reduced.projection import ReducedProjection
+
+    draws = np.column_stack([rng.uniform(4e6, 1.4e7, 12), np.exp(rng.uniform(-1.5, 2.2, 12))])
+    A = {m: [] for m in NOISE}
+    for t in draws:
+        p = rom.predict(t)
+        for m in NOISE:
+            A[m].append(np.asarray(getattr(p, m)).ravel())
+    A = {m: np.array(v) for m, v in A.items()}
+    mix = {m: 0.02 * rng.standard_normal((A[m].shape[1], 3)) for m in NOISE}
+    E = {m: (A[m] - A[m].mean(0)) @ mix[m] @ rng.standard_normal((3, A[m].shape[1]))
+         for m in NOISE}  # linear in the predictions, and a little that is not
+    E = {m: e + 1e-3 * np.std(e) * rng.standard_normal(e.shape) for m, e in E.items()}
+    error = ModelError.fit(A, E, "synthetic")
+    assert error.conditional and min(error.n_features.values()) >= 1
+    theta = np.array([8e6, 2.0])
+    clean = rom.predict(theta)
+    noise = {m: float(np.mean(np.asarray(getattr(clean, m)) ** 2)) / 100 for m in NOISE}
+    data = Dataset(add_noise(clean, noise, rng), noise, model_error=error)
+    misfit = GaussianMisfit.of(rom, data)
+    assert isinstance(misfit.projection, ReducedProjection)
+    T = np.array([[6e6, 1.0], [8e6, 2.0], [1.2e7, 5.0]])
+    projected = misfit.sums(T)
+    for i, t in enumerate(T):
+        ru, rv = misfit.residuals(t)
+        np.testing.assert_allclose(projected[i], [ru @ ru, rv @ rv], rtol=1e-9)
+        np.testing.assert_allclose(misfit.projection.direct(t), projected[i], rtol=1e-9)

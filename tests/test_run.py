@@ -45,7 +45,7 @@ def test_the_default_plan_loads_with_its_priors():
     ({"design.n": 10}, r"plan section \[design\] is for `plan.kind` = 'design', but the plan's "
                        r"kind is 'posterior'"),
     ({"likelihood.model_error": "bias"}, r"`likelihood.model_error` must be one of 'none', "
-                                         r"'approximation', but got 'bias'"),
+                                         r"'approximation', 'conditional', but got 'bias'"),
     ({"likelihood.model_error": "approximation"}, r"`estimators.methods` holds 'mle', which "
                                                   r"estimates the noise"),
     ({"likelihood.model_error": "approximation", "noise.treatment": "marginal",
@@ -141,8 +141,9 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_run_with_the_approximation_error(rom, tmp_path, capsys):
-    # data from the finer model at 60 dB on the coarse scene, three reference draws: the
+@pytest.mark.parametrize(("kind", "draws"), [("approximation", 3), ("conditional", 7)])
+def test_a_run_with_the_approximation_error(rom, tmp_path, capsys, kind, draws):
+    # data from the finer model at 60 dB on the coarse scene, a few reference draws: the
     # run names the error model, its bound is the error-inclusive one (wider than the
     # plain bound of the same rows), and posterior.nc has no factorized log-likelihood
     import bayesart
@@ -152,17 +153,24 @@ def test_a_run_with_the_approximation_error(rom, tmp_path, capsys):
     assert main(["run", str(ROOT / "models" / "coronary.toml"), str(PLAN), "--out",
                  str(tmp_path), *sets, "--set", "reduced.tol=1e-4", "--set",
                  "data.snr_db_velocity=60", "--set", "data.snr_db_displacement=60",
-                 "--set", "likelihood.model_error=approximation", "--set", "likelihood.draws=3",
+                 "--set", f"likelihood.model_error={kind}", "--set", f"likelihood.draws={draws}",
                  "--set", 'estimators.methods=["ls-trust-region"]', "--set",
                  "output.displacement_series=false"]) == 0
     out = capsys.readouterr().out
     s = json.loads((tmp_path / "summary.json").read_text())
     me = s["model_error"]
-    assert me["draws"] == 3 and me["rank"] == {"displacement": 2, "velocity": 2}
+    assert me["draws"] == draws and me["conditional"] == (kind == "conditional")
     assert me["reference"].startswith("finer full-order model") and me["seconds"] > 0
-    assert "approximation error: rank 2 (displacement) and 2 (velocity)" in out
-    assert "Likelihood with the approximation error against the finer" in (
-        tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    if kind == "approximation":  # three draws span two directions
+        assert me["rank"] == {"displacement": 2, "velocity": 2}
+        assert "approximation error: rank 2 (displacement) and 2 (velocity)" in out
+        assert "Likelihood with the approximation error against the finer" in report
+    else:  # at most (7 - 1) // 3 = 2 features, chosen by cross-validation
+        assert all(0 <= f <= 2 for f in me["features"].values())
+        assert (f"conditional on {me['features']['displacement']} and "
+                f"{me['features']['velocity']} features") in out
+        assert "Likelihood with the conditional approximation error" in report
     run = bayesart.load_run(tmp_path)
     assert "log_likelihood" not in run.tree.children
     assert "posterior_predictive" in run.tree.children

@@ -95,11 +95,11 @@ def _jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None,
                              "`observation` too")
         return Ju, Jv
     check_matches(operator, observation)
-    Ju, Jv = (observation.displacement.whitened()[0] @ Ju,
-              observation.velocity.whitened()[0] @ Jv)
-    if error is not None:  # the error-inclusive model's information: W S J
-        Ju, Jv = error.whiten("displacement", Ju), error.whiten("velocity", Jv)
-    return Ju, Jv
+    Su, Sv = observation.displacement.whitened()[0] @ Ju, observation.velocity.whitened()[0] @ Jv
+    if error is not None:  # the error-inclusive model's information: W S (I + C F) J
+        Su = error.whiten("displacement", error.correct("displacement", Su, Ju, Jv))
+        Sv = error.whiten("velocity", error.correct("velocity", Sv, Ju, Jv))
+    return Su, Sv
 
 
 def _entry_jacobians(operator: ForwardOperator, theta: np.ndarray, step: float | None):

@@ -29,14 +29,15 @@ from .data import FINER_FACTOR, finer_scene, noise_free
 if TYPE_CHECKING:  # posterior imports estimation
     from ..posterior.priors import Priors
 
-__all__ = ["REFERENCES", "plan_model_error", "scene_model_error"]
+__all__ = ["REFERENCES", "finer_operator", "plan_model_error", "scene_model_error"]
 
 REFERENCES = ("finer", "finer-reduced")
 
 
 def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draws: int = 20,
                       seed: int = 0, energy: float = 0.9999, reference: str = "finer",
-                      say: Callable[[str], None] | None = None, tol: float = 1e-6
+                      say: Callable[[str], None] | None = None, tol: float = 1e-6,
+                      conditional: bool = False, finer: ForwardOperator | None = None
                       ) -> ModelError:
     """The discrepancy of ``model`` to the scene's reference model over ``draws`` prior draws.
 
@@ -56,6 +57,11 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
         Progress lines.
     tol : float
         The finer reduced operator's tolerance (``"finer-reduced"``).
+    conditional : bool
+        The conditional (enhanced) model, whose mean follows the model's predictions
+        (:meth:`ModelError.fit`), instead of a constant mean.
+    finer : ForwardOperator, optional
+        The finer reduced operator when it is already built (``"finer-reduced"``).
 
     Returns
     -------
@@ -69,10 +75,9 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
     start = time.perf_counter()
     params = tuple(model.parameters)
     T = priors.ordered(params).sample(np.random.default_rng(seed), draws)
-    E = {m: [] for m in MODALITIES}
+    A, E = {m: [] for m in MODALITIES}, {m: [] for m in MODALITIES}
     if reference == "finer-reduced":
-        finer = ReducedOperator.build(finer_scene(scene), parameters=params, box=priors.box(),
-                                      tol=tol, progress=lambda s: say(f"  finer: {s}"))
+        finer = finer or finer_operator(scene, params, priors, tol, say)
         predict = finer.predict
         name = (f"finer reduced operator (element sizes x {FINER_FACTOR}, basis "
                 f"{finer.size}, tol {tol:g})")
@@ -85,11 +90,22 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
         t0 = time.perf_counter()
         ref, own = predict(t), model.predict(t)
         for m in MODALITIES:
-            E[m].append(np.asarray(getattr(ref, m)).ravel() - np.asarray(getattr(own, m)).ravel())
+            A[m].append(np.asarray(getattr(own, m)).ravel())
+            E[m].append(np.asarray(getattr(ref, m)).ravel() - A[m][-1])
         if reference == "finer":
             say(f"  reference draw {i + 1}/{draws} [{time.perf_counter() - t0:.1f} s]")
-    return ModelError.from_discrepancies({m: np.array(E[m]) for m in MODALITIES}, name, energy,
-                                         seconds=time.perf_counter() - start)
+    A, E = ({m: np.array(d[m]) for m in MODALITIES} for d in (A, E))
+    if conditional:
+        return ModelError.fit(A, E, name, energy, seconds=time.perf_counter() - start)
+    return ModelError.from_discrepancies(E, name, energy, seconds=time.perf_counter() - start)
+
+
+def finer_operator(scene: Scene, parameters: tuple, priors: Priors, tol: float,
+                   say: Callable[[str], None] | None = None) -> ReducedOperator:
+    """The reduced operator of the finer scene over the priors' box (built once, cached)."""
+    say = say or (lambda s: None)
+    return ReducedOperator.build(finer_scene(scene), parameters=parameters, box=priors.box(),
+                                 tol=tol, progress=lambda s: say(f"  finer: {s}"))
 
 
 def plan_model_error(scene: Scene, model: ForwardOperator, values: dict, priors: Priors,
@@ -102,11 +118,17 @@ def plan_model_error(scene: Scene, model: ForwardOperator, values: dict, priors:
     if le["model_error"] == "none":
         return None, None
     start = time.perf_counter()
-    say(f"approximation error: {le['draws']} prior draws of the {le['reference']} reference")
+    say(f"approximation error ({le['model_error']}): {le['draws']} prior draws of the "
+        f"{le['reference']} reference")
     err = scene_model_error(scene, model, priors, le["draws"], le["seed"], le["energy"],
-                            le["reference"], say=say, tol=values["reduced"]["tol"])
+                            le["reference"], say=say, tol=values["reduced"]["tol"],
+                            conditional=le["model_error"] == "conditional")
     info = err.summary() | {"seconds": time.perf_counter() - start}
+    features = (f", conditional on {info['features']['displacement']} and "
+                f"{info['features']['velocity']} features of the predictions"
+                if info["conditional"] else "")
     say(f"approximation error: rank {info['rank']['displacement']} (displacement) and "
-        f"{info['rank']['velocity']} (velocity); sd per entry {info['sd']['displacement']:.3g} m "
-        f"and {info['sd']['velocity']:.3g} m/s [{info['seconds']:.1f} s]")
+        f"{info['rank']['velocity']} (velocity){features}; sd per entry "
+        f"{info['sd']['displacement']:.3g} m and {info['sd']['velocity']:.3g} m/s "
+        f"[{info['seconds']:.1f} s]")
     return err, info

@@ -16,7 +16,8 @@ O(r^2) each; any other operator is evaluated entry by entry.
 With an approximation-error model (:mod:`bayesart.likelihood.model_error`, a
 dataset's ``model_error``) every residual is y - e_bar - S a whitened by its low-rank
 W, and W's log determinant joins the weights': the sums and the log-likelihood
-above are then those of the error-inclusive covariance.
+above are then those of the error-inclusive covariance. A conditional error model
+adds its mean's part linear in the prediction, S C phi(a), to each prediction.
 """
 
 from __future__ import annotations
@@ -119,10 +120,12 @@ class GaussianMisfit:
         """Y - a(theta) of the displacement and of the velocity, flat."""
         self.evaluations += 1
         pred = self.operator.predict(theta_array(theta, self.operator.parameters))
-        au = self.Su @ np.asarray(pred.displacement).ravel()
-        av = self.Sv @ np.asarray(pred.velocity).ravel()
+        pu, pv = np.asarray(pred.displacement).ravel(), np.asarray(pred.velocity).ravel()
+        au, av = self.Su @ pu, self.Sv @ pv
         if self.error is not None:
-            au, av = self.error.whiten("displacement", au), self.error.whiten("velocity", av)
+            e = self.error
+            au = e.whiten("displacement", e.correct("displacement", au, pu, pv))
+            av = e.whiten("velocity", e.correct("velocity", av, pu, pv))
         return self.yu - au, self.yv - av
 
     def residual(self, theta: Theta) -> np.ndarray:
@@ -192,7 +195,9 @@ class GaussianMisfit:
             return None
         Ju, Jv = self.operator.jacobian(theta_array(theta, self.operator.parameters))
         k = Ju.shape[-1]
-        Ju, Jv = self.Su @ Ju.reshape(-1, k), self.Sv @ Jv.reshape(-1, k)
+        Ju, Jv = Ju.reshape(-1, k), Jv.reshape(-1, k)
+        rows = self.Su @ Ju, self.Sv @ Jv
         if self.error is not None:
-            Ju, Jv = self.error.whiten("displacement", Ju), self.error.whiten("velocity", Jv)
-        return np.vstack([Ju, Jv])
+            rows = tuple(self.error.whiten(m, self.error.correct(m, r, Ju, Jv))
+                         for m, r in zip(MODALITIES, rows, strict=True))
+        return np.vstack(rows)

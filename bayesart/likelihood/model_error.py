@@ -26,14 +26,29 @@ of :class:`~bayesart.likelihood.GaussianMisfit` passes through W once, so each
 misfit still costs what it did (O(r^2) projected). W depends on sigma^2: the
 error model needs known noise. The two modalities' errors are taken as
 independent (their cross-covariance is left out).
+
+The conditional (enhanced) version, :meth:`ModelError.fit`, lets the error's
+mean depend on theta through the model's own predictions: with x(theta) the
+predictions of both modalities (centred and scaled per modality) and
+phi = V_K x(theta) their K leading principal components over the draws,
+
+    e | theta ~ N(e_bar + C phi(theta), C_r),
+
+C fitted by least squares over the draws, the number of components per modality
+chosen by leave-one-out cross-validation, and C_r the covariance of the
+leave-one-out residuals (the error at a draw the fit has not seen). Since phi
+is linear in the predictions, the corrected model a + C phi(a) is still linear
+in the reduced states: the projected misfit keeps its cost, its Jacobian is
+(I + C V_K) J.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,6 +78,19 @@ class ModelError:
         Modality -> fraction of the discrepancies' variance kept.
     seconds : float
         Time to compute it (the reference's evaluations included).
+    coefficients : dict or None
+        The conditional model (:meth:`fit`): modality -> (E, K) coefficients C of the
+        features (columns past the modality's own count are zero).
+    features : dict or None
+        Modality -> (K, E) rows F of phi = F_u a_u + F_v a_v - center, on the dense
+        predictions a.
+    center : ndarray or None
+        (K,) the features' offset.
+    samples : dict or None
+        Modality -> (predictions (N, E), discrepancies (N, E)) of the draws, so that the
+        conditional model at a subset of the points is fitted again there.
+    options : dict
+        The fit's settings (``energy``, ``rank``, ``max_features``).
     """
 
     mean: dict
@@ -72,6 +100,24 @@ class ModelError:
     reference: str
     energy: dict
     seconds: float = 0.0
+    coefficients: dict | None = None
+    features: dict | None = None
+    center: np.ndarray | None = None
+    samples: dict | None = None
+    options: dict = field(default_factory=dict)
+
+    @property
+    def conditional(self) -> bool:
+        """Whether the mean depends on theta (the enhanced model of :meth:`fit`)."""
+        return self.center is not None and len(self.center) > 0
+
+    @property
+    def n_features(self) -> dict:
+        """Modality -> number of features its conditional mean uses (0: a constant mean)."""
+        if not self.conditional:
+            return dict.fromkeys(MODALITIES, 0)
+        return {m: int(np.count_nonzero(np.any(self.coefficients[m] != 0, axis=0)))
+                for m in MODALITIES}
 
     @classmethod
     def from_discrepancies(cls, discrepancies: Mapping[str, np.ndarray], reference: str = "",
@@ -91,26 +137,106 @@ class ModelError:
                 raise ValueError(f"`discrepancies[{m!r}]` must be finite with the same number "
                                  f">= 2 of draws as the other modality, but got shape {E.shape}")
             mean[m] = E.mean(axis=0)
-            if E.shape[1] == 0:
-                basis[m], var[m], kept[m] = np.zeros((0, 0)), np.zeros(0), 1.0
-                continue
-            _, s, Vt = np.linalg.svd((E - mean[m]) / math.sqrt(N - 1), full_matrices=False)
-            lam = s**2
-            total = float(lam.sum())
-            q = (int(np.searchsorted(np.cumsum(lam) / total, energy * (1 - 1e-12))) + 1
-                 if total > 0 else 0)
-            q = min(q, N - 1, len(lam), rank if rank is not None else len(lam))
-            basis[m], var[m] = np.ascontiguousarray(Vt[:q].T), lam[:q]
-            kept[m] = float(lam[:q].sum() / total) if total > 0 else 1.0
-        return cls(mean, basis, var, int(N), reference, kept, seconds)
+            basis[m], var[m], kept[m] = _leading((E - mean[m]) / math.sqrt(N - 1), energy,
+                                                 min(N - 1, rank if rank is not None else N))
+        return cls(mean, basis, var, int(N), reference, kept, seconds,
+                   options={"energy": energy, "rank": rank})
+
+    @classmethod
+    def fit(cls, predictions: Mapping[str, np.ndarray], discrepancies: Mapping[str, np.ndarray],
+            reference: str = "", energy: float = 0.9999, rank: int | None = None,
+            max_features: int | None = None, seconds: float = 0.0) -> ModelError:
+        """The conditional error model e | theta of draws' predictions and discrepancies.
+
+        Parameters
+        ----------
+        predictions, discrepancies : mapping
+            Modality -> (N, E): the model's dense predictions at each draw, and the
+            reference's less the model's.
+        reference : str
+        energy : float
+            Fraction of the leave-one-out residuals' variance the covariance keeps.
+        rank : int, optional
+            At most this many eigenpairs of it per modality.
+        max_features : int, optional
+            At most this many principal components of the predictions (default
+            (N - 1) // 3, so that every fit has three draws per coefficient).
+        seconds : float
+
+        Returns
+        -------
+        ModelError
+            With ``coefficients``, ``features`` and ``center``; ``n_features`` holds the
+            count cross-validation chose for each modality (0 keeps a constant mean).
+        """
+        if not 0 < energy <= 1:
+            raise ValueError(f"`energy` must be in (0, 1], but got {energy}")
+        if rank is not None and not (isinstance(rank, int) and rank >= 0):
+            raise ValueError(f"`rank` must be an integer >= 0, but got {rank!r}")
+        A, E = ({m: np.atleast_2d(np.asarray(d[m], dtype=float)) for m in MODALITIES}
+                for d in (predictions, discrepancies))
+        N = len(E[MODALITIES[0]])
+        for m in MODALITIES:
+            if A[m].shape != E[m].shape or len(E[m]) != N or N < 4 or not (
+                    np.all(np.isfinite(A[m])) and np.all(np.isfinite(E[m]))):
+                raise ValueError(f"`predictions[{m!r}]` and `discrepancies[{m!r}]` must be "
+                                 f"finite with the same shape (N >= 4, E) and N as the other "
+                                 f"modality's, but got {A[m].shape} and {E[m].shape}")
+        if max_features is not None and not (isinstance(max_features, int) and max_features >= 0):
+            raise ValueError(f"`max_features` must be an integer >= 0, but got {max_features!r}")
+        center = {m: A[m].mean(axis=0) for m in MODALITIES}
+        scale = {m: float(np.sqrt(np.mean((A[m] - center[m]) ** 2))) if A[m].size else 0.0
+                 for m in MODALITIES}
+        X = np.hstack([(A[m] - center[m]) / scale[m] if scale[m] > 0 else np.zeros((N, 0))
+                       for m in MODALITIES])
+        U, sv, Vt = np.linalg.svd(X, full_matrices=False)
+        K = int(np.count_nonzero(sv > 1e-10 * sv[0])) if sv.size else 0
+        K = min(K, (N - 1) // 3 if max_features is None else max_features)
+        U, sv, Vt = U[:, :K], sv[:K], Vt[:K]
+        mean, basis, var, kept, coef = {}, {}, {}, {}, {}
+        for m in MODALITIES:
+            mean[m] = E[m].mean(axis=0)
+            Ec = E[m] - mean[m]
+            k, R = _cross_validated(U, Ec)
+            coef[m] = np.zeros((Ec.shape[1], K))
+            coef[m][:, :k] = (Ec.T @ U[:, :k]) / sv[:k]  # phi_j = U_j s_j at the draws
+            basis[m], var[m], kept[m] = _leading(R / math.sqrt(N), energy,
+                                                 min(N - 1, rank if rank is not None else N))
+        features, offset, start = {}, np.zeros(K), 0
+        for m in MODALITIES:
+            width = A[m].shape[1] if scale[m] > 0 else 0
+            F = np.zeros((K, A[m].shape[1]))
+            if width:
+                F = Vt[:, start:start + width] / scale[m]
+            start += width
+            features[m] = np.ascontiguousarray(F)
+            offset += F @ center[m]
+        return cls(mean, basis, var, int(N), reference, kept, seconds, coef, features, offset,
+                   {m: (A[m], E[m]) for m in MODALITIES},
+                   {"energy": energy, "rank": rank, "max_features": max_features})
+
+    def features_of(self, prediction_u: np.ndarray, prediction_v: np.ndarray) -> np.ndarray:
+        """The features without their offset, F_u a_u + F_v a_v, of dense predictions (or columns)."""
+        return self.features["displacement"] @ prediction_u + self.features["velocity"] @ (
+            prediction_v)
+
+    def mean_at(self, prediction) -> dict:
+        """The error's mean at a prediction (:class:`~bayesart.measure.Measurements`), dense."""
+        if not self.conditional:
+            return dict(self.mean)
+        phi = self.features_of(np.asarray(prediction.displacement).ravel(),
+                               np.asarray(prediction.velocity).ravel()) - self.center
+        return {m: self.mean[m] + self.coefficients[m] @ phi for m in MODALITIES}
 
     def on(self, observation: Observation, noise: Mapping[str, float]) -> RowError:
         """The error on a dataset's rows, whitened with its reference variances ``noise``."""
-        parts = {}
+        parts, lift = {}, {}
+        K = len(self.center) if self.conditional else 0
         for m in MODALITIES:
             rows = observation.rows(m)
             if rows.size == 0:
                 parts[m] = (np.zeros(0), np.zeros((0, 0)), np.zeros(0), 0.0)
+                lift[m] = np.zeros((0, K))
                 continue
             s2 = float(noise.get(m, math.nan))
             if not (math.isfinite(s2) and s2 > 0):
@@ -122,6 +248,9 @@ class ModelError:
                 raise ValueError(f"the error model's {m} has {len(self.mean[m])} entries, but "
                                  f"the data's rows act on {Sw.shape[1]}")
             shift = Sw @ self.mean[m]
+            if self.conditional:  # the features' offset joins the constant shift
+                lift[m] = Sw @ self.coefficients[m]
+                shift = shift - lift[m] @ self.center
             B = Sw @ (self.basis[m] * np.sqrt(self.variances[m]))  # any directions, not only
             # orthonormal ones (a subset of the points' rows)
             Q, sv, _ = np.linalg.svd(B, full_matrices=False) if B.size else (
@@ -129,7 +258,9 @@ class ModelError:
             mu = sv**2
             d = 1.0 - np.sqrt(s2 / (s2 + mu))
             parts[m] = (shift, np.ascontiguousarray(Q), d, float(np.sum(np.log1p(mu / s2))))
-        return RowError(parts)
+        if not self.conditional:
+            return RowError(parts)
+        return RowError(parts, lift, self.features)
 
     def observing(self, points: Mapping[str, tuple[int, np.ndarray | None]]) -> ModelError:
         """The error at a subset of the points: ``{modality: (n_points, indices or None)}``.
@@ -137,15 +268,23 @@ class ModelError:
         Rows of the mean and of the scaled directions are selected (the directions are
         no longer orthonormal; :meth:`on` re-orthonormalizes what it is given).
         """
+        if self.conditional:  # its features are of all the points: fit it again at these
+            pred, disc = {}, {}
+            for m in MODALITIES:
+                A, E = self.samples[m]
+                n, idx = points.get(m, (1, None))
+                cols = _entry_rows(idx, len(self.mean[m]) // max(n, 1))
+                pred[m], disc[m] = (A, E) if cols is None else (A[:, cols], E[:, cols])
+            return type(self).fit(pred, disc, self.reference, seconds=self.seconds,
+                                  **self.options)
         mean, basis = dict(self.mean), dict(self.basis)
         for m, (n, idx) in points.items():
             if idx is None or len(self.mean[m]) == 0:
                 continue
-            per = len(self.mean[m]) // n  # 3 p entries per point
-            rows = (np.asarray(idx, dtype=int)[:, None] * per + np.arange(per)).ravel()
+            rows = _entry_rows(idx, len(self.mean[m]) // n)  # 3 p entries per point
             mean[m], basis[m] = self.mean[m][rows], self.basis[m][rows]
         return type(self)(mean, basis, dict(self.variances), self.draws, self.reference,
-                          dict(self.energy), self.seconds)
+                          dict(self.energy), self.seconds, options=dict(self.options))
 
     def summary(self) -> dict:
         """What the error model is, JSON-ready."""
@@ -156,6 +295,7 @@ class ModelError:
                        for m in MODALITIES},
                 "mean_rms": {m: float(np.sqrt(np.mean(self.mean[m] ** 2)))
                              if len(self.mean[m]) else 0.0 for m in MODALITIES},
+                "conditional": self.conditional, "features": self.n_features,
                 "seconds": self.seconds}
 
     def save(self, path) -> None:
@@ -164,19 +304,34 @@ class ModelError:
 
         arrays = {f"{k}_{m}": getattr(self, k)[m] for k in ("mean", "basis", "variances")
                   for m in MODALITIES}
+        if self.conditional:
+            arrays |= {f"{k}_{m}": getattr(self, k)[m] for k in ("coefficients", "features")
+                       for m in MODALITIES}
+            arrays |= {f"{k}_{m}": self.samples[m][i] for i, k in enumerate(
+                ("predictions", "discrepancies")) for m in MODALITIES}
+            arrays["center"] = self.center
+        options = np.array([json.dumps(self.options)])
         with atomic_path(path, suffix=".npz") as tmp:
             np.savez(tmp, draws=self.draws, reference=self.reference, seconds=self.seconds,
-                     energy=np.array([self.energy[m] for m in MODALITIES]), **arrays)
+                     energy=np.array([self.energy[m] for m in MODALITIES]), options=options,
+                     **arrays)
 
     @classmethod
     def load(cls, path) -> ModelError:
         """Read an error model written by :meth:`save`."""
         with np.load(path, allow_pickle=False) as f:
+            extra = {}
+            if "center" in f:
+                extra = {k: {m: f[f"{k}_{m}"] for m in MODALITIES}
+                         for k in ("coefficients", "features")}
+                extra["center"] = f["center"]
+                extra["samples"] = {m: (f[f"predictions_{m}"], f[f"discrepancies_{m}"])
+                                    for m in MODALITIES}
             return cls(*({m: f[f"{k}_{m}"] for m in MODALITIES}
                          for k in ("mean", "basis", "variances")),
                        int(f["draws"]), str(f["reference"]),
                        dict(zip(MODALITIES, f["energy"].tolist(), strict=True)),
-                       float(f["seconds"]))
+                       float(f["seconds"]), options=json.loads(str(f["options"][0])), **extra)
 
 
 class RowError:
@@ -187,10 +342,33 @@ class RowError:
     parts : dict
         Modality -> (shift (K,), Q (K, q), d (q,), log_det), as :meth:`ModelError.on`
         makes them.
+    lift, features : dict, optional
+        The conditional model's modality -> sqrt(w) S C (rows, K), and its feature rows F.
     """
 
-    def __init__(self, parts: Mapping[str, tuple]):
+    def __init__(self, parts: Mapping[str, tuple], lift: Mapping[str, np.ndarray] | None = None,
+                 features: Mapping[str, np.ndarray] | None = None):
         self.parts = dict(parts)
+        self.lift, self.features = lift, features
+
+    @property
+    def conditional(self) -> bool:
+        """Whether the mean error depends on the prediction."""
+        return self.lift is not None
+
+    def correct(self, modality: str, rows: np.ndarray, prediction_u: np.ndarray,
+                prediction_v: np.ndarray) -> np.ndarray:
+        """Predicted rows plus the conditional mean's part linear in the prediction.
+
+        ``rows`` are sqrt(w) S a of ``modality``; the dense predictions (vectors, or
+        columns such as a Jacobian's) give phi = F_u a_u + F_v a_v, and the result is
+        rows + sqrt(w) S C phi. Without a conditional mean, ``rows`` unchanged.
+        """
+        if self.lift is None:
+            return rows
+        phi = self.features["displacement"] @ prediction_u + self.features["velocity"] @ (
+            prediction_v)
+        return rows + self.lift[modality] @ phi
 
     def shift(self, modality: str) -> np.ndarray:
         """sqrt(w) S e_bar: the mean error of each row."""
@@ -209,8 +387,54 @@ class RowError:
         return self.parts[modality][3]
 
 
+def _leading(X: np.ndarray, energy: float, most: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """The fewest leading eigenpairs of X^T X holding ``energy`` (at most ``most``), and that share."""
+    if X.shape[1] == 0:
+        return np.zeros((0, 0)), np.zeros(0), 1.0
+    _, s, Vt = np.linalg.svd(X, full_matrices=False)
+    lam = s**2
+    total = float(lam.sum())
+    q = int(np.searchsorted(np.cumsum(lam) / total, energy * (1 - 1e-12))) + 1 if total > 0 else 0
+    q = min(q, most, len(lam))
+    return np.ascontiguousarray(Vt[:q].T), lam[:q], float(lam[:q].sum() / total) if total > 0 \
+        else 1.0
+
+
+def _cross_validated(U: np.ndarray, Ec: np.ndarray) -> tuple[int, np.ndarray]:
+    """The number k of leading components with the least leave-one-out error, and its residuals.
+
+    The design [1, U_1 .. U_k] has orthonormal columns (U the predictions' centred
+    left singular vectors), so the fit at k is E_bar + U_k U_k^T Ec, the leverages
+    1/N + sum_j<k U_ij^2, and the leave-one-out residual of draw i is its residual
+    over (1 - leverage).
+    """
+    N = len(Ec)
+    best, residuals, press = 0, None, math.inf
+    R, h = Ec.copy(), np.full(N, 1.0 / N)
+    for k in range(U.shape[1] + 1):
+        if k:
+            u = U[:, k - 1]
+            R -= np.outer(u, u @ Ec)
+            h = h + u**2
+        if np.any(h >= 1 - 1e-9):
+            break
+        loo = R / (1 - h)[:, None]
+        p = float(np.sum(loo**2))
+        if p < press:
+            best, residuals, press = k, loo, p
+    return best, residuals
+
+
+def _entry_rows(idx, per: int) -> np.ndarray | None:
+    """The dense entries of the points ``idx`` (``per`` = 3 p entries each), or None for all."""
+    if idx is None:
+        return None
+    return (np.asarray(idx, dtype=int)[:, None] * per + np.arange(per)).ravel()
+
+
 def approximation_error(model: ForwardOperator, reference: ForwardOperator, draws: np.ndarray,
-                        energy: float = 0.9999, rank: int | None = None, name: str = ""
+                        energy: float = 0.9999, rank: int | None = None, name: str = "",
+                        conditional: bool = False, max_features: int | None = None
                         ) -> ModelError:
     """The approximation-error model of ``model`` against ``reference`` over prior draws.
 
@@ -226,6 +450,11 @@ def approximation_error(model: ForwardOperator, reference: ForwardOperator, draw
         At most this many eigenpairs per modality.
     name : str
         What the reference is (for the summary).
+    conditional : bool
+        Fit the conditional model (:meth:`ModelError.fit`; N >= 4) instead of a
+        constant mean.
+    max_features : int, optional
+        Its most principal components of the predictions.
 
     Returns
     -------
@@ -243,10 +472,14 @@ def approximation_error(model: ForwardOperator, reference: ForwardOperator, draw
                 getattr(model, a), getattr(reference, a), rtol=1e-9, atol=0):
             raise ValueError(f"the reference's `{a}` must be the model's")
     start = time.perf_counter()
-    E = {m: [] for m in MODALITIES}
+    A, E = {m: [] for m in MODALITIES}, {m: [] for m in MODALITIES}
     for t in T:
         a, b = model.predict(t), reference.predict(t)
         for m in MODALITIES:
-            E[m].append(np.asarray(getattr(b, m)).ravel() - np.asarray(getattr(a, m)).ravel())
-    return ModelError.from_discrepancies({m: np.array(E[m]) for m in MODALITIES}, name or type(
-        reference).__name__, energy, rank, time.perf_counter() - start)
+            A[m].append(np.asarray(getattr(a, m)).ravel())
+            E[m].append(np.asarray(getattr(b, m)).ravel() - A[m][-1])
+    A, E = ({m: np.array(d[m]) for m in MODALITIES} for d in (A, E))
+    name = name or type(reference).__name__
+    if conditional:
+        return ModelError.fit(A, E, name, energy, rank, max_features, time.perf_counter() - start)
+    return ModelError.from_discrepancies(E, name, energy, rank, time.perf_counter() - start)

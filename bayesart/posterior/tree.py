@@ -154,11 +154,17 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
     sel = thinned_steps(steps, walkers, draws) if draws else np.arange(0)
     thetas = post.chain[sel][:, :, :k]  # (draws, walkers, k)
     pred = {m: np.empty((walkers, len(sel), obs.n_entries[m])) for m in MODALITIES}
+    err = data.model_error
+    error_mean = {m: np.zeros_like(v) for m, v in pred.items()}  # S e_bar(theta) of each draw
     for d in range(len(sel)):
         for w in range(walkers):
-            a = obs.predicted(operator.predict(thetas[d, w]))
+            prediction = operator.predict(thetas[d, w])
+            a = obs.predicted(prediction)
+            mean = None if err is None else err.mean_at(prediction)
             for m, v in zip(MODALITIES, a, strict=True):
                 pred[m][w, d] = v
+                if mean is not None and len(v):
+                    error_mean[m][w, d] = obs.rows(m).matrix @ mean[m]
     r2 = {m: (obs.rows(m).value - pred[m]) ** 2 for m in MODALITIES}
     s2 = _variances(post, sel, noise, data, r2, k)
     units = {p: ("Pa" if p == "G_s" else f"1/{unit_name}^2") for p in post.parameters}
@@ -201,11 +207,9 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
         # float32 keeps the file small (1e-7 relative: ample for LOO and predictive checks)
         loglik[m] = (-0.5 * (r2[m] / var + np.log(2 * math.pi * var))).astype(np.float32)
         rep = pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
-        err = data.model_error
-        if err is not None and len(err.variances[m]):  # y_rep = S (a + e) + noise
-            S = obs.rows(m).matrix
-            B = S @ (err.basis[m] * np.sqrt(err.variances[m]))
-            rep += S @ err.mean[m] + rng.standard_normal((*var.shape[:2], B.shape[1])) @ B.T
+        if err is not None:  # y_rep = S (a + e) + noise, e ~ N(e_bar(theta), C_e)
+            B = obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m]))
+            rep += error_mean[m] + rng.standard_normal((*var.shape[:2], B.shape[1])) @ B.T
         predictive[m] = rep.astype(np.float32)
     pred_dims = {m: (*chain_draw, f"{m}_obs") for m in active}
     log_likelihood = dataset(loglik, pred_dims, dict.fromkeys(active, "log density"), thin)

@@ -68,28 +68,24 @@ class ReducedProjection:
         (Su, yu), (Sv, yv) = data.displacement.whitened(), data.velocity.whitened()
         self.rows = (Su, Sv)
         self.y = (yu, yv)
-        ns, r = op.disp_coef.shape[0], op.size
-        # the compressed maps of `predict` (C = left @ right), so that the misfit is predict's
-        disp, vel = op.output_maps()
-        # displacement: entry (c, j) of the prediction is sum_s coef[s, j] (C z_s)[c]
-        Phi_u = np.hstack([(_scaled(Su, op.disp_coef[s], p) @ disp.left) @ disp.right
-                           for s in range(ns)]) if ns else np.zeros((len(yu), 0))
-        Phi_v = np.zeros((len(yv), ns * r))
-        cv = 0.0
+        Phi_u, Phi_v = _state_maps(op, Su, Sv)
+        base = np.outer(op.v0, op.basis.w).ravel() if op.n_velocity else np.zeros(0)
         if op.n_velocity and len(yv):
-            yv = yv - Sv @ np.outer(op.v0, op.basis.w).ravel()
-            for m in range(len(op.M)):
-                right = vel.right[:, m * r:(m + 1) * r]
-                for s in range(ns):
-                    Phi_v[:, s * r:(s + 1) * r] += (_scaled(Sv, op.vel_coef[m, s], p)
-                                                    @ vel.left) @ right
+            yv = yv - Sv @ base
         if error is not None:  # the error-inclusive covariance: W (y - e_bar), W Phi
+            if error.conditional:  # its mean's part C F a = C F (Psi z + base), in the forms
+                Fu, Fv = (sp.csr_matrix(error.features[m]) for m in ("displacement", "velocity"))
+                Pu, Pv = _state_maps(op, Fu, Fv)
+                F_Psi, F_base = Pu + Pv, Fv @ base
+                Phi_u = Phi_u + error.lift["displacement"] @ F_Psi
+                yu = yu - error.lift["displacement"] @ F_base
+                Phi_v = Phi_v + error.lift["velocity"] @ F_Psi
+                yv = yv - error.lift["velocity"] @ F_base
             yu = error.whiten("displacement", yu - error.shift("displacement"))
             Phi_u = error.whiten("displacement", Phi_u)
             if len(yv):
                 yv = error.whiten("velocity", yv - error.shift("velocity"))
                 Phi_v = error.whiten("velocity", Phi_v)
-        self.y0 = (yu, yv)
         cv = float(yv @ yv)
         self.H = np.ascontiguousarray(np.stack([Phi_u.T @ Phi_u, Phi_v.T @ Phi_v]))
         self.g = np.ascontiguousarray(np.stack([Phi_u.T @ yu, Phi_v.T @ yv]))
@@ -118,15 +114,15 @@ class ReducedProjection:
     def direct(self, theta: Theta) -> tuple[float, float]:
         """The two sums over the predicted entries (no projection)."""
         pred = self.op.predict(np.asarray(theta, dtype=float))
-        au = self.rows[0] @ np.asarray(pred.displacement).ravel()
-        av = self.rows[1] @ np.asarray(pred.velocity).ravel()
+        pu, pv = np.asarray(pred.displacement).ravel(), np.asarray(pred.velocity).ravel()
+        au, av = self.rows[0] @ pu, self.rows[1] @ pv
         if self.error is None:
             ru, rv = self.y[0] - au, self.y[1] - av
         else:
             e = self.error
-            ru = self.y0[0] - e.whiten("displacement", au)
-            rv = self.y0[1] - e.whiten("velocity", av - self.rows[1] @ np.outer(
-                self.op.v0, self.op.basis.w).ravel()) if len(av) else self.y0[1]
+            ru, rv = (e.whiten(m, y - e.shift(m) - e.correct(m, a, pu, pv)) if len(y) else y
+                      for m, y, a in zip(("displacement", "velocity"), self.y, (au, av),
+                                         strict=True))
         return float(ru @ ru), float(rv @ rv)
 
     def sum(self, theta: Theta) -> tuple[float, float]:
@@ -158,6 +154,27 @@ class ReducedProjection:
             su, sv = self.direct(T[i])
             out[i] = wu * su + wv * sv
         return out
+
+
+def _state_maps(op: ReducedOperator, Su, Sv) -> tuple[np.ndarray, np.ndarray]:
+    """Rows Su, Sv of the dense predictions as maps of the stacked states z (wall part).
+
+    The compressed maps of ``predict`` (C = left @ right), so that the misfit is
+    predict's: entry (c, j) of the displacement is sum_s coef[s, j] (C z_s)[c], and the
+    velocity's sums the same over the stacked maps (its base flow v0 w^T left out).
+    """
+    p, ns, r = len(op.times), op.disp_coef.shape[0], op.size
+    disp, vel = op.output_maps()
+    Phi_u = np.hstack([(_scaled(Su, op.disp_coef[s], p) @ disp.left) @ disp.right
+                       for s in range(ns)]) if ns else np.zeros((Su.shape[0], 0))
+    Phi_v = np.zeros((Sv.shape[0], ns * r))
+    if op.n_velocity and Sv.shape[0]:
+        for m in range(len(op.M)):
+            right = vel.right[:, m * r:(m + 1) * r]
+            for s in range(ns):
+                Phi_v[:, s * r:(s + 1) * r] += (_scaled(Sv, op.vel_coef[m, s], p)
+                                                @ vel.left) @ right
+    return Phi_u, Phi_v
 
 
 def _scaled(S: sp.csr_matrix, coef: np.ndarray, p: int) -> sp.csr_matrix:

@@ -33,7 +33,10 @@ def run_report(s: dict) -> str:
              "affine terms.", ""]
     me = s.get("model_error")
     if me:
-        lines += [f"Likelihood with the approximation error against the {me['reference']}: "
+        kind = ("conditional approximation error (its mean follows "
+                f"{me['features']['displacement']} and {me['features']['velocity']} features of "
+                "the predictions)" if me.get("conditional") else "approximation error")
+        lines += [f"Likelihood with the {kind} against the {me['reference']}: "
                   f"{me['draws']} prior draws, rank {me['rank']['displacement']} (displacement) "
                   f"and {me['rank']['velocity']} (velocity), sd per entry "
                   f"{me['sd']['displacement']:.3g} m and {me['sd']['velocity']:.3g} m/s, "

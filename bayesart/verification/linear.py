@@ -83,12 +83,15 @@ class LinearProjection:
         k = len(op.parameters)
         self.op = op
         self.parts = []
-        for m, G, b, rows in (("displacement", op.Gu, op.bu, data.displacement),
-                              ("velocity", op.Gv, op.bv, data.velocity)):
+        dense = [(np.ravel(b), G.reshape(-1, k)) for G, b in ((op.Gu, op.bu), (op.Gv, op.bv))]
+        for m, (b, G), rows in zip(("displacement", "velocity"), dense,
+                                   (data.displacement, data.velocity), strict=True):
             S, y = rows.whitened()  # the measured rows S a = S (G theta + b)
-            r0, A = y - S @ np.ravel(b), S @ G.reshape(-1, k)
-            if error is not None and len(y):  # W (y - e_bar - S b) and W S G
-                r0, A = error.whiten(m, r0 - error.shift(m)), error.whiten(m, A)
+            r0, A = y - S @ b, S @ G
+            if error is not None and len(y):  # W (y - e_bar - S (b + C F b)), W S (G + C F G)
+                r0 = error.whiten(m, y - error.shift(m) - error.correct(
+                    m, S @ b, dense[0][0], dense[1][0]))
+                A = error.whiten(m, error.correct(m, A, dense[0][1], dense[1][1]))
             self.parts.append((r0.reshape(-1, 1), A))
 
     def sums(self, thetas) -> np.ndarray:
