@@ -98,7 +98,9 @@ def _run(args) -> int:
     log.info(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
     summary = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
                        workers=args.workers, progress=args.progress)
-    if plan.values["plan"]["kind"] in ("study", "design"):
+    if plan.values["plan"]["kind"] == "calibration":
+        print(f"calibration: {summary['verdict']}")
+    if plan.values["plan"]["kind"] in ("study", "design", "calibration"):
         print(f"report: {out / 'report.md'}")
         return 0
     if plan.values["plan"]["kind"] == "stability":  # exit status 1 when a case is wrong

@@ -75,6 +75,7 @@ def test_unknown_keys_are_refused_by_name(models_dir, section, key):
 # --- plans -------------------------------------------------------------------------------------
 PLAN_KEYS = [f"{section}.{key}" for section, fields in PLAN_SCHEMA.items() for key in fields]
 PLAN_KEYS += ["estimators.methods", "stability.groups", "stability.measurements",
+              "calibration.error_models",
               "parameters.G_s.low", "parameters.alpha.kind", "parameters.alpha.high"]
 
 
@@ -84,7 +85,8 @@ def plans_dir():
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(plan=st.sampled_from(["posterior.toml", "snr_velocity.toml", "stability.toml"]),
+@given(plan=st.sampled_from(["posterior.toml", "snr_velocity.toml", "stability.toml",
+                             "calibration.toml"]),
        key=st.sampled_from(PLAN_KEYS), value=ODD_VALUES)
 def test_mutated_plan_loads_or_names_the_key(plans_dir, plan, key, value):
     try:

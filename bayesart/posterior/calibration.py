@@ -16,11 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..operators.protocol import ForwardOperator
-from .grid import grid_posterior
+from .grid import GridPosterior, grid_posterior
 from .priors import Priors
 from .sampler import sample_posterior
 
-__all__ = ["Calibration", "grid_calibration", "simulation_based_calibration"]
+__all__ = ["Calibration", "grid_calibration", "rank_pvalue", "simulation_based_calibration",
+           "truth_rank"]
 
 
 @dataclass(frozen=True)
@@ -116,8 +117,6 @@ def grid_calibration(operator: ForwardOperator, priors: Priors, simulate: Callab
     the data from another model than ``operator`` (and give the dataset a
     ``model_error``): the calibration under misspecification.
     """
-    from scipy import stats
-
     if not (isinstance(n_datasets, int) and n_datasets >= 1):
         raise ValueError(f"`n_datasets` must be an integer >= 1, but got {n_datasets!r}")
     if not 0 < prob < 1:
@@ -125,17 +124,40 @@ def grid_calibration(operator: ForwardOperator, priors: Priors, simulate: Callab
     names = tuple(operator.parameters)
     priors = priors.ordered(names)
     rng = np.random.default_rng(seed)
-    truths, deciles, covered = [], [], []
+    truths, ranks, covered = [], [], []
     for i in range(n_datasets):
         truth = priors.sample(rng, 1)[0]
         g = grid_posterior(operator, simulate(truth, i), priors, n=cells)
-        iv = g.interval(prob)
-        F = np.array([g.cdf(p, truth[j]) for j, p in enumerate(names)])
-        deciles.append(np.minimum((10 * F).astype(int), 9))
-        covered.append([iv[p][0] <= truth[j] <= iv[p][1] for j, p in enumerate(names)])
+        F, hit = truth_rank(g, truth, (prob,))
+        ranks.append(F)
+        covered.append(hit[0])
         truths.append(truth)
-    deciles = np.array(deciles)
-    pvalues = np.array([stats.chisquare(np.bincount(deciles[:, j], minlength=10)).pvalue
-                        for j in range(len(names))])
-    return Calibration(parameters=names, truths=np.array(truths), rank_deciles=deciles,
-                       rank_pvalue=pvalues, coverage=np.array(covered).mean(axis=0), prob=prob)
+    ranks = np.array(ranks)
+    return Calibration(parameters=names, truths=np.array(truths),
+                       rank_deciles=np.minimum((10 * ranks).astype(int), 9),
+                       rank_pvalue=rank_pvalue(ranks), coverage=np.array(covered).mean(axis=0),
+                       prob=prob)
+
+
+def truth_rank(grid: GridPosterior, truth: np.ndarray, probs) -> tuple[np.ndarray, np.ndarray]:
+    """The truth's posterior distribution function F per parameter, and its coverage.
+
+    Returns
+    -------
+    F : ndarray, shape (k,)
+        Uniform over datasets for a calibrated posterior.
+    covered : ndarray of bool, shape (len(probs), k)
+        Whether each equal-tailed interval of probability ``probs[i]`` holds the truth.
+    """
+    F = np.array([grid.cdf(p, truth[j]) for j, p in enumerate(grid.parameters)])
+    covered = np.array([[(1 - q) / 2 <= f <= (1 + q) / 2 for f in F] for q in probs])
+    return F, covered
+
+
+def rank_pvalue(ranks: np.ndarray, bins: int = 10) -> np.ndarray:
+    """Chi-square p-value of uniform ranks per column (``ranks`` in [0, 1], shape (n, k))."""
+    from scipy import stats
+
+    R = np.atleast_2d(np.asarray(ranks, dtype=float))
+    return np.array([stats.chisquare(np.bincount(np.minimum((bins * r).astype(int), bins - 1),
+                                                 minlength=bins)).pvalue for r in R.T])

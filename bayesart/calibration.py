@@ -1,0 +1,175 @@
+"""Calibration under misspecification: ``bayesart run SCENE inference/calibration.toml``.
+
+Simulation-based calibration whose data come from a reference model, not from the
+model that inverts them: for each SNR of ``calibration.snr_db``, ``datasets`` truths
+are drawn from the priors, their data are the reference's predictions (the finer
+scene's reduced operator: every element size times 0.75) plus noise, and each
+dataset's grid posterior (:func:`~bayesart.posterior.grid.grid_posterior`) is
+computed under each error model of ``calibration.error_models``:
+
+- ``"none"``: the plain likelihood, which takes the model for the truth;
+- ``"approximation"``: Kaipio and Somersalo's approximation error (a constant mean
+  and covariance of the discrepancy over prior draws, :mod:`bayesart.likelihood`);
+- ``"conditional"``: its conditional version, whose mean follows the model's own
+  predictions.
+
+The error models come from the plan's ``[likelihood]`` section (``reference``,
+``draws``, ``energy``, ``seed``). Each dataset gives the truth's posterior
+distribution function F per parameter (uniform over datasets when the posterior is
+calibrated) and whether each equal-tailed interval of ``probabilities`` holds it.
+
+Written in ``out``: ``calibration.json`` (what the run is; checked on resume),
+``parts/snr_<i>.json`` (each SNR as it finishes, atomically, so ``--resume`` skips
+it), ``calibration.csv`` (one row per dataset and error model), ``summary.json``
+(coverage with its binomial sd, rank p-values, timings), ``report.md`` and
+``coverage.png`` (coverage against SNR).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .estimation.reference import finer_operator, scene_model_error
+from .io import write_json
+from .measure.dataset import Dataset, add_noise, noise_variances
+from .outputs import csv_text, prepare_output, run_identity
+from .plan import Plan
+from .posterior.calibration import rank_pvalue, truth_rank
+from .posterior.grid import grid_posterior
+from .reduced import ReducedOperator
+from .reports.calibration import calibration_figure, calibration_report
+from .scene import Scene
+
+__all__ = ["CALIBRATION_VERSION", "run_calibration"]
+
+CALIBRATION_VERSION = "1"
+TOLERANCE = 0.05  # coverage within the interval's probability +- this is calibrated
+
+
+def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
+                    say: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run a calibration plan (see the module notes) and return its summary."""
+    say = say or (lambda s: None)
+    start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    v, c = plan.values, plan.values["calibration"]
+    prepare_output(out, out / "parts", run_identity(scene, plan, "calibration",
+                                                    CALIBRATION_VERSION), resume, "calibration")
+    names, priors = plan.parameters, plan.priors.ordered(plan.parameters)
+    timing: dict[str, float] = {}
+    t = time.perf_counter()
+    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(), tol=v["reduced"]["tol"],
+                                progress=lambda s: say(f"  {s}"))
+    timing["reduced_operator_s"] = time.perf_counter() - t
+    say(f"reduced operator: basis {rom.size} [{timing['reduced_operator_s']:.1f} s]")
+    t = time.perf_counter()
+    finer = None
+    if c["source"] == "finer-reduced" or v["likelihood"]["reference"] == "finer-reduced":
+        finer = finer_operator(scene, names, priors, v["reduced"]["tol"], say)
+        say(f"finer reduced operator: basis {finer.size} [{time.perf_counter() - t:.1f} s]")
+    timing["reference_s"] = time.perf_counter() - t
+    source = finer if c["source"] == "finer-reduced" else rom
+    errors, error_info = {}, {}
+    le = v["likelihood"]
+    for kind in c["error_models"]:
+        if kind == "none":
+            errors[kind] = None
+            continue
+        err = scene_model_error(scene, rom, priors, le["draws"], le["seed"], le["energy"],
+                                le["reference"], say=say, tol=v["reduced"]["tol"],
+                                conditional=kind == "conditional", finer=finer)
+        errors[kind], error_info[kind] = err, err.summary()
+        say(f"error model {kind!r}: rank {error_info[kind]['rank']}, features "
+            f"{error_info[kind]['features']} [{err.seconds:.1f} s]")
+    rows, parts = [], {}
+    for j, snr in enumerate(c["snr_db"]):
+        part = out / "parts" / f"snr_{j}.json"
+        if resume and part.exists():
+            parts[j] = json.loads(part.read_text())
+            say(f"SNR {snr:g} dB: done before ({len(parts[j]['rows'])} rows)")
+        else:
+            parts[j] = _one_snr(rom, source, errors, priors, snr, j, c, say)
+            write_json(part, parts[j])
+        rows += parts[j]["rows"]
+    summary = _summary(plan, rows, error_info, timing, time.perf_counter() - start, rom, finer)
+    columns = ["snr_db", "error_model", "dataset", "seconds",
+               *[f"{p}_{k}" for p in names for k in ("truth", "rank")],
+               *[f"{p}_covered_{q:g}" for p in names for q in c["probabilities"]]]
+    (out / "calibration.csv").write_text(csv_text(rows, columns))
+    write_json(out / "summary.json", summary)
+    calibration_figure(summary, out / "coverage.png")
+    (out / "report.md").write_text(calibration_report(summary))
+    say(f"calibration: {summary['verdict']} [{summary['wall_time_s']:.0f} s]")
+    return summary
+
+
+def _one_snr(rom, source, errors: dict, priors, snr: float, j: int, c: dict, say) -> dict:
+    """The datasets of one SNR under every error model: their rows and timings."""
+    t0 = time.perf_counter()
+    rows = []
+    names = tuple(rom.parameters)
+    for i in range(c["datasets"]):
+        rng = np.random.default_rng([c["seed"], j, i])
+        truth = priors.sample(rng, 1)[0]
+        clean = source.predict(truth)
+        noise = noise_variances(clean, {"displacement": snr, "velocity": snr})
+        y = add_noise(clean, noise, rng)
+        for kind, err in errors.items():
+            t = time.perf_counter()
+            g = grid_posterior(rom, Dataset(y, noise, model_error=err), priors, n=c["cells"])
+            F, hit = truth_rank(g, truth, c["probabilities"])
+            row: dict[str, Any] = {"snr_db": float(snr), "error_model": kind, "dataset": i,
+                                   "seconds": time.perf_counter() - t}
+            for k, p in enumerate(names):
+                row[f"{p}_truth"], row[f"{p}_rank"] = float(truth[k]), float(F[k])
+                for a, q in enumerate(c["probabilities"]):
+                    row[f"{p}_covered_{q:g}"] = bool(hit[a, k])
+            rows.append(row)
+    say(f"SNR {snr:g} dB: {c['datasets']} datasets x {len(errors)} error models "
+        f"[{time.perf_counter() - t0:.0f} s]")
+    return {"snr_db": float(snr), "rows": rows, "seconds": time.perf_counter() - t0}
+
+
+def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
+             rom, finer) -> dict[str, Any]:
+    """Coverage per SNR, error model, parameter and probability, with binomial sds and verdicts."""
+    c = plan.values["calibration"]
+    names = plan.parameters
+    cells = []
+    for snr in c["snr_db"]:
+        for kind in c["error_models"]:
+            sel = [r for r in rows if r["snr_db"] == float(snr) and r["error_model"] == kind]
+            n = len(sel)
+            ranks = np.array([[r[f"{p}_rank"] for p in names] for r in sel])
+            pv = rank_pvalue(ranks) if n else np.full(len(names), math.nan)
+            for k, p in enumerate(names):
+                for q in c["probabilities"]:
+                    cov = float(np.mean([r[f"{p}_covered_{q:g}"] for r in sel])) if n else math.nan
+                    cells.append({"snr_db": float(snr), "error_model": kind, "parameter": p,
+                                  "probability": q, "coverage": cov, "datasets": n,
+                                  "binomial_sd": math.sqrt(q * (1 - q) / n) if n else math.nan,
+                                  "calibrated": bool(abs(cov - q) <= TOLERANCE),
+                                  "rank_pvalue": float(pv[k]),
+                                  "grid_seconds_median": float(np.median(
+                                      [r["seconds"] for r in sel])) if n else math.nan})
+    misfit = [x for x in cells if x["error_model"] != "none" and not x["calibrated"]]
+    verdict = ("every error model's coverage within ±5 % of its probability at every SNR"
+               if not misfit else
+               f"{len(misfit)} of {sum(x['error_model'] != 'none' for x in cells)} error-model "
+               f"coverages outside ±5 % (e.g. {misfit[0]['error_model']}, "
+               f"{misfit[0]['parameter']}, {misfit[0]['snr_db']:g} dB: "
+               f"{misfit[0]['coverage']:.3f} for {misfit[0]['probability']:g})")
+    return {"plan": plan.as_dict(), "parameters": list(names), "coverage": cells,
+            "verdict": verdict, "tolerance": TOLERANCE, "error_models": error_info,
+            "source": (f"finer reduced operator (basis {finer.size})"
+                       if c["source"] == "finer-reduced" else "the model itself"),
+            "reduced_operator": {"basis_size": rom.size},
+            "timing": timing, "wall_time_s": wall}
