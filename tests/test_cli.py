@@ -94,7 +94,9 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
                 "offline_build_s", "cached_load_s", "loglik_interpolated_batched_median_s_per_theta",
                 "logpost_exact_batched_median_s_per_theta",
                 "logpost_interpolated_batched_median_s_per_theta", "interpolant_build_s",
-                "loglik_model_error_batched_median_s_per_theta", "model_error_projection_s"):
+                "loglik_model_error_batched_median_s_per_theta", "model_error_projection_s",
+                "loglik_conditional_batched_median_s_per_theta",
+                "loglik_conditional_interpolated_batched_median_s_per_theta"):
         assert bench[key] is not None and bench[key] > 0, key
     assert bench["error_bound_min_ratio"] >= 1.0  # the bound holds at every test point
     assert bench["interpolant_error_nats"] <= 1e-6
@@ -104,6 +106,7 @@ def test_bench_reports_the_reduced_operator(models_dir, tmp_path, capsys):
     assert bench["full_order_krylov_median_s"] > 0 and bench["krylov_iterations_median"] >= 1
     assert bench["solid_factorization_refill_s"] > 0
     out = capsys.readouterr().out
+    assert "conditional error model (" in out
     assert "speed-up" in out and "reduced operator: basis" in out
     assert "Krylov/direct" in out and "offline build by stage: solid system" in out
     assert "a greedy snapshot's solid" in out and bench["snapshot_solid_build_s"] > 0
