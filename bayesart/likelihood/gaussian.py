@@ -107,9 +107,7 @@ class GaussianMisfit:
     @classmethod
     def of(cls, operator: ForwardOperator, data: Dataset) -> GaussianMisfit:
         """The misfit of a dataset: its observation, with its approximation-error model."""
-        error = (None if data.model_error is None
-                 else data.model_error.on(data.observed, data.noise))
-        return cls(operator, data.observed, error)
+        return cls(operator, data.observed, data.row_error)
 
     @property
     def k(self) -> int:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -28,7 +29,7 @@ from .measurements import Measurements
 from .observation import Observation
 
 if TYPE_CHECKING:
-    from ..likelihood.model_error import ModelError
+    from ..likelihood.model_error import ModelError, RowError
 
 __all__ = ["MODALITIES", "Dataset", "add_noise", "measurements_from_arrays", "noise_variances"]
 
@@ -81,12 +82,22 @@ class Dataset:
     file: str | None = None
     model_error: ModelError | None = None
 
-    @property
+    @cached_property
     def observed(self) -> Observation:
-        """The observation operator: the file's, or every finite entry of ``measurements``."""
+        """The observation operator: the file's, or every finite entry of ``measurements``.
+
+        Computed once per dataset, so that every misfit of it shares one projection.
+        """
         if self.observation is not None:
             return self.observation
         return Observation.entries(self.measurements)
+
+    @cached_property
+    def row_error(self) -> RowError | None:
+        """The approximation-error model on the observed rows (None without one), computed once."""
+        if self.model_error is None:
+            return None
+        return self.model_error.on(self.observed, self.noise)
 
     @property
     def n_entries(self) -> dict[str, int]:
