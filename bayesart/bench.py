@@ -10,10 +10,11 @@ from typing import Any
 
 import numpy as np
 
+from .bench_error import bench_model_error, conditional_line
 from .estimation import cramer_rao, estimate
 from .estimation.data import finer_scene
 from .io import write_json
-from .likelihood import GaussianMisfit, ModelError
+from .likelihood import GaussianMisfit
 from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators import FullOrderOperator
 from .posterior import LogPosterior, Priors
@@ -377,7 +378,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     t_ll = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
     t_ll1 = med(lambda: misfit.log_likelihood(theta[None], noise), number)
     interp = _bench_interpolated(rom, data, noise, batch, med)
-    interp.update(_bench_model_error(rom, data, noise, batch, thetas, med, t_ll))
+    interp.update(bench_model_error(rom, data, noise, batch, thetas, med, t_ll))
     r = rom.report
     report.update({
         "rom_basis_size": rom.size, "rom_affine_terms": rom.n_terms,
@@ -419,7 +420,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         f"modality: projection {interp['model_error_projection_s'] * 1e3:.0f} ms per dataset, "
         f"log-likelihood batched {interp['loglik_model_error_batched_median_s_per_theta'] * 1e6:.2f}"
         f" us per theta ({interp['loglik_model_error_ratio']:.2f} x without)",
-        _conditional_line(interp),
+        conditional_line(interp),
     ]
     stages = stage_summary(r)
     if stages:
@@ -440,66 +441,6 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
                 f"correction solves skipped by their bound) against {direct:.2f} s refilled "
                 f"and solved directly: {own / direct:.2f}")
     return rom
-
-
-def _bench_model_error(rom, data, noise, batch, thetas, med, plain: float) -> dict:
-    """The misfit's cost with an error model: its shape, not its physics (for timing only).
-
-    The discrepancy draws are the reduced predictions at the test thetas less their mean
-    (rank draws - 1), so the whitening has the rank a real error model of as many draws has.
-    """
-    preds = [rom.predict(t) for t in thetas[:20]]
-    A = {m: np.array([np.ravel(getattr(p, m)) for p in preds]) for m in ("displacement",
-                                                                          "velocity")}
-    E = {m: a - a.mean(axis=0) for m, a in A.items()}
-    err = ModelError.from_discrepancies(E, "timing only", energy=1.0)
-    ds = Dataset(data, noise, model_error=err)
-    start = time.perf_counter()
-    misfit = GaussianMisfit.of(rom, ds)
-    build = time.perf_counter() - start
-    t = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
-    # the conditional model: its mean follows the predictions' components (as many as
-    # 20 draws allow), the rest of the draws' variation is its covariance
-    rng = np.random.default_rng(1)
-    (lo, hi), (alo, ahi) = rom.box["G_s"], rom.box["alpha"]
-    preds = [rom.predict(t) for t in np.column_stack([rng.uniform(lo, hi, 20), np.exp(
-        rng.uniform(np.log(alo), np.log(ahi), 20))])]
-    A = {m: np.array([np.ravel(getattr(p, m)) for p in preds]) for m in A}
-    E = {m: a - a.mean(axis=0) for m, a in A.items()}
-    E = {m: e + 0.1 * (np.std(e) if e.size else 0.0) * rng.standard_normal(e.shape)
-         for m, e in E.items()}
-    cond = ModelError.fit(A, E, "timing only", energy=1.0, max_features=6)
-    start = time.perf_counter()
-    cmisfit = GaussianMisfit.of(rom, Dataset(data, noise, model_error=cond))
-    cbuild = time.perf_counter() - start
-    tc = med(lambda: cmisfit.log_likelihood(batch, noise), 50) / len(batch)
-    priors = Priors({k: {"kind": "uniform", "low": lo, "high": hi}
-                     for k, (lo, hi) in rom.box.items()})
-    fast = LogPosterior(rom, Dataset(data, dict(noise), model_error=cond), priors, "known",
-                        likelihood="interpolated")
-    ti = None
-    if fast.interpolant is not None:
-        it = fast.interpolant
-        ti = med(lambda: fast.log_likelihood(it.evaluate(batch), batch), 200) / len(batch)
-    return {"model_error_rank": max(len(v) for v in err.variances.values()),
-            "model_error_projection_s": build,
-            "loglik_model_error_batched_median_s_per_theta": t,
-            "loglik_model_error_ratio": t / plain,
-            "conditional_features": cond.n_features,
-            "conditional_projection_s": cbuild,
-            "loglik_conditional_batched_median_s_per_theta": tc,
-            "loglik_conditional_interpolated_batched_median_s_per_theta": ti,
-            "conditional_interpolant_build_s": fast.likelihood_info.get("build_s")}
-
-
-def _conditional_line(f: dict) -> str:
-    ti = f["loglik_conditional_interpolated_batched_median_s_per_theta"]
-    return (f"  conditional error model ({f['conditional_features']['displacement']} and "
-            f"{f['conditional_features']['velocity']} features): projection "
-            f"{f['conditional_projection_s'] * 1e3:.0f} ms per dataset, log-likelihood batched "
-            f"{f['loglik_conditional_batched_median_s_per_theta'] * 1e6:.2f} us per theta, "
-            f"interpolated {ti * 1e6 if ti is not None else float('nan'):.2f} us (interpolant "
-            f"{f['conditional_interpolant_build_s'] or float('nan'):.2f} s)")
 
 
 def _interpolated_line(f: dict) -> str:
