@@ -161,25 +161,12 @@ def test_the_reduced_operators_projected_misfit_takes_the_error_model(rom, rng):
     # the projected forms W Phi, W (y - e_bar) against the entries' residuals whitened by W,
     # and the log-likelihood against the dense Gaussian of the velocity (its base flow v0
     # is part of the projected form's offset)
-    from bayesart.reduced.projection import ReducedProjection
 
     sizes = {m: np.asarray(getattr(rom.predict([8e6, 2.0]), m)).size for m in NOISE}
     E = {m: rng.standard_normal((6, 3)) @ rng.standard_normal((3, n)) * 1e-8 + 1e-8
          for m, n in sizes.items()}
     error = ModelError.from_discrepancies(E, energy=1.0)
-    theta = np.array([8e6, 2.0])
-    clean = rom.predict(theta)
-    noise = {m: float(np.mean(np.asarray(getattr(clean, m)) ** 2)) / 100 for m in NOISE}
-    y = add_noise(clean, noise, rng)
-    data = Dataset(y, noise, model_error=error)
-    misfit = GaussianMisfit.of(rom, data)
-    assert isinstance(misfit.projection, ReducedProjection)
-    T = np.array([[6e6, 1.0], [8e6, 2.0], [1.2e7, 5.0]])
-    projected = misfit.sums(T)
-    for i, t in enumerate(T):
-        ru, rv = misfit.residuals(t)
-        np.testing.assert_allclose(projected[i], [ru @ ru, rv @ rv], rtol=1e-9)
-        np.testing.assert_allclose(misfit.projection.direct(t), projected[i], rtol=1e-9)
+    data, noise, T, projected, misfit = _projected_equals_residuals(rom, error, rng)
     m = "velocity"
     rows = data.observed.rows(m)
     C = np.diag(np.full(rows.size, noise[m])) + error.basis[m] * error.variances[m] @ \
@@ -334,7 +321,6 @@ def test_the_conditional_error_at_a_subset_of_the_points_is_fitted_there(rng):
 def test_the_reduced_operators_projected_misfit_takes_the_conditional_error(rom, rng):
     # the conditional mean's part C F a = C F (Psi z + v0 w^T) folded into the projected
     # forms: their sums against the entries' residuals and the direct path, at three theta
-    from bayesart.reduced.projection import ReducedProjection
 
     draws = np.column_stack([rng.uniform(4e6, 1.4e7, 12), np.exp(rng.uniform(-1.5, 2.2, 12))])
     A = {m: [] for m in NOISE}
@@ -349,8 +335,14 @@ def test_the_reduced_operators_projected_misfit_takes_the_conditional_error(rom,
     E = {m: e + 1e-3 * np.std(e) * rng.standard_normal(e.shape) for m, e in E.items()}
     error = ModelError.fit(A, E, "synthetic")
     assert error.conditional and min(error.n_features.values()) >= 1
-    theta = np.array([8e6, 2.0])
-    clean = rom.predict(theta)
+    _projected_equals_residuals(rom, error, rng)
+
+
+def _projected_equals_residuals(rom, error, rng):
+    """Data at 20 dB with ``error``: the projected sums against the residuals and the direct path."""
+    from bayesart.reduced.projection import ReducedProjection
+
+    clean = rom.predict(np.array([8e6, 2.0]))
     noise = {m: float(np.mean(np.asarray(getattr(clean, m)) ** 2)) / 100 for m in NOISE}
     data = Dataset(add_noise(clean, noise, rng), noise, model_error=error)
     misfit = GaussianMisfit.of(rom, data)
@@ -361,3 +353,4 @@ def test_the_reduced_operators_projected_misfit_takes_the_conditional_error(rom,
         ru, rv = misfit.residuals(t)
         np.testing.assert_allclose(projected[i], [ru @ ru, rv @ rv], rtol=1e-9)
         np.testing.assert_allclose(misfit.projection.direct(t), projected[i], rtol=1e-9)
+    return data, noise, T, projected, misfit
