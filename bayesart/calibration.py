@@ -18,9 +18,13 @@ The error models come from the plan's ``[likelihood]`` section (``reference``,
 distribution function F per parameter (uniform over datasets when the posterior is
 calibrated) and whether each equal-tailed interval of ``probabilities`` holds it.
 
+With ``calibration.likelihood = "interpolated"`` each grid uses the misfit's checked
+interpolant where its check passes (as the sampler does), the exact misfit elsewhere; each
+row records which.
+
 Written in ``out``: ``calibration.json`` (what the run is; checked on resume),
-``parts/snr_<i>.json`` (each SNR as it finishes, atomically, so ``--resume`` skips
-it), ``calibration.csv`` (one row per dataset and error model), ``summary.json``
+``parts/snr_<i>_<k>.json`` (each chunk of ``CHUNK`` datasets as it finishes, atomically, so
+``--resume`` skips it), ``calibration.csv`` (one row per dataset and error model), ``summary.json``
 (coverage with its binomial sd, rank p-values, timings), ``report.md`` and
 ``coverage.png`` (coverage against SNR).
 """
@@ -30,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -51,6 +56,7 @@ __all__ = ["CALIBRATION_VERSION", "run_calibration"]
 
 CALIBRATION_VERSION = "1"
 TOLERANCE = 0.05  # coverage within the interval's probability +- this is calibrated
+CHUNK = 20  # datasets per part file (the unit of --resume)
 
 
 def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
@@ -89,18 +95,24 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
         errors[kind], error_info[kind] = err, err.summary()
         say(f"error model {kind!r}: rank {error_info[kind]['rank']}, features "
             f"{error_info[kind]['features']} [{err.seconds:.1f} s]")
-    rows, parts = [], {}
+    rows = []
     for j, snr in enumerate(c["snr_db"]):
-        part = out / "parts" / f"snr_{j}.json"
-        if resume and part.exists():
-            parts[j] = json.loads(part.read_text())
-            say(f"SNR {snr:g} dB: done before ({len(parts[j]['rows'])} rows)")
-        else:
-            parts[j] = _one_snr(rom, source, errors, priors, snr, j, c, say)
-            write_json(part, parts[j])
-        rows += parts[j]["rows"]
+        t0, before = time.perf_counter(), 0
+        for k, first in enumerate(range(0, c["datasets"], CHUNK)):
+            part = out / "parts" / f"snr_{j}_{k}.json"
+            if resume and part.exists():
+                chunk = json.loads(part.read_text())["rows"]
+                before += len(chunk)
+            else:
+                chunk = _datasets(rom, source, errors, priors, snr, j,
+                                  range(first, min(first + CHUNK, c["datasets"])), c)
+                write_json(part, {"snr_db": float(snr), "rows": chunk})
+            rows += chunk
+        say(f"SNR {snr:g} dB: {c['datasets']} datasets x {len(errors)} error models"
+            + (f" ({before} rows done before)" if before else "")
+            + f" [{time.perf_counter() - t0:.0f} s]")
     summary = _summary(plan, rows, error_info, timing, time.perf_counter() - start, rom, finer)
-    columns = ["snr_db", "error_model", "dataset", "seconds",
+    columns = ["snr_db", "error_model", "dataset", "seconds", "likelihood",
                *[f"{p}_{k}" for p in names for k in ("truth", "rank")],
                *[f"{p}_covered_{q:g}" for p in names for q in c["probabilities"]]]
     (out / "calibration.csv").write_text(csv_text(rows, columns))
@@ -111,12 +123,12 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     return summary
 
 
-def _one_snr(rom, source, errors: dict, priors, snr: float, j: int, c: dict, say) -> dict:
-    """The datasets of one SNR under every error model: their rows and timings."""
-    t0 = time.perf_counter()
+def _datasets(rom, source, errors: dict, priors, snr: float, j: int, which: range,
+              c: dict) -> list[dict]:
+    """The rows of datasets ``which`` of SNR number ``j`` under every error model."""
     rows = []
     names = tuple(rom.parameters)
-    for i in range(c["datasets"]):
+    for i in which:
         rng = np.random.default_rng([c["seed"], j, i])
         truth = priors.sample(rng, 1)[0]
         clean = source.predict(truth)
@@ -124,18 +136,20 @@ def _one_snr(rom, source, errors: dict, priors, snr: float, j: int, c: dict, say
         y = add_noise(clean, noise, rng)
         for kind, err in errors.items():
             t = time.perf_counter()
-            g = grid_posterior(rom, Dataset(y, noise, model_error=err), priors, n=c["cells"])
+            with warnings.catch_warnings():  # an interpolant that fails its check: the row
+                warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
+                g = grid_posterior(rom, Dataset(y, noise, model_error=err), priors,
+                                   n=c["cells"], likelihood=c["likelihood"])
             F, hit = truth_rank(g, truth, c["probabilities"])
             row: dict[str, Any] = {"snr_db": float(snr), "error_model": kind, "dataset": i,
-                                   "seconds": time.perf_counter() - t}
+                                   "seconds": time.perf_counter() - t,
+                                   "likelihood": g.likelihood}
             for k, p in enumerate(names):
                 row[f"{p}_truth"], row[f"{p}_rank"] = float(truth[k]), float(F[k])
                 for a, q in enumerate(c["probabilities"]):
                     row[f"{p}_covered_{q:g}"] = bool(hit[a, k])
             rows.append(row)
-    say(f"SNR {snr:g} dB: {c['datasets']} datasets x {len(errors)} error models "
-        f"[{time.perf_counter() - t0:.0f} s]")
-    return {"snr_db": float(snr), "rows": rows, "seconds": time.perf_counter() - t0}
+    return rows
 
 
 def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
@@ -158,6 +172,8 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
                                   "binomial_sd": math.sqrt(q * (1 - q) / n) if n else math.nan,
                                   "calibrated": bool(abs(cov - q) <= TOLERANCE),
                                   "rank_pvalue": float(pv[k]),
+                                  "interpolated": sum(r.get("likelihood") == "interpolated"
+                                                      for r in sel),
                                   "grid_seconds_median": float(np.median(
                                       [r["seconds"] for r in sel])) if n else math.nan})
     misfit = [x for x in cells if x["error_model"] != "none" and not x["calibrated"]]

@@ -179,6 +179,9 @@ PLAN_SCHEMA["calibration"] = {  # kind = "calibration" only: calibration under m
                            high_open=True, doc="of the equal-tailed intervals whose coverage "
                                                "is counted"),
     "seed": Field("int", 0, low=0, doc="of the truths and the noise"),
+    "likelihood": Field("str", "exact", choices=("exact", "interpolated"),
+                        doc="each grid's misfit: exact, or its checked interpolant (exact "
+                            "where the check fails, as in the sampler)"),
 }
 ERROR_MODELS = ("none", "approximation", "conditional")
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",

@@ -57,8 +57,15 @@ def test_data_from_the_model_itself_give_calibrated_grid_posteriors(tmp_path, ca
         assert np.mean([r[flag] in (True, "True") for r in sel]) == pytest.approx(c["coverage"])
     assert (tmp_path / "coverage.png").stat().st_size > 0
     assert "Calibration under misspecification" in (tmp_path / "report.md").read_text()
+    # the plan's misfit is the checked interpolant: it passes its check at 15 dB
+    assert {r["likelihood"] for r in rows if r["snr_db"] == 15.0} == {"interpolated"}
+    # a run stopped inside an SNR resumes from its last finished chunk, and gets the
+    # same rows (each dataset is seeded by its SNR and number)
+    (tmp_path / "parts" / "snr_1_2.json").unlink()
     assert main([*args, "--resume"]) == 0
-    assert "SNR 15 dB: done before (60 rows)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "SNR 15 dB: 60 datasets x 1 error models (60 rows done before)" in out
+    assert "SNR 60 dB: 60 datasets x 1 error models (40 rows done before)" in out
     again = json.loads((tmp_path / "summary.json").read_text())
     assert [c["coverage"] for c in again["coverage"]] == [c["coverage"] for c in cells]
     assert all(math.isfinite(c["grid_seconds_median"]) for c in cells)

@@ -74,6 +74,9 @@ class GridPosterior:
         Largest log-likelihood on the grid.
     neglected : float
         Upper bound on the mass outside the final grid (sum over the zoom passes).
+    likelihood : str
+        The misfit in use: ``"exact"``, or ``"interpolated"`` when its interpolant passed
+        its check.
     """
 
     parameters: tuple[str, ...]
@@ -84,6 +87,7 @@ class GridPosterior:
     mass: np.ndarray
     log_density_max: float
     neglected: float
+    likelihood: str = "exact"
 
     def marginal(self, name: str) -> np.ndarray:
         """Posterior mass of each cell of ``name``'s axis."""
@@ -128,8 +132,8 @@ class GridPosterior:
 
 
 def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
-                   noise: str = "known", n: int = 201, zoom: int = 12, tail: float = 1e-10
-                   ) -> GridPosterior:
+                   noise: str = "known", n: int = 201, zoom: int = 12, tail: float = 1e-10,
+                   likelihood: str = "exact") -> GridPosterior:
     """The posterior of the free parameters of ``operator`` on a midpoint grid in prior quantile.
 
     Parameters
@@ -148,6 +152,10 @@ def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
         mass (they stop when it is resolved).
     tail : float
         Marginal mass per side left out by a zoom.
+    likelihood : {"exact", "interpolated"}
+        As in :class:`~bayesart.posterior.LogPosterior`: the reduced operator's misfit, or
+        its checked interpolant (which falls back to the exact misfit, with a warning, when
+        its check fails).
 
     Returns
     -------
@@ -166,7 +174,7 @@ def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
             raise ValueError(f"`{name}` must be an integer >= {low}, but got {v!r}")
     if not 0 < tail < 0.01:
         raise ValueError(f"`tail` must be in (0, 0.01), but got {tail}")
-    log_post = LogPosterior(operator, data, priors, noise)
+    log_post = LogPosterior(operator, data, priors, noise, likelihood=likelihood)
     pri = [log_post.priors[p] for p in operator.parameters]
 
     coords = [_Coordinate(pr) for pr in pri]
@@ -188,7 +196,8 @@ def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
     return GridPosterior(parameters=tuple(operator.parameters), axes=tuple(axes),
                          edges=tuple(edges), marginals=tuple(marginals), points=points, mass=w,
                          log_density_max=max(r[4] for r in runs),
-                         neglected=max(r[5] for r in runs))
+                         neglected=max(r[5] for r in runs),
+                         likelihood=log_post.likelihood_info["method"])
 
 
 def _zoomed(edges: np.ndarray, mass: np.ndarray, tail: float) -> tuple[float, float, float]:

@@ -70,6 +70,14 @@ def calibration_report(s: dict) -> str:
     lines += ["Coverage: the share of datasets whose equal-tailed interval holds the truth "
               "(± its binomial sd); rank p: the chi-square test of the truth's posterior "
               "distribution function in deciles (uniform when calibrated).", ""]
+    if c.get("likelihood") == "interpolated":
+        per = {(x["snr_db"], x["error_model"]): (x["interpolated"], x["datasets"])
+               for x in s["coverage"]}
+        lines += ["Misfit: the checked interpolant where its check passed, the exact misfit "
+                  "elsewhere; interpolated grids per SNR: " + ", ".join(
+                      f"{snr:g} dB {sum(per[(float(snr), k)][0] for k in c['error_models'])}"
+                      f"/{sum(per[(float(snr), k)][1] for k in c['error_models'])}"
+                      for snr in c["snr_db"]) + ".", ""]
     for kind, me in s["error_models"].items():
         lines.append(f"- `{kind}`: {me['draws']} prior draws of the {me['reference']}; rank "
                      f"{me['rank']['displacement']} and {me['rank']['velocity']}, features "
