@@ -19,6 +19,7 @@ move in (log alpha for a log-uniform prior), with the Jacobian.
 
 from __future__ import annotations
 
+import time
 import warnings
 
 import numpy as np
@@ -145,6 +146,25 @@ class LogPosterior:
             S = self.misfit.sums(T[ok])
         out[ok] = lp[ok] + self.log_likelihood(S, X[ok])
         return out
+
+    def batched_cost(self, n: int = 1024, repeats: int = 5, seed: int = 0) -> float:
+        """Median wall time per theta of the log-posterior of ``n`` prior draws in one call.
+
+        The misfit in use (the interpolant or the exact one) with the dataset's error model;
+        sampled noise coordinates are set to 0. The calls are not counted in ``calls``.
+        """
+        T = self.priors.sample(np.random.default_rng(seed), n)
+        X = np.column_stack([T, np.zeros((n, self.ndim - self.k))])
+        calls, outside = self.calls, self.likelihood_info.get("outside_calls")
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            self(X)
+            times.append(time.perf_counter() - t)
+        self.calls = calls
+        if outside is not None:
+            self.likelihood_info["outside_calls"] = outside
+        return float(np.median(times)) / n
 
     def log_likelihood(self, S: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Log-likelihood of rows ``X`` whose sums of squares are ``S`` (n, 2)."""

@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 from ..cache import atomic_path
 from ..estimation import cramer_rao, estimate
 from ..measure.dataset import Dataset
-from ..operators.protocol import ForwardOperator, HasJacobian
+from ..operators.protocol import ForwardOperator, HasJacobian, Projecting
 from .density import COORDINATES, LogPosterior, SamplingCoordinates, check_likelihood
 from .priors import Priors
 from .results import ESS_MIN, RHAT_MAX, Posterior
@@ -389,6 +389,8 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
            "noise": noise, "moves": moves, "likelihood": log_post.likelihood_info,
            "coordinates": dict(zip(log_post.priors.parameters, coords.transforms, strict=True)),
            **start_info}
+    if isinstance(operator, Projecting):  # a batched misfit: what one theta costs in a batch
+        run["likelihood"]["batched_s_per_theta"] = log_post.batched_cost(repeats=3)
     return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
                      parameters=tuple(operator.parameters), run=run,
                      truth=data.truth, priors=log_post.priors)

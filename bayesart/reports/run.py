@@ -80,7 +80,7 @@ def run_report(s: dict) -> str:
     lines += ["", f"Identifiability: {s['crlb']['message']}.",
               f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
               f"Sampler: {s['sampler']['message']}; acceptance "
-              f"{s['sampler']['acceptance']:.2f}.", "",
+              f"{s['sampler']['acceptance']:.2f}. " + _likelihood_line(s['sampler']), "",
               "Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing"].items()) + ".",
               ""]
     files = set(s["files"])
@@ -94,3 +94,15 @@ def run_report(s: dict) -> str:
         if f"{name}.png" in files:
             lines += [f"{what}:" if what else "", "", f"![{name}]({name}.png)", ""]
     return "\n".join(lines)
+
+
+def _likelihood_line(run: dict) -> str:
+    """What the sampler's likelihood was and what it cost per theta."""
+    li = run.get("likelihood", {})
+    what = (f"the misfit's Chebyshev interpolant ({' x '.join(map(str, li['terms']))} terms, "
+            f"error {li['error_nats']:.1g} nats at its check points, built in "
+            f"{li['build_s']:.2f} s)" if li.get("method") == "interpolated"
+            else "the exact projected misfit")
+    cost = li.get("batched_s_per_theta")
+    return (f"Likelihood: {what}" + (f"; {cost * 1e6:.2f} µs per theta in batches of 1024"
+                                     if cost is not None else "") + ".")
