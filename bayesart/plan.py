@@ -32,9 +32,10 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "kind": Field("str", "posterior", choices=PLAN_KINDS),
     },
     "data": {
-        "source": Field("str", "finer", choices=("finer", "same", "file"),
-                        doc="data from a finer full-order model, from the inverting one, or "
-                            "measured (`data.file`)"),
+        "source": Field("str", "finer", choices=("finer", "same", "finite-strain", "file"),
+                        doc="data from a finer full-order model, from the inverting one, from "
+                            "the scene's model with the wall at finite strain, or measured "
+                            "(`data.file`)"),
         "file": Field("str", None, doc="measured data (CSV, NPZ, VTU/VTK/VTP; see "
                                        "bayesart.load_data); relative to the plan's folder"),
         "seed": Field("int", 1, low=0, doc="seed of the noise"),
@@ -71,9 +72,10 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
                              doc="the model's own error: none, Kaipio and Somersalo's "
                                  "approximation error against `likelihood.reference`, or its "
                                  "conditional version (a mean that follows the predictions)"),
-        "reference": Field("str", "finer", choices=("finer", "finer-reduced"),
+        "reference": Field("str", "finer", choices=("finer", "finer-reduced", "finite-strain"),
                            doc="the reference model: the full-order model of the scene with "
-                               "every element size times 0.75, or its reduced operator"),
+                               "every element size times 0.75, its reduced operator, or the "
+                               "scene's model with the wall at finite strain"),
         "draws": Field("int", 20, low=2, high=10**4,
                        doc="prior draws of the discrepancy (one reference solve each, cached)"),
         "energy": Field("float", 0.9999, low=0.0, high=1.0, low_open=True,

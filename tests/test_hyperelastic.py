@@ -68,3 +68,52 @@ def test_the_tensor_assembly_of_the_tangent_equals_the_form(rng):
     ref = asm(_tangent_uu, ub, uk=uk, pk=pk, G=G, **kin).tocsr()
     new = tangent_uu_matrix(ub, G, pk, kin["Jm1"], kin["FinvT"], chunk=97)
     assert abs(new - ref).max() <= 1e-12 * abs(ref).max()
+
+
+@pytest.mark.slow
+def test_a_solve_started_at_another_pressure_reaches_the_same_state(tube):
+    # two paths to the dead-load state at 16 kPa: from rest, and from the 8 kPa state
+    model, G, _ = tube
+    low = solve_finite_strain(model, G, 8000.0, follower=False)
+    direct = solve_finite_strain(model, G, 16000.0, follower=False)
+    continued = solve_finite_strain(model, G, 16000.0, follower=False, start=low)
+    scale = np.abs(direct.displacement).max()
+    np.testing.assert_allclose(continued.displacement, direct.displacement, rtol=0,
+                               atol=1e-8 * scale)
+    with pytest.raises(ValueError, match="`start` must be at a lower pressure"):
+        solve_finite_strain(model, G, 4000.0, follower=False, start=low)
+
+
+@pytest.mark.slow
+def test_the_finite_strain_correction_is_second_order_in_the_load(tube):
+    # c(p) = u(p) - p u_1 under a dead load: the solid's own nonlinearity, O(p^2)
+    model, G, u_linear = tube
+    c = [solve_finite_strain(model, G, p, follower=False).displacement - p * u_linear
+         for p in (4000.0, 8000.0, 16000.0)]
+    ratios = [np.linalg.norm(c[i + 1]) / np.linalg.norm(c[i]) for i in range(2)]
+    np.testing.assert_allclose(ratios, 4.0, rtol=0.05)
+    # its shape converges: c(2p) / 4 - c(p) is third order, small against c(p)
+    assert np.linalg.norm(c[2] / 4 - c[1]) < 0.1 * np.linalg.norm(c[1])
+
+
+@pytest.mark.slow
+def test_the_finite_strain_model_adds_the_nonlinearity_to_the_prediction():
+    # on the coarse scene: the displacement gains C_u c_j at each time, with c_j growing as
+    # the square of the time's lumen pressure; the velocity changes by the moved lumen only
+    from conftest import COARSE, MODELS
+
+    from bayesart.estimation.finite_strain import FiniteStrainModel
+
+    model = FiniteStrainModel(load_scene(MODELS / "coronary.toml", COARSE), ("G_s", "alpha"))
+    theta = [3e6, 0.2]
+    base = model.operator.predict(theta)
+    pred = model.predict(theta)
+    shift = pred.displacement - base.displacement
+    size = [np.linalg.norm(shift[..., j]) for j in range(len(pred.times))]
+    p = model.pressures
+    i, k = int(np.argmin(p)), int(np.argmax(p))
+    assert size[k] / size[i] == pytest.approx((p[k] / p[i]) ** 2, rel=0.05)
+    assert 1e-4 < model.last["relative_correction"] < 1e-2
+    assert model.last["max_strain"] < 0.05
+    dv = np.abs(pred.velocity - base.velocity).max()
+    assert 0 < dv < 1e-3 * np.abs(base.velocity).max()

@@ -18,10 +18,11 @@ from ..measure.measurements import Measurements
 from ..operators import FullOrderOperator
 from ..operators.protocol import PARAMETERS, ForwardOperator, parse_theta
 from ..scene import Scene
+from .finite_strain import FiniteStrainModel
 
 __all__ = ["FINER_FACTOR", "SOURCES", "finer_scene", "noise_free", "simulate"]
 
-SOURCES = ("finer", "same")
+SOURCES = ("finer", "same", "finite-strain")
 FINER_FACTOR = 0.75  # element sizes of the data-generating model, relative to the scene's
 
 
@@ -36,13 +37,16 @@ def finer_scene(scene: Scene, factor: float = FINER_FACTOR) -> Scene:
 
 def noise_free(scene: Scene, theta=None, source: str = "finer",
                operator: ForwardOperator | None = None,
-               cache: bool = True) -> tuple[Measurements, dict[str, float]]:
+               cache: bool = True, model=None) -> tuple[Measurements, dict[str, float]]:
     """Noise-free measurements at ``theta`` (the scene's values by default) and the truth.
 
     ``source = "finer"`` predicts with a full-order model whose element sizes
     are ``FINER_FACTOR`` times the scene's (no inverse crime); ``"same"``
-    with the scene's own full-order model, or with ``operator`` when given.
-    Full-order results are cached on disk by scene and truth.
+    with the scene's own full-order model, or with ``operator`` when given;
+    ``"finite-strain"`` with the scene's own full-order model plus the wall's
+    finite-strain nonlinearity (:class:`~bayesart.estimation.finite_strain.FiniteStrainModel`).
+    Full-order results are cached on disk by scene and truth; ``model`` is the
+    data-generating model already built (all parameters free), used on a cache miss.
     """
     if source not in SOURCES:
         raise ValueError(f"`source` must be one of {SOURCES}, but got {source!r}")
@@ -66,14 +70,21 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
                                            ignore=("measurements.reference_time",))
     path = cache_dir("data") / f"{scene.name}-{source}-{key}.npz"
 
+    def build():
+        if model is not None:
+            return model
+        if source == "finite-strain":
+            return FiniteStrainModel(model_scene)
+        return FullOrderOperator(model_scene, PARAMETERS)
+
     if not cache:
-        return FullOrderOperator(model_scene, PARAMETERS).predict(truth), truth
+        return build().predict(truth), truth
     a = load_npz(path)
     if a is None:
         with build_lock(path):  # one process solves, the others wait and load
             a = load_npz(path)
             if a is None:
-                pred = FullOrderOperator(model_scene, PARAMETERS).predict(truth)
+                pred = build().predict(truth)
                 save_npz(path, {"times": pred.times, "displacement": pred.displacement,
                                 "velocity": pred.velocity,
                                 "displacement_points": pred.displacement_points,

@@ -25,13 +25,14 @@ from ..operators.protocol import ForwardOperator
 from ..reduced import ReducedOperator
 from ..scene import Scene
 from .data import FINER_FACTOR, finer_scene, noise_free
+from .finite_strain import FiniteStrainModel
 
 if TYPE_CHECKING:  # posterior imports estimation
     from ..posterior.priors import Priors
 
 __all__ = ["REFERENCES", "finer_operator", "plan_model_error", "scene_model_error"]
 
-REFERENCES = ("finer", "finer-reduced")
+REFERENCES = ("finer", "finer-reduced", "finite-strain")
 
 
 def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draws: int = 20,
@@ -52,7 +53,10 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
     draws, seed : int
     energy : float
         Fraction of the discrepancy's variance the covariance keeps.
-    reference : {"finer", "finer-reduced"}
+    reference : {"finer", "finer-reduced", "finite-strain"}
+        ``"finite-strain"``: the scene's own full-order model with the wall's
+        finite-strain nonlinearity (about two minutes a draw on the default scene, cached
+        by draw like ``"finer"``; :mod:`bayesart.estimation.finite_strain`).
     say : callable, optional
         Progress lines.
     tol : float
@@ -82,17 +86,29 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
         name = (f"finer reduced operator (element sizes x {FINER_FACTOR}, basis "
                 f"{finer.size}, tol {tol:g})")
     else:
+        built: list = []  # the finite-strain model, made on the first draw not in the cache
+
+        class Lazy:
+            @staticmethod
+            def predict(truth):
+                if not built:
+                    built.append(FiniteStrainModel(scene))
+                return built[0].predict(truth)
+
         def predict(t):
             return noise_free(scene, dict(zip(params, t.tolist(), strict=True)),
-                              source="finer")[0]
-        name = f"finer full-order model (element sizes x {FINER_FACTOR})"
+                              source=reference,
+                              model=Lazy if reference == "finite-strain" else None)[0]
+        name = (f"finer full-order model (element sizes x {FINER_FACTOR})"
+                if reference == "finer" else
+                "full-order model with the wall at finite strain (neo-Hookean)")
     for i, t in enumerate(T):
         t0 = time.perf_counter()
         ref, own = predict(t), model.predict(t)
         for m in MODALITIES:
             A[m].append(np.asarray(getattr(own, m)).ravel())
             E[m].append(np.asarray(getattr(ref, m)).ravel() - A[m][-1])
-        if reference == "finer":
+        if reference != "finer-reduced":
             say(f"  reference draw {i + 1}/{draws} [{time.perf_counter() - t0:.1f} s]")
     A, E = ({m: np.array(d[m]) for m in MODALITIES} for d in (A, E))
     if conditional:

@@ -183,6 +183,8 @@ def solve_finite_strain(
     tol: float = 1e-10,
     max_iterations: int = 25,
     max_halvings: int = 8,
+    follower: bool = True,
+    start: FiniteStrainResult | None = None,
 ) -> FiniteStrainResult:
     """Solve the neo-Hookean solid of ``model`` under a lumen pressure.
 
@@ -202,6 +204,12 @@ def solve_finite_strain(
         Newton iterations per load step.
     max_halvings : int
         How often a failing load step may be halved.
+    follower : bool
+        The pressure acts on the deformed surface (True), or on the reference one (a dead
+        load, the load of the small-strain model's right-hand side).
+    start : FiniteStrainResult, optional
+        A solution of the same solid under another pressure (and the same ``follower``):
+        the load steps start there, from its state scaled to ``lumen_pressure``.
 
     Raises
     ------
@@ -213,7 +221,7 @@ def solve_finite_strain(
         raise ValueError(f"`steps` must be >= 1, but got {steps}")
     if not np.isfinite(lumen_pressure):
         raise ValueError(f"`lumen_pressure` must be finite, but got {lumen_pressure}")
-    start = time.perf_counter()
+    clock = time.perf_counter()
     ub, pb = model.spaces.u, model.spaces.p
     mesh = model.spaces.region.mesh
     fb = FacetBasis(mesh, ub.elem, facets=mesh.boundaries["lumen_surface"], intorder=4)
@@ -227,12 +235,19 @@ def solve_finite_strain(
     u = np.zeros(ub.N)
     p = np.zeros(npr)
     reached, loads, iterations, updates = 0.0, [], [], []
-    step = lumen_pressure / steps
+    if start is not None:  # the strain is nearly linear in the load: a close first guess
+        scale = lumen_pressure / start.lumen_pressure
+        u, p, reached = scale * start.displacement, scale * start.pressure, start.lumen_pressure
+        if lumen_pressure < reached:
+            raise ValueError(f"`start` must be at a lower pressure than {lumen_pressure:g} Pa, "
+                             f"but it is at {reached:g} Pa")
+    step = (lumen_pressure - reached) / steps
+    dead = None if follower else fb.interpolate(np.zeros(ub.N))
     halvings = 0
     while reached < lumen_pressure * (1 - 1e-12):
         target = min(lumen_pressure, reached + step)
         ok, u_new, p_new, history = _newton(u, p, target, ub, pb, fb, G, c, free, C, nf, npr, nc,
-                                        tol, max_iterations)
+                                            tol, max_iterations, dead)
         if ok:
             u, p, reached = u_new, p_new, target
             loads.append(target)
@@ -258,11 +273,12 @@ def solve_finite_strain(
         newton_updates=updates,
         max_strain=strain,
         min_jacobian=float(np.min(det(F))),
-        wall_time_s=time.perf_counter() - start,
+        wall_time_s=time.perf_counter() - clock,
     )
 
 
-def _newton(u, p, pl, ub, pb, fb, G, c, free, C, nf, npr, nc, tol, max_iterations):
+def _newton(u, p, pl, ub, pb, fb, G, c, free, C, nf, npr, nc, tol, max_iterations, dead=None):
+    """Newton at lumen pressure ``pl`` from (u, p); ``dead``: the undeformed surface's state."""
     u, p = u.copy(), p.copy()
     history = []
     for _ in range(max_iterations):
@@ -270,15 +286,16 @@ def _newton(u, p, pl, ub, pb, fb, G, c, free, C, nf, npr, nc, tol, max_iteration
         F = uk.grad + np.eye(3).reshape(3, 3, 1, 1)
         if not np.all(det(F) > 0):
             return False, u, p, history
-        fuk = fb.interpolate(u)
+        fuk = fb.interpolate(u) if dead is None else dead
         # the kinematics once per iteration, not once per pair of basis functions
         kin = dict(zip(("FmFinvT", "Jm1", "FinvT"), kinematics(uk.grad), strict=True))
         fkin = dict(zip(("FmFinvT", "Jm1", "FinvT"), kinematics(fuk.grad), strict=True))
         kw = dict(uk=uk, pk=pk, G=G, c=c, **kin)
         Ru = asm(_residual_u, ub, **kw) + asm(_load_residual, fb, uk=fuk, pl=pl, **fkin)
         Rp = asm(_residual_p, pb, **kw)
-        Kuu = (tangent_uu_matrix(ub, G, pk, kin["Jm1"], kin["FinvT"])
-               + asm(_load_tangent, fb, uk=fuk, pl=pl, **fkin))
+        Kuu = tangent_uu_matrix(ub, G, pk, kin["Jm1"], kin["FinvT"])
+        if dead is None:  # a follower load's own stiffness
+            Kuu = Kuu + asm(_load_tangent, fb, uk=fuk, pl=pl, **fkin)
         Kup = asm(_tangent_up, pb, ub, **kw)  # rows: u tests, columns: p trials
         Kpp = asm(_tangent_pp, pb, c=c)
         Kuu, Kup = Kuu.tocsr()[free][:, free], Kup.tocsr()[free]
