@@ -253,6 +253,25 @@ def test_other_displacement_points_reuse_the_basis(rom, rng, tmp_path):
 
 
 @pytest.mark.slow
+def test_the_greedy_batched_energy_bound_equals_the_online_bound(rom, rng):
+    # two paths to the unit-load state's certified energy error: the greedy's bound over
+    # a batch of parameters (one product with the Gram matrix) and error_bound's per theta
+    from bayesart.reduced.bound import energy_bounds
+
+    b = rom.basis
+    arrays = {"A_base": b.A_base, "A_terms": b.A_terms, "f": b.f, "gram": b.gram}
+    T = _random_theta(rng, 8)
+    cs = [rom.coefficients(t) for t in T]
+    C = np.array([np.concatenate([[1.0], c]) for c, _ in cs])
+    batched = energy_bounds(arrays, C, np.array([g for _, g in cs]), rom.G_0, b.eim_error)
+    online = np.array([rom.error_bound(t).energy for t in T])
+    # the bound is sqrt(w^T Gram w) of O(1) terms cancelling to bound^2 ~ 1e-9: a change of
+    # summation order moves that square by a few eps, so the bound by ~ eps / bound
+    eps = np.finfo(float).eps
+    assert np.all(np.abs(batched - online) <= 10 * eps / online), (batched, online)
+    assert np.all(online < 1e-3)
+
+
 def test_the_error_bound_refuses_alpha_outside_the_eim_range(rom):
     lo, hi = rom.box["alpha"]
     rom.error_bound([8e6, hi])  # the range's edges are inside

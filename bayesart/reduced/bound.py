@@ -13,7 +13,7 @@ from ..operators.protocol import Theta
 if TYPE_CHECKING:
     from .operator import ReducedOperator
 
-__all__ = ["ErrorBound", "error_bound"]
+__all__ = ["ErrorBound", "energy_bounds", "error_bound"]
 
 
 @dataclass(frozen=True)
@@ -126,3 +126,24 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
         rel_v = float(np.linalg.norm(ev) / np.linalg.norm(vel))
     return ErrorBound(displacement=rel_u, velocity=rel_v,
                       energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
+
+
+def energy_bounds(arrays, C: np.ndarray, Gs: np.ndarray, G_0: float, eim_error: float
+                  ) -> np.ndarray:
+    """Bounds on the relative energy error of ``a`` at each row of coefficients ``C`` (n, Q).
+
+    The residual's dual norm is w^T Gram w with w = [1, -c (x) a(c)] (the Gram matrix
+    of [f | K_q V]), for all rows in one product; ``Gs`` the rows' G_s.
+    """
+    A = arrays["A_base"] + np.einsum("nq,qij->nij", C[:, 1:], arrays["A_terms"])
+    a = np.linalg.solve(A, np.broadcast_to(arrays["f"], (len(C), len(arrays["f"])))[..., None]
+                        )[..., 0]
+    n, r = a.shape
+    Q = C.shape[1]
+    W = np.zeros((n, arrays["gram"].shape[0]))
+    W[:, 0] = 1.0
+    W[:, 1:1 + Q * r] = -(C[:, :, None] * a[:, None, :]).reshape(n, Q * r)
+    res2 = np.maximum(np.einsum("ni,ni->n", W @ arrays["gram"], W), 0.0)
+    beta = np.minimum(1.0, Gs / G_0)
+    norm = np.linalg.norm(a, axis=1)
+    return (np.sqrt(res2) + np.abs(Gs - G_0) / G_0 * eim_error * norm) / beta / norm

@@ -41,6 +41,7 @@ from ..linalg import Factorized, preconditioned_solve
 from ..operators.full import FullOrderOperator
 from ..operators.solid_solver import KRYLOV_RTOL
 from .affine import AffineSolid, stiffening_eim
+from .bound import energy_bounds
 from .structure import Structure, output_arrays
 
 __all__ = ["DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline", "stage_summary",
@@ -211,6 +212,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         e = (np.linalg.solve(eim_B, np.exp(-al * magic_d2)) if alpha_free else np.ones(1))
         return np.concatenate([[1.0], (Gs - G_0) * e]), Gs
 
+    train_c, train_Gs = (np.array(x) for x in zip(*(coefficients(t) for t in train),
+                                                  strict=True))
     theta = np.array([np.sqrt(lo * hi) if k == "alpha" else 0.5 * (lo + hi)
                       for k, (lo, hi) in ((k, box[k]) for k in op.parameters)])
     stages = dict.fromkeys(("solid_system", "solid_factorization", "solid_solves",
@@ -317,8 +320,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         added = V.size - n_step
         arrays = _assemble(st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
-        bounds = timed("bound", lambda a: np.array([
-            _energy_bound(a, *coefficients(t), G_0, eim_error) for t in train]), arrays)
+        bounds = timed("bound", energy_bounds, arrays, train_c, train_Gs, G_0, eim_error)
         worst = int(np.argmax(bounds))
         history.append(float(bounds[worst]))
         say(f"basis {V.size:3d} (+{added}): max relative energy bound {bounds[worst]:.2e} "
@@ -428,27 +430,12 @@ def _assemble(st, V, proj, labels, gram, nb, Q) -> dict:
     return out
 
 
-def _energy_bound(arrays, c, Gs, G_0, eim_error) -> float:
-    """Bound on the relative energy error of ``a`` at the coefficients ``c``."""
-    A = arrays["A_base"] + np.tensordot(c[1:], arrays["A_terms"], 1)
-    a = np.linalg.solve(A, arrays["f"])
-    r = len(a)
-    Q = len(c)
-    w = np.zeros(arrays["gram"].shape[0])
-    w[0] = 1.0
-    w[1:1 + Q * r] = -np.outer(c, a).ravel()
-    res2 = max(float(w @ arrays["gram"] @ w), 0.0)
-    beta = min(1.0, Gs / G_0)
-    norm = np.linalg.norm(a)
-    return (np.sqrt(res2) + abs(Gs - G_0) / G_0 * eim_error * norm) / beta / norm
-
-
 def _correction_bound(proj, gram, index, coords, i, c, Gs, G_0, eim_error) -> float:
     """Bound on the energy error of the reduced b_i = A_r^-1 V^T P_i a at the coefficients c.
 
     The load P_i a = sum_k coords_k P_i v_k and K_q v_k are columns of the Gram matrix
     (``index``: their positions), so the residual's dual norm is exact, as in
-    :func:`_energy_bound`; it bounds the part of the full b_i outside the basis.
+    :func:`energy_bounds`; it bounds the part of the full b_i outside the basis.
     """
     r = len(coords)
     Ar = proj.A[0] + np.tensordot(c[1:], proj.A[1:], 1)
