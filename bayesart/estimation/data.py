@@ -7,8 +7,9 @@ from the thesis's SNR, are in :mod:`bayesart.measure.dataset`.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,8 @@ def finer_scene(scene: Scene, factor: float = FINER_FACTOR) -> Scene:
 
 def noise_free(scene: Scene, theta=None, source: str = "finer",
                operator: ForwardOperator | None = None,
-               cache: bool = True, model=None) -> tuple[Measurements, dict[str, float]]:
+               cache: bool = True, model: Callable[[], Any] | None = None
+               ) -> tuple[Measurements, dict[str, float]]:
     """Noise-free measurements at ``theta`` (the scene's values by default) and the truth.
 
     ``source = "finer"`` predicts with a full-order model whose element sizes
@@ -45,8 +47,9 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
     with the scene's own full-order model, or with ``operator`` when given;
     ``"finite-strain"`` with the scene's own full-order model plus the wall's
     finite-strain nonlinearity (:class:`~bayesart.estimation.finite_strain.FiniteStrainModel`).
-    Full-order results are cached on disk by scene and truth; ``model`` is the
-    data-generating model already built (all parameters free), used on a cache miss.
+    Full-order results are cached on disk by scene and truth; ``model`` makes the
+    data-generating model (all parameters free) on a cache miss, so a caller with many
+    truths can build it once (``functools.cache``).
     """
     if source not in SOURCES:
         raise ValueError(f"`source` must be one of {SOURCES}, but got {source!r}")
@@ -72,7 +75,7 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
 
     def build():
         if model is not None:
-            return model
+            return model()
         if source == "finite-strain":
             return FiniteStrainModel(model_scene)
         return FullOrderOperator(model_scene, PARAMETERS)

@@ -14,6 +14,7 @@ the data-generating model of ``data.source = "finer"``):
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -86,19 +87,13 @@ def scene_model_error(scene: Scene, model: ForwardOperator, priors: Priors, draw
         name = (f"finer reduced operator (element sizes x {FINER_FACTOR}, basis "
                 f"{finer.size}, tol {tol:g})")
     else:
-        built: list = []  # the finite-strain model, made on the first draw not in the cache
-
-        class Lazy:
-            @staticmethod
-            def predict(truth):
-                if not built:
-                    built.append(FiniteStrainModel(scene))
-                return built[0].predict(truth)
+        # the finite-strain model, made once on the first draw not in the cache
+        make = functools.cache(lambda: FiniteStrainModel(scene)) \
+            if reference == "finite-strain" else None
 
         def predict(t):
             return noise_free(scene, dict(zip(params, t.tolist(), strict=True)),
-                              source=reference,
-                              model=Lazy if reference == "finite-strain" else None)[0]
+                              source=reference, model=make)[0]
         name = (f"finer full-order model (element sizes x {FINER_FACTOR})"
                 if reference == "finer" else
                 "full-order model with the wall at finite strain (neo-Hookean)")
