@@ -165,9 +165,12 @@ def _run_trials(rom: ReducedOperator, points: list[StudyPoint], todo: list[tuple
             return
         from distributed import as_completed
 
+        # everything the trials share is sent once, not with each task (an error model's
+        # draws are tens of MB: a copy per task filled the memory)
         rom_f = client.scatter(rom, broadcast=True)
         point_f = [client.scatter(p, broadcast=True) for p in points]
-        futures = {client.submit(run_trial, rom_f, point_f[i], k, spec, pure=False): (i, k)
+        spec_f = client.scatter(spec, broadcast=True)
+        futures = {client.submit(run_trial, rom_f, point_f[i], k, spec_f, pure=False): (i, k)
                    for i, k in todo}
         for fut in as_completed(futures):
             yield finished(futures[fut], fut.result())
