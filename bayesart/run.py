@@ -201,7 +201,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                             burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
                             seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"],
                             coordinates=s["coordinates"], moves=s["moves"],
-                            progress=progress)
+                            progress=progress, measure_cost=True)
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
     diag = post.diagnostics()

@@ -300,7 +300,7 @@ class _Dies:
 def test_a_killed_run_resumes_to_the_uninterrupted_chain(toy, rng, tmp_path):
     data, priors, _, _ = _conjugate(toy, rng)
     kw = {"n_walkers": 8, "max_steps": 3000, "check_every": 400, "seed": 5}
-    whole = sample_posterior(toy, data, priors, **kw)
+    whole = sample_posterior(toy, data, priors, **kw, measure_cost=True)
     # the batched cost is measured after the chain, on calls the run does not count
     assert 0 < whole.run["likelihood"]["batched_s_per_theta"] < 1e-2
     ck = tmp_path / "chain.h5"

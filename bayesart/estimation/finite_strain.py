@@ -74,14 +74,15 @@ class FiniteStrainModel:
         solid = self.operator.solid
         G = self.operator.shear_modulus(theta)
         unit, _ = solid.solve(G, 1.0)
-        levels = np.unique(self.pressures)  # equal pressures share one solve
-        solved, prev = {}, None
+        levels, which = np.unique(self.pressures, return_inverse=True)  # equal ones share
+        results: list[FiniteStrainResult] = []
         for p in levels:
-            prev = solve_finite_strain(solid, G, float(p), tol=self.tol, follower=False,
-                                       start=prev)
-            solved[float(p)] = prev
-        c = np.column_stack([solved[float(p)].displacement - p * unit for p in self.pressures])
-        return c, [solved[float(p)] for p in levels]
+            results.append(solve_finite_strain(solid, G, float(p), tol=self.tol,
+                                               follower=False,
+                                               start=results[-1] if results else None))
+        c = np.column_stack([results[i].displacement - p * unit
+                             for i, p in zip(which, self.pressures, strict=True)])
+        return c, results
 
     def predict(self, theta) -> Measurements:
         """The full-order prediction at ``theta`` plus the finite-strain corrections."""

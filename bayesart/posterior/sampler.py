@@ -231,7 +231,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
                      checkpoint: str | Path | None = None, seed: int = 0, start=None,
                      ball: float = 1.0, progress: bool = False,
                      likelihood: str = "exact", coordinates: str = "prior",
-                     moves: str = "de") -> Posterior:
+                     moves: str = "de", measure_cost: bool = False) -> Posterior:
     """Sample the posterior of the free parameters of ``operator`` given ``data``.
 
     Parameters
@@ -269,6 +269,10 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
         posterior's own size.
     progress : bool
         Show a progress bar over the step budget (updated after each chunk).
+    measure_cost : bool
+        After the chain, time the log-posterior of a reduced operator in batches of 1024
+        prior draws (``run["likelihood"]["batched_s_per_theta"]``); off by default, so
+        that the trials of a study do not pay for it.
     likelihood : {"exact", "interpolated"}
         The reduced operator's exact misfit, or its checked Chebyshev interpolant over
         the operator's box (about 1 us per theta instead of ~70; see the module notes).
@@ -389,7 +393,7 @@ def sample_posterior(operator: ForwardOperator, data: Dataset, priors: Priors | 
            "noise": noise, "moves": moves, "likelihood": log_post.likelihood_info,
            "coordinates": dict(zip(log_post.priors.parameters, coords.transforms, strict=True)),
            **start_info}
-    if isinstance(operator, Projecting):  # a batched misfit: what one theta costs in a batch
+    if measure_cost and isinstance(operator, Projecting):  # what one theta costs in a batch
         run["likelihood"]["batched_s_per_theta"] = log_post.batched_cost(repeats=3)
     return Posterior(chain=chain, log_prob=log_prob, names=log_post.names,
                      parameters=tuple(operator.parameters), run=run,

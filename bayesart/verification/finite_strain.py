@@ -221,6 +221,9 @@ def solve_finite_strain(
         raise ValueError(f"`steps` must be >= 1, but got {steps}")
     if not np.isfinite(lumen_pressure):
         raise ValueError(f"`lumen_pressure` must be finite, but got {lumen_pressure}")
+    if start is not None and lumen_pressure < start.lumen_pressure:
+        raise ValueError(f"`start` must be at a lower pressure than {lumen_pressure:g} Pa, "
+                         f"but it is at {start.lumen_pressure:g} Pa")
     clock = time.perf_counter()
     ub, pb = model.spaces.u, model.spaces.p
     mesh = model.spaces.region.mesh
@@ -238,9 +241,6 @@ def solve_finite_strain(
     if start is not None:  # the strain is nearly linear in the load: a close first guess
         scale = lumen_pressure / start.lumen_pressure
         u, p, reached = scale * start.displacement, scale * start.pressure, start.lumen_pressure
-        if lumen_pressure < reached:
-            raise ValueError(f"`start` must be at a lower pressure than {lumen_pressure:g} Pa, "
-                             f"but it is at {reached:g} Pa")
     step = (lumen_pressure - reached) / steps
     dead = None if follower else fb.interpolate(np.zeros(ub.N))
     halvings = 0
