@@ -77,13 +77,13 @@ def test_the_full_order_operator_says_when_the_scene_is_under_resolved(models_di
 
 @pytest.mark.slow
 def test_navier_stokes_at_a_high_cell_reynolds_number_says_it_is_under_resolved(models_dir):
-    """Straight lumen, Poiseuille exact: at Re ~240 the default lumen mesh is 1 % off."""
+    """Straight lumen, Poiseuille exact: at Re ~240 Galerkin on the default lumen mesh is 1 % off."""
     import math
 
     from bayesart.physics.flow import CELL_REYNOLDS_LIMIT, FlowModel, FlowResolutionWarning
 
     scene = load_scene(models_dir / "coronary.toml",
-                       {**COARSE, "blood.model": "navier-stokes"})
+                       {**COARSE, "blood.model": "navier-stokes", "blood.stabilization": "none"})
     flow = FlowModel.from_scene(scene)
     calm = flow.solve_navier_stokes(50.0, 0.0)  # Re ~80: no warning (warnings are errors here)
     assert flow.cell_reynolds_number(calm) < CELL_REYNOLDS_LIMIT

@@ -53,12 +53,14 @@ def test_velocity_profile_is_parabolic(scene, flow, rng):
     assert np.max(np.abs(v - exact)) < 1e-2 * exact.max()
 
 
-def test_a_tiny_drop_under_a_large_pressure_converges_to_stokes(flow):
+def test_a_tiny_drop_under_a_large_pressure_converges_to_stokes(scene, flow):
     """Re 0.016 under 8 kPa: the velocity is 1e-9 of the pressure's scale.
 
     The solvers work in the gauge p - p_out (a uniform pressure drives no flow), so
-    Newton is not held above its tolerance by the roundoff of the uniform load.
+    Newton is not held above its tolerance by the roundoff of the uniform load. Galerkin
+    Navier-Stokes: with no convection left it is the Stokes system itself.
     """
+    flow = FlowModel(scene.with_values({"blood.stabilization": "none"}), flow.region)
     assert np.linalg.norm((flow.B.T @ np.ones(flow.p.N) - flow.end_load["inlet"]
                            - flow.end_load["outlet"])[flow.free]) \
         < 1e-12 * np.linalg.norm(flow.end_load["inlet"][flow.free])
@@ -150,33 +152,40 @@ def test_gradient_observation_is_exact_for_linear_fields(flow, scene, rng):
         np.testing.assert_allclose(G[:, :, b], fd, rtol=0, atol=1e-5 * np.abs(G).max())
 
 
-@pytest.mark.slow
-def test_navier_stokes_converges_at_reynolds_1000_by_continuation(scene, flow):
-    """Newton from the Stokes flow fails at this drop; continuation in the drop reaches it.
+def _poiseuille_gap(flow, sol, drop, R, L, mu):
+    """Largest |v_z - Poiseuille| over 135 points of the lumen, over v_max."""
+    z = np.linspace(0.1 * L, 0.9 * L, 9)
+    pts = np.array([[r * np.cos(a), r * np.sin(a), zi] for zi in z
+                    for r in np.linspace(0.0, 0.9 * R, 5) for a in (0.0, 2.1, 4.2)])
+    v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)
+    exact = drop / (4 * mu * L) * (R**2 - pts[:, 0] ** 2 - pts[:, 1] ** 2)
+    return np.max(np.abs(v[:, 2] - exact)) / exact.max()
 
-    Poiseuille flow is exact for Navier-Stokes in the straight lumen. On this lumen mesh
-    (cell Reynolds number about 300) the unstabilized Galerkin flow is off it by a few
-    per cent of v_max (measured 3.4 % at Re 941), and the run warns that it is
-    under-resolved.
+
+@pytest.mark.slow
+def test_stabilized_navier_stokes_matches_poiseuille_at_reynolds_1000(scene, flow):
+    """Poiseuille flow is exact for Navier-Stokes in the straight lumen, and SUPG/PSPG/LSIC
+    keeps it a solution. On this lumen mesh (cell Reynolds number about 320) Newton from the
+    Stokes flow converges at Re 1007 and the flow is within 3 % of v_max of Poiseuille
+    (measured 2.2 %). Unstabilized Galerkin does not converge at this drop (continuation
+    stalls at Re ~955) and was 5.9 % off at Re 941.
     """
     from bayesart.physics.flow import FlowResolutionWarning
 
     dp, R, L, mu = _poiseuille(scene)
-    drop = 600.0
+    drop = 640.0
+    ns = FlowModel(scene.with_values({"blood.model": "navier-stokes"}), flow.region)
+    assert ns.scene.values["blood"]["stabilization"] == "supg"  # the default
     with pytest.warns(FlowResolutionWarning, match="cell Reynolds number"):
-        sol = flow.solve_navier_stokes(8000.0 + drop, 8000.0)
-    re = flow.reynolds_number(sol)
-    z = np.linspace(0.1 * L, 0.9 * L, 9)
-    r = np.linspace(0.0, 0.9 * R, 5)
-    pts = np.array([[ri, 0.0, zi] for zi in z for ri in r])
-    v = (observation_matrix(flow.u, pts) @ sol.velocity).reshape(-1, 3)
-    exact = drop / (4 * mu * L) * (R**2 - pts[:, 0] ** 2)
-    err = np.max(np.abs(v[:, 2] - exact)) / exact.max()
+        sol = ns.solve_navier_stokes(8000.0 + drop, 8000.0)
+    re, gap = ns.reynolds_number(sol), _poiseuille_gap(ns, sol, drop, R, L, mu)
     print(f"Re {re:.0f}: {sol.iterations} Newton iterations, largest gap to Poiseuille "
-          f"{err:.2%} of v_max")
-    assert 900 < re < 1000 and err < 0.05
-    assert flow.flow_rate(sol, "outlet") == pytest.approx(-flow.flow_rate(sol, "inlet"),
-                                                          rel=1e-9)
+          f"{gap:.2%} of v_max")
+    assert re > 1000 and gap < 0.03
+    assert ns.flow_rate(sol, "outlet") == pytest.approx(-ns.flow_rate(sol, "inlet"), rel=1e-9)
+    # at Re 1 the stabilized flow is Stokes flow up to the discretization (0.13 % vs 0.18 %)
+    slow = ns.solve_navier_stokes(8000.5, 8000.0)
+    assert _poiseuille_gap(ns, slow, 0.5, R, L, mu) < 2e-3
 
 
 @pytest.mark.slow

@@ -17,12 +17,12 @@ import scipy.sparse.linalg as spla
 
 from ..measure import observation_matrix
 from ..physics.coupling import LumenInterface
-from ..physics.flow import FlowModel, convection_jacobian
+from ..physics.flow import FlowModel
 from ..physics.solid import SolidModel
 from ..physics.waveform import waveform
 from ..scene import Scene
 
-__all__ = ["BaseFlow", "asm_oseen", "base_flow", "eulerian_change", "perturbation_matrix"]
+__all__ = ["BaseFlow", "base_flow", "eulerian_change", "perturbation_matrix"]
 
 
 @dataclass(frozen=True)
@@ -102,8 +102,7 @@ def perturbation_matrix(flow: FlowModel, v0: np.ndarray | None):
     Returns the SuperLU factorization of the kept block, the lifting block of the fixed
     dofs, and the kept dofs (free velocity, all pressure).
     """
-    A = flow.A if v0 is None else flow.A + asm_oseen(flow, v0)
-    K = sp.bmat([[A, flow.B.T], [flow.B, None]], format="csc")
+    K = flow.linearized(v0).tocsc()
     nu = flow.u.N
     keep = np.concatenate([flow.free, nu + np.arange(flow.p.N)])
     lu = spla.splu(K[keep][:, keep].tocsc(), permc_spec="COLAMD")
@@ -125,11 +124,3 @@ def eulerian_change(C: sp.spmatrix, G: sp.spmatrix, dv: np.ndarray, motion: np.n
     k = dv.shape[1]
     m = (C @ motion).reshape(-1, 3, k)
     return (C @ dv).reshape(-1, 3, k) - np.einsum("nab,nbk->nak", grad, m)
-
-
-def asm_oseen(flow: FlowModel, v0: np.ndarray) -> sp.csr_matrix:
-    """The convection Jacobian rho [(du . grad) v0 + (v0 . grad) du] about a base flow."""
-    from skfem import asm
-
-    return asm(convection_jacobian, flow.u, uk=flow.u.interpolate(v0), rho=flow.density).tocsr()
-

@@ -7,6 +7,8 @@ model). Weak form, for all (v, q):
     int mu grad u : grad v + rho (u . grad u) . v - int p div v = - sum_ends int p_end n . v
     - int q div u = 0
 
+Navier-Stokes is stabilized by SUPG/PSPG/LSIC unless ``blood.stabilization = "none"``
+(:mod:`bayesart.physics.stabilized`); the residual-based terms keep Poiseuille flow exact.
 No slip on the lumen surface; at the inlet and outlet the tangential velocity
 is zero and the normal traction is the end pressure. With grad u : grad v
 (not the symmetric gradient) these open ends are exact for developed flow,
@@ -41,6 +43,7 @@ from ..mesh import RegionMesh, generate_mesh, region_mesh
 from ..scene import Scene
 from .checks import local_element_size
 from .spaces import dof_components
+from .stabilized import StabilizedFlow
 
 __all__ = ["CELL_REYNOLDS_LIMIT", "FlowModel", "FlowResolutionWarning", "FlowSolution",
            "QuasiSteadyWarning", "WOMERSLEY_LIMIT"]
@@ -52,11 +55,17 @@ STALL_ITERATIONS = 6  # Newton steps without halving the best update before givi
 
 
 CELL_REYNOLDS_LIMIT = 50.0
-"""Cell Reynolds number above which unstabilized Galerkin Navier-Stokes loses accuracy.
+"""Cell Reynolds number above which steady Navier-Stokes loses accuracy on the lumen mesh.
 
-Measured on the straight default lumen (Poiseuille is exact there): flow-rate error
-3e-4 at cell Reynolds number 26, 1e-2 at 78, 6e-2 at 241 (element size 0.80 mm);
-2e-5 at 13, 1.5e-4 at 39, 1.8e-3 at 129 (0.41 mm)."""
+Measured on the straight default lumen (Poiseuille is exact there). Galerkin
+(``blood.stabilization = "none"``): flow-rate error 3e-4 at cell Reynolds number 26, 1e-2
+at 78, 6e-2 at 241 (element size 0.80 mm); 2e-5 at 13, 1.5e-4 at 39, 1.8e-3 at 129
+(0.41 mm); no convergence at Re 1000 (cell Reynolds number 320). SUPG/PSPG/LSIC (the
+default): 1e-3 at 26, 1.8e-3 at 76, 5.5e-3 at 152, 1.2e-2 at 321 (Re 1007) and 2.2 % of
+v_max. In the stenosis scene at a drop that drives Re 500 through the unobstructed lumen
+(throat cell Reynolds number about 100) the stabilized flow rate is 10 % below Galerkin's,
+which changes by 0.2 % when the mesh is refined x0.6 (the stabilized one by 6.8 %, towards
+it): there the stabilization costs accuracy, and Galerkin, where it converges, is closer."""
 
 
 class FlowResolutionWarning(UserWarning):
@@ -222,6 +231,44 @@ class FlowModel:
         push = asm(_divergence_of_test, self.u) - e_in - e_out
         return np.concatenate([momentum - (p_in - p_out) * e_in, continuity]), push
 
+    @cached_property
+    def stabilization(self) -> StabilizedFlow | None:
+        """The SUPG/PSPG/LSIC terms of steady Navier-Stokes (``blood.stabilization``), or None.
+
+        Stokes flow is never stabilized (Taylor-Hood is stable, and nothing is convected).
+        """
+        if self.scene.values["blood"]["stabilization"] == "none":
+            return None
+        return StabilizedFlow(self.u, self.p, self.viscosity, self.density)
+
+    def linearized(self, velocity: np.ndarray | None) -> sp.csr_matrix:
+        """The saddle-point matrix of the flow linearized about ``velocity`` (None: Stokes).
+
+        [[A + C, B^T], [B, 0]] with C the convection Jacobian, plus the stabilization's
+        blocks when the scene's Navier-Stokes is stabilized (their parameters frozen at
+        ``velocity``: see :mod:`bayesart.physics.stabilized`). All dofs, fixed ones included.
+        """
+        if velocity is None:
+            return sp.bmat([[self.A, self.B.T], [self.B, None]], format="csr")
+        J = self.A + asm(convection_jacobian, self.u, uk=self.u.interpolate(velocity),
+                         rho=self.density)
+        blocks = [[J, self.B.T], [self.B, None]]
+        if self.stabilization is not None:
+            (uu, up), (pu, pp) = self.stabilization.jacobian(velocity)
+            blocks = [[J + uu, self.B.T + up], [self.B + pu, pp]]
+        return sp.bmat(blocks, format="csr")
+
+    def momentum_residual(self, velocity: np.ndarray, pressure: np.ndarray,
+                          load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The steady Navier-Stokes residual (momentum, continuity) with the given end load."""
+        r_u = self.A @ velocity + self.B.T @ pressure - load + asm(
+            _convection, self.u, uk=self.u.interpolate(velocity), rho=self.density)
+        r_p = self.B @ velocity
+        if self.stabilization is not None:
+            s_u, s_p = self.stabilization.residual(velocity, pressure)
+            r_u, r_p = r_u + s_u, r_p + s_p
+        return r_u, r_p
+
     @property
     def n_unknowns(self) -> int:
         """Velocity plus pressure dofs."""
@@ -237,14 +284,13 @@ class FlowModel:
         """
         return (p_in - p_out) * self.end_load["inlet"]
 
-    def _solve_linear(self, A: sp.spmatrix, rhs_u: np.ndarray, rhs_p: np.ndarray,
+    def _solve_linear(self, K: sp.spmatrix, rhs_u: np.ndarray, rhs_p: np.ndarray,
                       wall_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Solve [[A, B^T], [B, 0]] with the fixed velocity dofs set (zero or ``wall_values``)."""
+        """Solve the saddle point K with the fixed velocity dofs set (zero or ``wall_values``)."""
         nu, free = self.u.N, self.free
         x_fixed = np.zeros(nu)
         if wall_values is not None:
             x_fixed[self.fixed] = wall_values[self.fixed]
-        K = sp.bmat([[A, self.B.T], [self.B, None]], format="csr")
         rhs = np.concatenate([rhs_u, rhs_p]) - K @ np.concatenate([x_fixed, np.zeros(self.p.N)])
         keep = np.concatenate([free, nu + np.arange(self.p.N)])
         x = solve_sparse(K[keep][:, keep], rhs[keep])
@@ -254,7 +300,8 @@ class FlowModel:
 
     def solve_stokes(self, p_in: float, p_out: float) -> FlowSolution:
         """Stokes flow driven by the end pressures p_in, p_out (Pa)."""
-        u, p = self._solve_linear(self.A, self._load(p_in, p_out), np.zeros(self.p.N))
+        u, p = self._solve_linear(self.linearized(None), self._load(p_in, p_out),
+                                  np.zeros(self.p.N))
         return FlowSolution(u, p + p_out, p_in, p_out)
 
     def _newton(self, p_in: float, p_out: float, u: np.ndarray, p: np.ndarray, tol: float,
@@ -270,12 +317,8 @@ class FlowModel:
         update, best, stalled = np.inf, np.inf, 0
         it = 0
         for it in range(1, max_iterations + 1):  # noqa: B007 (returned)
-            uk = self.u.interpolate(u)
-            J = self.A + asm(convection_jacobian, self.u, uk=uk, rho=self.density)
-            residual_u = self.A @ u + self.B.T @ p + asm(_convection, self.u, uk=uk,
-                                                          rho=self.density) - load
-            residual_p = self.B @ u
-            du, dp = self._solve_linear(J, -residual_u, -residual_p)
+            residual_u, residual_p = self.momentum_residual(u, p, load)
+            du, dp = self._solve_linear(self.linearized(u), -residual_u, -residual_p)
             u_new, p_new = u + du, p + dp
             update = np.linalg.norm(du) / max(np.linalg.norm(u_new), 1e-300)
             if not np.isfinite(update):
@@ -401,8 +444,10 @@ class FlowModel:
             warnings.warn(
                 f"cell Reynolds number {re_h:.0f} > {CELL_REYNOLDS_LIMIT:g}: the steady "
                 "Navier-Stokes flow is likely under-resolved on this lumen mesh (in the straight "
-                "default lumen its flow rate is 1 % off Poiseuille at 78 and 6 % at 241); raise "
-                "`mesh.wall_layers` (the lumen's element size is the wall thickness over it)",
+                "default lumen the flow rate is off Poiseuille by 1 % at 78 and 6 % at 241 with "
+                "Galerkin, 0.2 % at 76 and 1.2 % at 321 stabilized; in a stenosis the "
+                "stabilized flow rate can be 10 % low); raise `mesh.wall_layers` (the lumen's "
+                "element size is the wall thickness over it)",
                 FlowResolutionWarning, stacklevel=stacklevel + 1)
         return re_h
 
@@ -419,12 +464,12 @@ class FlowModel:
         equations tested with the wall's basis functions is the force the wall
         exerts on the blood; the blood pushes back with its negative.
         """
-        r = self.A @ sol.velocity + self.B.T @ sol.pressure \
-            - sol.inlet_pressure * self.end_load["inlet"] \
-            - sol.outlet_pressure * self.end_load["outlet"]
+        load = sol.inlet_pressure * self.end_load["inlet"] \
+            + sol.outlet_pressure * self.end_load["outlet"]
         if self.scene.values["blood"]["model"] == "navier-stokes":
-            r = r + asm(_convection, self.u, uk=self.u.interpolate(sol.velocity),
-                        rho=self.density)
+            r = self.momentum_residual(sol.velocity, sol.pressure, load)[0]
+        else:
+            r = self.A @ sol.velocity + self.B.T @ sol.pressure - load
         force = np.zeros(self.u.N)
         force[self.wall_dofs] = -r[self.wall_dofs]
         return force

@@ -176,5 +176,6 @@ class MovingLumen:
             raise ValueError("flow on a moved lumen is built for `blood.model` = 'stokes', "
                              f"but got {fm.scene.values['blood']['model']!r}")
         wall_velocity = None if rate is None else self.wall_only(rate)
-        u, p = fm._solve_linear(fm.A, fm._load(p_in, p_out), np.zeros(fm.p.N), wall_velocity)
+        u, p = fm._solve_linear(fm.linearized(None), fm._load(p_in, p_out), np.zeros(fm.p.N),
+                                wall_velocity)
         return fm, FlowSolution(u, p + p_out, p_in, p_out)

@@ -106,6 +106,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "density": Field("float", 1060.0, **POS),
         "viscosity": Field("float", 0.005, **POS),
         "model": Field("str", "stokes", choices=("stokes", "navier-stokes")),
+        "stabilization": Field("str", "supg", choices=("supg", "none"),
+                               doc="Navier-Stokes only: SUPG/PSPG/LSIC (residual-based, keeps "
+                                   "Poiseuille flow exact) or plain Galerkin"),
     },
     "wall": {
         "poisson_ratio": Field("float", 0.5, **POISSON),
