@@ -216,7 +216,7 @@ def _relative_errors(pred, ref) -> float:
     return max(_modality_errors(pred, ref).values())
 
 
-def _bench_ladder(scene: Scene, op: FullOrderOperator, rom, report: dict, repeats: int,
+def _bench_ladder(scene: Scene, op: FullOrderOperator, rom: ReducedOperator, report: dict, repeats: int,
                   seed: int, out: Path, n_theta: int = 3) -> None:
     """Error against a fine full-order reference and time per evaluation, per fidelity."""
     import timeit

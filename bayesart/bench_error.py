@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -10,10 +11,13 @@ from .likelihood import GaussianMisfit, ModelError
 from .measure.dataset import Dataset
 from .posterior import LogPosterior, Priors
 
+if TYPE_CHECKING:
+    from .reduced import ReducedOperator
+
 __all__ = ["bench_model_error", "conditional_line"]
 
 
-def bench_model_error(rom, data, noise, batch, thetas, med, plain: float) -> dict:
+def bench_model_error(rom: ReducedOperator, data, noise, batch, thetas, med, plain: float) -> dict:
     """The misfit's cost with an error model: its shape, not its physics (for timing only).
 
     The discrepancy draws are the reduced predictions at the test thetas less their mean

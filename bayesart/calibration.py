@@ -44,6 +44,7 @@ import numpy as np
 from .estimation.reference import finer_operator, scene_model_error
 from .io import write_json
 from .measure.dataset import Dataset, add_noise, noise_variances
+from .operators.protocol import ForwardOperator
 from .outputs import csv_text, prepare_output, run_identity
 from .plan import Plan
 from .posterior.calibration import rank_pvalue, truth_rank
@@ -123,8 +124,8 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     return summary
 
 
-def _datasets(rom, source, errors: dict, priors, snr: float, j: int, which: range,
-              c: dict) -> list[dict]:
+def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, priors,
+              snr: float, j: int, which: range, c: dict) -> list[dict]:
     """The rows of datasets ``which`` of SNR number ``j`` under every error model."""
     rows = []
     names = tuple(rom.parameters)
@@ -153,7 +154,7 @@ def _datasets(rom, source, errors: dict, priors, snr: float, j: int, which: rang
 
 
 def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
-             rom, finer) -> dict[str, Any]:
+             rom: ReducedOperator, finer: ReducedOperator | None) -> dict[str, Any]:
     """Coverage per SNR, error model, parameter and probability, with binomial sds and verdicts."""
     c = plan.values["calibration"]
     names = plan.parameters

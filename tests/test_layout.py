@@ -99,6 +99,22 @@ def test_no_hasattr_probe_in_the_package():
     assert not probes, probes
 
 
+OPERATOR_NAMES = {"operator", "op", "rom", "forward", "source", "fom"}
+
+
+def test_every_operator_argument_is_annotated():
+    """A parameter that holds a forward operator says which protocol or class it is."""
+    bare = []
+    for m, path in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                a = node.args
+                for arg in a.posonlyargs + a.args + a.kwonlyargs:
+                    if arg.arg in OPERATOR_NAMES and arg.annotation is None:
+                        bare.append(f"{m}.{node.name}({arg.arg})")
+    assert not bare, bare
+
+
 def test_the_cycle_check_finds_a_cycle(tmp_path, monkeypatch):
     """The check above can fail: two modules importing each other are found."""
     pkg = tmp_path / "bayesart"

@@ -179,7 +179,8 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     return summary
 
 
-def _forecast(rom, d: PointDesign, plan: Plan, dz: dict, say) -> PosteriorForecast | None:
+def _forecast(rom: ReducedOperator, d: PointDesign, plan: Plan, dz: dict,
+              say) -> PosteriorForecast | None:
     """The design's forecast posterior sd (None when it has no grid, or none was asked for)."""
     if not dz["forecast_datasets"]:
         return None
@@ -217,7 +218,8 @@ def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, 
     return {"n": ns, "optimal": path, "random": rnd}, takes
 
 
-def _write(out: Path, scene: Scene, rom, d: PointDesign, curves: dict, n: int) -> list[Path]:
+def _write(out: Path, scene: Scene, rom: ReducedOperator, d: PointDesign, curves: dict,
+           n: int) -> list[Path]:
     import matplotlib.pyplot as plt
 
     files = [write_csv(out / "design.csv", design_table(d, scene)),

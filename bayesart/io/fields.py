@@ -11,6 +11,7 @@ displacement, m, at the nodes; the shear modulus, Pa, and the layer per element)
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 from xml.etree import ElementTree
 
 import numpy as np
@@ -21,6 +22,9 @@ from ..physics.solid import fixed_dofs
 from ..physics.spaces import SolidSpaces
 from .vtu import write_p2_vtu
 
+if TYPE_CHECKING:
+    from ..reduced import ReducedOperator
+
 __all__ = ["displacement_field", "solid_spaces", "write_displacement_series"]
 
 
@@ -30,7 +34,7 @@ def solid_spaces(scene) -> SolidSpaces:
     return SolidSpaces.build(region_mesh(raw, solid_volumes(scene, raw)))
 
 
-def displacement_field(rom, theta, spaces: SolidSpaces) -> np.ndarray:
+def displacement_field(rom: ReducedOperator, theta, spaces: SolidSpaces) -> np.ndarray:
     """Displacement dofs (m) at each of the operator's times, shape (n_displacement, p)."""
     nu = spaces.n_displacement
     free = np.setdiff1d(np.arange(nu), fixed_dofs(rom.scene, spaces))
@@ -42,8 +46,8 @@ def displacement_field(rom, theta, spaces: SolidSpaces) -> np.ndarray:
     return u
 
 
-def write_displacement_series(folder: str | Path, rom, theta, name: str = "displacement",
-                              spaces: SolidSpaces | None = None) -> Path:
+def write_displacement_series(folder: str | Path, rom: ReducedOperator, theta,
+                              name: str = "displacement", spaces: SolidSpaces | None = None) -> Path:
     """Write ``name_000.vtu``, ... (one per time) and ``name.pvd`` in ``folder``; the .pvd."""
     folder = Path(folder)
     spaces = spaces or solid_spaces(rom.scene)
