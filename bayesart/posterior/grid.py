@@ -77,6 +77,14 @@ class GridPosterior:
     likelihood : str
         The misfit in use: ``"exact"``, or ``"interpolated"`` when its interpolant passed
         its check.
+    log_evidence : float
+        log Z = log int L(theta) pi(theta) dtheta by the final pass's midpoint rule in the
+        prior's coordinates (each cell's likelihood times its prior mass), the mass the
+        passes left outside added as ``neglected`` of it. L is the misfit's log-likelihood
+        (:meth:`~bayesart.posterior.LogPosterior.log_likelihood`).
+    log_evidence_spread : float
+        With two parameters, |log Z| of the grid with the other parameter outside less
+        this one's: the quadrature's own error scale (0 with one parameter).
     """
 
     parameters: tuple[str, ...]
@@ -88,6 +96,8 @@ class GridPosterior:
     log_density_max: float
     neglected: float
     likelihood: str = "exact"
+    log_evidence: float = math.nan
+    log_evidence_spread: float = 0.0
 
     def marginal(self, name: str) -> np.ndarray:
         """Posterior mass of each cell of ``name``'s axis."""
@@ -191,13 +201,14 @@ def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
         # finite outer edges where a support is unbounded (z = -12, 12)
         edges.append(coords[i].value(uedges))
         marginals.append(col)
-    _, _, U, w, top, neglected = runs[0]
+    _, _, U, w, top, neglected, log_z = runs[0]
     points = np.stack([c.value(U[..., i]) for i, c in enumerate(coords)], axis=-1)
     return GridPosterior(parameters=tuple(operator.parameters), axes=tuple(axes),
                          edges=tuple(edges), marginals=tuple(marginals), points=points, mass=w,
                          log_density_max=max(r[4] for r in runs),
                          neglected=max(r[5] for r in runs),
-                         likelihood=log_post.likelihood_info["method"])
+                         likelihood=log_post.likelihood_info["method"], log_evidence=log_z,
+                         log_evidence_spread=abs(runs[-1][6] - log_z))
 
 
 def _zoomed(edges: np.ndarray, mass: np.ndarray, tail: float) -> tuple[float, float, float]:
@@ -217,8 +228,8 @@ def _columns(log_lik, coords: list[_Coordinate], outer: int, n: int, zoom: int, 
     """The zoomed column grid with parameter ``outer`` outside.
 
     Returns the outer edges in u, the outer marginal, the cells' midpoints in u
-    ((n, k) or (n, n, k)), their masses, the largest log-likelihood and the mass bound
-    left outside.
+    ((n, k) or (n, n, k)), their masses, the largest log-likelihood, the mass bound
+    left outside and the log evidence (the last pass's, the mass outside added).
     """
     k = len(coords)
     co, ci = coords[outer], coords[1 - outer] if k == 2 else None
@@ -291,7 +302,9 @@ def _columns(log_lik, coords: list[_Coordinate], outer: int, n: int, zoom: int, 
     if spread < need:
         warnings.warn(f"the grid posterior is not resolved after {step} zooms (its mass is in "
                       f"{spread:.1f} cells): raise `zoom` or `n`", RuntimeWarning, stacklevel=3)
-    return oedges, col, U, w, top, neglected
+    with np.errstate(divide="ignore"):
+        log_z = top + float(special.logsumexp(d + np.log(area))) - math.log1p(-min(neglected, 0.5))
+    return oedges, col, U, w, top, neglected, log_z
 
 
 class _Coordinate:

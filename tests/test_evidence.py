@@ -1,0 +1,78 @@
+"""Model evidence: the dense grid's and dynesty's log Z against the closed form."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from bayesart.estimation import Dataset
+from bayesart.measure.dataset import add_noise
+from bayesart.posterior import Normal, Priors, bayes_factor, grid_posterior, nested_evidence
+from bayesart.verification.linear import LinearOperator
+
+NOISE = {"displacement": 0.04, "velocity": 0.25}
+TRUTH = np.array([2.0, -1.0])
+PRIORS = Priors({"a": Normal(1.0, 1.5), "b": Normal(0.0, 2.0)})
+
+
+def _linear(rng, scale=1.0):
+    Gu = scale * 0.3 * rng.standard_normal((6, 3, 2, 2))
+    Gv = scale * 0.2 * rng.standard_normal((8, 3, 2, 2))
+    return LinearOperator(Gu, Gv, parameters=("a", "b"))
+
+
+def _exact_log_evidence(op, data):
+    """y ~ N(b + G mu, Sigma_noise + G S G^T) for the linear model under normal priors."""
+    G = np.vstack([op.Gu.reshape(-1, 2), op.Gv.reshape(-1, 2)])
+    y = np.concatenate([data.measurements.displacement.ravel(),
+                        data.measurements.velocity.ravel()])
+    noise = np.concatenate([np.full(op.Gu[..., 0].size, NOISE["displacement"]),
+                            np.full(op.Gv[..., 0].size, NOISE["velocity"])])
+    mu, S = np.array([1.0, 0.0]), np.diag([1.5**2, 2.0**2])
+    b = np.concatenate([op.bu.ravel(), op.bv.ravel()])
+    return stats.multivariate_normal(b + G @ mu, np.diag(noise) + G @ S @ G.T).logpdf(y)
+
+
+def test_grid_and_nested_evidence_equal_the_closed_form(rng):
+    op = _linear(rng)
+    data = Dataset(add_noise(op.predict(TRUTH), NOISE, rng), dict(NOISE))
+    exact = _exact_log_evidence(op, data)
+    grid = grid_posterior(op, data, PRIORS, n=201)
+    # the midpoint rule on 201 cells a side (measured 1.8e-6)
+    assert grid.log_evidence == pytest.approx(exact, abs=1e-5)
+    assert grid.log_evidence_spread < 1e-5
+    nested = nested_evidence(op, data, PRIORS, n_live=400, seed=1)
+    print(f"log Z exact {exact:.4f}, grid {grid.log_evidence:.4f}, nested "
+          f"{nested.log_evidence:.4f} +- {nested.log_evidence_err:.4f} ({nested.n_calls} calls)")
+    assert abs(nested.log_evidence - exact) < 3 * nested.log_evidence_err
+    assert 0.02 < nested.log_evidence_err < 0.5  # about sqrt(H / n_live), not a formality
+    # its weighted points are the posterior: mean and sd against the grid's
+    for p in ("a", "b"):
+        assert nested.mean[p] == pytest.approx(grid.mean[p], abs=0.1 * grid.sd[p])
+        assert nested.sd[p] == pytest.approx(grid.sd[p], rel=0.1)
+
+
+def test_bayes_factor_of_two_linear_models_equals_the_closed_form(rng):
+    """Data from model 1: the evidence favours it over one with a displacement offset."""
+    one = _linear(rng)
+    other = LinearOperator(one.Gu, one.Gv, parameters=("a", "b"),
+                           offset_displacement=0.15 * rng.standard_normal(one.Gu.shape[:3]))
+    data = Dataset(add_noise(one.predict(TRUTH), NOISE, rng), dict(NOISE))
+    z1, z0 = (grid_posterior(m, data, PRIORS, n=201).log_evidence for m in (one, other))
+    exact = _exact_log_evidence(one, data) - _exact_log_evidence(other, data)
+    bf = bayes_factor(z1, 0.0, z0, 0.0, prior_odds=0.25)
+    assert bf["log_bayes_factor"] == pytest.approx(exact, abs=1e-5)
+    assert 1 < bf["log_bayes_factor"] < 30, bf
+    # posterior odds are prior odds times the Bayes factor
+    p = bf["probability"]
+    assert p / (1 - p) == pytest.approx(0.25 * np.exp(exact), rel=1e-6)
+
+
+def test_evidence_refuses_improper_noise_and_bad_settings(rng):
+    op = _linear(rng)
+    data = Dataset(add_noise(op.predict(TRUTH), NOISE, rng), dict(NOISE))
+    with pytest.raises(ValueError, match="`noise` must be 'known' or 'marginal'"):
+        nested_evidence(op, data, PRIORS, noise="sample")
+    with pytest.raises(ValueError, match=r"`n_live` must be an integer >= 10, but got 5"):
+        nested_evidence(op, data, PRIORS, n_live=5)
+    with pytest.raises(ValueError, match="`prior_odds` must be positive"):
+        bayes_factor(0.0, 0.0, 0.0, 0.0, prior_odds=0.0)
