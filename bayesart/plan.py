@@ -85,6 +85,19 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
     },
+    "evidence": {  # posterior plans: is there a stiff spot at all?
+        "compare": Field("str", "none", choices=("none", "healthy"),
+                         doc="compare the plan's model (one spot) with the healthy wall "
+                             "(G = G_0 everywhere, the scene's G_0) by their evidence"),
+        "live_points": Field("int", 500, low=10, high=10**5,
+                             doc="dynesty's live points (the log-evidence error falls as "
+                                 "their inverse square root)"),
+        "dlogz": Field("float", 0.01, low=0.0, high=10.0, low_open=True,
+                       doc="stop when the live points could add at most this to log Z"),
+        "prior_odds": Field("float", 1.0, low=0.0, low_open=True,
+                            doc="P(spot) / P(healthy) before the data"),
+        "seed": Field("int", 0, low=0, doc="of the nested sampler"),
+    },
     "output": {
         "draws": Field("int", 256, low=0, high=10**5,
                        doc="draws (over all walkers) in posterior.nc, each with its pointwise "
@@ -339,6 +352,18 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError("a calibration plan's grid posteriors (and its error models) take "
                              "the known noise: `noise.treatment` must be 'known', but got "
                              f"{values['noise']['treatment']!r}")
+    if values["evidence"]["compare"] != "none":
+        if kind != "posterior":
+            raise ValueError(f"plan key `evidence.compare` is for `plan.kind` = 'posterior', but "
+                             f"the plan's kind is {kind!r}")
+        if values["noise"]["treatment"] == "sample":
+            raise ValueError("plan key `evidence.compare` needs `noise.treatment` 'known' or "
+                             "'marginal' (sampled variances have improper priors, which an "
+                             "evidence cannot have), but got 'sample'")
+        if "G_s" not in priors.parameters:
+            raise ValueError("plan key `evidence.compare` = 'healthy' compares with G_s = G_0: "
+                             "[parameters] must free G_s, but frees "
+                             f"{', '.join(priors.parameters)}")
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
                          f"plan's kind is {kind!r}")

@@ -39,6 +39,7 @@ from . import __version__
 from .cache import atomic_path, atomic_write_bytes
 from .estimation import cramer_rao, estimate, misfit_ratio, simulate
 from .estimation.reference import plan_model_error
+from .evidence import check_healthy_in_prior, compare_with_healthy
 from .io import write_json
 from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
@@ -104,6 +105,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         checkpoint.unlink(missing_ok=True)
     priors = plan.priors
     box = priors.box()
+    if v["evidence"]["compare"] == "healthy":  # before any numerics
+        check_healthy_in_prior(scene, priors)
     given_scene = scene  # before a data file's points enter it
     d = v["data"]
     measured = None
@@ -227,6 +230,16 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     except ValueError as exc:  # a mode on the prior's bound, or a flat direction
         lap = {"message": str(exc)}
     say(lap["message"])
+    evidence = None
+    if v["evidence"]["compare"] == "healthy":
+        t = time.perf_counter()
+        saved = out / "evidence.dynesty"  # dynesty's checkpoint while it runs
+        if not resume:
+            saved.unlink(missing_ok=True)
+        evidence = compare_with_healthy(rom, data, priors, scene, v["evidence"],
+                                        v["noise"]["treatment"], s["likelihood"], saved, say)
+        saved.unlink(missing_ok=True)
+        timing["evidence_s"] = time.perf_counter() - t
     t = time.perf_counter()
     o = v["output"]
     tree = inference_tree(post, rom, data, noise=v["noise"]["treatment"], unit=scene.unit,
@@ -279,7 +292,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         "truth_inside_95": inside,
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
         "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
-        "predictive_check": fit, "model_error": model_error,
+        "predictive_check": fit, "model_error": model_error, "evidence": evidence,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
                              "training_bound": rep.get("training_bound"),
                              "offline_build_s": rep.get("offline_build_s"),

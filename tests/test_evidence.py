@@ -76,3 +76,61 @@ def test_evidence_refuses_improper_noise_and_bad_settings(rng):
         nested_evidence(op, data, PRIORS, n_live=5)
     with pytest.raises(ValueError, match="`prior_odds` must be positive"):
         bayes_factor(0.0, 0.0, 0.0, 0.0, prior_odds=0.0)
+
+
+def test_the_healthy_wall_is_the_spot_model_at_g_s_equal_g_0(rom, rng):
+    """At G_s = G_0 the spot has no amplitude: every alpha predicts the same healthy wall."""
+    from bayesart.evidence import healthy_theta
+    from bayesart.posterior import LogUniform, Uniform
+
+    priors = Priors({"G_s": Uniform(3e6, 1.5e7), "alpha": LogUniform(0.2, 10.0)})
+    theta = healthy_theta(rom.scene, priors, rom.parameters)
+    assert theta[0] == rom.scene.values["wall.shear_modulus"]["G_0"]
+    a = rom.predict(theta)
+    for alpha in (0.3, 7.0):
+        b = rom.predict([theta[0], alpha])
+        for m in ("displacement", "velocity"):
+            np.testing.assert_allclose(getattr(b, m), getattr(a, m), rtol=0,
+                                       atol=1e-12 * np.abs(getattr(a, m)).max())
+
+
+def test_detect_plan_refuses_a_prior_that_leaves_out_the_healthy_wall(models_dir):
+    from bayesart import load_scene
+    from bayesart.evidence import check_healthy_in_prior
+    from bayesart.plan import load_plan
+
+    plan = load_plan(models_dir.parent / "inference" / "detect.toml",
+                     {"parameters.G_s": {"kind": "uniform", "low": 7e6, "high": 1.5e7}})
+    with pytest.raises(ValueError, match=r"G_s = G_0 = 6e\+06 Pa .* support \[7e\+06, 1.5e\+07\]"):
+        check_healthy_in_prior(load_scene(models_dir / "coronary.toml"), plan.priors)
+    with pytest.raises(ValueError, match=r"`evidence.compare` needs `noise.treatment` 'known' or "
+                                         r"'marginal'"):
+        load_plan(models_dir.parent / "inference" / "detect.toml", {"noise.treatment": "sample"})
+
+
+@pytest.mark.slow
+def test_detect_run_finds_the_spot_and_the_healthy_wall(rom, tmp_path):
+    """The run's evidences on the coarse scene: nested sampling agrees with the grid within
+    3 of its sd, the spot's data favour the spot and a healthy wall's data the healthy wall."""
+    import json
+
+    from conftest import COARSE, MODELS
+
+    from bayesart import load_scene
+    from bayesart.plan import load_plan
+    from bayesart.run import run_plan
+
+    found = {}
+    for label, G_s in (("spot", 1.0e7), ("healthy", 6e6)):
+        scene = load_scene(MODELS / "coronary.toml", {**COARSE, "wall.shear_modulus.G_s": G_s})
+        plan = load_plan(MODELS.parent / "inference" / "detect.toml",
+                         {"reduced.tol": 1e-4, "data.source": "same", "sampler.walkers": 16,
+                          "evidence.live_points": 200, "output.displacement_series": False})
+        run_plan(scene, plan, tmp_path / label)
+        s = json.loads((tmp_path / label / "summary.json").read_text())
+        ev = s["evidence"]
+        assert abs(ev["grid"]["in_sd"]) < 3, ev
+        found[label] = ev["log_bayes_factor"]
+        assert "Is there a stiff spot?" in (tmp_path / label / "report.md").read_text()
+        assert not (tmp_path / label / "evidence.dynesty").exists()
+    assert found["spot"] > 5 and found["healthy"] < 0, found

@@ -140,14 +140,7 @@ def nested_evidence(operator: ForwardOperator, data: Dataset, priors: Priors,
         raise ValueError(f"`dlogz` must be in (0, 10], but got {dlogz!r}")
     log_post = LogPosterior(operator, data, priors, noise, likelihood=likelihood)
     names = tuple(operator.parameters)
-    pri = [log_post.priors[p] for p in names]
-
-    def log_lik(x: np.ndarray) -> float:
-        T = np.asarray(x, dtype=float)[None, :]
-        return float(log_post(T)[0] - log_post.priors.logpdf(T)[0])
-
-    def transform(u: np.ndarray) -> np.ndarray:
-        return np.array([float(p.ppf(ui)) for p, ui in zip(pri, u, strict=True)])
+    log_lik, transform = _LogLikelihood(log_post), _PriorTransform(log_post.priors)
 
     periodic = [i for i, p in enumerate(names) if p in PERIODIC] or None
     path = None if checkpoint is None else str(checkpoint)
@@ -168,6 +161,27 @@ def nested_evidence(operator: ForwardOperator, data: Dataset, priors: Priors,
         information=float(res["information"][-1]), samples=np.asarray(res["samples"]),
         weights=w / w.sum(), n_live=int(n_live), n_calls=int(np.sum(res["ncall"])),
         wall_s=time.perf_counter() - start)
+
+
+class _LogLikelihood:
+    """log L(theta) of one point (picklable, for dynesty's checkpoints)."""
+
+    def __init__(self, log_post: LogPosterior):
+        self.log_post = log_post
+
+    def __call__(self, x: np.ndarray) -> float:
+        T = np.asarray(x, dtype=float)[None, :]
+        return float(self.log_post(T)[0] - self.log_post.priors.logpdf(T)[0])
+
+
+class _PriorTransform:
+    """The unit cube to the priors, by their quantile functions (picklable)."""
+
+    def __init__(self, priors: Priors):
+        self.priors = [priors[p] for p in priors.parameters]
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        return np.array([float(p.ppf(ui)) for p, ui in zip(self.priors, u, strict=True)])
 
 
 def bayes_factor(log_z_1: float, err_1: float, log_z_0: float, err_0: float,

@@ -67,6 +67,20 @@ def run_report(s: dict) -> str:
         lines += ["", "Truth inside the 95 % intervals: " + "; ".join(
             f"{p}: HDI {'yes' if inside[p]['hdi'] else 'no'}, equal-tailed "
             f"{'yes' if inside[p]['eti'] else 'no'}" for p in ps) + "."]
+    ev = s.get("evidence")
+    if ev:
+        z, e = ev["log_evidence"], ev["log_evidence_err"]
+        check = ev["grid"]
+        lines += ["", "Is there a stiff spot? Evidence of the one-spot model against the healthy "
+                  f"wall (G = G_0 everywhere): log Z = {z['spot']:.2f} ± {e['spot']:.2f} (nested "
+                  f"sampling, {ev['live_points']} live points, {ev['likelihood_calls']} "
+                  f"likelihood calls"
+                  + (f"; the dense grid gives {check['log_evidence']:.2f}, "
+                     f"{check['in_sd']:+.2f} sd from it" if check else "")
+                  + f") against {z['healthy']:.2f}. Log Bayes factor "
+                  f"{ev['log_bayes_factor']:.2f} ± {ev['log_bayes_factor_err']:.2f}; at prior "
+                  f"odds {ev['prior_odds']:g} the probability of a spot is "
+                  f"{ev['probability']:.4g}."]
     fit = s.get("predictive_check")
     if fit:
         lines += ["", f"Predictive check: {fit['message']}.", "",
