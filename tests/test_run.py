@@ -17,6 +17,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PLAN = ROOT / "inference" / "posterior.toml"
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "inference").glob("*.toml")), ids=lambda p: p.name)
+def test_every_plan_in_inference_loads(path):
+    plan = load_plan(path)
+    assert plan.name == path.stem and plan.parameters
+
+
 def test_the_default_plan_loads_with_its_priors():
     plan = load_plan(PLAN)
     assert plan.parameters == ("G_s", "alpha")
