@@ -100,7 +100,7 @@ def _run(args) -> int:
                        workers=args.workers, progress=args.progress)
     if plan.values["plan"]["kind"] == "calibration":
         print(f"calibration: {summary['verdict']}")
-    if plan.values["plan"]["kind"] in ("study", "design", "calibration"):
+    if plan.values["plan"]["kind"] in ("study", "design", "calibration", "detection"):
         print(f"report: {out / 'report.md'}")
         return 0
     if plan.values["plan"]["kind"] == "stability":  # exit status 1 when a case is wrong

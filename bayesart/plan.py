@@ -21,7 +21,7 @@ from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
 __all__ = ["ERROR_MODELS", "PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
 
-PLAN_KINDS = ("posterior", "study", "stability", "design", "calibration")
+PLAN_KINDS = ("posterior", "study", "stability", "design", "calibration", "detection")
 SWEEPS = ("snr_db_velocity", "snr_db_displacement", "snr_db", "velocity_points",
           "displacement_points", "basis_size")
 
@@ -198,6 +198,20 @@ PLAN_SCHEMA["calibration"] = {  # kind = "calibration" only: calibration under m
                         doc="each grid's misfit: exact, or its checked interpolant (exact "
                             "where the check fails, as in the sampler)"),
 }
+PLAN_SCHEMA["detection"] = {  # kind = "detection" only: the ROC of the evidence
+    "snr_db": Field("floats", [15.0, 20.0, 30.0], doc="SNRs of the datasets (both modalities), dB"),
+    "datasets": Field("int", 100, low=2, high=10**6,
+                      doc="datasets per SNR and class: healthy walls (G_s = G_0), and spots "
+                          "at truths drawn from the priors"),
+    "source": Field("str", "same", choices=("same", "finer-reduced"),
+                    doc="where the data come from: the model itself, or the finer scene's "
+                        "reduced operator"),
+    "cells": Field("int", 61, low=11, high=2001,
+                   doc="cells per parameter of each grid evidence"),
+    "likelihood": Field("str", "interpolated", choices=("exact", "interpolated"),
+                        doc="each grid's misfit: exact, or its checked interpolant"),
+    "seed": Field("int", 0, low=0, doc="of the truths and the noise"),
+}
 ERROR_MODELS = ("none", "approximation", "conditional")
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
                     "snr_db", "navier_stokes", "measurements")
@@ -364,6 +378,18 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError("plan key `evidence.compare` = 'healthy' compares with G_s = G_0: "
                              "[parameters] must free G_s, but frees "
                              f"{', '.join(priors.parameters)}")
+    if "detection" in given_sections and kind != "detection":
+        raise ValueError(f"plan section [detection] is for `plan.kind` = 'detection', but the "
+                         f"plan's kind is {kind!r}")
+    if kind == "detection":
+        if "G_s" not in priors.parameters or len(priors.parameters) > 2:
+            raise ValueError("a detection plan's grid evidences need G_s and at most one more "
+                             f"free parameter, but [parameters] frees "
+                             f"{', '.join(priors.parameters)}")
+        if values["noise"]["treatment"] != "known":
+            raise ValueError("a detection plan's evidences take the known noise: "
+                             "`noise.treatment` must be 'known', but got "
+                             f"{values['noise']['treatment']!r}")
     if "stability" in given_sections and kind != "stability":
         raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
                          f"plan's kind is {kind!r}")

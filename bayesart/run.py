@@ -90,6 +90,10 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
         from .calibration import run_calibration
 
         return run_calibration(scene, plan, out, resume=resume, say=say)
+    if plan.values["plan"]["kind"] == "detection":
+        from .detection import run_detection
+
+        return run_detection(scene, plan, out, resume=resume, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say, progress)
 
 

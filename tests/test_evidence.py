@@ -134,3 +134,51 @@ def test_detect_run_finds_the_spot_and_the_healthy_wall(rom, tmp_path):
         assert "Is there a stiff spot?" in (tmp_path / label / "report.md").read_text()
         assert not (tmp_path / label / "evidence.dynesty").exists()
     assert found["spot"] > 5 and found["healthy"] < 0, found
+
+
+def test_roc_auc_counts_pairs_and_its_error_matches_monte_carlo(rng):
+    from bayesart.detection import roc_auc
+
+    a, _ = roc_auc(np.array([1.0, 2.0, 3.0]), np.array([0.0, 2.5]))
+    assert a == pytest.approx(4 / 6)
+    assert roc_auc(np.array([1.0]), np.array([1.0]))[0] == 0.5  # a tie counts one half
+    # two normal classes a distance d apart: AUC = Phi(d / sqrt 2); the spread of the
+    # empirical AUC over 2000 replicates against Hanley and McNeil's standard error
+    d, n = 1.0, 60
+    aucs, ses = [], []
+    for _ in range(2000):
+        auc, se = roc_auc(rng.normal(d, 1, n), rng.normal(0, 1, n))
+        aucs.append(auc)
+        ses.append(se)
+    assert np.mean(aucs) == pytest.approx(stats.norm.cdf(d / np.sqrt(2)), abs=0.005)
+    assert np.mean(ses) == pytest.approx(np.std(aucs), rel=0.1)
+    with pytest.raises(ValueError, match="must hold a score each"):
+        roc_auc(np.array([]), np.array([1.0]))
+
+
+@pytest.mark.slow
+def test_detection_plan_writes_its_roc_and_resumes(rom, tmp_path, capsys):
+    """Coarse scene, 10 + 10 datasets at two SNRs: the spots' log B beat the healthy walls'
+    more often at the higher SNR, the outputs are written, and a resumed run keeps the parts."""
+    import json
+
+    from conftest import COARSE, MODELS
+
+    from bayesart.cli import main
+
+    sets = [x for k, v in COARSE.items() for x in ("--set", f"{k}={v}")]
+    args = ["run", str(MODELS / "coronary.toml"),
+            str(MODELS.parent / "inference" / "detect_roc.toml"), "--out", str(tmp_path), *sets,
+            "--set", "reduced.tol=1e-4", "--set", "detection.datasets=10",
+            "--set", "detection.snr_db=[0.0, 40.0]"]
+    assert main(args) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    low, high = s["per_snr"]
+    assert high["auc"] > low["auc"] and high["auc"] > 0.8, s["per_snr"]
+    for f in ("detection.csv", "roc.png", "report.md"):
+        assert (tmp_path / f).exists(), f
+    first = (tmp_path / "parts" / "snr_1_spot_0.json").read_text()
+    (tmp_path / "parts" / "snr_0_healthy_0.json").unlink()
+    assert main([*args, "--resume"]) == 0
+    assert (tmp_path / "parts" / "snr_1_spot_0.json").read_text() == first
+    assert json.loads((tmp_path / "summary.json").read_text())["per_snr"] == s["per_snr"]
