@@ -160,6 +160,11 @@ def test_digest_ignores_name_but_not_values(models_dir):
     b = a.with_values({"scene.name": "other"})
     c = a.with_values({"mesh.size": 0.9})
     assert a.digest() == b.digest() != c.digest()
+    # a key with no effect on the scene's model enters no cache key: Stokes is not stabilized
+    d = a.with_values({"blood.stabilization": "none"})
+    assert d.digest() == a.digest()
+    ns = a.with_values({"blood.model": "navier-stokes"})
+    assert ns.with_values({"blood.stabilization": "none"}).digest() != ns.digest()
 
 
 def test_a_scene_cannot_be_changed_in_place_and_pickles_whole(models_dir):

@@ -59,6 +59,8 @@ def _key(scene: Scene, parameters, target: dict, options) -> str:
     # the basis is of unit load: the pressure's time course enters the outputs only
     values["load"] = {k: v for k, v in values["load"].items() if k != "pressure_file"}
     values.pop("scene")  # the name and description change nothing
+    if values["blood"]["model"] == "stokes":  # Stokes flow is never stabilized
+        values["blood"].pop("stabilization", None)
     for k in parameters:  # the free parameters' scene values do not enter the ROM
         values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
     extra = {"parameters": parameters, **target, "options": options,

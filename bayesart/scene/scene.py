@@ -178,6 +178,8 @@ class Scene:
             chosen.get(section, {}).pop(key, None)
         if "scene" in chosen:  # the name and description change no computed result
             chosen["scene"] = {"length_unit": chosen["scene"]["length_unit"]}
+        if chosen.get("blood", {}).get("model") == "stokes":  # nothing to stabilize
+            chosen["blood"].pop("stabilization", None)
         blob = json.dumps([chosen, extra], sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
