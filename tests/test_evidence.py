@@ -78,6 +78,7 @@ def test_evidence_refuses_improper_noise_and_bad_settings(rng):
         bayes_factor(0.0, 0.0, 0.0, 0.0, prior_odds=0.0)
 
 
+@pytest.mark.slow  # the coarse reduced operator (a minute)
 def test_the_healthy_wall_is_the_spot_model_at_g_s_equal_g_0(rom, rng):
     """At G_s = G_0 the spot has no amplitude: every alpha predicts the same healthy wall."""
     from bayesart.evidence import healthy_theta
