@@ -95,9 +95,8 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
                              for i in which]
                     write_json(part, {"snr_db": float(snr), "rows": chunk})
                 rows += chunk
-        auc, _ = roc_auc(*(np.array([r["log_bayes_factor"] for r in rows
-                                     if r["snr_db"] == snr and r["class"] == lab])
-                           for lab in ("spot", "healthy")))
+        b = _scores(rows, snr)
+        auc, _ = roc_auc(b["spot"], b["healthy"])
         say(f"SNR {snr:g} dB: {c['datasets']} healthy and {c['datasets']} spot datasets, "
             f"AUC {auc:.3f} [{time.perf_counter() - t0:.0f} s]")
     summary = _summary(plan, rows, rom, time.perf_counter() - start)
@@ -110,6 +109,12 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     say("detection: " + ", ".join(f"{r['snr_db']:g} dB AUC {r['auc']:.3f}"
                                   for r in summary["per_snr"]))
     return summary
+
+
+def _scores(rows: list[dict], snr: float) -> dict[str, np.ndarray]:
+    """The log Bayes factors of each class at one SNR."""
+    return {lab: np.array([r["log_bayes_factor"] for r in rows
+                           if r["snr_db"] == snr and r["class"] == lab]) for lab in CLASSES}
 
 
 def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
@@ -125,7 +130,7 @@ def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
         warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
         grid = grid_posterior(rom, data, priors, n=c["cells"], likelihood=c["likelihood"])
     log_post = LogPosterior(rom, data, priors)
-    healthy = float(log_post(theta_h[None])[0] - log_post.priors.logpdf(theta_h[None])[0])
+    healthy = float(log_post.log_likelihood_of(theta_h)[0])
     row = {"snr_db": float(snr), "class": CLASSES[ci], "dataset": i,
            "log_bayes_factor": grid.log_evidence - healthy,
            "log_evidence_spot": grid.log_evidence, "log_evidence_healthy": healthy,
@@ -137,8 +142,7 @@ def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
 def _summary(plan: Plan, rows: list[dict], rom: ReducedOperator, wall: float) -> dict:
     per = []
     for snr in plan.values["detection"]["snr_db"]:
-        b = {lab: np.array([r["log_bayes_factor"] for r in rows
-                            if r["snr_db"] == snr and r["class"] == lab]) for lab in CLASSES}
+        b = _scores(rows, snr)
         auc, se = roc_auc(b["spot"], b["healthy"])
         per.append({"snr_db": float(snr), "auc": auc, "auc_se": se,
                     "detected_at_0": float(np.mean(b["spot"] > 0)),
@@ -156,9 +160,7 @@ def _summary(plan: Plan, rows: list[dict], rom: ReducedOperator, wall: float) ->
 def _figure(s: dict, rows: list[dict], path: Path) -> Path:
     fig, ax = figure(1, 1, figsize=(5.2, 4.6))
     for r in s["per_snr"]:
-        b = {lab: np.array([x["log_bayes_factor"] for x in rows
-                            if x["snr_db"] == r["snr_db"] and x["class"] == lab])
-             for lab in CLASSES}
+        b = _scores(rows, r["snr_db"])
         thresholds = np.concatenate([[np.inf], np.sort(np.concatenate(list(b.values())))[::-1],
                                      [-np.inf]])
         tpr = [np.mean(b["spot"] > th) for th in thresholds]

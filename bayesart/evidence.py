@@ -56,7 +56,7 @@ def compare_with_healthy(rom: ReducedOperator, data: Dataset, priors: Priors, sc
     names = tuple(rom.parameters)
     log_post = LogPosterior(rom, data, priors, noise)
     theta = healthy_theta(scene, log_post.priors, names)[None, :]
-    healthy = float(log_post(theta)[0] - log_post.priors.logpdf(theta)[0])
+    healthy = float(log_post.log_likelihood_of(theta)[0])
     start = time.perf_counter()
     nested = nested_evidence(rom, data, priors, noise=noise, likelihood=likelihood,
                              n_live=ev["live_points"], dlogz=ev["dlogz"], seed=ev["seed"],

@@ -329,9 +329,10 @@ def _validate(data: dict[str, Any]) -> Plan:
         raise ValueError("plan keys `data.snr_db_*` set the noise of synthetic data; measured "
                          "data (`data.source` = 'file') have their own")
     kind = values["plan"]["kind"]
-    if "design" in given_sections and kind != "design":
-        raise ValueError(f"plan section [design] is for `plan.kind` = 'design', but the plan's "
-                         f"kind is {kind!r}")
+    for section in ("design", "calibration", "detection", "stability"):  # one kind's own
+        if section in given_sections and kind != section:
+            raise ValueError(f"plan section [{section}] is for `plan.kind` = '{section}', but the "
+                             f"plan's kind is {kind!r}")
     if kind == "design":
         dz = values["design"]
         if dz["target"] not in priors.parameters:
@@ -354,9 +355,6 @@ def _validate(data: dict[str, Any]) -> Plan:
                              "noise; with an error model (`likelihood.model_error`) use "
                              "'ls-trust-region' and 'ls-nelder-mead' (the error-inclusive MLE "
                              "of known noise)")
-    if "calibration" in given_sections and kind != "calibration":
-        raise ValueError(f"plan section [calibration] is for `plan.kind` = 'calibration', but the "
-                         f"plan's kind is {kind!r}")
     if kind == "calibration":
         if len(priors.parameters) > 2:
             raise ValueError(f"a calibration plan computes grid posteriors of 1 or 2 free "
@@ -378,9 +376,6 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError("plan key `evidence.compare` = 'healthy' compares with G_s = G_0: "
                              "[parameters] must free G_s, but frees "
                              f"{', '.join(priors.parameters)}")
-    if "detection" in given_sections and kind != "detection":
-        raise ValueError(f"plan section [detection] is for `plan.kind` = 'detection', but the "
-                         f"plan's kind is {kind!r}")
     if kind == "detection":
         if "G_s" not in priors.parameters or len(priors.parameters) > 2:
             raise ValueError("a detection plan's grid evidences need G_s and at most one more "
@@ -390,9 +385,6 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError("a detection plan's evidences take the known noise: "
                              "`noise.treatment` must be 'known', but got "
                              f"{values['noise']['treatment']!r}")
-    if "stability" in given_sections and kind != "stability":
-        raise ValueError(f"plan section [stability] is for `plan.kind` = 'stability', but the "
-                         f"plan's kind is {kind!r}")
     s = values["sampler"]
     ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
     if s["walkers"] < 2 * ndim:

@@ -104,11 +104,15 @@ def _laplacian(f):
     return np.einsum("ijj...->i...", f.hess)
 
 
+def _d_residual(du, w):
+    """The strong momentum residual's derivative along du (the pressure's part aside)."""
+    uk = w["uk"]
+    return w["rho"] * (_advect(uk.grad, du) + _advect(du.grad, uk)) - w["mu"] * _laplacian(du)
+
+
 @BilinearForm
 def _jacobian_uu(du, v, w):
-    uk = w["uk"]
-    d_residual = (w["rho"] * (_advect(uk.grad, du) + _advect(du.grad, uk))
-                  - w["mu"] * _laplacian(du))
+    uk, d_residual = w["uk"], _d_residual(du, w)
     return (w["tm"] * dot(w["rho"] * _advect(v.grad, uk), d_residual)
             + w["tc"] * div(du) * div(v))
 
@@ -120,10 +124,7 @@ def _jacobian_up(dp, v, w):
 
 @BilinearForm
 def _jacobian_pu(du, q, w):
-    uk = w["uk"]
-    d_residual = (w["rho"] * (_advect(uk.grad, du) + _advect(du.grad, uk))
-                  - w["mu"] * _laplacian(du))
-    return -w["tm"] * dot(q.grad, d_residual)
+    return -w["tm"] * dot(q.grad, _d_residual(du, w))
 
 
 @BilinearForm

@@ -166,6 +166,11 @@ class LogPosterior:
             self.likelihood_info["outside_calls"] = outside
         return float(np.median(times)) / n
 
+    def log_likelihood_of(self, T) -> np.ndarray:
+        """Log-likelihood of each row of parameters ``T`` inside the prior's support."""
+        T = np.atleast_2d(np.asarray(T, dtype=float))
+        return self(T) - self.priors.logpdf(T)
+
     def log_likelihood(self, S: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Log-likelihood of rows ``X`` whose sums of squares are ``S`` (n, 2)."""
         return self.noise_model.log_likelihood(S, X[:, self.k:])

@@ -191,7 +191,7 @@ def grid_posterior(operator: ForwardOperator, data: Dataset, priors: Priors,
 
     def log_lik(U: np.ndarray) -> np.ndarray:  # at grid coordinates U (..., k)
         T = np.column_stack([c.value(U[..., i].ravel()) for i, c in enumerate(coords)])
-        return (log_post(T) - log_post.priors.logpdf(T)).reshape(U.shape[:-1])
+        return log_post.log_likelihood_of(T).reshape(U.shape[:-1])
 
     runs = [_columns(log_lik, coords, outer, n, zoom, tail) for outer in range(k)]
     axes, edges, marginals = [], [], []

@@ -133,9 +133,8 @@ def nested_evidence(operator: ForwardOperator, data: Dataset, priors: Priors,
     if noise not in ("known", "marginal"):
         raise ValueError(f"`noise` must be 'known' or 'marginal' for an evidence, but got "
                          f"{noise!r}")
-    for name, v, low in (("n_live", n_live, 10),):
-        if not isinstance(v, int | np.integer) or v < low:
-            raise ValueError(f"`{name}` must be an integer >= {low}, but got {v!r}")
+    if not isinstance(n_live, int | np.integer) or n_live < 10:
+        raise ValueError(f"`n_live` must be an integer >= 10, but got {n_live!r}")
     if not (isinstance(dlogz, int | float) and 0 < dlogz <= 10):
         raise ValueError(f"`dlogz` must be in (0, 10], but got {dlogz!r}")
     log_post = LogPosterior(operator, data, priors, noise, likelihood=likelihood)
@@ -170,8 +169,7 @@ class _LogLikelihood:
         self.log_post = log_post
 
     def __call__(self, x: np.ndarray) -> float:
-        T = np.asarray(x, dtype=float)[None, :]
-        return float(self.log_post(T)[0] - self.log_post.priors.logpdf(T)[0])
+        return float(self.log_post.log_likelihood_of(x)[0])
 
 
 class _PriorTransform:
