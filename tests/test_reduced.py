@@ -101,3 +101,16 @@ def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
         np.testing.assert_allclose(proj.A[q], V.T @ K[q] @ V, rtol=0, atol=1e-12)
     for i in range(nb):
         np.testing.assert_allclose(proj.P[i], V.T @ P[i] @ V, rtol=0, atol=1e-12)
+
+
+def test_eim_residual_update_equals_the_interpolation_error(rng):
+    """The greedy's rank-one residual updates equal S - Q Q[P]^-1 S[P] computed afresh."""
+    x = np.linspace(0, 1, 250)
+    S = np.exp(-np.outer((x - 0.4) ** 2, rng.uniform(1, 80, 120)))
+    e = empirical_interpolation(S, tol=1e-8)
+    direct = S - e.approximate(S[e.points])
+    assert abs(np.max(np.abs(direct)) / np.max(np.abs(S)) - e.final_error) < 1e-10
+    for m in range(1, e.n_terms):  # each step's error: the greedy's record, recomputed
+        Q, P = e.basis[:, :m], e.points[:m]
+        r = S - Q @ np.linalg.solve(Q[P], S[P])
+        assert abs(np.max(np.abs(r)) / np.max(np.abs(S)) - e.training_errors[m]) < 1e-9

@@ -85,7 +85,11 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
     scale = np.max(np.abs(S))
     if scale == 0:
         raise ValueError("`snapshots` are all zero: nothing to interpolate")
-    Q = np.zeros((S.shape[0], 0))
+    # The interpolant on nested points grows by one term: with q = r*/r*[p] the new
+    # residual of every snapshot is r - q r[p], so a step costs one rank-one update of
+    # the residuals (n x n_train), not a new triangular solve over all terms.
+    n_max = min(max_terms, S.shape[0])
+    Q = np.zeros((S.shape[0], n_max))
     points: list[int] = []
     errors: list[float] = []
     residual = S.copy()
@@ -93,15 +97,15 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
         err = np.max(np.abs(residual), axis=0)
         worst = int(np.argmax(err))
         errors.append(float(err[worst] / scale))
-        if errors[-1] <= tol or len(points) >= min(max_terms, S.shape[0]):
+        if errors[-1] <= tol or len(points) >= n_max:
             break
         r = residual[:, worst]
         point = int(np.argmax(np.abs(r)))
-        Q = np.column_stack([Q, r / r[point]])
+        q = r / r[point]
+        Q[:, len(points)] = q
         points.append(point)
-        P = np.array(points)
-        C = solve_triangular(Q[P], S[P], lower=True, check_finite=False)
-        residual = S - Q @ C
-    return EmpiricalInterpolation(basis=Q, points=np.array(points, dtype=np.int64),
+        residual -= np.outer(q, residual[point])
+    return EmpiricalInterpolation(basis=Q[:, :len(points)].copy(),
+                                  points=np.array(points, dtype=np.int64),
                                   training_errors=np.array(errors[:-1]),
                                   final_error=errors[-1])
