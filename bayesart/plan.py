@@ -15,7 +15,6 @@ from typing import Any
 from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
 from .reduced.offline import REDUCED_PARAMETERS
-from .scene.parameters import PARAMETERS
 from .scene.scene import read_toml
 from .scene.schema import SCHEMA, Field, check_value, did_you_mean
 
@@ -276,12 +275,8 @@ def _validate(data: dict[str, Any]) -> Plan:
                          "high = 1.5e7}")
     bad = [k for k in params if k not in allowed]
     if bad:
-        later = [p for p in PARAMETERS if p not in allowed]
-        why = (f" ({', '.join(later)} are free in the full-order model, from Python; a run "
-               "needs the reduced operator, whose spot stays where the scene puts it)"
-               if bad[0] in later else "")
         raise ValueError(f"plan key `parameters.{bad[0]}` is not a parameter a run can free; "
-                         f"allowed: {', '.join(allowed)}{why}")
+                         f"allowed: {', '.join(allowed)}")
     priors = Priors({k: prior_from_dict(f"parameters.{k}", v) for k, v in params.items()})
     values: dict[str, dict[str, Any]] = {}
     given_sections = set(data)

@@ -3,7 +3,9 @@ import pytest
 
 from bayesart import load_scene
 from bayesart.physics import SolidModel
-from bayesart.reduced import AffineSolid, empirical_interpolation, stiffening_eim
+from bayesart.reduced import AffineSolid, empirical_interpolation
+from bayesart.reduced.affine import eim_check_error, si_row, spot_eim, spot_samples
+from bayesart.reduced.coefficients import SpotCoefficients
 
 
 def test_eim_recovers_a_finite_span_exactly(rng):
@@ -42,35 +44,77 @@ def solid(models_dir):
     return SolidModel.from_scene(scene)
 
 
+def _direct(solid, theta):
+    return solid.stiffness_data(solid.shear_modulus(theta))
+
+
 def test_stiffening_field_needs_few_eim_terms(solid, rng):
     """alpha in [0.2, 10] mm^-2: the family is one-dimensional and smooth."""
-    e = stiffening_eim(solid, (0.2e6, 10e6), tol=1e-10)
+    e, x = spot_eim(solid, {"alpha": (0.2, 10.0)}, tol=1e-10)
     assert e.n_terms <= 40
-    from bayesart.reduced.affine import _wall_distance2
-
-    _, d2 = _wall_distance2(solid)
-    for alpha in np.exp(rng.uniform(np.log(0.2e6), np.log(10e6), 20)):
-        g = np.exp(-alpha * d2.ravel())
-        assert np.max(np.abs(e.approximate(g[e.points]) - g)) < 1e-9
+    rows = spot_samples(solid.scene, {"alpha": (0.2, 10.0)}, 20, 0)
+    rows[:, 1] = np.exp(rng.uniform(np.log(0.2e6), np.log(10e6), 20))
+    assert eim_check_error(solid, e, rows) < 1e-9
 
 
-def test_affine_system_equals_direct_refill(solid, rng):
-    e = stiffening_eim(solid, (0.2e6, 10e6), tol=1e-11)
-    affine = AffineSolid(solid, e)
-    for _ in range(5):
-        G_s, alpha = rng.uniform(3e6, 1.5e7), np.exp(rng.uniform(np.log(0.2e6), np.log(10e6)))
-        direct = solid.stiffness_data(solid.shear_modulus(
-            {"G_s": G_s, "alpha": alpha * solid.scene.unit**2}))
-        approx = affine.system_data(G_s, alpha)
-        assert np.max(np.abs(approx - direct)) <= 1e-9 * np.max(np.abs(direct))
+@pytest.mark.slow
+def test_the_eim_of_a_moving_spot_holds_off_its_training_set(solid, rng):
+    box = {"alpha": (1.0, 3.0), "z0": (5.5, 7.5), "phi0": (-0.4, 0.4)}
+    e, x = spot_eim(solid, box, tol=1e-5, n_train=1024)
+    assert e.final_error <= 1e-5
+    check = spot_samples(solid.scene, box, 512, seed=7)  # another Sobol sequence
+    assert eim_check_error(solid, e, check) < 1e-4
 
 
-def test_fixed_alpha_needs_no_eim(solid):
-    affine = AffineSolid(solid)
-    assert affine.n_terms == 1
-    alpha = solid.scene.shear_modulus.alpha
-    direct = solid.stiffness_data(solid.shear_modulus({"G_s": 1.1e7}))
-    assert np.max(np.abs(affine.system_data(1.1e7, alpha) - direct)) <= 1e-13 * np.abs(direct).max()
+@pytest.mark.parametrize("free", [("G_s", "alpha"), ("G_s", "alpha", "z0", "phi0", "G_0"),
+                                  ("G_s", "G_0"), ("G_s",)])
+def test_affine_system_equals_direct_refill(solid, rng, free):
+    """The affine sum equals the system refilled with the field it represents: the exact
+    field for a fixed spot, the EIM's interpolant of it for a free one (refilling is linear
+    in G), to round-off."""
+    box = {"alpha": (0.5, 4.0), "z0": (5.5, 7.5), "phi0": (-0.4, 0.4)}
+    spot = {k: v for k, v in box.items() if k in free}
+    e, x = spot_eim(solid, spot, tol=1e-4, n_train=256) if spot else (None, None)
+    affine = AffineSolid(solid, free, e, x)
+    assert affine.n_terms == (e.n_terms if e else 1) + ("G_0" in free)
+    wall = solid.spaces.region.mesh.subdomains["wall"]
+    for _ in range(3):
+        theta = {"G_s": rng.uniform(3e6, 1.5e7), "G_0": rng.uniform(4e6, 8e6),
+                 "alpha": float(np.exp(rng.uniform(np.log(0.5), np.log(4.0)))),
+                 "z0": rng.uniform(5.5, 7.5), "phi0": rng.uniform(-0.4, 0.4)}
+        theta = {k: v for k, v in theta.items() if k in free}
+        G = solid.shear_modulus(theta)
+        if e is not None:  # the wall's field through the interpolant of its spot
+            G0 = theta.get("G_0", solid.scene.shear_modulus.G_0)
+            g = ((G[wall] - G0) / (theta["G_s"] - G0)).ravel()
+            G[wall] = G0 + (theta["G_s"] - G0) * e.approximate(g[e.points]).reshape(G[wall].shape)
+        direct = solid.stiffness_data(G)
+        approx = affine.system_data(si_row(solid.scene, theta))
+        assert np.max(np.abs(approx - direct)) <= 1e-12 * np.max(np.abs(direct)), theta
+
+
+def test_the_coefficients_kernels_agree_and_their_derivatives_are_exact(solid, rng):
+    box = {"alpha": (0.5, 4.0), "z0": (5.5, 7.5), "phi0": (-0.4, 0.4)}
+    e, x = spot_eim(solid, box, tol=1e-6, n_train=512)
+    for wall in (False, True):
+        coef = SpotCoefficients(e.basis[e.points], x, wall)
+        P = np.array([si_row(solid.scene, {"G_s": rng.uniform(3e6, 1.5e7),
+                                           "G_0": rng.uniform(4e6, 8e6),
+                                           "alpha": rng.uniform(0.5, 4), "z0": rng.uniform(5.5, 7.5),
+                                           "phi0": rng.uniform(-0.4, 0.4)}) for _ in range(6)])
+        C = coef.batch(P)
+        np.testing.assert_allclose(coef.batch(P, "numba"), C, rtol=1e-12,
+                                   atol=1e-12 * np.abs(C).max())
+        names = ("G_s", "alpha", "z0", "phi0", "r0", "G_0")
+        D = coef.derivatives(P[0], names)
+        for j, name in enumerate(names):  # central differences, step ~ 1e-6 of the value
+            h = 1e-6 * max(abs(P[0, j]), 1e-3)
+            up, down = P[:1].copy(), P[:1].copy()
+            up[0, j] += h
+            down[0, j] -= h
+            fd = (coef.batch(up) - coef.batch(down))[0] / (2 * h)
+            np.testing.assert_allclose(D[j], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max()
+                                       + 1e-12 * np.abs(C).max(), err_msg=name)
 
 
 def test_compressible_solid_is_not_affine(models_dir):

@@ -263,7 +263,8 @@ def test_the_greedy_batched_energy_bound_equals_the_online_bound(rom, rng):
     T = _random_theta(rng, 8)
     cs = [rom.coefficients(t) for t in T]
     C = np.array([np.concatenate([[1.0], c]) for c, _ in cs])
-    batched = energy_bounds(arrays, C, np.array([g for _, g in cs]), rom.G_0, b.eim_error)
+    P = np.array([p for _, p in cs])
+    batched = energy_bounds(arrays, C, P[:, 0], P[:, 5], rom.G_0, b.eim_error)
     online = np.array([rom.error_bound(t).energy for t in T])
     # the bound is sqrt(w^T Gram w) of O(1) terms cancelling to bound^2 ~ 1e-9: a change of
     # summation order moves that square by a few eps, so the bound by ~ eps / bound

@@ -40,10 +40,8 @@ def test_the_default_plan_loads_with_its_priors():
     ({"estimators.methods": ["bfgs"]}, r"`estimators.methods` must name methods from"),
     ({"sampler.speed": 1}, r"unknown plan key `sampler.speed`.* \(the keys of \[sampler\] are "),
     ({"parameters.E": {"kind": "uniform", "low": 1, "high": 2}},
-     r"plan key `parameters.E` is not a parameter a run can free; allowed: G_s, alpha$"),
-    ({"parameters.z0": {"kind": "uniform", "low": 3.0, "high": 10.0}},
-     r"`parameters.z0` is not a parameter a run can free; allowed: G_s, alpha \(z0, phi0, r0, "
-     r"G_0 are free in the full-order model"),
+     r"plan key `parameters.E` is not a parameter a run can free; allowed: G_s, alpha, z0, "
+     r"phi0, r0, G_0$"),
     ({"parameters.alpha": {"kind": "log-uniform", "low": -1, "high": 2}},
      r"prior `parameters.alpha`: needs 0 < low < high"),
     ({"reduced.tol": 2.0}, r"plan key `reduced.tol` must be a finite number in \(0, 1\)"),

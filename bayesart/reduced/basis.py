@@ -23,7 +23,8 @@ class ReducedBasis:
     Attributes
     ----------
     A_base, A_terms : ndarray, (r, r) and (Q, r, r)
-        The reduced system A_r = A_base + sum_m c_m A_terms[m] (SPD).
+        The reduced system A_r = A_base + sum_m c_m A_terms[m] (SPD); the coefficients c
+        of :mod:`bayesart.reduced.coefficients` (the wall's G_0 first when it is free).
     f : ndarray, (r,)
         The reduced unit load.
     P : ndarray, (n_s - 1, r, r)
@@ -40,11 +41,12 @@ class ReducedBasis:
         Time coefficients of the states in the displacement and in each velocity map.
     maps : tuple of str
         The velocity maps' kinds; ``kind`` the flow perturbation.
-    eim_B, eim_d2 : ndarray, (Q, Q) and (Q,)
-        The EIM's lower-triangular matrix and the squared distances of its magic points
-        to the spot's centre (m^2).
+    eim_B, eim_x : ndarray, (M, M) and (M, 3)
+        The EIM's lower-triangular matrix and its magic points (m); M = 0 points for a
+        fixed field.
     eim_error : float
-        Largest EIM error of the field over the trained alpha (nan: not certified).
+        Largest EIM error of the field over a check set of the trained box of the
+        spot's free parameters (nan: not certified).
     gram : ndarray
         Gram matrix of the residual's affine pieces, ordered [f | K_0 V | ... | P_0 V | ...].
     sigma_u : float
@@ -52,7 +54,7 @@ class ReducedBasis:
     sigma_v, gamma : ndarray, (n_m,) and (n_s - 1,)
         Norm estimates of the velocity maps and of the correction operators.
     G_0 : float
-        The reference (healthy) shear modulus, Pa.
+        The reference wall modulus G_ref of the energy inner product (the scene's G_0), Pa.
     w, dw : ndarray, (p,)
         The load's time factor and its rate at the times.
     times : ndarray, (p,)
@@ -89,7 +91,7 @@ class ReducedBasis:
     maps: tuple[str, ...]
     kind: str
     eim_B: np.ndarray
-    eim_d2: np.ndarray
+    eim_x: np.ndarray
     eim_error: float
     gram: np.ndarray
     sigma_u: float

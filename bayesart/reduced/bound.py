@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..operators.protocol import Theta
+from .coefficients import SPOT_PARAMETERS
 
 if TYPE_CHECKING:
     from .operator import ReducedOperator
@@ -24,9 +25,10 @@ class ErrorBound:
 
     - the energy error of the unit-load state ``a`` is bounded rigorously: the
       residual's dual norm (exact, from the Gram matrix of its affine pieces), the
-      EIM error of the field (its largest value over the trained range of alpha;
-      outside that range :meth:`ReducedOperator.error_bound` refuses) and the
-      coercivity lower bound min(1, G_s / G_0);
+      EIM error of the field (its largest value over a check set of the trained box of
+      the spot's free parameters; outside that box :meth:`ReducedOperator.error_bound`
+      refuses) and the coercivity lower bound min(1, G_s / G_ref, G_0 / G_ref), G_ref
+      the wall's reference modulus;
     - the correction states add gamma times that error, with gamma from 15 power
       iterations (a Ritz value: it converges from below), an estimate;
     - the output errors multiply by the norms of the output maps: sigma_u from a
@@ -75,22 +77,25 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
     if not np.isfinite(op.basis.eim_error):
         raise ValueError("this operator keeps fewer EIM terms than were built "
                          "(`truncated`): its error bound is not certified")
-    if op.alpha_free:  # the EIM error is known over the trained range only
-        lo, hi = op.box["alpha"]
-        a = float(np.atleast_1d(np.asarray(
-            [theta[k] for k in op.parameters] if isinstance(theta, Mapping) else theta,
-            dtype=float))[op.parameters.index("alpha")])
-        if not lo * (1 - 1e-12) <= a <= hi * (1 + 1e-12):
-            raise ValueError(f"`theta['alpha']` = {a} lies outside [{lo}, {hi}], the range "
-                             "the EIM of this operator was trained on: no error bound there")
-    c, G_s = op.coefficients(theta)
+    values = np.atleast_1d(np.asarray(
+        [theta[k] for k in op.parameters] if isinstance(theta, Mapping) else theta, dtype=float))
+    for k in SPOT_PARAMETERS:  # the EIM error is known over the trained box only
+        if k in op.parameters:
+            lo, hi = op.box[k]
+            a = float(values[op.parameters.index(k)])
+            if not lo - 1e-12 * abs(lo) <= a <= hi + 1e-12 * abs(hi):
+                raise ValueError(f"`theta[{k!r}]` = {a} lies outside [{lo}, {hi}], the range "
+                                 "the EIM of this operator was trained on: no error bound "
+                                 "there")
+    c, p = op.coefficients(theta)
+    G_s, G_0 = p[0], p[5]
     Z = op.states(theta)
     r, ns = Z.shape
     gram = op.basis.gram
     Q = 1 + len(c)
     cq = np.concatenate([[1.0], c])
-    beta = min(1.0, G_s / op.G_0)
-    eim = abs(G_s - op.G_0) / op.G_0 * op.basis.eim_error
+    beta = min(1.0, G_s / op.G_0, G_0 / op.G_0)
+    eim = abs(G_s - G_0) / op.G_0 * op.basis.eim_error
     gamma = op.basis.gamma
 
     def residual_norm(wvec):
@@ -128,12 +133,13 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
                       energy=float(delta[0] / np.linalg.norm(Z[:, 0])), coercivity=beta)
 
 
-def energy_bounds(arrays, C: np.ndarray, Gs: np.ndarray, G_0: float, eim_error: float
-                  ) -> np.ndarray:
+def energy_bounds(arrays, C: np.ndarray, Gs: np.ndarray, G0: np.ndarray, G_ref: float,
+                  eim_error: float) -> np.ndarray:
     """Bounds on the relative energy error of ``a`` at each row of coefficients ``C`` (n, Q).
 
     The residual's dual norm is w^T Gram w with w = [1, -c (x) a(c)] (the Gram matrix
-    of [f | K_q V]), for all rows in one product; ``Gs`` the rows' G_s.
+    of [f | K_q V]), for all rows in one product; ``Gs`` and ``G0`` the rows' G_s and
+    G_0, ``G_ref`` the reference wall modulus of the energy norm.
     """
     A = arrays["A_base"] + np.einsum("nq,qij->nij", C[:, 1:], arrays["A_terms"])
     a = np.linalg.solve(A, np.broadcast_to(arrays["f"], (len(C), len(arrays["f"])))[..., None]
@@ -144,6 +150,6 @@ def energy_bounds(arrays, C: np.ndarray, Gs: np.ndarray, G_0: float, eim_error: 
     W[:, 0] = 1.0
     W[:, 1:1 + Q * r] = -(C[:, :, None] * a[:, None, :]).reshape(n, Q * r)
     res2 = np.maximum(np.einsum("ni,ni->n", W @ arrays["gram"], W), 0.0)
-    beta = np.minimum(1.0, Gs / G_0)
+    beta = np.minimum(1.0, np.minimum(Gs, G0) / G_ref)
     norm = np.linalg.norm(a, axis=1)
-    return (np.sqrt(res2) + np.abs(Gs - G_0) / G_0 * eim_error * norm) / beta / norm
+    return (np.sqrt(res2) + np.abs(Gs - G0) / G_ref * eim_error * norm) / beta / norm

@@ -20,6 +20,8 @@ from scipy.linalg import solve_triangular
 
 __all__ = ["EmpiricalInterpolation", "empirical_interpolation"]
 
+_BLOCK = 256  # columns of the residual updated at once (bounds the temporary's size)
+
 
 @dataclass(frozen=True)
 class EmpiricalInterpolation:
@@ -93,8 +95,8 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
     points: list[int] = []
     errors: list[float] = []
     residual = S.copy()
+    err = np.max(np.abs(residual), axis=0)
     while True:
-        err = np.max(np.abs(residual), axis=0)
         worst = int(np.argmax(err))
         errors.append(float(err[worst] / scale))
         if errors[-1] <= tol or len(points) >= n_max:
@@ -104,7 +106,11 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
         q = r / r[point]
         Q[:, len(points)] = q
         points.append(point)
-        residual -= np.outer(q, residual[point])
+        row = residual[point].copy()
+        for j in range(0, residual.shape[1], _BLOCK):  # in place, a block of columns at a time
+            block = residual[:, j:j + _BLOCK]
+            block -= np.outer(q, row[j:j + _BLOCK])
+            err[j:j + _BLOCK] = np.max(np.abs(block), axis=0)
     return EmpiricalInterpolation(basis=Q[:, :len(points)].copy(),
                                   points=np.array(points, dtype=np.int64),
                                   training_errors=np.array(errors[:-1]),

@@ -4,8 +4,8 @@
 overrides the hot paths with compiled twins of the same arithmetic (a test holds
 each pair equal). Both work on one operator's arrays:
 
-- ``coefficients``: the affine coefficients c = (G_s - G_0) B^-1 exp(-alpha d2) of the
-  EIM (alpha per m^2, B lower triangular);
+- ``coefficients``: the affine coefficients of the parameters
+  (:mod:`bayesart.reduced.coefficients`; rows of all six parameters, SI);
 - ``states``: the reduced states Z = (a, b_1, ...) of A_base + sum_m c_m A_m;
 - ``outputs``: the displacement and velocity of the compressed output maps;
 - ``quadratic_batch``: z^T H z - 2 g^T z of the states of many parameters, the
@@ -19,6 +19,8 @@ from typing import override
 
 import numba
 import numpy as np
+
+from .coefficients import SpotCoefficients, coefficients_numba, coefficients_numpy
 
 __all__ = ["KERNELS", "Kernels", "NumbaKernels", "OutputMaps", "compress", "pack_lower"]
 
@@ -52,10 +54,8 @@ class Kernels:
 
     Parameters
     ----------
-    G_0 : float
-        The reference (healthy) shear modulus, Pa.
-    eim_d2, eim_B : ndarray
-        Squared distances of the magic points (m^2) and the EIM's lower-triangular matrix.
+    coef : SpotCoefficients
+        The map from the parameters to the affine coefficients.
     A_base, A_terms : ndarray
         The reduced system's base matrix (r, r) and affine terms (Q, r, r).
     f, P : ndarray
@@ -67,23 +67,22 @@ class Kernels:
         The base flow at the velocity points times the load's time factor (3 n_v, p).
     """
 
-    def __init__(self, G_0: float, eim_d2: np.ndarray, eim_B: np.ndarray, A_base: np.ndarray,
-                 A_terms: np.ndarray, f: np.ndarray, P: np.ndarray, disp_coef: np.ndarray,
-                 vel_coef: np.ndarray, v0w: np.ndarray):
-        self.G_0 = float(G_0)
-        self.d2, self.B = eim_d2, eim_B
+    backend = "numpy"
+
+    def __init__(self, coef: SpotCoefficients, A_base: np.ndarray, A_terms: np.ndarray,
+                 f: np.ndarray, P: np.ndarray, disp_coef: np.ndarray, vel_coef: np.ndarray,
+                 v0w: np.ndarray):
+        self.coef = coef
+        self.B = np.ascontiguousarray(coef.B, dtype=float)
+        self.x = np.ascontiguousarray(coef.x, dtype=float)
+        self.wall_term = bool(coef.wall_term)
         self.A_base, self.A_terms, self.f, self.P = A_base, A_terms, f, P
         self.A_packed = pack_lower(A_terms)  # the numba kernels' form of the terms
         self.disp_coef, self.vel_coef, self.v0w = disp_coef, vel_coef, v0w
 
-    def coefficients(self, G_s: float, alpha: float) -> np.ndarray:
-        """Affine coefficients of one parameter (alpha per m^2)."""
-        return eim_numpy(G_s, alpha, self.G_0, self.d2, self.B)
-
-    def coefficients_batch(self, G_s: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """Affine coefficients of many parameters, shape (n, n_terms)."""
-        return np.array([eim_numpy(gs, al, self.G_0, self.d2, self.B)
-                         for gs, al in zip(G_s, alpha, strict=True)]).reshape(len(G_s), -1)
+    def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
+        """Affine coefficients of the rows of ``P`` (n, 6; SI), shape (n, n_terms)."""
+        return coefficients_numpy(P, self.B, self.x, self.wall_term)
 
     def states(self, c: np.ndarray) -> np.ndarray:
         """Reduced states (a, b_1, ...) as columns for coefficients ``c``, shape (r, n_states)."""
@@ -95,30 +94,26 @@ class Kernels:
         return outputs_numpy(Z, disp.left, disp.right, self.disp_coef, vel.left, vel.right,
                              self.vel_coef, self.v0w)
 
-    def predict(self, G_s: float, alpha: float, disp: OutputMaps, vel: OutputMaps
+    def predict(self, p: np.ndarray, disp: OutputMaps, vel: OutputMaps
                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Coefficients, states and outputs of one parameter."""
-        return self.outputs(self.states(self.coefficients(G_s, alpha)), disp, vel)
+        """Coefficients, states and outputs of one parameter row ``p`` (6; SI)."""
+        return self.outputs(self.states(self.coefficients_batch(p[None])[0]), disp, vel)
 
-    def quadratic_batch(self, G_s: np.ndarray, alpha: np.ndarray, H: np.ndarray,
-                        g: np.ndarray) -> np.ndarray:
-        """z^T H_m z - 2 g_m^T z of the states of each parameter and each form: (n, m)."""
-        C = self.coefficients_batch(G_s, alpha)
+    def quadratic_batch(self, P: np.ndarray, H: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """z^T H_m z - 2 g_m^T z of the states of each row of ``P`` and each form: (n, m)."""
+        C = self.coefficients_batch(P)
         return quadratic_batch_numpy(self.A_base, self.A_terms, self.f, self.P, C, H, g)
 
 
 class NumbaKernels(Kernels):
     """The compiled twins of :class:`Kernels` (same arithmetic, one call per evaluation)."""
 
-    @override
-    def coefficients(self, G_s: float, alpha: float) -> np.ndarray:
-        c = np.empty(len(self.d2))
-        eim_numba(G_s, alpha, self.G_0, self.d2, self.B, c)
-        return c
+    backend = "numba"
 
     @override
-    def coefficients_batch(self, G_s: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        return eim_batch_numba(G_s, alpha, self.G_0, self.d2, self.B)
+    def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
+        return coefficients_numba(np.ascontiguousarray(P, dtype=float), self.B, self.x,
+                                  self.wall_term)
 
     @override
     def states(self, c: np.ndarray) -> np.ndarray:
@@ -131,17 +126,18 @@ class NumbaKernels(Kernels):
                              vel.left, vel.right, self.vel_coef, self.v0w)
 
     @override
-    def predict(self, G_s: float, alpha: float, disp: OutputMaps, vel: OutputMaps
+    def predict(self, p: np.ndarray, disp: OutputMaps, vel: OutputMaps
                 ) -> tuple[np.ndarray, np.ndarray]:
-        return predict_numba(G_s, alpha, self.G_0, self.d2, self.B, self.A_base, self.A_packed,
-                             self.f, self.P, disp.left, disp.right, self.disp_coef, vel.left,
-                             vel.right, self.vel_coef, self.v0w)
+        return predict_numba(np.ascontiguousarray(p, dtype=float).reshape(1, 6), self.B,
+                             self.x, self.wall_term, self.A_base, self.A_packed, self.f, self.P,
+                             disp.left, disp.right, self.disp_coef, vel.left, vel.right,
+                             self.vel_coef, self.v0w)
 
     @override
-    def quadratic_batch(self, G_s: np.ndarray, alpha: np.ndarray, H: np.ndarray,
-                        g: np.ndarray) -> np.ndarray:
-        return quadratic_batch_numba(G_s, alpha, self.G_0, self.d2, self.B, self.A_base,
-                                     self.A_packed, self.f, self.P, H, g)
+    def quadratic_batch(self, P: np.ndarray, H: np.ndarray, g: np.ndarray) -> np.ndarray:
+        return quadratic_batch_numba(np.ascontiguousarray(P, dtype=float), self.B, self.x,
+                                     self.wall_term, self.A_base, self.A_packed, self.f,
+                                     self.P, H, g)
 
 
 KERNELS = {"numpy": Kernels, "numba": NumbaKernels}
@@ -152,33 +148,6 @@ def cho(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
     y = solve_triangular(L, b, lower=True, check_finite=False)
     return solve_triangular(L.T, y, lower=False, check_finite=False)
-
-
-def eim_numpy(G_s, alpha, G_0, d2, B):
-    """Affine coefficients (G_s - G_0) B^-1 exp(-alpha d2) (alpha per m^2; B lower triangular)."""
-    from scipy.linalg import solve_triangular
-
-    return (G_s - G_0) * solve_triangular(B, np.exp(-alpha * d2), lower=True, check_finite=False)
-
-
-@numba.njit(cache=True)
-def eim_numba(G_s, alpha, G_0, d2, B, out):
-    Q = d2.shape[0]
-    for i in range(Q):
-        s = np.exp(-alpha * d2[i])
-        for k in range(i):
-            s -= B[i, k] * out[k]
-        out[i] = s / B[i, i]
-    for i in range(Q):
-        out[i] *= G_s - G_0
-
-
-@numba.njit(cache=True)
-def eim_batch_numba(G_s, alpha, G_0, d2, B):
-    C = np.empty((G_s.shape[0], d2.shape[0]))
-    for n in range(G_s.shape[0]):
-        eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
-    return C
 
 
 def compress(M: np.ndarray, Ys: list[np.ndarray], p: int) -> OutputMaps:
@@ -292,10 +261,9 @@ def cho_numba(L, b):
 
 
 @numba.njit(cache=True)
-def predict_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, Mu, Pu, disp_coef, Mk, Pk,
-                   vel_coef, v0w):
-    c = np.empty(d2.shape[0])
-    eim_numba(G_s, alpha, G_0, d2, B, c)
+def predict_numba(p, B, x, wall_term, A_base, A_packed, f, P, Mu, Pu, disp_coef, Mk, Pk,
+                  vel_coef, v0w):
+    c = coefficients_numba(p, B, x, wall_term)[0]
     Z = states_numba(A_base, A_packed, f, P, c)
     return outputs_numba(Z, Mu, Pu, disp_coef, Mk, Pk, vel_coef, v0w)
 
@@ -311,13 +279,11 @@ def quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
 
 
 @numba.njit(cache=True)
-def quadratic_batch_numba(G_s, alpha, G_0, d2, B, A_base, A_packed, f, P, H, g):
-    n_theta = G_s.shape[0]
+def quadratic_batch_numba(T, B, x, wall_term, A_base, A_packed, f, P, H, g):
+    n_theta = T.shape[0]
     n_forms = H.shape[0]
     out = np.empty((n_theta, n_forms))
-    C = np.empty((n_theta, d2.shape[0]))
-    for n in range(n_theta):
-        eim_numba(G_s[n], alpha[n], G_0, d2, B, C[n])
+    C = coefficients_numba(T, B, x, wall_term)
     V = C @ A_packed  # all the systems in one matrix product
     for n in range(n_theta):
         Z = states_from_matrix(unpack_symmetric(A_base, np.ascontiguousarray(V[n])), f, P)

@@ -40,15 +40,18 @@ import scipy.sparse as sp
 from ..linalg import Factorized, preconditioned_solve
 from ..operators.full import FullOrderOperator
 from ..operators.solid_solver import KRYLOV_RTOL
-from .affine import AffineSolid, stiffening_eim
+from ..scene.parameters import PARAMETERS
+from .affine import AffineSolid, eim_check_error, si_row, spot_eim, spot_samples
 from .bound import energy_bounds
+from .coefficients import SPOT_PARAMETERS
 from .structure import Structure, output_arrays
 
 __all__ = ["DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline", "stage_summary",
            "training_grid"]
 
-DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0)}  # Pa; per length_unit^2
-REDUCED_PARAMETERS = tuple(DEFAULT_BOX)  # what the reduced operator can free (its spot is fixed)
+DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0), "G_0": (3e6, 1.5e7)}
+"""Pa; per length_unit^2. The centre's box depends on the geometry: a plan gives it."""
+REDUCED_PARAMETERS = PARAMETERS  # every stiffness parameter can be free
 EIM_TOL = 1e-8
 SNAPSHOT_SOLVERS = ("krylov", "direct")
 
@@ -90,11 +93,23 @@ def stage_summary(report: dict) -> str | None:
 
 def training_grid(parameters: tuple[str, ...], box: dict[str, tuple[float, float]],
                   n: int) -> np.ndarray:
-    """Tensor grid of ``n`` points per free parameter (G_s linear, alpha log-spaced)."""
-    axes = [np.linspace(*box[k], n) if k == "G_s" else np.geomspace(*box[k], n)
-            for k in parameters]
-    mesh = np.meshgrid(*axes, indexing="ij")
-    return np.column_stack([m.ravel() for m in mesh])
+    """The greedy's candidates: ``n`` points per free parameter.
+
+    A tensor grid for one or two free parameters (alpha log-spaced, the rest
+    linear); for more, n^2 2^(k - 2) points of a scrambled Sobol sequence (seeded).
+    """
+    def axis(k, u):
+        lo, hi = box[k]
+        return lo * (hi / lo) ** u if k == "alpha" else lo + u * (hi - lo)
+
+    if len(parameters) <= 2:
+        u = np.linspace(0, 1, n)
+        mesh = np.meshgrid(*[axis(k, u) for k in parameters], indexing="ij")
+        return np.column_stack([m.ravel() for m in mesh])
+    from scipy.stats import qmc
+
+    U = qmc.Sobol(len(parameters), seed=0).random(n * n * 2 ** (len(parameters) - 2))
+    return np.column_stack([axis(k, U[:, j]) for j, k in enumerate(parameters)])
 
 
 def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, W: np.ndarray,
@@ -150,28 +165,24 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     start = time.perf_counter()
     say = progress or (lambda s: None)
     sc = op.scene
-    unit2 = sc.unit**2
     st = Structure(op)
     solid, nf = op.solid, st.nf
-    G_0 = sc.values["wall.shear_modulus"]["G_0"]
-    alpha_free = "alpha" in op.parameters
-    eim = None
+    G_0 = sc.values["wall.shear_modulus"]["G_0"]  # the reference wall modulus
+    spot_box = {k: box[k] for k in SPOT_PARAMETERS if k in op.parameters}
     eim_error = 0.0
-    if alpha_free:
-        lo, hi = box["alpha"]
-        eim = stiffening_eim(solid, (lo / unit2, hi / unit2), tol=EIM_TOL)
-        aff = AffineSolid(solid, eim)
-        check = np.geomspace(lo, hi, 2001) / unit2
-        d2 = aff.d2.ravel()
-        g = np.exp(-np.outer(d2, check))
-        approx = eim.approximate(g[eim.points])
-        eim_error = float(np.max(np.abs(g - approx)))
-        magic_d2 = d2[eim.points]
+    eim_start = time.perf_counter()
+    if spot_box:
+        eim, magic_x = spot_eim(solid, spot_box, tol=EIM_TOL)
+        aff = AffineSolid(solid, op.parameters, eim, magic_x)
+        check = (spot_samples(sc, spot_box, 2001, 0) if list(spot_box) == ["alpha"]
+                 else spot_samples(sc, spot_box, 1024, 1)[1::2])  # not the training points
+        eim_error = eim_check_error(solid, eim, check)
         eim_B = eim.basis[eim.points]
     else:
-        aff = AffineSolid(solid, None)
-        magic_d2, eim_B = np.zeros(0), np.ones((1, 1))
-    say(f"affine solid: {aff.n_terms} term(s), EIM error {eim_error:.1e}")
+        aff = AffineSolid(solid, op.parameters)
+        magic_x, eim_B = np.zeros((0, 3)), np.ones((1, 1))
+    eim_s = time.perf_counter() - eim_start
+    say(f"affine solid: {aff.n_terms} term(s), EIM error {eim_error:.1e} [{eim_s:.0f} s]")
     pattern = solid.pattern
 
     def block(data):
@@ -179,8 +190,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         return A[:nf, :nf].tocsr()
 
     Kq = [block(aff.base_data)] + [block(t) for t in aff.terms]
-    X = Kq[0]
-    reference = Factorized(sp.csr_matrix((aff.base_data, pattern.indices, pattern.indptr),
+    X = block(aff.reference_data)  # the energy inner product: the wall at G_ref
+    reference = Factorized(sp.csr_matrix((aff.reference_data, pattern.indices, pattern.indptr),
                                          shape=pattern.shape), symmetric=True)
 
     def riesz(R: np.ndarray) -> np.ndarray:
@@ -205,15 +216,15 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     history = []
     chosen = []
 
-    def coefficients(theta):
-        p = dict(zip(op.parameters, theta, strict=True))
-        Gs = p.get("G_s", sc.values["wall.shear_modulus"]["G_s"])
-        al = p.get("alpha", sc.values["wall.shear_modulus"]["alpha"]) / unit2
-        e = (np.linalg.solve(eim_B, np.exp(-al * magic_d2)) if alpha_free else np.ones(1))
-        return np.concatenate([[1.0], (Gs - G_0) * e]), Gs
+    def si_rows(T):
+        return np.array([si_row(sc, dict(zip(op.parameters, t, strict=True))) for t in T])
 
-    train_c, train_Gs = (np.array(x) for x in zip(*(coefficients(t) for t in train),
-                                                  strict=True))
+    def coefficients(T):
+        """[1, c(theta)] for each row of free values, and the rows' G_s and G_0."""
+        P = si_rows(T)
+        return np.column_stack([np.ones(len(P)), aff.coef.batch(P)]), P[:, 0], P[:, 5]
+
+    train_c, train_Gs, train_G0 = coefficients(train)
     theta = np.array([np.sqrt(lo * hi) if k == "alpha" else 0.5 * (lo + hi)
                       for k, (lo, hi) in ((k, box[k]) for k in op.parameters)])
     stages = dict.fromkeys(("solid_system", "solid_factorization", "solid_solves",
@@ -262,7 +273,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         # --- full-order snapshot at theta --------------------------------------
         full_theta = dict(zip(op.parameters, theta, strict=True))
         A = timed("solid_system", solid.system, op.shear_modulus(full_theta))
-        c_theta, Gs = coefficients(theta)
+        (c_theta,), (Gs,), (G0,) = coefficients(theta[None])
         if snapshot_solver == "direct":
             # the solid's saddle point is symmetric; its pattern is analysed once, the
             # factors refilled at each snapshot
@@ -308,7 +319,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         norm_a = float(np.sqrt(a @ (X @ a)))
         index = {lab: n for n, lab in enumerate(labels)}
         needed = [i for i in range(nb) if not skip_corrections or _correction_bound(
-            proj, gram, index, coords, i, c_theta, Gs, G_0, eim_error) > 0.1 * tol * norm_a]
+            proj, gram, index, coords, i, c_theta, Gs, G0, G_0, eim_error) > 0.1 * tol * norm_a]
         skipped += nb - len(needed)
         loads = [proj.loads[i].array @ coords for i in needed]
         n_old = G.size
@@ -320,7 +331,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         added = V.size - n_step
         arrays = _assemble(st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
-        bounds = timed("bound", energy_bounds, arrays, train_c, train_Gs, G_0, eim_error)
+        bounds = timed("bound", energy_bounds, arrays, train_c, train_Gs, train_G0, G_0,
+                       eim_error)
         worst = int(np.argmax(bounds))
         history.append(float(bounds[worst]))
         say(f"basis {V.size:3d} (+{added}): max relative energy bound {bounds[worst]:.2e} "
@@ -342,15 +354,15 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     if fact is not None:
         fact.free()
     arrays.update({
-        "eim_B": eim_B, "eim_d2": magic_d2, "eim_error": np.array(eim_error),
+        "eim_B": eim_B, "eim_x": magic_x, "eim_error": np.array(eim_error),
         "G_0": np.array(G_0), "maps": np.array(st.maps, dtype="U16"), "kind": np.array(st.kind),
         "V": V, "flow_fields": fields, "mesh_motion": motion,
         "base_unit": st.base_unit if op.flow is not None else np.zeros(0),
         "training_theta": train, "chosen_theta": np.array(chosen),
         "greedy_history": np.array(history),
     })
-    report = {"basis_size": int(V.shape[1]), "eim_terms": int(aff.n_terms if alpha_free else 0),
-              "eim_error": eim_error, "training_bound": history[-1],
+    report = {"basis_size": int(V.shape[1]), "eim_terms": int(len(magic_x)),
+              "eim_error": eim_error, "stage_eim_s": eim_s, "training_bound": history[-1],
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
               "output_maps_s": outputs_s,
               "full_order_setup_s": op.setup_time_s, "snapshot_solver": snapshot_solver,
@@ -430,7 +442,7 @@ def _assemble(st, V, proj, labels, gram, nb, Q) -> dict:
     return out
 
 
-def _correction_bound(proj, gram, index, coords, i, c, Gs, G_0, eim_error) -> float:
+def _correction_bound(proj, gram, index, coords, i, c, Gs, G0, G_ref, eim_error) -> float:
     """Bound on the energy error of the reduced b_i = A_r^-1 V^T P_i a at the coefficients c.
 
     The load P_i a = sum_k coords_k P_i v_k and K_q v_k are columns of the Gram matrix
@@ -446,8 +458,8 @@ def _correction_bound(proj, gram, index, coords, i, c, Gs, G_0, eim_error) -> fl
         for q in range(len(c)):
             w[index[("K", q, k)]] -= c[q] * cb[k]
     res2 = max(float(w @ gram @ w), 0.0)
-    beta = min(1.0, Gs / G_0)
-    return (np.sqrt(res2) + abs(Gs - G_0) / G_0 * eim_error * np.linalg.norm(cb)) / beta
+    beta = min(1.0, Gs / G_ref, G0 / G_ref)
+    return (np.sqrt(res2) + abs(Gs - G0) / G_ref * eim_error * np.linalg.norm(cb)) / beta
 
 
 def _correction_norms(st: Structure, arrays: dict, V: np.ndarray, X: sp.csr_matrix, riesz,

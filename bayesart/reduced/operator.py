@@ -22,10 +22,19 @@ from ..measure import observation_matrix
 from ..measure.measurements import Measurements, point_indices, time_indices
 from ..measure.observation import Observation
 from ..operators.full import FullOrderOperator
-from ..operators.protocol import PARAMETERS, Theta, check_box, parse_theta, theta_rows
+from ..operators.protocol import (
+    DEFAULT_PARAMETERS,
+    PARAMETERS,
+    Theta,
+    check_box,
+    parse_theta,
+    theta_rows,
+)
 from ..scene import Scene
+from ..scene.parameters import centre
 from .basis import ReducedBasis
 from .bound import ErrorBound, error_bound
+from .coefficients import SPOT_PARAMETERS, SpotCoefficients
 from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import DEFAULT_BOX, REDUCED_PARAMETERS, build_offline
 from .projection import ReducedProjection
@@ -61,9 +70,15 @@ class ReducedOperator:
         self.n_displacement = len(self.displacement_points)
         self.n_velocity = len(self.velocity_points)
         self.unit2 = scene.unit**2
-        self.G_0 = b.G_0
+        self.G_0 = b.G_0  # the reference modulus of the wall (the energy inner product's)
         self._fixed = scene.parameter_values
-        self._alpha_free = "alpha" in self.parameters
+        self._field_free = any(k in SPOT_PARAMETERS for k in self.parameters)
+        # the six parameters of a row in SI from the scene's units, and the fixed values
+        self._si = np.array([1.0, 1 / self.unit2, scene.unit, 1.0, scene.unit, 1.0])
+        self._row = np.array([self._fixed[k] for k in PARAMETERS]) * self._si
+        self._cols = np.array([PARAMETERS.index(k) for k in self.parameters])
+        self._positive = np.array([k in ("G_s", "G_0") for k in self.parameters])
+        self._nonneg = np.array([k in ("alpha", "r0") for k in self.parameters])
         self.A_base = np.ascontiguousarray(b.A_base)
         self.A_terms = np.ascontiguousarray(b.A_terms)
         self.f = np.ascontiguousarray(b.f)
@@ -73,13 +88,11 @@ class ReducedOperator:
         self.vel_coef = b.vel_coef  # (n_maps, n_states, p)
         self.M = np.ascontiguousarray(b.M)
         self.v0 = b.v0
-        self._eim_B, self._eim_d2 = b.eim_B, b.eim_d2
-        if not self._alpha_free:  # exp(-alpha * 0) = 1: the same kernel gives c = G_s - G_0
-            self._eim_B, self._eim_d2 = np.ones((1, 1)), np.zeros(1)
-        self._eim_B = np.ascontiguousarray(self._eim_B, dtype=float)
-        self._eim_d2 = np.ascontiguousarray(self._eim_d2, dtype=float)
-        self._gs_col = self.parameters.index("G_s") if "G_s" in self.parameters else -1
-        self._alpha_col = self.parameters.index("alpha") if self._alpha_free else -1
+        # a fixed field is one exact term: g(x0) = 1 at the "magic point" x0
+        self.coef = SpotCoefficients(
+            B=b.eim_B if self._field_free else np.ones((1, 1)),
+            x=b.eim_x if self._field_free else centre(*self._row[[4, 3, 2]])[None],
+            wall_term="G_0" in self.parameters)
         # velocity = v0 w^T + [M_0 | M_1 | ...] [Z c_0; Z c_1; ...] (compressed in _output_maps)
         n_maps = len(self.M)
         self._M_stack = np.ascontiguousarray(
@@ -89,16 +102,15 @@ class ReducedOperator:
         self._v0w = np.ascontiguousarray(np.outer(self.v0, b.w)) if self.n_velocity else \
             np.zeros((0, len(self.times)))
         self._disp_coef = np.ascontiguousarray(self.disp_coef, dtype=float)
-        self.kernels = KERNELS[backend](self.G_0, self._eim_d2, self._eim_B, self.A_base,
-                                        self.A_terms, self.f, self.P, self._disp_coef,
-                                        self._vel_coef, self._v0w)
+        self.kernels = KERNELS[backend](self.coef, self.A_base, self.A_terms, self.f, self.P,
+                                        self._disp_coef, self._vel_coef, self._v0w)
         self._full_order: FullOrderOperator | None = None
         self._projection: ReducedProjection | None = None
         self._maps: tuple[OutputMaps, OutputMaps] | None = None
 
     # --- construction --------------------------------------------------------------
     @classmethod
-    def build(cls, scene: Scene, parameters: Sequence[str] = REDUCED_PARAMETERS,
+    def build(cls, scene: Scene, parameters: Sequence[str] = DEFAULT_PARAMETERS,
               box: Mapping[str, tuple[float, float]] | None = None, tol: float = 1e-6,
               cache: bool = True, progress: Callable[[str], None] | None = None,
               **options) -> ReducedOperator:
@@ -108,10 +120,14 @@ class ReducedOperator:
         ----------
         scene : Scene
         parameters : sequence of str
-            Free parameters, a subset of ``("G_s", "alpha")``.
+            Free parameters, a subset of :data:`~bayesart.scene.parameters.PARAMETERS`
+            (by default G_s and alpha). The spot's free parameters (alpha, z0, phi0, r0)
+            get an empirical interpolation of its field over their box; G_0 free makes
+            the wall's stiffness a term of its own.
         box : mapping, optional
-            Bounds of each free parameter (Pa; per length_unit^2); by default
-            G_s in [3e6, 1.5e7], alpha in [0.2, 10].
+            Bounds of each free parameter (scene units); by default G_s and G_0 in
+            [3e6, 1.5e7] Pa, alpha in [0.2, 10]. The centre's (z0, phi0, r0) have no
+            default: they depend on the geometry.
         tol : float
             Target of the greedy: bound on the relative energy error of the
             displacement over the training grid.
@@ -126,10 +142,8 @@ class ReducedOperator:
         parameters = tuple(parameters)
         unknown = [p for p in parameters if p not in REDUCED_PARAMETERS]
         if unknown or not parameters or len(set(parameters)) != len(parameters):
-            raise ValueError(f"`parameters` must be distinct names from {REDUCED_PARAMETERS}"
-                             f" (the reduced operator's spot stays where the scene puts it; "
-                             f"{', '.join(p for p in PARAMETERS if p not in REDUCED_PARAMETERS)}"
-                             f" are free in the full-order model only), but got {parameters}")
+            raise ValueError(f"`parameters` must be distinct names from {REDUCED_PARAMETERS}, "
+                             f"but got {parameters}")
         box = check_box(parameters, DEFAULT_BOX if box is None else box)
         if not 0 < tol < 1:
             raise ValueError(f"`tol` must be in (0, 1), but got {tol}")
@@ -248,8 +262,10 @@ class ReducedOperator:
         q = Q if eim_terms is None else int(eim_terms)
         if not 1 <= size <= R:
             raise ValueError(f"`size` must be in [1, {R}], but got {size}")
-        if not 1 <= q <= Q or (q != Q and not self._alpha_free):
-            raise ValueError(f"`eim_terms` must be in [1, {Q}] (alpha free) or {Q}, but got {q}")
+        lead = int(self.coef.wall_term)  # the wall's G_0 term is not an EIM term
+        if not 1 + lead <= q <= Q or (q != Q and not self._field_free):
+            raise ValueError(f"`eim_terms` must be in [{1 + lead}, {Q}] (the spot's field free) "
+                             f"or {Q}, but got {q}")
         b, r = self.basis, size
         # Gram matrix ordered [f | K_0 V | K_1 V ... | P_0 V | ...]: keep the kept pieces
         keep = [0]
@@ -262,11 +278,11 @@ class ReducedOperator:
                    "P": b.P[:, :r, :r], "Cu": b.Cu[:, :r], "M": b.M[:, :, :r],
                    "V": b.V[:, :r], "gram": b.gram[np.ix_(keep, keep)],
                    "flow_fields": b.flow_fields[:, :, :r], "mesh_motion": b.mesh_motion[:, :r]}
-        if self._alpha_free:
-            changes.update(eim_B=b.eim_B[:q, :q], eim_d2=b.eim_d2[:q])
+        if self._field_free:
+            changes.update(eim_B=b.eim_B[:q - lead, :q - lead], eim_x=b.eim_x[:q - lead])
         if q != Q:
             changes["eim_error"] = math.nan
-        report = dict(self.report, basis_size=r, eim_terms=q if self._alpha_free else 0)
+        report = dict(self.report, basis_size=r, eim_terms=q - lead if self._field_free else 0)
         return type(self)(self.scene, self.parameters, b.replace(**changes), report,
                           self.backend)
 
@@ -343,60 +359,43 @@ class ReducedOperator:
                 for i, k in enumerate(self.parameters)}
 
     @property
-    def alpha_free(self) -> bool:
-        """Whether alpha is a free parameter (else the field is fixed and one term remains)."""
-        return self._alpha_free
+    def field_free(self) -> bool:
+        """Whether the spot's field moves or changes shape (an EIM of it; else one exact term)."""
+        return self._field_free
 
     @property
     def n_terms(self) -> int:
-        """Number of theta-dependent affine terms (EIM terms, or 1 with alpha fixed)."""
+        """Number of theta-dependent affine terms (the wall's G_0, the EIM terms, or 1)."""
         return len(self.A_terms)
 
     # --- the parameters ------------------------------------------------------------
-    def _values(self, theta: Theta) -> tuple[float, float]:
-        p = parse_theta(theta, self.parameters, self._fixed)
-        return p["G_s"], p["alpha"]
+    def rows(self, T) -> np.ndarray:
+        """All six parameters of the rows of free values ``T`` (or of one theta), checked.
 
-    def _eim(self, alpha: float) -> tuple[np.ndarray, np.ndarray]:
-        """EIM coefficients e(alpha) and de/dalpha (alpha per length_unit^2)."""
-        if not self._alpha_free:
-            return np.ones(1), np.zeros(1)
-        from scipy.linalg import solve_triangular
+        SI units, in the order of :data:`~bayesart.scene.parameters.PARAMETERS`: shape (n, 6).
+        """
+        k = len(self.parameters)
+        if isinstance(T, np.ndarray) and T.dtype == np.float64 and T.ndim <= 2 \
+                and T.shape[-1:] == (k,) and np.all(np.isfinite(T)) \
+                and np.all(T[..., self._positive] > 0) and np.all(T[..., self._nonneg] >= 0):
+            T = T.reshape(-1, k)  # plainly valid: no general parser
+        elif isinstance(T, Mapping) or np.ndim(T) == 1:
+            p = parse_theta(T, self.parameters, self._fixed)
+            T = np.array([[p[k] for k in self.parameters]])
+        else:
+            T = theta_rows(T, self.parameters)
+        P = np.tile(self._row, (len(T), 1))
+        P[:, self._cols] = T * self._si[self._cols]
+        return P
 
-        g = np.exp(-(alpha / self.unit2) * self._eim_d2)
-        e = solve_triangular(self._eim_B, g, lower=True, check_finite=False)
-        de = solve_triangular(self._eim_B, -(self._eim_d2 / self.unit2) * g, lower=True,
-                              check_finite=False)
-        return e, de
-
-    def _fast_values(self, theta) -> tuple[float, float]:
-        """(G_s, alpha) of an array theta without the general parser when it is plainly valid."""
-        if isinstance(theta, np.ndarray) and theta.shape == (len(self.parameters),) \
-                and theta.dtype == np.float64:
-            G_s = theta[self._gs_col] if self._gs_col >= 0 else self._fixed["G_s"]
-            alpha = theta[self._alpha_col] if self._alpha_col >= 0 else self._fixed["alpha"]
-            if G_s > 0 and alpha >= 0 and G_s < np.inf and alpha < np.inf:
-                return float(G_s), float(alpha)
-        return self._values(theta)
-
-    def coefficients(self, theta: Theta) -> tuple[np.ndarray, float]:
-        """The affine coefficients of the reduced system at ``theta``, and its G_s (Pa)."""
-        G_s, alpha = self._fast_values(theta)
-        return self.kernels.coefficients(G_s, alpha / self.unit2), G_s
-
-    def columns(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """G_s (Pa) and alpha (per m^2) of the rows of ``T``, checked."""
-        T = theta_rows(T, self.parameters)
-        n = len(T)
-        cols = {k: T[:, i] for i, k in enumerate(self.parameters)}
-        G_s = np.ascontiguousarray(cols.get("G_s", np.full(n, self._fixed["G_s"])), dtype=float)
-        alpha = np.ascontiguousarray(cols.get("alpha", np.full(n, self._fixed["alpha"])),
-                                     dtype=float) / self.unit2
-        return G_s, alpha
+    def coefficients(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
+        """The affine coefficients of the reduced system at ``theta``, and its six parameters (SI)."""
+        p = self.rows(theta)
+        return self.kernels.coefficients_batch(p)[0], p[0]
 
     def coefficients_batch(self, T: np.ndarray) -> np.ndarray:
         """Affine coefficients for the rows of ``T`` (free values), shape (n, n_terms)."""
-        return self.kernels.coefficients_batch(*self.columns(T))
+        return self.kernels.coefficients_batch(self.rows(T))
 
     # --- online evaluation ---------------------------------------------------------
     def states(self, theta) -> np.ndarray:
@@ -441,8 +440,8 @@ class ReducedOperator:
 
     def predict(self, theta) -> Measurements:
         """Predicted displacement and velocity at the measurement points (SI)."""
-        G_s, alpha = self._fast_values(theta)  # numba: one compiled call for all of it
-        disp, vel = self.kernels.predict(G_s, alpha / self.unit2, *self.output_maps())
+        # numba: one compiled call for all of it
+        disp, vel = self.kernels.predict(self.rows(theta)[0], *self.output_maps())
         p = len(self.times)
         return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
                             velocity=vel.reshape(-1, 3, p),
@@ -459,19 +458,17 @@ class ReducedOperator:
             Per unit of each free parameter (Pa; per length_unit^2), in the
             order of ``parameters``.
         """
-        G_s, alpha = self._values(theta)
-        e, de = self._eim(alpha)
-        c = (G_s - self.G_0) * e
+        c, p = self.coefficients(theta)
+        dc = self.coef.derivatives(p, self.parameters) * self._si[self._cols, None]
         A = self.A_base + np.tensordot(c, self.A_terms, 1)
         L = np.linalg.cholesky(A)
         Z = cho(L, np.column_stack([self.f] + [Pi @ cho(L, self.f) for Pi in self.P]))
         a, b = Z[:, 0], Z[:, 1:]
-        dc = {"G_s": e, "alpha": (G_s - self.G_0) * de}
         p = len(self.times)
         disp, vel = self.output_maps()
         out_u, out_v = [], []
-        for name in self.parameters:
-            dA = np.tensordot(dc[name], self.A_terms, 1)
+        for dc_k in dc:
+            dA = np.tensordot(dc_k, self.A_terms, 1)
             da = -cho(L, dA @ a)
             dZ = [da] + [cho(L, self.P[i] @ da - dA @ b[:, i]) for i in range(b.shape[1])]
             du = disp.left @ (disp.right @ (np.column_stack(dZ) @ self.disp_coef))

@@ -108,7 +108,7 @@ class ReducedProjection:
         single = np.ndim(g) == 1
         H = np.ascontiguousarray(H[None] if single else H)
         g = np.ascontiguousarray(g[None] if single else g)
-        out = self.op.kernels.quadratic_batch(*self.op.columns(T), H, g)
+        out = self.op.kernels.quadratic_batch(self.op.rows(T), H, g)
         return out[:, 0] if single else out
 
     def direct(self, theta: Theta) -> tuple[float, float]:

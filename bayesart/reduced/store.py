@@ -34,7 +34,7 @@ __all__ = ["ROM_VERSION", "basis_key", "cache_paths", "covering_basis", "family_
 
 # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates; 4: basis and outputs
 # apart, the flow fields kept; 5: the exact mesh derivative, Krylov snapshots
-ROM_VERSION = "5"
+ROM_VERSION = "6"
 
 
 def observes_velocity(scene: Scene) -> bool:
@@ -61,8 +61,9 @@ def _key(scene: Scene, parameters, target: dict, options) -> str:
     values.pop("scene")  # the name and description change nothing
     if values["blood"]["model"] == "stokes":  # Stokes flow is never stabilized
         values["blood"].pop("stabilization", None)
-    for k in parameters:  # the free parameters' scene values do not enter the ROM
-        values["wall.shear_modulus"] = {**values["wall.shear_modulus"], k: None}
+    # the free parameters' scene values do not enter the ROM; the centre by its coordinates
+    fixed = {k: (None if k in parameters else v) for k, v in scene.parameter_values.items()}
+    values["wall.shear_modulus"] = fixed
     extra = {"parameters": parameters, **target, "options": options,
              "version": ROM_VERSION, "unit": scene.values["scene"]["length_unit"]}
     blob = json.dumps([values, extra], sort_keys=True, default=str)

@@ -1,0 +1,91 @@
+"""The reduced operator with more free parameters: the healthy wall's G_0, the spot's centre."""
+
+import numpy as np
+import pytest
+from conftest import COARSE
+
+from bayesart import load_scene
+from bayesart.reduced import ReducedOperator
+
+WINDOW = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 3.0), "z0": (6.0, 7.0), "phi0": (-0.3, 0.3),
+          "G_0": (4e6, 8e6)}
+
+
+def _relative(a, b):
+    return np.linalg.norm(a - b) / np.linalg.norm(b)
+
+
+def _draws(rng, names, n):
+    cols = []
+    for k in names:
+        lo, hi = WINDOW[k]
+        cols.append(np.exp(rng.uniform(np.log(lo), np.log(hi), n)) if k == "alpha"
+                    else rng.uniform(lo, hi, n))
+    return np.column_stack(cols)
+
+
+def _build(models_dir, names, tol=1e-4):
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
+    return ReducedOperator.build(scene, parameters=names, box={k: WINDOW[k] for k in names},
+                                 tol=tol)
+
+
+@pytest.fixture(scope="module")
+def rom_g0(models_dir):
+    """The spot and the healthy wall's modulus free: G_0 is one more exact term."""
+    return _build(models_dir, ("G_s", "alpha", "G_0"))
+
+
+@pytest.fixture(scope="module")
+def rom_moving(models_dir):
+    """The spot's centre free over a window (an EIM over alpha, z0, phi0)."""
+    return _build(models_dir, ("G_s", "alpha", "z0", "phi0"))
+
+
+def _check_against_full_order(rom, rng, n=5):
+    fom = rom.full_order
+    for theta in _draws(rng, rom.parameters, n):
+        full, red = fom.predict(theta), rom.predict(theta)
+        eu = _relative(red.displacement, full.displacement)
+        bound = rom.error_bound(theta)
+        assert eu <= bound.displacement, (theta, eu, bound.displacement)
+        assert eu < 1e-3, (theta, eu)
+
+
+def _check_jacobian(rom, rng):
+    theta = _draws(rng, rom.parameters, 1)[0]
+    Ju, _ = rom.jacobian(theta)
+    for j, name in enumerate(rom.parameters):  # central differences of the reduced prediction
+        h = 1e-5 * (WINDOW[name][1] - WINDOW[name][0])
+        up, down = theta.copy(), theta.copy()
+        up[j] += h
+        down[j] -= h
+        fd = (rom.predict(up).displacement - rom.predict(down).displacement) / (2 * h)
+        assert _relative(Ju[..., j], fd) < 1e-5, name
+
+
+@pytest.mark.slow
+def test_a_free_healthy_modulus_is_exact_and_certified(rom_g0, rng):
+    assert rom_g0.n_terms == rom_g0.report["eim_terms"] + 1  # the wall's own term
+    _check_against_full_order(rom_g0, rng)
+    _check_jacobian(rom_g0, rng)
+    # G_s = G_0: a healthy wall, whatever the spot's width
+    a = rom_g0.predict([5e6, 1.0, 5e6]).displacement
+    b = rom_g0.predict([5e6, 3.0, 5e6]).displacement
+    assert _relative(a, b) < 1e-10
+
+
+@pytest.mark.slow
+def test_a_moving_spot_is_certified_over_its_window(rom_moving, rng):
+    _check_against_full_order(rom_moving, rng)
+    _check_jacobian(rom_moving, rng)
+    twin = ReducedOperator(rom_moving.scene, rom_moving.parameters, rom_moving.basis,
+                           backend="numpy")
+    T = _draws(rng, rom_moving.parameters, 6)
+    np.testing.assert_allclose(rom_moving.coefficients_batch(T), twin.coefficients_batch(T),
+                               rtol=1e-12, atol=1e-12 * 1e7)
+    for theta in T[:2]:
+        a, b = rom_moving.predict(theta).displacement, twin.predict(theta).displacement
+        assert _relative(a, b) < 1e-12
+    with pytest.raises(ValueError, match=r"`theta\['z0'\]` = .* outside"):
+        rom_moving.error_bound([8e6, 2.0, 7.5, 0.0])
