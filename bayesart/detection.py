@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .estimation.reference import finer_operator
-from .evidence import check_healthy_in_prior, healthy_theta
+from .evidence import check_healthy_in_prior, healthy_evidence, healthy_theta
 from .io import write_json
 from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators.protocol import ForwardOperator
@@ -80,7 +80,7 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     source: ForwardOperator = rom
     if c["source"] == "finer-reduced":
         source = finer_operator(scene, names, priors, v["reduced"]["tol"], say)
-    theta_h = healthy_theta(scene, priors, names)
+    theta_h = healthy_theta(scene, priors, names)[0]
     rows = []
     for j, snr in enumerate(c["snr_db"]):
         t0 = time.perf_counter()
@@ -129,8 +129,7 @@ def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
     with warnings.catch_warnings():  # an interpolant that fails its check: the row says so
         warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
         grid = grid_posterior(rom, data, priors, n=c["cells"], likelihood=c["likelihood"])
-    log_post = LogPosterior(rom, data, priors)
-    healthy = float(log_post.log_likelihood_of(theta_h)[0])
+    healthy = healthy_evidence(LogPosterior(rom, data, priors), rom.scene)["log_evidence"]
     row = {"snr_db": float(snr), "class": CLASSES[ci], "dataset": i,
            "log_bayes_factor": grid.log_evidence - healthy,
            "log_evidence_spot": grid.log_evidence, "log_evidence_healthy": healthy,

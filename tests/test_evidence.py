@@ -85,7 +85,7 @@ def test_the_healthy_wall_is_the_spot_model_at_g_s_equal_g_0(rom, rng):
     from bayesart.posterior import LogUniform, Uniform
 
     priors = Priors({"G_s": Uniform(3e6, 1.5e7), "alpha": LogUniform(0.2, 10.0)})
-    theta = healthy_theta(rom.scene, priors, rom.parameters)
+    theta = healthy_theta(rom.scene, priors, rom.parameters)[0]
     assert theta[0] == rom.scene.values["wall.shear_modulus"]["G_0"]
     a = rom.predict(theta)
     for alpha in (0.3, 7.0):
@@ -183,3 +183,26 @@ def test_detection_plan_writes_its_roc_and_resumes(rom, tmp_path, capsys):
     assert main([*args, "--resume"]) == 0
     assert (tmp_path / "parts" / "snr_1_spot_0.json").read_text() == first
     assert json.loads((tmp_path / "summary.json").read_text())["per_snr"] == s["per_snr"]
+
+
+def test_the_healthy_evidence_with_g_0_free_equals_the_closed_form(rng):
+    """Healthy: G_s = G_0, so y = b + (g_s + g_0) G_0 is linear in G_0, whose normal prior
+    makes the evidence Gaussian, N(b + g mu, Sigma + s^2 g g^T)."""
+    from bayesart.evidence import healthy_evidence
+    from bayesart.posterior import LogPosterior
+
+    Gu = 0.3 * rng.standard_normal((6, 3, 2, 2))
+    Gv = 0.2 * rng.standard_normal((8, 3, 2, 2))
+    op = LinearOperator(Gu, Gv, parameters=("G_s", "G_0"))
+    priors = Priors({"G_s": Normal(3.0, 0.5), "G_0": Normal(3.0, 0.3)})
+    data = Dataset(add_noise(op.predict([3.2, 3.2]), NOISE, rng), dict(NOISE))
+    h = healthy_evidence(LogPosterior(op, data, priors), scene=None)
+    g = np.concatenate([Gu.sum(axis=3).ravel(), Gv.sum(axis=3).ravel()])
+    y = np.concatenate([data.measurements.displacement.ravel(),
+                        data.measurements.velocity.ravel()])
+    noise = np.concatenate([np.full(Gu[..., 0].size, NOISE["displacement"]),
+                            np.full(Gv[..., 0].size, NOISE["velocity"])])
+    exact = stats.multivariate_normal(3.0 * g, np.diag(noise) + 0.3**2 * np.outer(g, g)).logpdf(y)
+    assert h["log_evidence"] == pytest.approx(exact, abs=1e-4)
+    assert h["spread"] < 1e-4
+    assert h["theta"][0] == h["theta"][1] == h["G_0"]

@@ -44,6 +44,7 @@ from ..scene.parameters import PARAMETERS
 from .affine import AffineSolid, eim_check_error, si_row, spot_eim, spot_samples
 from .bound import energy_bounds
 from .coefficients import SPOT_PARAMETERS
+from .pieces import Columns, Projections, assemble, check_memory
 from .structure import Structure, output_arrays
 
 __all__ = ["DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline", "stage_summary",
@@ -201,16 +202,17 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     Q = len(Kq)
     nb = st.n_corrections
+    check_memory(nf, Q, nb, max_size, aff.n_terms - int(aff.coef.wall_term))
     # the residual's pieces g_n (f, K_q v_k, P_i v_k) as the columns of one growing array, in
     # the order they were added (``labels``), and their Gram matrix g_m . X^-1 g_n
-    V = _Columns(nf)
-    W = _Columns(pattern.shape[0] - nf)  # the basis vectors' pressures and constraints
-    G = _Columns(nf)
+    V = Columns(nf)
+    W = Columns(pattern.shape[0] - nf)  # the basis vectors' pressures and constraints
+    G = Columns(nf)
     G.append(st.f1[:, None])
     resp: dict[str, list[np.ndarray]] = {}
     labels = [("f", -1, -1)]
     gram = G.array.T @ riesz(st.f1[:, None])
-    proj = _Projections(nf, Q, nb)
+    proj = Projections(nf, Q, nb)
     size_peak = None
     train = training_grid(op.parameters, box, n_train)
     history = []
@@ -329,7 +331,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                 add(v, size_peak)
         gram = grow_gram(gram, n_old)
         added = V.size - n_step
-        arrays = _assemble(st, V.array, proj, labels, gram, nb, Q)
+        arrays = assemble(st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
         bounds = timed("bound", energy_bounds, arrays, train_c, train_Gs, train_G0, G_0,
                        eim_error)
@@ -372,74 +374,6 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                   "krylov_iterations_max": int(max(iterations))} if iterations else {}),
               **{f"stage_{k}_s": v for k, v in stages.items()}}
     return OfflineResult(arrays, report)
-
-
-class _Columns:
-    """A matrix that grows by columns, stored with spare capacity (appends copy rarely)."""
-
-    def __init__(self, n_rows: int, capacity: int = 64):
-        self._data = np.zeros((n_rows, capacity))
-        self.size = 0
-
-    def append(self, cols: np.ndarray) -> None:
-        need = self.size + cols.shape[1]
-        if need > self._data.shape[1]:
-            grown = np.zeros((self._data.shape[0], max(2 * self._data.shape[1], need)))
-            grown[:, :self.size] = self._data[:, :self.size]
-            self._data = grown
-        self._data[:, self.size:need] = cols
-        self.size = need
-
-    @property
-    def array(self) -> np.ndarray:
-        """The columns so far (a view)."""
-        return self._data[:, :self.size]
-
-
-class _Projections:
-    """V^T K_q V and V^T P_i V, grown by one basis vector at a time (no re-projection).
-
-    Keeps the correction loads P_i v_k of the basis vectors (``loads``), which the greedy
-    also needs for the next snapshot's corrections.
-    """
-
-    def __init__(self, n_rows: int, n_terms: int, n_corrections: int):
-        self.A = np.zeros((n_terms, 0, 0))
-        self.P = np.zeros((n_corrections, 0, 0))
-        self.loads = [_Columns(n_rows) for _ in range(n_corrections)]
-
-    def add(self, V: np.ndarray, KVk: np.ndarray, Pk: np.ndarray) -> None:
-        """Basis V (the new vector last), K_q v_new and P_i v_new as columns."""
-        r = V.shape[1]
-        A = np.zeros((self.A.shape[0], r, r))
-        A[:, :r - 1, :r - 1] = self.A
-        col = V.T @ KVk  # (r, Q): v_j . K_q v_new, and by symmetry v_new . K_q v_j
-        A[:, :, r - 1] = col.T
-        A[:, r - 1, :] = col.T
-        P = np.zeros((self.P.shape[0], r, r))
-        P[:, :r - 1, :r - 1] = self.P
-        v = V[:, -1]
-        for i, Pi in enumerate(self.loads):
-            P[i, r - 1, :r - 1] = v @ Pi.array  # v_new . P_i v_j for the old j
-            Pi.append(Pk[:, i:i + 1])
-        P[:, :, r - 1] = (V.T @ Pk).T
-        self.A, self.P = A, P
-
-
-def _assemble(st, V, proj, labels, gram, nb, Q) -> dict:
-    """Projected state matrices, and the Gram matrix ordered [f | K_0 V | ... | P_0 V | ...]."""
-    A_q = 0.5 * (proj.A + proj.A.transpose(0, 2, 1))  # symmetric to round-off; make it exact
-    out = {"A_base": A_q[0], "A_terms": A_q[1:], "f": V.T @ st.f1, "P": proj.P.copy()}
-    r = V.shape[1]
-    index = {lab: n for n, lab in enumerate(labels)}
-    order = [0]
-    for q in range(Q):
-        order += [index[("K", q, k)] for k in range(r)]
-    for i in range(nb):
-        order += [index[("P", i, k)] for k in range(r)]
-    order = np.array(order)
-    out["gram"] = gram[np.ix_(order, order)]
-    return out
 
 
 def _correction_bound(proj, gram, index, coords, i, c, Gs, G0, G_ref, eim_error) -> float:
