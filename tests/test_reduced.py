@@ -127,13 +127,13 @@ def test_compressible_solid_is_not_affine(models_dir):
 def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
     # the greedy's V^T K_q V (symmetric K_q) and V^T P_i V (not symmetric), grown as
     # each basis vector joins, equal the projections computed at once
-    from bayesart.reduced.offline import _Columns, _Projections
+    from bayesart.reduced.pieces import Columns, Projections
 
     n, r, Q, nb = 40, 7, 3, 2
     K = [(lambda M: M + M.T)(rng.standard_normal((n, n))) for _ in range(Q)]
     P = [rng.standard_normal((n, n)) for _ in range(nb)]
     V = np.linalg.qr(rng.standard_normal((n, r)))[0]
-    cols, proj = _Columns(n, capacity=2), _Projections(n, Q, nb)  # capacity 2: grows twice
+    cols, proj = Columns(n, capacity=2), Projections(n, Q, nb)  # capacity 2: grows twice
     for k in range(r):
         cols.append(V[:, k:k + 1])
         proj.add(cols.array, np.column_stack([Kq @ V[:, k] for Kq in K]),
@@ -145,6 +145,15 @@ def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
         np.testing.assert_allclose(proj.A[q], V.T @ K[q] @ V, rtol=0, atol=1e-12)
     for i in range(nb):
         np.testing.assert_allclose(proj.P[i], V.T @ P[i] @ V, rtol=0, atol=1e-12)
+
+
+def test_eim_numba_update_equals_numpy(rng):
+    x = np.linspace(0, 1, 301)
+    S = np.exp(-np.outer((x - 0.3) ** 2, rng.uniform(1, 60, 77)))
+    fast, plain = (empirical_interpolation(S, tol=1e-9, backend=b) for b in ("numba", "numpy"))
+    np.testing.assert_array_equal(fast.points, plain.points)
+    np.testing.assert_allclose(fast.basis, plain.basis, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fast.training_errors, plain.training_errors, rtol=1e-10)
 
 
 def test_eim_residual_update_equals_the_interpolation_error(rng):

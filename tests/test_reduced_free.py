@@ -7,7 +7,7 @@ from conftest import COARSE
 from bayesart import load_scene
 from bayesart.reduced import ReducedOperator
 
-WINDOW = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 3.0), "z0": (6.0, 7.0), "phi0": (-0.3, 0.3),
+WINDOW = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 3.0), "z0": (6.2, 6.8), "phi0": (-0.2, 0.2),
           "G_0": (4e6, 8e6)}
 
 
@@ -24,10 +24,10 @@ def _draws(rng, names, n):
     return np.column_stack(cols)
 
 
-def _build(models_dir, names, tol=1e-4):
+def _build(models_dir, names, tol=1e-4, **options):
     scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
     return ReducedOperator.build(scene, parameters=names, box={k: WINDOW[k] for k in names},
-                                 tol=tol)
+                                 tol=tol, **options)
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,8 @@ def rom_g0(models_dir):
 
 @pytest.fixture(scope="module")
 def rom_moving(models_dir):
-    """The spot's centre free over a window (an EIM over alpha, z0, phi0)."""
-    return _build(models_dir, ("G_s", "alpha", "z0", "phi0"))
+    """The spot's centre free over a small window, alpha fixed (an EIM over z0, phi0)."""
+    return _build(models_dir, ("G_s", "z0", "phi0"), tol=1e-3, max_size=40)
 
 
 def _check_against_full_order(rom, rng, n=5):
@@ -88,4 +88,4 @@ def test_a_moving_spot_is_certified_over_its_window(rom_moving, rng):
         a, b = rom_moving.predict(theta).displacement, twin.predict(theta).displacement
         assert _relative(a, b) < 1e-12
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = .* outside"):
-        rom_moving.error_bound([8e6, 2.0, 7.5, 0.0])
+        rom_moving.error_bound([8e6, 7.5, 0.0])

@@ -32,7 +32,7 @@ from ..measure.dataset import MODALITIES
 from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator, HasJacobian
 
-__all__ = ["CramerRao", "cramer_rao", "fisher_information", "van_trees"]
+__all__ = ["CramerRao", "cramer_rao", "fisher_information", "parameter_scales", "van_trees"]
 
 SINGULAR_COND = 1e12  # of the Fisher matrix scaled to unit diagonal
 
@@ -59,13 +59,14 @@ class CramerRao:
         Condition number of the Fisher matrix scaled to unit diagonal (inf when
         a parameter carries no information).
     weakest_direction : ndarray
-        Unit vector (in parameters relative to theta) of the smallest
-        eigenvalue of the relative Fisher matrix diag(theta) I diag(theta).
+        Unit vector (in parameters relative to their scales, :func:`parameter_scales`) of
+        the smallest eigenvalue of the relative Fisher matrix diag(s) I diag(s).
     message : str
     crlb : ndarray or None
         I^-1 (variances and covariances), None when not identifiable.
     relative_crlb : ndarray or None
-        CRLB_ii / theta_i^2 per parameter.
+        CRLB_ii / s_i^2 per parameter: relative to theta_i for the moduli and alpha, in
+        length_unit^2 (z0, r0) and rad^2 (phi0) for the centre.
     """
 
     theta: np.ndarray
@@ -144,10 +145,21 @@ def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, flo
     return out
 
 
+def parameter_scales(theta: np.ndarray, parameters) -> np.ndarray:
+    """The scale each parameter's error is measured in.
+
+    Its value for the moduli and alpha (relative errors); 1 for the centre's z0 and r0
+    (length_unit) and phi0 (rad), whose values have no natural origin.
+    """
+    return np.array([1.0 if p in ("z0", "phi0", "r0") else abs(t) or 1.0
+                     for t, p in zip(theta, parameters, strict=True)])
+
+
 def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
     info = sum(parts.values())
     d = np.sqrt(np.clip(np.diag(info), 0, None))
-    rel = info * np.outer(theta, theta)
+    scale = parameter_scales(theta, parameters)
+    rel = info * np.outer(scale, scale)
     ev, vecs = np.linalg.eigh(0.5 * (rel + rel.T))
     weakest = vecs[:, 0] * np.sign(vecs[np.argmax(np.abs(vecs[:, 0])), 0])
     diag = np.diag(info)
@@ -162,7 +174,7 @@ def _bounds(theta, parameters, parts: dict[str, np.ndarray]) -> CramerRao:
     if identifiable:
         crlb = np.linalg.inv(info / np.outer(d, d)) / np.outer(d, d)
         crlb = 0.5 * (crlb + crlb.T)
-        relative = np.diag(crlb) / theta**2
+        relative = np.diag(crlb) / scale**2
         message = f"identifiable (condition number {cond:.3g})"
     else:
         crlb = relative = None

@@ -150,8 +150,12 @@ class AffineSolid:
         CSR data of K_fixed (with the saddle point's static blocks).
     reference_data : ndarray
         CSR data of the system at the reference wall modulus G_ref (the scene's G_0).
-    terms : ndarray, shape (n_terms, nnz)
-        CSR data of the terms, in the order of the coefficients.
+    positions : ndarray
+        The positions in the CSR data that the wall's elements fill: a term is zero
+        elsewhere, and is stored only there.
+    terms : ndarray, shape (n_terms, len(positions))
+        CSR data of the terms at ``positions``, in the order of the coefficients
+        (:meth:`term_data` expands one).
     coef : SpotCoefficients
     """
 
@@ -173,12 +177,16 @@ class AffineSolid:
             base[wall] = 0.0
         self.base_data = solid.stiffness_data(base)
 
-        def term(values):
+        slots = solid.elasticity.slots[wall]
+        self.positions = np.unique(slots[slots >= 0])
+        data = np.zeros_like(self.base_data)
+
+        def term(values, out):
             G = np.zeros(shape)
             G[wall] = values.reshape(G[wall].shape)
-            data = np.zeros_like(self.base_data)
+            data[:] = 0.0
             refill_numba(solid.elasticity, G, data)
-            return data
+            out[:] = data[self.positions]
 
         if eim is None:
             fields = [_fields(xq, self.row[None])[:, 0]]
@@ -188,9 +196,14 @@ class AffineSolid:
             fields = list(eim.basis.T)
             self.coef = SpotCoefficients(eim.basis[eim.points], np.asarray(x, dtype=float),
                                          g0_free)
-        wall_unit = [term(np.ones(len(xq)))] if g0_free else []
-        self.terms = np.array(wall_unit + [term(f) for f in fields])  # (n_terms, nnz)
-        self.reference_data = self.base_data + (self.G_ref * self.terms[0] if g0_free else 0.0)
+        if g0_free:
+            fields = [np.ones(len(xq))] + fields
+        self.terms = np.empty((len(fields), len(self.positions)))
+        for k, f in enumerate(fields):
+            term(f, self.terms[k])
+        self.reference_data = self.base_data.copy()
+        if g0_free:
+            self.reference_data[self.positions] += self.G_ref * self.terms[0]
 
     @property
     def n_terms(self) -> int:
@@ -201,6 +214,14 @@ class AffineSolid:
         """Coefficients of the terms at one SI row of the six parameters."""
         return self.coef.batch(np.asarray(row, dtype=float)[None])[0]
 
+    def term_data(self, k: int) -> np.ndarray:
+        """The full CSR data of term ``k``."""
+        out = np.zeros_like(self.base_data)
+        out[self.positions] = self.terms[k]
+        return out
+
     def system_data(self, row: np.ndarray) -> np.ndarray:
         """CSR data of the saddle-point matrix at one SI row of the six parameters."""
-        return self.base_data + self.coefficients(row) @ self.terms
+        out = self.base_data.copy()
+        out[self.positions] += self.coefficients(row) @ self.terms
+        return out

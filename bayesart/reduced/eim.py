@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.linalg import solve_triangular
 
@@ -59,8 +60,44 @@ class EmpiricalInterpolation:
         return self.basis @ self.coefficients(values_at_points)
 
 
+def update_numpy(residual: np.ndarray, q: np.ndarray, row: np.ndarray, err: np.ndarray) -> None:
+    """Subtract q row^T from ``residual`` in place; ``err`` gets each column's largest value."""
+    for j in range(0, residual.shape[1], _BLOCK):  # a block of columns at a time
+        block = residual[:, j:j + _BLOCK]
+        block -= np.outer(q, row[j:j + _BLOCK])
+        err[j:j + _BLOCK] = np.max(np.abs(block), axis=0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _update_numba(residual, q, row, err, chunks):
+    n, m = residual.shape
+    for j in range(m):
+        err[j] = 0.0
+    part = np.zeros((chunks, m))
+    step = (n + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            qi = q[i]
+            for j in range(m):
+                v = residual[i, j] - qi * row[j]
+                residual[i, j] = v
+                a = abs(v)
+                if a > part[c, j]:
+                    part[c, j] = a
+    for c in range(chunks):
+        for j in range(m):
+            if part[c, j] > err[j]:
+                err[j] = part[c, j]
+
+
+def update_numba(residual: np.ndarray, q: np.ndarray, row: np.ndarray, err: np.ndarray) -> None:
+    """The compiled twin of :func:`update_numpy`: one threaded pass over the residual's rows."""
+    _update_numba(residual, q, row, err, numba.get_num_threads())
+
+
 def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
-                            max_terms: int = 100) -> EmpiricalInterpolation:
+                            max_terms: int = 100, backend: str = "numba"
+                            ) -> EmpiricalInterpolation:
     """Greedy EIM on a snapshot matrix.
 
     Parameters
@@ -72,12 +109,15 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
         Stop when the largest max-norm error over the snapshots, relative to
         their largest max norm, is below ``tol``.
     max_terms : int
+    backend : {"numba", "numpy"}
+        The residual's update: a fused, threaded pass, or its NumPy twin.
 
     Returns
     -------
     EmpiricalInterpolation
     """
-    S = np.asarray(snapshots, dtype=float)
+    update = {"numba": update_numba, "numpy": update_numpy}[backend]
+    S = np.ascontiguousarray(snapshots, dtype=float)
     if S.ndim != 2 or S.size == 0:
         raise ValueError(f"`snapshots` must be a non-empty 2-D array, but got shape {S.shape}")
     if not np.all(np.isfinite(S)):
@@ -106,11 +146,7 @@ def empirical_interpolation(snapshots: np.ndarray, tol: float = 1e-10,
         q = r / r[point]
         Q[:, len(points)] = q
         points.append(point)
-        row = residual[point].copy()
-        for j in range(0, residual.shape[1], _BLOCK):  # in place, a block of columns at a time
-            block = residual[:, j:j + _BLOCK]
-            block -= np.outer(q, row[j:j + _BLOCK])
-            err[j:j + _BLOCK] = np.max(np.abs(block), axis=0)
+        update(residual, q, residual[point].copy(), err)
     return EmpiricalInterpolation(basis=Q[:, :len(points)].copy(),
                                   points=np.array(points, dtype=np.int64),
                                   training_errors=np.array(errors[:-1]),

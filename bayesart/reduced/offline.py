@@ -132,6 +132,24 @@ def _orthonormalize(V: np.ndarray, s: np.ndarray, X: sp.csr_matrix, W: np.ndarra
     return (None if norm <= tol * norm0 else (s / norm, t / norm)), norm
 
 
+def _eim_tol(scene, box: dict, tol: float, spot_box: dict) -> float:
+    """The EIM's tolerance: EIM_TOL for alpha alone (a short family), else what the bound needs.
+
+    The field's EIM error enters the energy bound as contrast x error / beta, with the
+    contrast max |G_s - G_0| / G_ref and beta the coercivity bound over the box: a fifth
+    of ``tol`` from it keeps the greedy's target reachable, and no tighter (a moving spot
+    needs hundreds of terms).
+    """
+    if list(spot_box) == ["alpha"]:
+        return EIM_TOL
+    G_ref = scene.values["wall.shear_modulus"]["G_0"]
+    Gs = box.get("G_s", (scene.values["wall.shear_modulus"]["G_s"],) * 2)
+    G0 = box.get("G_0", (G_ref, G_ref))
+    contrast = max(abs(Gs[1] - G0[0]), abs(Gs[0] - G0[1])) / G_ref
+    beta = min(1.0, Gs[0] / G_ref, G0[0] / G_ref)
+    return max(EIM_TOL, 0.2 * tol * beta / max(contrast, 1e-12))
+
+
 def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], tol: float,
                   max_size: int = 150, n_train: int = 16, snapshot_solver: str = "krylov",
                   skip_corrections: bool = True,
@@ -173,7 +191,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     eim_error = 0.0
     eim_start = time.perf_counter()
     if spot_box:
-        eim, magic_x = spot_eim(solid, spot_box, tol=EIM_TOL)
+        eim, magic_x = spot_eim(solid, spot_box, tol=_eim_tol(sc, box, tol, spot_box))
         aff = AffineSolid(solid, op.parameters, eim, magic_x)
         check = (spot_samples(sc, spot_box, 2001, 0) if list(spot_box) == ["alpha"]
                  else spot_samples(sc, spot_box, 1024, 1)[1::2])  # not the training points
@@ -190,7 +208,15 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         A = sp.csr_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
         return A[:nf, :nf].tocsr()
 
-    Kq = [block(aff.base_data)] + [block(t) for t in aff.terms]
+    check_memory(nf, 1 + aff.n_terms, st.n_corrections, max_size,
+                 aff.n_terms - int(aff.coef.wall_term), 2.5 * aff.terms.nbytes)
+
+    def term_block(k):  # the wall's entries only: a term is zero elsewhere
+        A = block(aff.term_data(k))
+        A.eliminate_zeros()
+        return A
+
+    Kq = [block(aff.base_data)] + [term_block(k) for k in range(aff.n_terms)]
     X = block(aff.reference_data)  # the energy inner product: the wall at G_ref
     reference = Factorized(sp.csr_matrix((aff.reference_data, pattern.indices, pattern.indptr),
                                          shape=pattern.shape), symmetric=True)
@@ -202,7 +228,6 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
 
     Q = len(Kq)
     nb = st.n_corrections
-    check_memory(nf, Q, nb, max_size, aff.n_terms - int(aff.coef.wall_term))
     # the residual's pieces g_n (f, K_q v_k, P_i v_k) as the columns of one growing array, in
     # the order they were added (``labels``), and their Gram matrix g_m . X^-1 g_n
     V = Columns(nf)

@@ -14,14 +14,16 @@ import numpy as np
 __all__ = ["Columns", "Projections", "assemble", "check_memory"]
 
 
-def check_memory(nf: int, Q: int, nb: int, max_size: int, eim_terms: int) -> None:
+def check_memory(nf: int, Q: int, nb: int, max_size: int, eim_terms: int,
+                 term_bytes: float = 0.0) -> None:
     """Refuse a greedy whose residual pieces would not fit in memory at ``max_size``.
 
     The error bound keeps every piece f, K_q v_k, P_i v_k (nf values each) and their Gram
-    matrix: (1 + (Q + nb) r)(nf + 1 + (Q + nb) r) values at basis size r.
+    matrix: (1 + (Q + nb) r)(nf + 1 + (Q + nb) r) values at basis size r, three times over
+    for the Gram's growth; ``term_bytes`` are the affine terms' own (data and blocks).
     """
     n = 1 + (Q + nb) * max_size
-    need = 8.0 * n * (nf + n)
+    need = 8.0 * n * (nf + 3 * n) + term_bytes
     have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > 0.5 * have:
         raise ValueError(
