@@ -87,7 +87,8 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     "evidence": {  # posterior plans: is there a stiff spot at all?
         "compare": Field("str", "none", choices=("none", "healthy"),
                          doc="compare the plan's model (one spot) with the healthy wall "
-                             "(G = G_0 everywhere, the scene's G_0) by their evidence"),
+                             "(G = G_0 everywhere: the scene's G_0, or free with its prior "
+                             "when the plan frees G_0) by their evidence"),
         "live_points": Field("int", 500, low=10, high=10**5,
                              doc="dynesty's live points (the log-evidence error falls as "
                                  "their inverse square root)"),

@@ -47,6 +47,7 @@ from .measure.files import load_for_plan
 from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .posterior.checks import predictive_check
+from .posterior.identification import identification
 from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
 from .reports.posterior_plots import run_figures
@@ -212,6 +213,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
     diag = post.diagnostics()
+    ident = identification(post.draws[:, :len(plan.parameters)], priors.ordered(plan.parameters))
+    say(f"identification: {ident.message}")
     hdi, eti = post.interval(0.95, "hdi"), post.interval(0.95, "eti")
     # one noise for the mode and the curvature: the dataset's when the posterior took it
     # as known, else the maximum-likelihood variances
@@ -295,7 +298,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                                for p in post.names},
         "truth_inside_95": inside,
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
-        "crlb": crlb, "diagnostics": diag, "laplace": lap, "sampler": post.run,
+        "crlb": crlb, "identification": ident.as_dict(), "diagnostics": diag, "laplace": lap,
+        "sampler": post.run,
         "predictive_check": fit, "model_error": model_error, "evidence": evidence,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,
                              "training_bound": rep.get("training_bound"),

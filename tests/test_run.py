@@ -122,6 +122,8 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
         print(f"{p}: Laplace sd / posterior sd {ratio:.3f}")
         assert ratio == pytest.approx(1.0, abs=0.15), p
         assert s["crlb"]["variance"][p] > 0
+    # at 50 dB both parameters contract far from their priors
+    assert s["identification"]["verdict"] == {"G_s": "identified", "alpha": "identified"}
     assert set(s["estimates"]) == {"ls-nelder-mead", "ls-trust-region", "mle"}
     assert all(e["wall_time_s"] > 0 and e["evaluations"] > 0 for e in s["estimates"].values())
     for f in s["files"]:

@@ -58,6 +58,10 @@ def run_report(s: dict) -> str:
         rows.append(["Laplace sd", *(_fmt(s["laplace"]["sd"][p]) for p in ps)])
         rows.append(["Laplace sd / posterior sd (sampled coordinate)",
                      *(f"{s['laplace']['difference'][p]['sd_ratio']:.3f}" for p in ps)])
+    ident = s.get("identification")
+    if ident:
+        rows.append(["contraction from the prior",
+                     *(f"{ident['contraction'][p]:.3f}" for p in ps)])
     d = s["diagnostics"]
     rows.append(["r_hat", *(f"{d['r_hat'][p]:.4f}" for p in ps)])
     rows.append(["ess_bulk", *(f"{d['ess_bulk'][p]:.0f}" for p in ps)])
@@ -91,7 +95,8 @@ def run_report(s: dict) -> str:
                                     f"[{g['band'][0]:.4g}, {g['band'][1]:.4g}]",
                                     f"{g['p_value']:.2g}", g["verdict"]]
                                    for g in fit["groups"]])]
-    lines += ["", f"Identifiability: {s['crlb']['message']}.",
+    lines += ["", f"Identifiability: {s['crlb']['message']}."
+              + (f" From the posterior: {ident['message']}." if ident else ""),
               f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
               f"Sampler: {s['sampler']['message']}; acceptance "
               f"{s['sampler']['acceptance']:.2f}. " + _likelihood_line(s['sampler']), "",
