@@ -48,6 +48,7 @@ from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .posterior.checks import predictive_check
 from .posterior.identification import identification
+from .posterior.modes import find_modes
 from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
 from .reports.posterior_plots import run_figures
@@ -215,6 +216,10 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     diag = post.diagnostics()
     ident = identification(post.draws[:, :len(plan.parameters)], priors.ordered(plan.parameters))
     say(f"identification: {ident.message}")
+    modes = find_modes(post.draws[:, :len(plan.parameters)], post.log_prob.ravel(),
+                       plan.parameters, seed=s["seed"])
+    say(f"posterior modes: {len(modes)} (masses "
+        + ", ".join(f"{m.mass:.3f}" for m in modes) + ")")
     hdi, eti = post.interval(0.95, "hdi"), post.interval(0.95, "eti")
     # one noise for the mode and the curvature: the dataset's when the posterior took it
     # as known, else the maximum-likelihood variances
@@ -298,7 +303,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                                for p in post.names},
         "truth_inside_95": inside,
         "posterior_mean": post.mean, "posterior_sd": post.sd, "map": post.map,
-        "crlb": crlb, "identification": ident.as_dict(), "diagnostics": diag, "laplace": lap,
+        "crlb": crlb, "identification": ident.as_dict(),
+        "modes": [m.as_dict() for m in modes], "diagnostics": diag, "laplace": lap,
         "sampler": post.run,
         "predictive_check": fit, "model_error": model_error, "evidence": evidence,
         "reduced_operator": {"basis_size": rom.size, "affine_terms": rom.n_terms,

@@ -124,6 +124,7 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
         assert s["crlb"]["variance"][p] > 0
     # at 50 dB both parameters contract far from their priors
     assert s["identification"]["verdict"] == {"G_s": "identified", "alpha": "identified"}
+    assert len(s["modes"]) == 1 and s["modes"][0]["mass"] > 0.99  # one ridge, one mode
     assert set(s["estimates"]) == {"ls-nelder-mead", "ls-trust-region", "mle"}
     assert all(e["wall_time_s"] > 0 and e["evaluations"] > 0 for e in s["estimates"].values())
     for f in s["files"]:

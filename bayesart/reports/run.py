@@ -95,6 +95,13 @@ def run_report(s: dict) -> str:
                                     f"[{g['band'][0]:.4g}, {g['band'][1]:.4g}]",
                                     f"{g['p_value']:.2g}", g["verdict"]]
                                    for g in fit["groups"]])]
+    modes = s.get("modes") or []
+    if len(modes) > 1:
+        lines += ["", f"The posterior has {len(modes)} modes (draws split where the sample is "
+                  "empty):", "", *markdown_table(
+                      ["mass", *(f"mean {p}" for p in ps), "highest log density"],
+                      [[f"{m['mass']:.3f}", *(_fmt(m["mean"][p]) for p in ps),
+                        f"{m['log_prob']:.2f}"] for m in modes])]
     lines += ["", f"Identifiability: {s['crlb']['message']}."
               + (f" From the posterior: {ident['message']}." if ident else ""),
               f"{s['laplace']['message'][0].upper()}{s['laplace']['message'][1:]}.", "",
