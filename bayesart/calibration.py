@@ -73,7 +73,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     names, priors = plan.parameters, plan.priors.ordered(plan.parameters)
     timing: dict[str, float] = {}
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(), tol=v["reduced"]["tol"],
+    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(), **plan.reduced,
                                 progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
     say(f"reduced operator: basis {rom.size} [{timing['reduced_operator_s']:.1f} s]")

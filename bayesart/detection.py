@@ -74,8 +74,8 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     prepare_output(out, out / "parts", run_identity(scene, plan, "detection",
                                                     DETECTION_VERSION), resume, "detection")
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(),
-                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(), **plan.reduced,
+                                progress=lambda s: say(f"  {s}"))
     say(f"reduced operator: basis {rom.size} [{time.perf_counter() - t:.1f} s]")
     source: ForwardOperator = rom
     if c["source"] == "finer-reduced":

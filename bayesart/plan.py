@@ -83,6 +83,9 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
     },
     "reduced": {
         "tol": Field("float", 1e-6, low=0.0, high=1.0, low_open=True, high_open=True),
+        "max_size": Field("int", 150, low=2, high=10**4,
+                          doc="largest basis size of the greedy (a moving spot's many EIM "
+                              "terms may need a smaller one to fit in memory)"),
     },
     "evidence": {  # posterior plans: is there a stiff spot at all?
         "compare": Field("str", "none", choices=("none", "healthy"),
@@ -256,6 +259,12 @@ class Plan:
     def parameters(self) -> tuple[str, ...]:
         """The free parameters."""
         return self.priors.parameters
+
+    @property
+    def reduced(self) -> dict[str, Any]:
+        """The reduced operator's build options (``tol``, ``max_size``), as keywords."""
+        r = self.values["reduced"]
+        return {"tol": float(r["tol"]), "max_size": int(r["max_size"])}
 
     def as_dict(self) -> dict[str, Any]:
         """All values, with the priors as tables (for reports)."""

@@ -126,8 +126,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
             + f" at {len(measured.observed.times)} times [{timing['data_s']:.1f} s]")
     # --- the forward model ---------------------------------------------------------
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
-                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box, **plan.reduced,
+                                progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
     rep = rom.report
     how = ("loaded from the cache" if "cached_load_s" in rep else

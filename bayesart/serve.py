@@ -146,7 +146,7 @@ def models_for(scene: Scene, plan: Plan, data: str | Path | None = None,
     if data is not None:
         measured, scene = load_for_plan(data, scene, plan.values["noise"]["treatment"])
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=plan.priors.box(),
-                                tol=plan.values["reduced"]["tol"], progress=say)
+                                **plan.reduced, progress=say)
     if measured is None:
         mid = [0.5 * sum(rom.box[p]) for p in rom.parameters]  # any theta: only shapes count
         obs = Observation.entries(rom.predict(mid))

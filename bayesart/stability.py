@@ -99,7 +99,7 @@ class _Context:
 
             self._rom = ReducedOperator.build(self.scene, parameters=self.plan.parameters,
                                               box=self.plan.priors.box(),
-                                              tol=self.plan.values["reduced"]["tol"])
+                                              **self.plan.reduced)
             self.say(f"reduced operator: basis {self._rom.size}, {self._rom.n_terms} terms")
         return self._rom
 

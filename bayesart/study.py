@@ -228,8 +228,8 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     v, st = plan.values, plan.values["study"]
     box = plan.priors.box()
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box,
-                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box, **plan.reduced,
+                                progress=lambda s: say(f"  {s}"))
     timing = {"reduced_operator_s": time.perf_counter() - t}
     say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms "
         f"[{timing['reduced_operator_s']:.1f} s]")

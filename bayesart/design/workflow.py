@@ -121,7 +121,7 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
                               f"measurements.{mod}_points_file": None})
     t = time.perf_counter()
     rom = ReducedOperator.build(cand, parameters=plan.parameters, box=plan.priors.box(),
-                                tol=v["reduced"]["tol"], progress=lambda s: say(f"  {s}"))
+                                **plan.reduced, progress=lambda s: say(f"  {s}"))
     rom_s = time.perf_counter() - t
     say(f"reduced operator at {dz['candidates']} candidate points [{rom_s:.1f} s]")
     rng = np.random.default_rng(dz["seed"])

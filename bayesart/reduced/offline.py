@@ -47,13 +47,15 @@ from .coefficients import SPOT_PARAMETERS
 from .pieces import Columns, Projections, assemble, check_memory
 from .structure import Structure, output_arrays
 
-__all__ = ["DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline", "stage_summary",
-           "training_grid"]
+__all__ = ["BUILD_DEFAULTS", "DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline",
+           "stage_summary", "training_grid"]
 
 DEFAULT_BOX = {"G_s": (3e6, 1.5e7), "alpha": (0.2, 10.0), "G_0": (3e6, 1.5e7)}
 """Pa; per length_unit^2. The centre's box depends on the geometry: a plan gives it."""
 REDUCED_PARAMETERS = PARAMETERS  # every stiffness parameter can be free
 EIM_TOL = 1e-8
+BUILD_DEFAULTS = {"max_size": 150, "n_train": 16, "snapshot_solver": "krylov"}
+"""The options of :func:`build_offline` a build may set, at their defaults."""
 SNAPSHOT_SOLVERS = ("krylov", "direct")
 
 

@@ -36,7 +36,7 @@ from .basis import ReducedBasis
 from .bound import ErrorBound, error_bound
 from .coefficients import SPOT_PARAMETERS, SpotCoefficients
 from .kernels import KERNELS, OutputMaps, cho, compress
-from .offline import DEFAULT_BOX, REDUCED_PARAMETERS, build_offline
+from .offline import BUILD_DEFAULTS, DEFAULT_BOX, REDUCED_PARAMETERS, build_offline
 from .projection import ReducedProjection
 from .store import cache_paths, covering_basis, family_key, load_parts, outputs_path_of, save_parts
 from .structure import Structure, output_arrays
@@ -147,10 +147,12 @@ class ReducedOperator:
         box = check_box(parameters, DEFAULT_BOX if box is None else box)
         if not 0 < tol < 1:
             raise ValueError(f"`tol` must be in (0, 1), but got {tol}")
-        bad = sorted(set(options) - {"max_size", "n_train", "snapshot_solver"})
+        bad = sorted(set(options) - set(BUILD_DEFAULTS))
         if bad:
             raise ValueError(f"unknown option {bad[0]!r}; allowed: 'max_size', 'n_train', "
                              "'snapshot_solver'")
+        # an option at its default is the same build: it leaves the cache key alone
+        options = {k: v for k, v in options.items() if v != BUILD_DEFAULTS[k]}
         if not cache:
             return cls._build(scene, parameters, box, tol, progress, options, None, None)
         basis_path, outputs_path = cache_paths(scene, parameters, box, tol, options)
