@@ -91,8 +91,9 @@ def _run(args) -> int:
     scene_sets, plan_sets = _split_sets(args.set)
     if args.data is not None:
         plan_sets.update({"data.source": "file", "data.file": args.data})
-    plan = load_plan(args.plan, plan_sets)
-    args.set = scene_sets
+    plan = load_plan(args.plan, plan_sets).with_scene_values(  # --set wins
+        dict(parse_override(t) for t in scene_sets))
+    args.set = []  # the plan applies the scene keys, its own and --set's
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name / plan.name
     log.info(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")

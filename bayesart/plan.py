@@ -16,7 +16,7 @@ from .estimation.estimators import METHODS
 from .posterior.priors import Priors, prior_from_dict
 from .reduced.offline import REDUCED_PARAMETERS
 from .scene.scene import read_toml
-from .scene.schema import SCHEMA, Field, check_value, did_you_mean
+from .scene.schema import SCHEMA, Field, check_value, did_you_mean, scene_overrides
 
 __all__ = ["ERROR_MODELS", "PLAN_KINDS", "PLAN_SCHEMA", "SWEEPS", "Plan", "load_plan", "plan_keys"]
 
@@ -266,6 +266,12 @@ class Plan:
         r = self.values["reduced"]
         return {"tol": float(r["tol"]), "max_size": int(r["max_size"])}
 
+    def with_scene_values(self, extra: dict[str, Any]) -> Plan:
+        """The same plan setting also the scene keys ``extra`` (they win over its own)."""
+        values = copy.deepcopy(self.values)
+        values["scene_values"] = {**values["scene_values"], **extra}
+        return Plan(values, self.priors)
+
     def as_dict(self) -> dict[str, Any]:
         """All values, with the priors as tables (for reports)."""
         out = copy.deepcopy(self.values)
@@ -288,7 +294,8 @@ def _validate(data: dict[str, Any]) -> Plan:
         raise ValueError(f"plan key `parameters.{bad[0]}` is not a parameter a run can free; "
                          f"allowed: {', '.join(allowed)}")
     priors = Priors({k: prior_from_dict(f"parameters.{k}", v) for k, v in params.items()})
-    values: dict[str, dict[str, Any]] = {}
+    values: dict[str, dict[str, Any]] = {
+        "scene_values": scene_overrides(data.pop("scene_values", {}), "scene_values")}
     given_sections = set(data)
     for section, fields in PLAN_SCHEMA.items():
         given = data.pop(section, {})

@@ -74,6 +74,8 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     """
     say = say or log.info
     progress = sys.stderr.isatty() if progress is None else progress
+    if plan.values["scene_values"]:  # the plan's scene keys (e.g. its measurement points)
+        scene = scene.with_values(dict(plan.values["scene_values"]))
     if plan.values["plan"]["kind"] == "study":
 
         return run_study(scene, plan, out, resume=resume, scheduler=scheduler,

@@ -322,3 +322,21 @@ def test_a_killed_run_leaves_no_corrupt_output_and_resumes(rom, tmp_path):
     final = json.loads((out / "summary.json").read_text())
     assert final["posterior_mean"] == reference["posterior_mean"]
     assert final["credible_intervals"] == reference["credible_intervals"]
+
+
+def test_a_plan_sets_scene_keys_and_the_command_line_wins(models_dir):
+    from bayesart import load_scene
+    from bayesart.plan import load_plan
+
+    plan = load_plan(PLAN, {"scene_values.measurements.displacement_points": 40})
+    assert plan.values["scene_values"] == {"measurements.displacement_points": 40}
+    both = plan.with_scene_values({"measurements.displacement_points": 30,
+                                   "mesh.refine_radius": 2.0})
+    assert both.values["scene_values"] == {"measurements.displacement_points": 30,
+                                           "mesh.refine_radius": 2.0}
+    scene = load_scene(models_dir / "coronary.toml").with_values(dict(both.values["scene_values"]))
+    assert scene.values["measurements"]["displacement_points"] == 30
+    with pytest.raises(ValueError, match=r"`scene_values.measurements.displacement_point` is not "
+                                         r"a scene key; did you mean "
+                                         r"`measurements.displacement_points`\?"):
+        load_plan(PLAN, {"scene_values.measurements.displacement_point": 40})

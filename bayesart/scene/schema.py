@@ -363,3 +363,31 @@ def did_you_mean(name: str, known: Iterable[str]) -> str:
 def scene_keys() -> list[str]:
     """Every dotted scene key, e.g. ``wall.shear_modulus.G_s``."""
     return [f"{section}.{key}" for section, fields in SCHEMA.items() for key in fields]
+
+
+def scene_overrides(given: Any, where: str) -> dict[str, Any]:
+    """Scene keys and values from a table (dotted keys, or nested tables), checked by name.
+
+    ``where`` names the table in the error. The values are checked when a scene takes
+    them (:meth:`~bayesart.scene.Scene.with_values`).
+    """
+    if not isinstance(given, dict):
+        raise ValueError(f"`{where}` must be a table of scene keys, e.g. "
+                         f"[{where}] \"measurements.displacement_points\" = 1000, but got "
+                         f"{given!r}")
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, node: dict) -> None:
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(f"{key}.", v)
+            else:
+                flat[key] = v
+
+    walk("", given)
+    known = scene_keys()
+    for key in flat:
+        if key not in known:
+            raise ValueError(f"`{where}.{key}` is not a scene key" + did_you_mean(key, known))
+    return flat
