@@ -16,7 +16,8 @@ from .estimation.data import finer_scene
 from .io import write_json
 from .likelihood import GaussianMisfit
 from .measure.dataset import Dataset, add_noise, noise_variances
-from .operators import FullOrderOperator
+from .operators import DEFAULT_PARAMETERS, FullOrderOperator
+from .plan import Plan
 from .posterior import LogPosterior, Priors
 from .reduced import ReducedOperator
 from .reduced.bound import ErrorBound
@@ -44,7 +45,7 @@ REFERENCE_FACTOR = 0.75  # the fine reference of the ladder (as the synthetic da
 
 def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 50,
               rom_tol: float = 1e-6, seed: int = 0, ladder: bool = True,
-              ladder_thetas: int = 3) -> dict[str, Any]:
+              ladder_thetas: int = 3, plan: Plan | None = None) -> dict[str, Any]:
     """Time set-up, stiffness refill (numba, NumPy), generic assembly, solid solve, FSI evaluation.
 
     With ``rom_tests`` > 0 also the reduced-order operator: offline build (or
@@ -53,6 +54,10 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     ``ladder`` the error against a fine full-order reference and the time per
     evaluation for full-order meshes and reduced operators of several sizes
     (``ladder.png``), the largest error over ``ladder_thetas`` random parameters.
+    With a ``plan`` the reduced operator is the plan's: its free parameters, its priors'
+    box, its ``[reduced]`` options and its scene keys; the test parameters are drawn over
+    that box, and the ladder and the interpolated and error-model timings (which take
+    G_s and alpha) are left out unless those are its free parameters.
     Writes ``out/bench.json``; returns its content with printable ``lines``.
     """
     for name, v, low in (("repeats", repeats, 1), ("rom_tests", rom_tests, 0),
@@ -60,8 +65,13 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         if not isinstance(v, int | np.integer) or v < low:
             raise ValueError(f"`{name}` must be an integer >= {low}, but got {v!r}")
     out = Path(out)
+    build = {"parameters": DEFAULT_PARAMETERS, "box": DEFAULT_BOX, "tol": rom_tol}
+    if plan is not None:
+        scene = scene.with_values(dict(plan.values["scene_values"]))
+        build = {"parameters": plan.parameters, "box": plan.priors.box(), **plan.reduced}
+        ladder = False
     start = time.perf_counter()
-    op = FullOrderOperator(scene)
+    op = FullOrderOperator(scene)  # the full-order timings at G_s and alpha
     model = op.solid
     setup = time.perf_counter() - start
     G = model.shear_modulus()
@@ -105,7 +115,8 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         *solvers["lines"],
     ]
     if rom_tests:
-        rom = _bench_reduced(scene, op, report, repeats, rom_tests, rom_tol, seed)
+        free = op if plan is None else FullOrderOperator(scene, build["parameters"])
+        rom = _bench_reduced(scene, free, report, repeats, rom_tests, build, seed)
         if ladder:
             _bench_ladder(scene, op, rom, report, repeats, seed, out, n_theta=ladder_thetas)
         _bench_mle_bias(scene, rom, report)
@@ -291,8 +302,7 @@ def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: fl
     start = time.perf_counter()
     demanding = scene.with_values({"measurements.displacement_points": n_displacement})
     fom = FullOrderOperator(demanding, rom.parameters)
-    g = scene.values["wall.shear_modulus"]
-    truth = np.array([g[p] for p in rom.parameters])
+    truth = np.array([scene.parameter_values[p] for p in rom.parameters])
     clean = fom.predict(truth)
     noise = noise_variances(clean, {"displacement": snr_db, "velocity": snr_db})
     red = rom.at_displacement_points(fom.displacement_points)
@@ -338,16 +348,15 @@ def _plot_ladder(rungs: list[dict], path: Path) -> None:
 
 
 def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: int,
-                   n_test: int, tol: float, seed: int):
+                   n_test: int, build: dict, seed: int):
     """Reduced-operator figures: accuracy and bound against ``op``, online speed."""
     import timeit
 
-
-    rom = ReducedOperator.build(scene, tol=tol)
+    rom = ReducedOperator.build(scene, **build)
     rng = np.random.default_rng(seed)
-    box = DEFAULT_BOX
-    thetas = np.column_stack([rng.uniform(*box["G_s"], n_test),
-                              np.exp(rng.uniform(*np.log(box["alpha"]), n_test))])
+    box = build["box"]
+    thetas = np.column_stack([np.exp(rng.uniform(*np.log(box[k]), n_test)) if k == "alpha"
+                              else rng.uniform(*box[k], n_test) for k in rom.parameters])
     errors, bounds = [], []
     for th in thetas:
         full, red = op.predict(th), rom.predict(th)
@@ -373,12 +382,14 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     noise = noise_variances(clean, {"displacement": 15.0, "velocity": 15.0})
     data = add_noise(clean, noise, rng)
     noise = {k: v if v > 0 else 1.0 for k, v in noise.items()}
-    batch = thetas[:32] if len(thetas) >= 32 else np.resize(thetas, (32, 2))
+    batch = thetas[:32] if len(thetas) >= 32 else np.resize(thetas, (32, thetas.shape[1]))
     misfit = GaussianMisfit(rom, data)
     t_ll = med(lambda: misfit.log_likelihood(batch, noise), 50) / len(batch)
     t_ll1 = med(lambda: misfit.log_likelihood(theta[None], noise), number)
-    interp = _bench_interpolated(rom, data, noise, batch, med)
-    interp.update(bench_model_error(rom, data, noise, batch, thetas, med, t_ll))
+    interp = {}
+    if tuple(rom.parameters) == DEFAULT_PARAMETERS:  # the interpolant, the error models
+        interp = _bench_interpolated(rom, data, noise, batch, med)
+        interp.update(bench_model_error(rom, data, noise, batch, thetas, med, t_ll))
     r = rom.report
     report.update({
         "rom_basis_size": rom.size, "rom_affine_terms": rom.n_terms,
@@ -403,25 +414,29 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     })
     if r.get("cached_load_s") is None:  # time a reload from the cache just written
         start = time.perf_counter()
-        ReducedOperator.build(scene, tol=tol)
+        ReducedOperator.build(scene, **build)
         report["cached_load_s"] = time.perf_counter() - start
     report["lines"] += [
         f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms, "
         f"offline {report['offline_build_s'] or float('nan'):.0f} s, "
-        f"cached load {report['cached_load_s']:.2f} s",
+        f"cached load {report['cached_load_s']:.2f} s; box "
+        + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in box.items()),
         f"  max relative error vs full order ({n_test} random theta): "
         f"{report['rom_max_relative_error']:.2e}; estimator/error min "
         f"{report['error_bound_min_ratio']:.2f}, "
         f"median {report['error_bound_median_effectivity']:.1f}",
         f"  predict {t_predict * 1e6:.1f} us, log-likelihood {t_ll1 * 1e6:.1f} us, batched "
-        f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster",
-        _interpolated_line(interp),
-        f"  with an approximation-error model of rank {interp['model_error_rank']} per "
-        f"modality: projection {interp['model_error_projection_s'] * 1e3:.0f} ms per dataset, "
-        f"log-likelihood batched {interp['loglik_model_error_batched_median_s_per_theta'] * 1e6:.2f}"
-        f" us per theta ({interp['loglik_model_error_ratio']:.2f} x without)",
-        conditional_line(interp),
-    ]
+        f"{t_ll * 1e6:.2f} us per theta; {report['rom_speedup_vs_full_order']:.2e} x faster"]
+    if interp:
+        report["lines"] += [
+            _interpolated_line(interp),
+            f"  with an approximation-error model of rank {interp['model_error_rank']} per "
+            f"modality: projection {interp['model_error_projection_s'] * 1e3:.0f} ms per "
+            f"dataset, log-likelihood batched "
+            f"{interp['loglik_model_error_batched_median_s_per_theta'] * 1e6:.2f} us per theta "
+            f"({interp['loglik_model_error_ratio']:.2f} x without)",
+            conditional_line(interp),
+        ]
     stages = stage_summary(r)
     if stages:
         report["lines"].append("  " + stages)

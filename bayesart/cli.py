@@ -47,12 +47,14 @@ def _forward(args) -> int:
 
 def _bench(args) -> int:
     from .bench import run_bench
+    from .plan import load_plan
 
+    plan = load_plan(args.plan) if args.plan else None  # before any numerics
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name
     report = run_bench(scene, out, repeats=args.repeats, rom_tests=args.rom_tests,
                        rom_tol=args.rom_tol, ladder=not args.no_ladder,
-                       ladder_thetas=args.ladder_thetas)
+                       ladder_thetas=args.ladder_thetas, plan=plan)
     for line in report["lines"]:
         print(line)
     print(f"wrote {out / 'bench.json'}")
@@ -190,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ladder-thetas", type=int, default=3,
                    help="random parameters at which each rung of the ladder is compared "
                         "(largest error reported; default 3)")
+    p.add_argument("--plan", default=None,
+                   help="benchmark the reduced operator of this plan: its free parameters, "
+                        "its priors' box, its [reduced] options and scene keys (no ladder)")
     p.set_defaults(func=_bench)
     p = sub.add_parser("reduce", help="build (or load) the reduced-order operator and report it")
     scene_args(p)

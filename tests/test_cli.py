@@ -205,3 +205,24 @@ def test_run_a_design_plan(rom, models_dir, tmp_path, capsys):  # `rom`: the coa
     assert len(points) == 20 and "report:" in capsys.readouterr().out
     w = s["what_it_takes"]["optimal"]  # the SNR that would meet the target at n, from the sd
     assert w["snr_db_at_n"] == pytest.approx(15.0 + 20 * np.log10(w["sd_at_n"] / 0.10))
+
+
+@pytest.mark.slow
+def test_bench_of_a_plan_reports_its_own_reduced_operator(models_dir, tmp_path, capsys):
+    """The plan's free set (G_0 free: one exact term more), box and scene keys."""
+    plan = tmp_path / "g0.toml"
+    plan.write_text('[plan]\nname = "g0"\nkind = "posterior"\n'
+                    '[scene_values]\n"measurements.velocity_points" = 0\n'
+                    '[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
+                    'G_0 = {kind = "uniform", low = 5e6, high = 7e6}\n'
+                    '[reduced]\ntol = 1e-5\n')
+    rc = main(["bench", str(models_dir / "coronary.toml"), "--out", str(tmp_path / "b"),
+               "--repeats", "1", "--rom-tests", "3", "--plan", str(plan), *COARSE])
+    assert rc == 0
+    bench = json.loads((tmp_path / "b" / "bench.json").read_text())
+    assert bench["rom_affine_terms"] == 2  # the wall at unit modulus, the spot's one field
+    assert bench["error_bound_min_ratio"] >= 1.0 and bench["rom_max_relative_error"] < 1e-3
+    assert "ladder" not in bench and bench["mle_bias_in_crlb_sd"] < 0.2
+    assert set(bench["mle_bias_in_crlb_sd_per_parameter"]) == {"G_s", "G_0"}
+    out = capsys.readouterr().out
+    assert "box G_s [4e+06, 1.2e+07], G_0 [5e+06, 7e+06]" in out
