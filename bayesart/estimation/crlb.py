@@ -148,10 +148,10 @@ def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, flo
 def parameter_scales(theta: np.ndarray, parameters) -> np.ndarray:
     """The scale each parameter's error is measured in.
 
-    Its value for the moduli and alpha (relative errors); 1 for the centre's z0 and r0
-    (length_unit) and phi0 (rad), whose values have no natural origin.
+    Its value for the moduli and alpha (relative errors, d theta / theta); 1 for the
+    centre's z0 and r0 (length_unit) and phi0 (rad), whose values have no natural origin.
     """
-    return np.array([1.0 if p in ("z0", "phi0", "r0") else abs(t) or 1.0
+    return np.array([1.0 if p in ("z0", "phi0", "r0") or t == 0 else float(t)
                      for t, p in zip(theta, parameters, strict=True)])
 
 

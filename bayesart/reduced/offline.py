@@ -391,7 +391,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         "greedy_history": np.array(history),
     })
     report = {"basis_size": int(V.shape[1]), "eim_terms": int(len(magic_x)),
-              "eim_error": eim_error, "stage_eim_s": eim_s, "training_bound": history[-1],
+              "eim_error": eim_error, "training_bound": history[-1],
               "greedy_steps": len(history), "offline_build_s": time.perf_counter() - start,
               "output_maps_s": outputs_s,
               "full_order_setup_s": op.setup_time_s, "snapshot_solver": snapshot_solver,
@@ -399,7 +399,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
               **({"krylov_solves": len(iterations),
                   "krylov_iterations_median": float(np.median(iterations)),
                   "krylov_iterations_max": int(max(iterations))} if iterations else {}),
-              **{f"stage_{k}_s": v for k, v in stages.items()}}
+              **{f"stage_{k}_s": v for k, v in stages.items()}, "stage_affine_terms_s": eim_s}
     return OfflineResult(arrays, report)
 
 
