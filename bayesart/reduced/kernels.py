@@ -67,8 +67,6 @@ class Kernels:
         The base flow at the velocity points times the load's time factor (3 n_v, p).
     """
 
-    backend = "numpy"
-
     def __init__(self, coef: SpotCoefficients, A_base: np.ndarray, A_terms: np.ndarray,
                  f: np.ndarray, P: np.ndarray, disp_coef: np.ndarray, vel_coef: np.ndarray,
                  v0w: np.ndarray):
@@ -107,8 +105,6 @@ class Kernels:
 
 class NumbaKernels(Kernels):
     """The compiled twins of :class:`Kernels` (same arithmetic, one call per evaluation)."""
-
-    backend = "numba"
 
     @override
     def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
