@@ -67,7 +67,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
     out = Path(out)
     build = {"parameters": DEFAULT_PARAMETERS, "box": DEFAULT_BOX, "tol": rom_tol}
     if plan is not None:
-        scene = scene.with_values(dict(plan.values["scene_values"]))
+        scene = scene.with_values(dict(plan.config.scene_values))
         build = {"parameters": plan.parameters, "box": plan.priors.box(), **plan.reduced}
         ladder = False
     start = time.perf_counter()
@@ -241,12 +241,12 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom: ReducedOperator, rep
     fine = FullOrderOperator(finer_scene(scene, REFERENCE_FACTOR))
     refs = [fine.predict(t) for t in thetas]
     report["ladder_reference"] = {"mesh_factor": REFERENCE_FACTOR,
-                                  "mesh_size": scene.values["mesh"]["size"] * REFERENCE_FACTOR,
+                                  "mesh_size": scene.config.mesh.size * REFERENCE_FACTOR,
                                   "dofs": int(fine.solid.n_unknowns),
                                   "flow_dofs": int(fine.flow.n_unknowns) if fine.flow else 0,
                                   "time_s": (time.perf_counter() - start) / n_theta}
     del fine
-    m = scene.values["mesh"]
+    m = scene.config.mesh
     rungs, all_preds = [], []
     for factor in LADDER_MESH_FACTORS:
         with warnings.catch_warnings(record=True) as caught:  # a coarse rung may be
@@ -256,7 +256,7 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom: ReducedOperator, rep
         preds = [fom.predict(t) for t in thetas]
         all_preds.append(preds)
         per = [_modality_errors(p, r) for p, r in zip(preds, refs, strict=True)]
-        rungs.append({"model": "full-order", "mesh_size": m["size"] * factor,
+        rungs.append({"model": "full-order", "mesh_size": m.size * factor,
                       "mesh_factor": factor, "basis_size": None, "eim_terms": None,
                       "dofs": int(fom.solid.n_unknowns),
                       "error": max(max(e.values()) for e in per),
@@ -276,7 +276,7 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom: ReducedOperator, rep
                                               repeat=max(3, repeats)))) / 200
             err = max(_relative_errors(sub.predict(th), ref)
                       for th, ref in zip(thetas, refs, strict=True))
-            rungs.append({"model": "reduced", "mesh_size": m["size"], "basis_size": r,
+            rungs.append({"model": "reduced", "mesh_size": m.size, "basis_size": r,
                           "eim_terms": q, "dofs": r, "error": err, "time_s": t})
     report["ladder"] = rungs
     report["lines"].append(f"fidelity ladder against the full-order model at {REFERENCE_FACTOR} x "

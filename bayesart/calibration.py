@@ -67,7 +67,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    v, c = plan.values, plan.values["calibration"]
+    v, c = plan.config, plan.config.calibration
     prepare_output(out, out / "parts", run_identity(scene, plan, "calibration",
                                                     CALIBRATION_VERSION), resume, "calibration")
     names, priors = plan.parameters, plan.priors.ordered(plan.parameters)
@@ -79,43 +79,43 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     say(f"reduced operator: basis {rom.size} [{timing['reduced_operator_s']:.1f} s]")
     t = time.perf_counter()
     finer = None
-    if c["source"] == "finer-reduced" or v["likelihood"]["reference"] == "finer-reduced":
-        finer = finer_operator(scene, names, priors, v["reduced"]["tol"], say)
+    if c.source == "finer-reduced" or v.likelihood.reference == "finer-reduced":
+        finer = finer_operator(scene, names, priors, v.reduced.tol, say)
         say(f"finer reduced operator: basis {finer.size} [{time.perf_counter() - t:.1f} s]")
     timing["reference_s"] = time.perf_counter() - t
-    source = finer if c["source"] == "finer-reduced" else rom
+    source = finer if c.source == "finer-reduced" else rom
     errors, error_info = {}, {}
-    le = v["likelihood"]
-    for kind in c["error_models"]:
+    le = v.likelihood
+    for kind in c.error_models:
         if kind == "none":
             errors[kind] = None
             continue
-        err = scene_model_error(scene, rom, priors, le["draws"], le["seed"], le["energy"],
-                                le["reference"], say=say, tol=v["reduced"]["tol"],
+        err = scene_model_error(scene, rom, priors, le.draws, le.seed, le.energy,
+                                le.reference, say=say, tol=v.reduced.tol,
                                 conditional=kind == "conditional", finer=finer)
         errors[kind], error_info[kind] = err, err.summary()
         say(f"error model {kind!r}: rank {error_info[kind]['rank']}, features "
             f"{error_info[kind]['features']} [{err.seconds:.1f} s]")
     rows = []
-    for j, snr in enumerate(c["snr_db"]):
+    for j, snr in enumerate(c.snr_db):
         t0, before = time.perf_counter(), 0
-        for k, first in enumerate(range(0, c["datasets"], CHUNK)):
+        for k, first in enumerate(range(0, c.datasets, CHUNK)):
             part = out / "parts" / f"snr_{j}_{k}.json"
             if resume and part.exists():
                 chunk = json.loads(part.read_text())["rows"]
                 before += len(chunk)
             else:
                 chunk = _datasets(rom, source, errors, priors, snr, j,
-                                  range(first, min(first + CHUNK, c["datasets"])), c)
+                                  range(first, min(first + CHUNK, c.datasets)), c)
                 write_json(part, {"snr_db": float(snr), "rows": chunk})
             rows += chunk
-        say(f"SNR {snr:g} dB: {c['datasets']} datasets x {len(errors)} error models"
+        say(f"SNR {snr:g} dB: {c.datasets} datasets x {len(errors)} error models"
             + (f" ({before} rows done before)" if before else "")
             + f" [{time.perf_counter() - t0:.0f} s]")
     summary = _summary(plan, rows, error_info, timing, time.perf_counter() - start, rom, finer)
     columns = ["snr_db", "error_model", "dataset", "seconds", "likelihood",
                *[f"{p}_{k}" for p in names for k in ("truth", "rank")],
-               *[f"{p}_covered_{q:g}" for p in names for q in c["probabilities"]]]
+               *[f"{p}_covered_{q:g}" for p in names for q in c.probabilities]]
     (out / "calibration.csv").write_text(csv_text(rows, columns))
     write_json(out / "summary.json", summary)
     calibration_figure(summary, out / "coverage.png")
@@ -125,12 +125,12 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
 
 
 def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, priors,
-              snr: float, j: int, which: range, c: dict) -> list[dict]:
+              snr: float, j: int, which: range, c: Any) -> list[dict]:
     """The rows of datasets ``which`` of SNR number ``j`` under every error model."""
     rows = []
     names = tuple(rom.parameters)
     for i in which:
-        rng = np.random.default_rng([c["seed"], j, i])
+        rng = np.random.default_rng([c.seed, j, i])
         truth = priors.sample(rng, 1)[0]
         clean = source.predict(truth)
         noise = noise_variances(clean, {"displacement": snr, "velocity": snr})
@@ -140,14 +140,14 @@ def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, prior
             with warnings.catch_warnings():  # an interpolant that fails its check: the row
                 warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
                 g = grid_posterior(rom, Dataset(y, noise, model_error=err), priors,
-                                   n=c["cells"], likelihood=c["likelihood"])
-            F, hit = truth_rank(g, truth, c["probabilities"])
+                                   n=c.cells, likelihood=c.likelihood)
+            F, hit = truth_rank(g, truth, c.probabilities)
             row: dict[str, Any] = {"snr_db": float(snr), "error_model": kind, "dataset": i,
                                    "seconds": time.perf_counter() - t,
                                    "likelihood": g.likelihood}
             for k, p in enumerate(names):
                 row[f"{p}_truth"], row[f"{p}_rank"] = float(truth[k]), float(F[k])
-                for a, q in enumerate(c["probabilities"]):
+                for a, q in enumerate(c.probabilities):
                     row[f"{p}_covered_{q:g}"] = bool(hit[a, k])
             rows.append(row)
     return rows
@@ -156,17 +156,17 @@ def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, prior
 def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
              rom: ReducedOperator, finer: ReducedOperator | None) -> dict[str, Any]:
     """Coverage per SNR, error model, parameter and probability, with binomial sds and verdicts."""
-    c = plan.values["calibration"]
+    c = plan.config.calibration
     names = plan.parameters
     cells = []
-    for snr in c["snr_db"]:
-        for kind in c["error_models"]:
+    for snr in c.snr_db:
+        for kind in c.error_models:
             sel = [r for r in rows if r["snr_db"] == float(snr) and r["error_model"] == kind]
             n = len(sel)
             ranks = np.array([[r[f"{p}_rank"] for p in names] for r in sel])
             pv = rank_pvalue(ranks) if n else np.full(len(names), math.nan)
             for k, p in enumerate(names):
-                for q in c["probabilities"]:
+                for q in c.probabilities:
                     cov = float(np.mean([r[f"{p}_covered_{q:g}"] for r in sel])) if n else math.nan
                     cells.append({"snr_db": float(snr), "error_model": kind, "parameter": p,
                                   "probability": q, "coverage": cov, "datasets": n,
@@ -187,6 +187,6 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
     return {"plan": plan.as_dict(), "parameters": list(names), "coverage": cells,
             "verdict": verdict, "tolerance": TOLERANCE, "error_models": error_info,
             "source": (f"finer reduced operator (basis {finer.size})"
-                       if c["source"] == "finer-reduced" else "the model itself"),
+                       if c.source == "finer-reduced" else "the model itself"),
             "reduced_operator": {"basis_size": rom.size},
             "timing": timing, "wall_time_s": wall}

@@ -101,12 +101,12 @@ def _run(args) -> int:
     log.info(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
     summary = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
                        workers=args.workers, progress=args.progress)
-    if plan.values["plan"]["kind"] == "calibration":
+    if plan.config.plan.kind == "calibration":
         print(f"calibration: {summary['verdict']}")
-    if plan.values["plan"]["kind"] in ("study", "design", "calibration", "detection"):
+    if plan.config.plan.kind in ("study", "design", "calibration", "detection"):
         print(f"report: {out / 'report.md'}")
         return 0
-    if plan.values["plan"]["kind"] == "stability":  # exit status 1 when a case is wrong
+    if plan.config.plan.kind == "stability":  # exit status 1 when a case is wrong
         return 0 if summary["ok"] else 1
     inside = summary["truth_inside_95"]
     if inside is None:  # measured data: no truth to compare with

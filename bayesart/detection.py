@@ -68,7 +68,7 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    v, c = plan.values, plan.values["detection"]
+    v, c = plan.config, plan.config.detection
     names, priors = plan.parameters, plan.priors.ordered(plan.parameters)
     check_healthy_in_prior(scene, priors)
     prepare_output(out, out / "parts", run_identity(scene, plan, "detection",
@@ -78,26 +78,26 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
                                 progress=lambda s: say(f"  {s}"))
     say(f"reduced operator: basis {rom.size} [{time.perf_counter() - t:.1f} s]")
     source: ForwardOperator = rom
-    if c["source"] == "finer-reduced":
-        source = finer_operator(scene, names, priors, v["reduced"]["tol"], say)
+    if c.source == "finer-reduced":
+        source = finer_operator(scene, names, priors, v.reduced.tol, say)
     theta_h = healthy_theta(scene, priors, names)[0]
     rows = []
-    for j, snr in enumerate(c["snr_db"]):
+    for j, snr in enumerate(c.snr_db):
         t0 = time.perf_counter()
         for ci, label in enumerate(CLASSES):
-            for k, first in enumerate(range(0, c["datasets"], CHUNK)):
+            for k, first in enumerate(range(0, c.datasets, CHUNK)):
                 part = out / "parts" / f"snr_{j}_{label}_{k}.json"
                 if resume and part.exists():
                     chunk = json.loads(part.read_text())["rows"]
                 else:
-                    which = range(first, min(first + CHUNK, c["datasets"]))
+                    which = range(first, min(first + CHUNK, c.datasets))
                     chunk = [_dataset(rom, source, priors, theta_h, snr, j, ci, i, c)
                              for i in which]
                     write_json(part, {"snr_db": float(snr), "rows": chunk})
                 rows += chunk
         b = _scores(rows, snr)
         auc, _ = roc_auc(b["spot"], b["healthy"])
-        say(f"SNR {snr:g} dB: {c['datasets']} healthy and {c['datasets']} spot datasets, "
+        say(f"SNR {snr:g} dB: {c.datasets} healthy and {c.datasets} spot datasets, "
             f"AUC {auc:.3f} [{time.perf_counter() - t0:.0f} s]")
     summary = _summary(plan, rows, rom, time.perf_counter() - start)
     columns = ["snr_db", "class", "dataset", *[f"{p}_truth" for p in names], "log_bayes_factor",
@@ -118,17 +118,17 @@ def _scores(rows: list[dict], snr: float) -> dict[str, np.ndarray]:
 
 
 def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
-             theta_h: np.ndarray, snr: float, j: int, ci: int, i: int, c: dict) -> dict:
+             theta_h: np.ndarray, snr: float, j: int, ci: int, i: int, c: Any) -> dict:
     """One dataset's row: its truth and the evidences of both models."""
     t = time.perf_counter()
-    rng = np.random.default_rng([c["seed"], j, ci, i])
+    rng = np.random.default_rng([c.seed, j, ci, i])
     truth = theta_h if CLASSES[ci] == "healthy" else priors.sample(rng, 1)[0]
     clean = source.predict(truth)
     noise = noise_variances(clean, {"displacement": snr, "velocity": snr})
     data = Dataset(add_noise(clean, noise, rng), noise)
     with warnings.catch_warnings():  # an interpolant that fails its check: the row says so
         warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
-        grid = grid_posterior(rom, data, priors, n=c["cells"], likelihood=c["likelihood"])
+        grid = grid_posterior(rom, data, priors, n=c.cells, likelihood=c.likelihood)
     healthy = healthy_evidence(LogPosterior(rom, data, priors), rom.scene)["log_evidence"]
     row = {"snr_db": float(snr), "class": CLASSES[ci], "dataset": i,
            "log_bayes_factor": grid.log_evidence - healthy,
@@ -140,7 +140,7 @@ def _dataset(rom: ReducedOperator, source: ForwardOperator, priors: Priors,
 
 def _summary(plan: Plan, rows: list[dict], rom: ReducedOperator, wall: float) -> dict:
     per = []
-    for snr in plan.values["detection"]["snr_db"]:
+    for snr in plan.config.detection.snr_db:
         b = _scores(rows, snr)
         auc, se = roc_auc(b["spot"], b["healthy"])
         per.append({"snr_db": float(snr), "auc": auc, "auc_se": se,

@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,7 @@ def healthy_theta(scene: Scene, priors: Priors, parameters: tuple[str, ...],
 
     ``G_0`` (one value or an array of them, when it is free) defaults to the scene's.
     """
-    G = np.atleast_1d(scene.values["wall.shear_modulus"]["G_0"] if G_0 is None else G_0)
+    G = np.atleast_1d(scene.config.wall.shear_modulus.G_0 if G_0 is None else G_0)
     rows = np.tile([float(priors[p].ppf(0.5)) if p not in ("G_s", "G_0") else 0.0
                     for p in parameters], (len(G), 1))
     for i, p in enumerate(parameters):
@@ -63,7 +64,7 @@ def check_healthy_in_prior(scene: Scene, priors: Priors) -> None:
                              f"[{g_lo:g}, {g_hi:g}], but the prior `parameters.G_s` has "
                              f"support [{lo:g}, {hi:g}]: widen it to hold that of G_0")
         return
-    G_0 = scene.values["wall.shear_modulus"]["G_0"]
+    G_0 = scene.config.wall.shear_modulus.G_0
     if not lo <= G_0 <= hi:
         raise ValueError(f"plan key `evidence.compare` = 'healthy' evaluates the model at G_s = "
                          f"G_0 = {G_0:g} Pa (scene key `wall.shear_modulus.G_0`), but the prior "
@@ -89,7 +90,7 @@ def healthy_evidence(log_post: LogPosterior, scene: Scene, n: int = 2000) -> dic
     if "G_0" not in names:
         theta = healthy_theta(scene, priors, names)
         return {"log_evidence": float(log_post.log_likelihood_of(theta)[0]), "spread": 0.0,
-                "G_0": float(scene.values["wall.shear_modulus"]["G_0"]), "theta": theta[0]}
+                "G_0": float(scene.config.wall.shear_modulus.G_0), "theta": theta[0]}
     prior = priors["G_0"]
 
     def loglik(u):
@@ -112,11 +113,12 @@ def healthy_evidence(log_post: LogPosterior, scene: Scene, n: int = 2000) -> dic
 
 
 def compare_with_healthy(rom: ReducedOperator, data: Dataset, priors: Priors, scene: Scene,
-                         ev: dict, noise: str, likelihood: str, checkpoint: Path | None,
+                         ev: Any, noise: str, likelihood: str, checkpoint: Path | None,
                          say: Callable[[str], None]) -> dict:
     """The evidence of both models, their Bayes factor and the probability of a spot.
 
-    ``ev`` holds the plan's [evidence] values. Returns the summary's ``evidence`` entry.
+    ``ev`` is the plan's ``[evidence]`` section (``plan.config.evidence``). Returns the
+    summary's ``evidence`` entry.
     """
     names = tuple(rom.parameters)
     log_post = LogPosterior(rom, data, priors, noise)
@@ -124,10 +126,10 @@ def compare_with_healthy(rom: ReducedOperator, data: Dataset, priors: Priors, sc
     healthy = h["log_evidence"]
     start = time.perf_counter()
     nested = nested_evidence(rom, data, priors, noise=noise, likelihood=likelihood,
-                             n_live=ev["live_points"], dlogz=ev["dlogz"], seed=ev["seed"],
+                             n_live=ev.live_points, dlogz=ev.dlogz, seed=ev.seed,
                              checkpoint=checkpoint)
     bf = bayes_factor(nested.log_evidence, nested.log_evidence_err, healthy, h["spread"],
-                      ev["prior_odds"])
+                      ev.prior_odds)
     say(f"evidence: one spot log Z = {nested.log_evidence:.2f} +- "
         f"{nested.log_evidence_err:.2f} (dynesty, {nested.n_calls} likelihood calls, "
         f"{nested.wall_s:.1f} s); healthy wall {healthy:.2f}"
@@ -141,7 +143,7 @@ def compare_with_healthy(rom: ReducedOperator, data: Dataset, priors: Priors, sc
            "log_evidence_err": {"spot": nested.log_evidence_err, "healthy": h["spread"]},
            "information_nats": nested.information, "live_points": nested.n_live,
            "likelihood_calls": nested.n_calls, "nested_s": nested.wall_s,
-           "prior_odds": ev["prior_odds"], **bf, "grid": None}
+           "prior_odds": ev.prior_odds, **bf, "grid": None}
     if len(names) <= 2:  # the check: the dense grid's log Z of the same integrand
         t = time.perf_counter()
         grid = grid_posterior(rom, data, priors, noise=noise, likelihood=likelihood)

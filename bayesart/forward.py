@@ -38,8 +38,8 @@ def run_forward(scene: Scene, out: str | Path) -> dict[str, Any]:
     op = FullOrderOperator(scene)
     model = op.solid
     setup = time.perf_counter() - start
-    g = scene.values["wall.shear_modulus"]
-    theta = {"G_s": g["G_s"], "alpha": g["alpha"]}
+    g = scene.config.wall.shear_modulus
+    theta = {"G_s": g.G_s, "alpha": g.alpha}
     t0 = time.perf_counter()
     measurements = op.predict(theta)
     predict_time = time.perf_counter() - t0

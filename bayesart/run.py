@@ -74,27 +74,27 @@ def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     """
     say = say or log.info
     progress = sys.stderr.isatty() if progress is None else progress
-    if plan.values["scene_values"]:  # the plan's scene keys (e.g. its measurement points)
-        scene = scene.with_values(dict(plan.values["scene_values"]))
-    if plan.values["plan"]["kind"] == "study":
+    if plan.config.scene_values:  # the plan's scene keys (e.g. its measurement points)
+        scene = scene.with_values(dict(plan.config.scene_values))
+    if plan.config.plan.kind == "study":
 
         return run_study(scene, plan, out, resume=resume, scheduler=scheduler,
                          workers=workers, say=say, progress=progress)
     if scheduler is not None or workers is not None:
         raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
-                         f"a {plan.values['plan']['kind']} plan runs in this process")
-    if plan.values["plan"]["kind"] == "stability":
+                         f"a {plan.config.plan.kind} plan runs in this process")
+    if plan.config.plan.kind == "stability":
 
         return run_stability(scene, plan, out, resume=resume, say=say)
-    if plan.values["plan"]["kind"] == "design":
+    if plan.config.plan.kind == "design":
         from .design.workflow import run_design
 
         return run_design(scene, plan, out, say=say)
-    if plan.values["plan"]["kind"] == "calibration":
+    if plan.config.plan.kind == "calibration":
         from .calibration import run_calibration
 
         return run_calibration(scene, plan, out, resume=resume, say=say)
-    if plan.values["plan"]["kind"] == "detection":
+    if plan.config.plan.kind == "detection":
         from .detection import run_detection
 
         return run_detection(scene, plan, out, resume=resume, say=say)
@@ -106,24 +106,24 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
 
     start = time.perf_counter()
     timing: dict[str, float] = {}
-    v = plan.values
+    v = plan.config
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / "chain.h5"
     if not resume:
         checkpoint.unlink(missing_ok=True)
     priors = plan.priors
     box = priors.box()
-    if v["evidence"]["compare"] == "healthy":  # before any numerics
+    if v.evidence.compare == "healthy":  # before any numerics
         check_healthy_in_prior(scene, priors)
     given_scene = scene  # before a data file's points enter it
-    d = v["data"]
+    d = v.data
     measured = None
-    if d["source"] == "file":  # read and check the file before any numerics
+    if d.source == "file":  # read and check the file before any numerics
         t = time.perf_counter()
-        measured, scene = load_for_plan(d["file"], scene, v["noise"]["treatment"])
+        measured, scene = load_for_plan(d.file, scene, v.noise.treatment)
         timing["data_s"] = time.perf_counter() - t
         c = measured.counts
-        say(f"data: {d['file']}: " + ", ".join(
+        say(f"data: {d.file}: " + ", ".join(
             f"{m} {c[m]['used']} of {c[m]['entries']} values" for m in c if c[m]["entries"])
             + f" at {len(measured.observed.times)} times [{timing['data_s']:.1f} s]")
     # --- the forward model ---------------------------------------------------------
@@ -144,27 +144,27 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     # --- data -----------------------------------------------------------------------
     if measured is not None:
         data = measured
-        data_file = out / f"data{Path(d['file']).suffix.lower()}"
-        atomic_write_bytes(data_file, Path(d["file"]).read_bytes())
+        data_file = out / f"data{Path(d.file).suffix.lower()}"
+        atomic_write_bytes(data_file, Path(d.file).read_bytes())
         truth = None
     else:
         t = time.perf_counter()
         snr = {k: d[f"snr_db_{k}"] for k in ("displacement", "velocity")
                if d[f"snr_db_{k}"] is not None}
-        data = simulate(scene, seed=d["seed"], source=d["source"], snr_db=snr or None,
-                        operator=rom if d["source"] == "same" else None)
+        data = simulate(scene, seed=d.seed, source=d.source, snr_db=snr or None,
+                        operator=rom if d.source == "same" else None)
         data_file = data.save(out / "data.npz")
         timing["data_s"] = time.perf_counter() - t
         truth = {p: data.truth[p] for p in plan.parameters}
-        say(f"data: {d['source']} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
-            f"{data.snr_db['displacement']:g} dB (displacement), seed {d['seed']} "
+        say(f"data: {d.source} model, SNR {data.snr_db['velocity']:g} dB (velocity), "
+            f"{data.snr_db['displacement']:g} dB (displacement), seed {d.seed} "
             f"[{timing['data_s']:.1f} s]")
-    if v["likelihood"]["model_error"] != "none":
+    if v.likelihood.model_error != "none":
         unknown = [m for m in ("displacement", "velocity")
                    if data.n_entries[m] and not (data.noise[m] > 0)]
         if unknown:  # before the reference solves
             raise ValueError(f"plan key `likelihood.model_error` = "
-                             f"{v['likelihood']['model_error']!r} needs the noise variances, "
+                             f"{v.likelihood.model_error!r} needs the noise variances, "
                              f"but the data's {' and '.join(unknown)} noise is unknown: give "
                              "the file's `sigma` column")
     err, model_error = plan_model_error(scene, rom, v, priors, say)
@@ -173,8 +173,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         timing["model_error_s"] = model_error["seconds"]
     # --- classical estimates and the bound -----------------------------------------------
     estimates = {}
-    for method in v["estimators"]["methods"]:
-        est = estimate(rom, data, method=method, box=box, grid=v["estimators"]["grid"])
+    for method in v.estimators.methods:
+        est = estimate(rom, data, method=method, box=box, grid=v.estimators.grid)
         # residual over noise variance: ~1 when the model fits to the noise (warns if not)
         ratio = misfit_ratio(rom, data, est.x)
         estimates[method] = {"value": est.as_dict(), "success": est.success,
@@ -205,13 +205,13 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                                   for k, s in crb.share.items()}}
     # --- the posterior ---------------------------------------------------------------------
     t = time.perf_counter()
-    s = v["sampler"]
-    post = sample_posterior(rom, data, priors, noise=v["noise"]["treatment"],
-                            n_walkers=s["walkers"], max_steps=s["max_steps"],
-                            check_every=s["check_every"], tau_multiple=s["tau_multiple"],
-                            burn_in_tau=s["burn_in_tau"], checkpoint=checkpoint,
-                            seed=s["seed"], ball=s["ball"], likelihood=s["likelihood"],
-                            coordinates=s["coordinates"], moves=s["moves"],
+    s = v.sampler
+    post = sample_posterior(rom, data, priors, noise=v.noise.treatment,
+                            n_walkers=s.walkers, max_steps=s.max_steps,
+                            check_every=s.check_every, tau_multiple=s.tau_multiple,
+                            burn_in_tau=s.burn_in_tau, checkpoint=checkpoint,
+                            seed=s.seed, ball=s.ball, likelihood=s.likelihood,
+                            coordinates=s.coordinates, moves=s.moves,
                             progress=progress, measure_cost=True)
     timing["sampling_s"] = time.perf_counter() - t
     say(f"posterior: {post.run['message']} [{timing['sampling_s']:.1f} s]")
@@ -219,18 +219,18 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     ident = identification(post.draws[:, :len(plan.parameters)], priors.ordered(plan.parameters))
     say(f"identification: {ident.message}")
     modes = find_modes(post.draws[:, :len(plan.parameters)], post.log_prob.ravel(),
-                       plan.parameters, seed=s["seed"])
+                       plan.parameters, seed=s.seed)
     say(f"posterior modes: {len(modes)} (masses "
         + ", ".join(f"{m.mass:.3f}" for m in modes) + ")")
     hdi, eti = post.interval(0.95, "hdi"), post.interval(0.95, "eti")
     # one noise for the mode and the curvature: the dataset's when the posterior took it
     # as known, else the maximum-likelihood variances
-    lap_noise = None if v["noise"]["treatment"] == "known" else \
+    lap_noise = None if v.noise.treatment == "known" else \
         estimates.get("mle", {}).get("noise")
     try:
         lap_fit = laplace(rom, data, priors, noise=lap_noise,
                           start=[post.map[p] for p in plan.parameters],
-                          coordinates=s["coordinates"])
+                          coordinates=s.coordinates)
         lap = {"mode": dict(zip(plan.parameters, lap_fit.mode.tolist(), strict=True)),
                "sd": dict(zip(plan.parameters, lap_fit.sd.tolist(), strict=True)),
                "coordinates": dict(zip(plan.parameters, lap_fit.transforms, strict=True)),
@@ -245,21 +245,21 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         lap = {"message": str(exc)}
     say(lap["message"])
     evidence = None
-    if v["evidence"]["compare"] == "healthy":
+    if v.evidence.compare == "healthy":
         t = time.perf_counter()
         saved = out / "evidence.dynesty"  # dynesty's checkpoint while it runs
         if not resume:
             saved.unlink(missing_ok=True)
-        evidence = compare_with_healthy(rom, data, priors, scene, v["evidence"],
-                                        v["noise"]["treatment"], s["likelihood"], saved, say)
+        evidence = compare_with_healthy(rom, data, priors, scene, v.evidence,
+                                        v.noise.treatment, s.likelihood, saved, say)
         saved.unlink(missing_ok=True)
         timing["evidence_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    o = v["output"]
-    tree = inference_tree(post, rom, data, noise=v["noise"]["treatment"], unit=scene.unit,
-                          unit_name=scene.values["scene"]["length_unit"],
-                          draws=o["draws"], prior_draws=o["prior_draws"],
-                          seed=s["seed"], attrs={
+    o = v.output
+    tree = inference_tree(post, rom, data, noise=v.noise.treatment, unit=scene.unit,
+                          unit_name=scene.config.scene.length_unit,
+                          draws=o.draws, prior_draws=o.prior_draws,
+                          seed=s.seed, attrs={
                               "scene": scene.name, "scene_digest": scene.digest(),
                               "plan": plan.name, "bayesart_version": __version__,
                               "reduced_operator": f"basis {rom.size}, {rom.n_terms} affine "
@@ -267,26 +267,26 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     with atomic_path(out / "posterior.nc", suffix=".nc") as tmp:
         tree.to_netcdf(tmp, engine="h5netcdf")
     timing["posterior_file_s"] = time.perf_counter() - t
-    fit = predictive_check(tree).as_dict() if o["draws"] else None
+    fit = predictive_check(tree).as_dict() if o.draws else None
     if fit:
         say(f"predictive check: {fit['message']}")
     # --- where the wall is stiff, and how well the model fits -------------------------------
     t = time.perf_counter()
     write_stiffness_vtu(out / "stiffness.vtu", given_scene, post,
-                        threshold=o["stiff_threshold"])
+                        threshold=o.stiff_threshold)
     mean = [post.mean[p] for p in plan.parameters]
     write_residuals_vtp(out / "points.vtp", data.observed,
                         data.observed.predicted(rom.predict(mean)), bound_noise, scene.unit)
     series = []
-    if o["displacement_series"]:
+    if o.displacement_series:
         pvd = write_displacement_series(out, rom, mean)
         series = [pvd.name] + [f"displacement_{j:03d}.vtu" for j in range(len(rom.times))]
-    figures = run_figures(out, given_scene, post, tree, threshold=o["stiff_threshold"])
+    figures = run_figures(out, given_scene, post, tree, threshold=o.stiff_threshold)
     timing["fields_and_figures_s"] = time.perf_counter() - t
     marks = {m.upper().replace("LS-", "LS "): e["value"] for m, e in estimates.items()}
     plots = post.plot(out, marks=marks, crlb=crb.crlb if crb.identifiable else None,
                       center=np.array([at[p] for p in plan.parameters]),
-                      unit_name=scene.values["scene"]["length_unit"]) + figures
+                      unit_name=scene.config.scene.length_unit) + figures
     timing["total_s"] = time.perf_counter() - start
     inside = None if truth is None else {
         p: {"hdi": hdi[p][0] <= truth[p] <= hdi[p][1], "eti": eti[p][0] <= truth[p] <= eti[p][1]}
@@ -296,7 +296,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         "plan": plan.as_dict(), "truth": truth,
         "parameters": list(plan.parameters),
         "noise": data.noise, "snr_db": data.snr_db, "n_entries": data.n_entries,
-        "data": {"source": d["source"], "file": d["file"], "counts": data.counts,
+        "data": {"source": d.source, "file": d.file, "counts": data.counts,
                  "times": [float(x) for x in data.observed.times],
                  "points": {m: len(getattr(data.observed, f"{m}_points")) for m in
                             ("displacement", "velocity")}},

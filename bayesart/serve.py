@@ -144,14 +144,14 @@ def models_for(scene: Scene, plan: Plan, data: str | Path | None = None,
     """
     measured: Dataset | None = None
     if data is not None:
-        measured, scene = load_for_plan(data, scene, plan.values["noise"]["treatment"])
+        measured, scene = load_for_plan(data, scene, plan.config.noise.treatment)
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=plan.priors.box(),
                                 **plan.reduced, progress=say)
     if measured is None:
         mid = [0.5 * sum(rom.box[p]) for p in rom.parameters]  # any theta: only shapes count
         obs = Observation.entries(rom.predict(mid))
         return [ForwardModel(rom, obs)]
-    log_post = LogPosterior(rom, measured, plan.priors, noise=plan.values["noise"]["treatment"])
+    log_post = LogPosterior(rom, measured, plan.priors, noise=plan.config.noise.treatment)
     return [ForwardModel(rom, measured.observed), PosteriorModel(log_post)]
 
 

@@ -52,7 +52,8 @@ from .outputs import csv_text, prepare_output, run_identity
 from .physics.checks import check_small_strain
 from .physics.flow import FlowModel
 from .physics.solid import SolidModel
-from .plan import MEASUREMENT_CASES, STABILITY_GROUPS, Plan
+from .plan import Plan
+from .plan_schema import MEASUREMENT_CASES, STABILITY_GROUPS
 from .reduced import ReducedOperator
 from .reports.stability import stability_report
 from .scene import Scene
@@ -73,7 +74,7 @@ class _Context:
 
     def __init__(self, scene: Scene, plan: Plan, say):
         self.scene, self.plan, self.say = scene, plan, say
-        self.st = plan.values["stability"]
+        self.st = plan.config.stability
         self._regions: dict[tuple, Any] = {}
         self._rom = None
         self._clean = None
@@ -91,7 +92,7 @@ class _Context:
 
     def finer(self, scene: Scene) -> Scene:
 
-        return finer_scene(scene, self.st["refinement"])
+        return finer_scene(scene, self.st.refinement)
 
     @property
     def rom(self):
@@ -107,7 +108,7 @@ class _Context:
     def clean(self):
         if self._clean is None:
 
-            self._clean = noise_free(self.scene, None, self.plan.values["data"]["source"])
+            self._clean = noise_free(self.scene, None, self.plan.config.data.source)
         return self._clean
 
 
@@ -118,7 +119,7 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
     model.resolution()
     A = model.system(model.shear_modulus())
     nf = model.sizes[0]
-    peak = 2.0 * scene.values["load"]["pressure_amplitude"]
+    peak = 2.0 * scene.config.load.pressure_amplitude
     b = np.zeros(A.shape[0])
     b[:nf] = peak * model.unit_load[model.free]
     F = Factorized(A)
@@ -147,12 +148,12 @@ def _solid_solve(ctx: _Context, scene: Scene, row: dict) -> tuple[Any, np.ndarra
 
 def _lame_error(scene: Scene, model, u: np.ndarray) -> float:
 
-    g = scene.values["wall.shear_modulus"]
-    G_wall = g["G_s"] if g["alpha"] == 0 else g["G_0"]
-    moduli = [G_wall] + ([scene.values["muscle"]["shear_modulus"]] if scene.has_muscle else [])
-    nus = [scene.values["wall"]["poisson_ratio"]] + (
-        [scene.values["muscle"]["poisson_ratio"]] if scene.has_muscle else [])
-    peak = 2.0 * scene.values["load"]["pressure_amplitude"]
+    g = scene.config.wall.shear_modulus
+    G_wall = g.G_s if g.alpha == 0 else g.G_0
+    moduli = [G_wall] + ([scene.config.muscle.shear_modulus] if scene.has_muscle else [])
+    nus = [scene.config.wall.poisson_ratio] + (
+        [scene.config.muscle.poisson_ratio] if scene.has_muscle else [])
+    peak = 2.0 * scene.config.load.pressure_amplitude
     errs = []
     for r, surface in ((scene.radii[0], "lumen_surface"), (scene.radii[-1], "outer")):
         exact = float(lame_layered_displacement(r, scene.radii, moduli, nus, peak))
@@ -167,7 +168,7 @@ def _finer_error(ctx: _Context, scene: Scene, model, u: np.ndarray, row: dict) -
     if key not in ctx._finer:
         fine = SolidModel.from_scene(fine_scene, region=ctx.region(
             fine_scene, ctx.solid_volumes(fine_scene)))
-        peak = 2.0 * scene.values["load"]["pressure_amplitude"]
+        peak = 2.0 * scene.config.load.pressure_amplitude
         uf, _ = fine.solve(lumen_pressure=peak)
         pts = displacement_points(scene)
         ctx._finer[key] = (observation_matrix(fine.spaces.u, pts) @ uf, pts)
@@ -181,11 +182,11 @@ def _solid_case(ctx: _Context, overrides: dict, reference: str, row: dict) -> No
     model, u = _solid_solve(ctx, scene, row)
     if reference == "lame":
         row["reference"] = "layered Lamé tube (analytic)"
-        row["tolerance"] = ctx.st["lame_tolerance"]
+        row["tolerance"] = ctx.st.lame_tolerance
         row["error"] = _lame_error(scene, model, u)
     else:
-        row["reference"] = f"finer full-order model (element sizes x {ctx.st['refinement']:g})"
-        row["tolerance"] = ctx.st["reference_tolerance"]
+        row["reference"] = f"finer full-order model (element sizes x {ctx.st.refinement:g})"
+        row["tolerance"] = ctx.st.reference_tolerance
         row["error"] = _finer_error(ctx, scene, model, u, row)
 
 
@@ -194,19 +195,19 @@ def _homogeneous(G: float) -> dict:
 
 
 def _case_poisson_ratio(ctx, nu, row):
-    _solid_case(ctx, {**_homogeneous(ctx.scene.values["wall.shear_modulus"]["G_0"]),
+    _solid_case(ctx, {**_homogeneous(ctx.scene.config.wall.shear_modulus.G_0),
                       "wall.poisson_ratio": nu, "muscle.poisson_ratio": nu}, "lame", row)
 
 
 def _case_shear_modulus(ctx, G, row):
     # the muscle scaled with the wall: a soft wall in a stiff muscle is held by the muscle
-    v = ctx.scene.values
-    muscle = G * v["muscle"]["shear_modulus"] / v["wall.shear_modulus"]["G_0"]
+    v = ctx.scene.config
+    muscle = G * v.muscle.shear_modulus / v.wall.shear_modulus.G_0
     _solid_case(ctx, {**_homogeneous(G), "muscle.shear_modulus": muscle}, "lame", row)
 
 
 def _case_contrast(ctx, c, row):
-    G_0 = ctx.scene.values["wall.shear_modulus"]["G_0"]
+    G_0 = ctx.scene.config.wall.shear_modulus.G_0
     _solid_case(ctx, {"wall.shear_modulus.G_s": c * G_0}, "finer", row)
 
 
@@ -218,7 +219,7 @@ def _case_alpha(ctx, alpha, row):
 def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: bool = True) -> None:
 
     truth = np.array([data.truth[k] for k in rom.parameters])
-    est = estimate(rom, data, method="mle", grid=ctx.plan.values["estimators"]["grid"])
+    est = estimate(rom, data, method="mle", grid=ctx.plan.config.estimators.grid)
     ratio = misfit_ratio(rom, data, est.x)  # warns when the model error exceeds the noise
     row["misfit_ratio"] = max(ratio.values()) if ratio else None
     row["iterations"] = est.n_evaluations
@@ -227,7 +228,7 @@ def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: 
         row["message"] = f"MLE did not converge: {est.message}"
     if not bound:  # noise-free: judged against the truth relative to its size
         row["reference"] = "truth (noise-free data; the gap is the model's discretization)"
-        row["tolerance"] = ctx.st["reference_tolerance"]
+        row["tolerance"] = ctx.st.reference_tolerance
         row["error"] = float(np.max(np.abs(est.x - truth) / np.abs(truth)))
         return
     cr = cramer_rao(rom, data.truth, data.noise)
@@ -240,7 +241,7 @@ def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: 
     box = rom.box
     width = np.array([box[k][1] - box[k][0] for k in rom.parameters])
     row["reference"] = "truth, in Cramér-Rao standard deviations"
-    row["tolerance"] = ctx.st["sd_tolerance"]
+    row["tolerance"] = ctx.st.sd_tolerance
     row["error"] = float(np.max(np.abs(est.x - truth) / sd))
     # the largest error any estimate in the box could have, in sd: at most the tolerance
     # means the verdict cannot fail for that parameter
@@ -268,16 +269,16 @@ def _estimate_case(ctx: _Context, rom: ReducedOperator, data, row: dict, bound: 
 def _case_snr_db(ctx, snr, row):
 
     clean, truth = ctx.clean
-    data = simulate(ctx.scene, truth, seed=ctx.st["seed"], clean=clean,
+    data = simulate(ctx.scene, truth, seed=ctx.st.seed, clean=clean,
                     snr_db={"displacement": snr, "velocity": snr})
     _estimate_case(ctx, ctx.rom, data, row, bound=math.isfinite(snr))
 
 
 def _case_identifiability(ctx, value, row):
 
-    theta = {"G_s": ctx.scene.values["wall.shear_modulus"]["G_0"],
-             "alpha": ctx.scene.values["wall.shear_modulus"]["alpha"]}
-    data = simulate(ctx.scene, theta, seed=ctx.st["seed"], source="same", operator=ctx.rom)
+    theta = {"G_s": ctx.scene.config.wall.shear_modulus.G_0,
+             "alpha": ctx.scene.config.wall.shear_modulus.alpha}
+    data = simulate(ctx.scene, theta, seed=ctx.st.seed, source="same", operator=ctx.rom)
     _estimate_case(ctx, ctx.rom, data, row)
 
 
@@ -292,8 +293,8 @@ def _case_measurements(ctx, which, row):
             "one-time": {"times": [int(np.argmax(rom.times == rom.times.max()))]}}[which]
     sub = rom.observing(**keep)
     clean, truth = ctx.clean
-    snr = ctx.st["measurements_snr_db"]
-    data = simulate(ctx.scene, truth, seed=ctx.st["seed"], clean=clean.subset(**keep),
+    snr = ctx.st.measurements_snr_db
+    data = simulate(ctx.scene, truth, seed=ctx.st.seed, clean=clean.subset(**keep),
                     snr_db={"displacement": snr, "velocity": snr})
     _estimate_case(ctx, sub, data, row)
 
@@ -311,7 +312,7 @@ def _case_navier_stokes(ctx, drop, row):
     row["iterations"] = sol.iterations
     row["reynolds"] = flow.reynolds_number(sol)
     q_in, q_out = -flow.flow_rate(sol, "inlet"), flow.flow_rate(sol, "outlet")
-    if scene.values["geometry"]["kind"] == "straight":
+    if scene.config.geometry.kind == "straight":
         R = scene.radii[0]
         L = scene.length("length")
         exact = math.pi * R**4 * drop / (8 * flow.viscosity * L)
@@ -320,14 +321,14 @@ def _case_navier_stokes(ctx, drop, row):
     else:
         row["reference"] = "mass balance (inflow = outflow)"
         row["error"] = abs(q_out - q_in) / abs(q_in)
-    row["tolerance"] = ctx.st["lame_tolerance"]
+    row["tolerance"] = ctx.st.lame_tolerance
 
 
 def _poiseuille_reynolds(scene: Scene, drop: float) -> float:
-    b = scene.values["blood"]
+    b = scene.config.blood
     R, L = scene.radii[0], scene.length("length")
-    mean = drop * R**2 / (8 * b["viscosity"] * L)
-    return b["density"] * mean * 2 * R / b["viscosity"]
+    mean = drop * R**2 / (8 * b.viscosity * L)
+    return b.density * mean * 2 * R / b.viscosity
 
 
 CASES: dict[str, Callable] = {
@@ -338,17 +339,17 @@ CASES: dict[str, Callable] = {
 }
 
 
-def _cases(st: dict[str, Any]) -> list[tuple[str, Any, str]]:
-    """(group, value, case id) of the plan, in order."""
+def _cases(st: Any) -> list[tuple[str, Any, str]]:
+    """(group, value, case id) of the plan's ``[stability]`` section, in order."""
     out = []
-    for group in st["groups"]:
+    for group in st.groups:
         if group == "identifiability":
             values: list = ["G_s = G_0"]
         elif group == "measurements":
-            values = list(st["measurements"])
+            values = list(st.measurements)
         else:
-            values = list(st["pressure_drop" if group == "navier_stokes" else group])
-            if group == "snr_db" and st["noise_free"]:
+            values = list(getattr(st, "pressure_drop" if group == "navier_stokes" else group))
+            if group == "snr_db" and st.noise_free:
                 values.append(math.inf)
         for v in values:
             label = v if isinstance(v, str) else ("noise-free" if v == math.inf else f"{v:g}")
@@ -421,7 +422,7 @@ def run_stability(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     prepare_output(out, folder, run_identity(scene, plan, "stability", STABILITY_VERSION),
                    resume, "stability")
     ctx = _Context(scene, plan, say)
-    cases = _cases(plan.values["stability"])
+    cases = _cases(plan.config.stability)
     rows = []
     say(f"stability: {len(cases)} cases on scene {scene.name}")
     for i, (group, value, name) in enumerate(cases):

@@ -64,15 +64,15 @@ STUDY_VERSION = "1"
 
 def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[StudyPoint]:
     """The study points of the sweep (noise levels, or subsets of the points)."""
-    st, d = plan.values["study"], plan.values["data"]
-    m = scene.values["measurements"]
-    snr = {"displacement": m["snr_db_displacement"], "velocity": m["snr_db_velocity"]}
+    st, d = plan.config.study, plan.config.data
+    m = scene.config.measurements
+    snr = {"displacement": m.snr_db_displacement, "velocity": m.snr_db_velocity}
     snr.update({k: d[f"snr_db_{k}"] for k in snr if d[f"snr_db_{k}"] is not None})
-    sweep = st["sweep"]
+    sweep = st.sweep
     out = []
-    order = {k: np.random.default_rng([st["seed"], 7, i]).permutation(n) for i, (k, n) in
+    order = {k: np.random.default_rng([st.seed, 7, i]).permutation(n) for i, (k, n) in
              enumerate((("displacement", rom.n_displacement), ("velocity", rom.n_velocity)))}
-    for i, value in enumerate(st["values"]):
+    for i, value in enumerate(st.values):
         s = dict(snr)
         keep: dict[str, np.ndarray | None] = {"displacement": None, "velocity": None}
         size = None
@@ -94,17 +94,17 @@ def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[Study
 
 def _check_sweep(scene: Scene, plan: Plan) -> None:
     """Refuse a sweep the scene cannot give, before any expensive work."""
-    st = plan.values["study"]
-    if st["sweep"].endswith("_points"):
-        key = f"measurements.{st['sweep']}"
-        n = scene.values["measurements"][st["sweep"]]
+    st = plan.config.study
+    if st.sweep.endswith("_points"):
+        key = f"measurements.{st.sweep}"
+        n = getattr(scene.config.measurements, st.sweep)
         if not isinstance(n, int | np.integer):
-            raise ValueError(f"a `{st['sweep']}` sweep takes subsets of the scene's random points; "
+            raise ValueError(f"a `{st.sweep}` sweep takes subsets of the scene's random points; "
                              f"scene key `{key}` must be a number, but got {n!r}")
-        if max(st["values"]) > n:
-            raise ValueError(f"plan key `study.values` asks for up to {max(st['values'])} "
+        if max(st.values) > n:
+            raise ValueError(f"plan key `study.values` asks for up to {max(st.values)} "
                              f"points, but scene key `{key}` gives {n}; raise it (e.g. --set "
-                             f"{key}={max(st['values'])})")
+                             f"{key}={max(st.values)})")
 
 
 def _trial_path(folder: Path, index: int, trial: int) -> Path:
@@ -214,9 +214,9 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     """
     say = say or log.info
     progress = sys.stderr.isatty() if progress is None else progress
-    if plan.values["plan"]["kind"] != "study":
+    if plan.config.plan.kind != "study":
         raise ValueError(f"`plan` must be a study plan (plan.kind = 'study'), but its kind is "
-                         f"{plan.values['plan']['kind']!r}")
+                         f"{plan.config.plan.kind!r}")
     if workers is not None and (not isinstance(workers, int) or workers < 0):
         raise ValueError(f"`workers` must be an integer >= 0, but got {workers!r}")
     _check_sweep(scene, plan)
@@ -225,7 +225,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     folder = out / "trials"
     prepare_output(out, folder, run_identity(scene, plan, "study", STUDY_VERSION), resume,
                    "study")
-    v, st = plan.values, plan.values["study"]
+    v, st = plan.config, plan.config.study
     box = plan.priors.box()
     t = time.perf_counter()
     rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box, **plan.reduced,
@@ -234,7 +234,7 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms "
         f"[{timing['reduced_operator_s']:.1f} s]")
     t = time.perf_counter()
-    source = v["data"]["source"]
+    source = v.data.source
     clean, truth_all = noise_free(scene, source=source,
                                   operator=rom if source == "same" else None)
     truth = {p: truth_all[p] for p in plan.parameters}
@@ -245,19 +245,19 @@ def run_study(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
     # the bound of the data, by the full reduced operator (a truncated one is what is tested);
     # with an error model, that of the error-inclusive model
     bounds = [_bound(rom, p, theta, err) for p in points]
-    fidelity = _fidelity(rom, points, plan) if st["sweep"] == "basis_size" else None
-    methods = list(v["estimators"]["methods"]) + ([POSTERIOR_MEAN] if st["posterior_mean"]
+    fidelity = _fidelity(rom, points, plan) if st.sweep == "basis_size" else None
+    methods = list(v.estimators.methods) + ([POSTERIOR_MEAN] if st.posterior_mean
                                                   else [])
-    spec = TrialSpec(seed=st["seed"], methods=tuple(v["estimators"]["methods"]), box=box,
-                     grid=v["estimators"]["grid"], truth=truth, priors=plan.priors,
-                     parameters=tuple(plan.parameters), noise_treatment=v["noise"]["treatment"],
-                     posterior_mean=st["posterior_mean"], posterior_steps=st["posterior_steps"],
-                     posterior_walkers=st["posterior_walkers"],
-                     tau_multiple=v["sampler"]["tau_multiple"],
-                     likelihood=v["sampler"]["likelihood"], model_error=err)
-    done = _done(folder, len(points), st["trials"]) if resume else {}
-    todo = [(i, k) for i in range(len(points)) for k in range(st["trials"]) if (i, k) not in done]
-    say(f"study {plan.name}: {st['sweep']} over {st['values']}, {st['trials']} trials each, "
+    spec = TrialSpec(seed=st.seed, methods=tuple(v.estimators.methods), box=box,
+                     grid=v.estimators.grid, truth=truth, priors=plan.priors,
+                     parameters=tuple(plan.parameters), noise_treatment=v.noise.treatment,
+                     posterior_mean=st.posterior_mean, posterior_steps=st.posterior_steps,
+                     posterior_walkers=st.posterior_walkers,
+                     tau_multiple=v.sampler.tau_multiple,
+                     likelihood=v.sampler.likelihood, model_error=err)
+    done = _done(folder, len(points), st.trials) if resume else {}
+    todo = [(i, k) for i in range(len(points)) for k in range(st.trials) if (i, k) not in done]
+    say(f"study {plan.name}: {st.sweep} over {list(st.values)}, {st.trials} trials each, "
         f"estimators {', '.join(methods)}; {len(done)} trials on disk, {len(todo)} to run "
         + ("in this process" if workers == 0 and scheduler is None else
            f"on {scheduler or 'a LocalCluster'}"))
@@ -374,9 +374,9 @@ def _summarize(scene, plan, points, bounds, rows, truth, methods) -> dict[str, A
                 "median_evaluations": float(np.median([r["evaluations"] for r in rs])),
             }
         sweep.append(entry)
-    st = plan.values["study"]
+    st = plan.config.study
     summary = {"scene": scene.name, "plan": plan.as_dict(), "truth": truth,
-               "sweep": {"what": st["sweep"], "values": st["values"], "trials": st["trials"]},
+               "sweep": {"what": st.sweep, "values": st.values, "trials": st.trials},
                "methods": methods, "points": sweep}
     summary["findings"] = study_findings(summary)
     return summary

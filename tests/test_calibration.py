@@ -26,7 +26,7 @@ def test_a_calibration_plan_is_checked_by_name():
     with pytest.raises(ValueError, match=r"`noise.treatment` must be 'known', but got 'marginal'"):
         load_plan(PLAN, {"noise.treatment": "marginal"})
     plan = load_plan(PLAN)
-    assert plan.values["calibration"]["error_models"] == ["none", "approximation", "conditional"]
+    assert plan.config.calibration.error_models == ("none", "approximation", "conditional")
 
 
 @pytest.mark.slow

@@ -28,8 +28,36 @@ def test_the_default_plan_loads_with_its_priors():
     assert plan.parameters == ("G_s", "alpha")
     assert plan.priors["G_s"].support == (3e6, 1.5e7)
     assert plan.priors["alpha"].kind == "log-uniform"
-    assert plan.values["sampler"]["walkers"] == 32
-    assert plan.values["estimators"]["methods"] == ["ls-nelder-mead", "ls-trust-region", "mle"]
+    assert plan.config.sampler.walkers == 32
+    assert plan.config.estimators.methods == ("ls-nelder-mead", "ls-trust-region", "mle")
+
+
+def test_a_plan_reads_through_its_typed_view_and_cannot_be_changed(tmp_path):
+    import dataclasses
+    import pickle
+
+    plan = load_plan(PLAN, {"sampler.walkers": 40, "estimators.methods": ["mle"]})
+    # the typed view holds the validated values, one frozen dataclass per section
+    for section, table in plan.values.items():
+        view = getattr(plan.config, section)
+        if section == "scene_values":
+            assert dict(view) == dict(table)
+            continue
+        for key, value in table.items():
+            assert getattr(view, key) == value, (section, key)
+    assert plan.config.sampler.walkers == 40 and plan.config.estimators.methods == ("mle",)
+    with pytest.raises(AttributeError):
+        _ = plan.config.sampler.walker  # a misspelt key fails where it is read
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.config.sampler.walkers = 8
+    with pytest.raises(TypeError):
+        plan.values["sampler"]["walkers"] = 8
+    back = pickle.loads(pickle.dumps(plan))
+    assert back.config == plan.config and back.source == plan.source
+    # a changed copy keeps its source, and the original is unchanged
+    more = plan.with_scene_values({"mesh.size": 0.9})
+    assert more.source == plan.source and dict(more.config.scene_values) == {"mesh.size": 0.9}
+    assert dict(plan.config.scene_values) == {}
 
 
 @pytest.mark.parametrize("override, message", [

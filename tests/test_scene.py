@@ -185,6 +185,26 @@ def test_a_scene_cannot_be_changed_in_place_and_pickles_whole(models_dir):
         back.values["load"]["period"] = 2.0
 
 
+def test_a_scene_reads_through_its_typed_view(models_dir):
+    import dataclasses
+
+    from bayesart.scene.schema import SCHEMA
+
+    sc = load_scene(models_dir / "coronary.toml")
+    for section, fields in SCHEMA.items():  # every key of the schema, at its dotted place
+        view = sc.config
+        for part in section.split("."):
+            view = getattr(view, part)
+        for key in fields:
+            assert getattr(view, key) == sc.values[section][key], (section, key)
+    assert sc.config.wall.shear_modulus.center == (1.5, 0.0, 6.5)
+    assert sc.with_values({"load.period": 2.0}).config.load.period == 2.0
+    with pytest.raises(AttributeError):
+        _ = sc.config.load.periode
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sc.config.load.period = 2.0
+
+
 def test_the_stiffness_draws_of_a_free_centre_are_the_scene_s_field_at_each_draw(models_dir):
     # the vectorized field of a run's draws (stiffness.vtu) equals Scene.stiffness draw by draw
     from bayesart.io.stiffness import stiffness_draws

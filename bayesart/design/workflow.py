@@ -78,7 +78,7 @@ def unrolled_wall_figure(scene: Scene, candidates: np.ndarray, chosen: np.ndarra
     ax.scatter(*unroll(np.array(scene.shear_modulus.center)[None]), s=120, marker="*", c="k",
                label="spot centre")
     ax.set_xlabel("angle around the axis [deg]")
-    ax.set_ylabel(f"axial position z [{scene.values['scene']['length_unit']}]")
+    ax.set_ylabel(f"axial position z [{scene.config.scene.length_unit}]")
     ax.legend(fontsize=7, loc="upper right", markerscale=2)
     fig.tight_layout()
     return fig
@@ -112,25 +112,25 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    v, dz = plan.values, plan.values["design"]
-    m = scene.values["measurements"]
-    snr = {k: m[f"snr_db_{k}"] if v["data"][f"snr_db_{k}"] is None else v["data"][f"snr_db_{k}"]
-           for k in ("displacement", "velocity")}
-    mod = dz["modality"]
-    cand = scene.with_values({f"measurements.{mod}_points": dz["candidates"],
+    v, dz = plan.config, plan.config.design
+    m = scene.config.measurements
+    snr = {k: getattr(m, f"snr_db_{k}") if getattr(v.data, f"snr_db_{k}") is None
+           else getattr(v.data, f"snr_db_{k}") for k in ("displacement", "velocity")}
+    mod = dz.modality
+    cand = scene.with_values({f"measurements.{mod}_points": dz.candidates,
                               f"measurements.{mod}_points_file": None})
     t = time.perf_counter()
     rom = ReducedOperator.build(cand, parameters=plan.parameters, box=plan.priors.box(),
                                 **plan.reduced, progress=lambda s: say(f"  {s}"))
     rom_s = time.perf_counter() - t
-    say(f"reduced operator at {dz['candidates']} candidate points [{rom_s:.1f} s]")
-    rng = np.random.default_rng(dz["seed"])
-    draws = plan.priors.sample(rng, dz["prior_draws"]) if dz["prior_draws"] else None
-    d = design_points(rom, dz["n"], snr, mod, dz["per_time"], draws=draws,
-                      criterion=dz["criterion"], target=dz["target"],
-                      n_random=dz["random_sets"], seed=dz["seed"])
-    what = "(point, time) pairs" if dz["per_time"] else "points"
-    say(f"{dz['criterion']}-optimal {dz['n']} {mod} {what} of {len(d.blocks[0])} at "
+    say(f"reduced operator at {dz.candidates} candidate points [{rom_s:.1f} s]")
+    rng = np.random.default_rng(dz.seed)
+    draws = plan.priors.sample(rng, dz.prior_draws) if dz.prior_draws else None
+    d = design_points(rom, dz.n, snr, mod, dz.per_time, draws=draws,
+                      criterion=dz.criterion, target=dz.target,
+                      n_random=dz.random_sets, seed=dz.seed)
+    what = "(point, time) pairs" if dz.per_time else "points"
+    say(f"{dz.criterion}-optimal {dz.n} {mod} {what} of {len(d.blocks[0])} at "
         f"{snr[mod]:g} dB chosen in {d.seconds:.1f} s: criterion {d.design.value:.5g}"
         f" (optimum at most {d.design.upper_bound:.5g})")
     for i, p in enumerate(d.parameters):
@@ -139,27 +139,27 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     fc = _forecast(rom, d, plan, dz, say)
     forecast = None if fc is None else fc.as_dict()
     curves, takes = _what_it_takes(d, dz, snr[mod], rng)
-    say(f"  sd({dz['target']}) <= {dz['target_sd']:g} (greedy for it, random orders): " + "; ".join(
+    say(f"  sd({dz.target}) <= {dz.target_sd:g} (greedy for it, random orders): " + "; ".join(
         f"{k}: " + (f"n = {w['n']}" if w["n"] is not None else
                     f"not with all {len(d.blocks[0])} (SNR {w['snr_db_at_all']:.1f} dB would)")
         for k, w in takes.items()))
     check = None
-    if dz["monte_carlo"]:
+    if dz.monte_carlo:
         from .check import check_design
 
-        sv = v["sampler"]
+        sv = v.sampler
         check = check_design(
-            scene, d, rom, plan.priors, dz["monte_carlo"], out / "check", seed=dz["seed"],
-            tol=v["reduced"]["tol"], say=say,
-            sampler={"n_walkers": sv["walkers"], "max_steps": sv["max_steps"],
-                     "check_every": sv["check_every"], "tau_multiple": sv["tau_multiple"],
-                     "burn_in_tau": sv["burn_in_tau"], "moves": sv["moves"],
-                     "likelihood": sv["likelihood"], "coordinates": sv["coordinates"]},
+            scene, d, rom, plan.priors, dz.monte_carlo, out / "check", seed=dz.seed,
+            tol=v.reduced.tol, say=say,
+            sampler={"n_walkers": sv.walkers, "max_steps": sv.max_steps,
+                     "check_every": sv.check_every, "tau_multiple": sv.tau_multiple,
+                     "burn_in_tau": sv.burn_in_tau, "moves": sv.moves,
+                     "likelihood": sv.likelihood, "coordinates": sv.coordinates},
             forecasts=None if fc is None else {"design": fc}).summary()
-    files = _write(out, scene, rom, d, curves, dz["n"])
+    files = _write(out, scene, rom, d, curves, dz.n)
     summary = {"scene": scene.name, "plan": plan.name, "parameters": list(d.parameters),
-               "criterion": dz["criterion"], "modality": mod, "per_time": dz["per_time"],
-               "candidates": len(d.blocks[0]), "n": dz["n"],
+               "criterion": dz.criterion, "modality": mod, "per_time": dz.per_time,
+               "candidates": len(d.blocks[0]), "n": dz.n,
                "snr_db": snr, "noise": d.noise, "theta": d.theta.tolist(),
                "value": d.design.value, "upper_bound": d.design.upper_bound,
                "exchanges": d.design.exchanges,
@@ -167,9 +167,9 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
                "random_sd_median": dict(zip(d.parameters, d.random_median_sd.tolist(),
                                             strict=True)),
                "random_sets": len(d.random_sd), "forecast": forecast,
-               "target": dz["target"],
-               "target_sd": dz["target_sd"], "what_it_takes": takes, "check": check,
-               "design_check_datasets": dz["monte_carlo"],
+               "target": dz.target,
+               "target_sd": dz.target_sd, "what_it_takes": takes, "check": check,
+               "design_check_datasets": dz.monte_carlo,
                "timing": {"reduced_operator_s": rom_s, "selection_s": d.seconds,
                           "total_s": time.perf_counter() - start},
                "files": sorted(p.name for p in files)}
@@ -179,18 +179,18 @@ def run_design(scene: Scene, plan: Plan, out: str | Path,
     return summary
 
 
-def _forecast(rom: ReducedOperator, d: PointDesign, plan: Plan, dz: dict,
+def _forecast(rom: ReducedOperator, d: PointDesign, plan: Plan, dz: Any,
               say) -> PosteriorForecast | None:
     """The design's forecast posterior sd (None when it has no grid, or none was asked for)."""
-    if not dz["forecast_datasets"]:
+    if not dz.forecast_datasets:
         return None
-    if dz["per_time"] or len(d.parameters) > 2:
+    if dz.per_time or len(d.parameters) > 2:
         say("  no posterior forecast: it needs points measured at every time and at most two "
             "free parameters")
         return None
     op = rom.observing(**{d.modality: d.design.chosen})
-    f = forecast_posterior_sd(op, d.theta[0], d.noise, plan.priors, dz["forecast_datasets"],
-                              seed=dz["seed"])
+    f = forecast_posterior_sd(op, d.theta[0], d.noise, plan.priors, dz.forecast_datasets,
+                              seed=dz.seed)
     say(f"  posterior sd forecast ({len(f.sd)} simulated datasets, grid posteriors) "
         f"[{f.seconds:.1f} s]: " + ", ".join(
             f"{p} {f.mean[i]:.3g} ± {f.standard_error[i]:.2g} (Cramér-Rao {f.cramer_rao_sd[i]:.3g})"

@@ -33,7 +33,7 @@ def finer_scene(scene: Scene, factor: float = FINER_FACTOR) -> Scene:
     Every region is refined (``mesh.refinement``): the lumen, the wall, the muscle and
     the ball around the stiff spot; element counts grow about as ``factor``^-3.
     """
-    return scene.with_values({"mesh.refinement": scene.values["mesh"]["refinement"] * factor})
+    return scene.with_values({"mesh.refinement": scene.config.mesh.refinement * factor})
 
 
 def noise_free(scene: Scene, theta=None, source: str = "finer",
@@ -65,7 +65,7 @@ def noise_free(scene: Scene, theta=None, source: str = "finer",
     # the noise-free values do not depend on the SNRs: one cache entry for every SNR
     # (the reference time enters the observation of measured data only; a pressure trace by
     # its content)
-    f = model_scene.values["load"].get("pressure_file")
+    f = model_scene.config.load.pressure_file
     trace = [] if f is None else [hashlib.sha256(Path(f).read_bytes()).hexdigest()]
     key = model_scene.with_values({"measurements.snr_db_velocity": 0.0,
                                    "measurements.snr_db_displacement": 0.0}
@@ -124,8 +124,8 @@ def simulate(scene: Scene, theta=None, seed: int | None = 0, source: str = "fine
     -------
     Dataset
     """
-    m = scene.values["measurements"]
-    snr = {"displacement": m["snr_db_displacement"], "velocity": m["snr_db_velocity"]}
+    m = scene.config.measurements
+    snr = {"displacement": m.snr_db_displacement, "velocity": m.snr_db_velocity}
     if snr_db is not None:
         bad = sorted(set(snr_db) - set(MODALITIES))
         if bad:

@@ -64,9 +64,9 @@ class FiniteStrainModel:
         self.operator = FullOrderOperator(scene, parameters)
         self.parameters = self.operator.parameters
         self.tol = tol
-        ld = scene.values["load"]
+        ld = scene.config.load
         w, _ = self.operator.waveform
-        self.pressures = (ld["pressure_amplitude"] - ld["axial_pressure_drop"] / 2) * w
+        self.pressures = (ld.pressure_amplitude - ld.axial_pressure_drop / 2) * w
         self.last: dict = {}
 
     def corrections(self, theta) -> tuple[np.ndarray, list[FiniteStrainResult]]:

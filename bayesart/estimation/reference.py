@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -119,21 +119,22 @@ def finer_operator(scene: Scene, parameters: tuple, priors: Priors, tol: float,
                                  tol=tol, progress=lambda s: say(f"  finer: {s}"))
 
 
-def plan_model_error(scene: Scene, model: ForwardOperator, values: dict, priors: Priors,
+def plan_model_error(scene: Scene, model: ForwardOperator, config: Any, priors: Priors,
                      say: Callable[[str], None]) -> tuple[ModelError | None, dict | None]:
     """The plan's ``[likelihood]`` error model (None when ``model_error = "none"``) and its summary.
 
-    ``values`` are the plan's values (its ``likelihood`` and ``reduced`` sections).
+    ``config`` is the plan's typed view (:attr:`bayesart.plan.Plan.config`; its
+    ``likelihood`` and ``reduced`` sections).
     """
-    le = values["likelihood"]
-    if le["model_error"] == "none":
+    le = config.likelihood
+    if le.model_error == "none":
         return None, None
     start = time.perf_counter()
-    say(f"approximation error ({le['model_error']}): {le['draws']} prior draws of the "
-        f"{le['reference']} reference")
-    err = scene_model_error(scene, model, priors, le["draws"], le["seed"], le["energy"],
-                            le["reference"], say=say, tol=values["reduced"]["tol"],
-                            conditional=le["model_error"] == "conditional")
+    say(f"approximation error ({le.model_error}): {le.draws} prior draws of the "
+        f"{le.reference} reference")
+    err = scene_model_error(scene, model, priors, le.draws, le.seed, le.energy,
+                            le.reference, say=say, tol=config.reduced.tol,
+                            conditional=le.model_error == "conditional")
     info = err.summary() | {"seconds": time.perf_counter() - start}
     features = (f", conditional on {info['features']['displacement']} and "
                 f"{info['features']['velocity']} features of the predictions"

@@ -57,7 +57,7 @@ def write_displacement_series(folder: str | Path, rom: ReducedOperator, theta,
     layer = spaces.element_layer()
     if "muscle" in spaces.region.volumes:
         G[layer == spaces.region.volumes.index("muscle")] = \
-            rom.scene.values["muscle"]["shear_modulus"]
+            rom.scene.config.muscle.shear_modulus
     cells = {"layer": layer.astype(np.int32), "shear_modulus": G}
     root = ElementTree.Element("VTKFile", type="Collection", version="0.1")
     coll = ElementTree.SubElement(root, "Collection")

@@ -101,7 +101,7 @@ def write_stiffness_vtu(path: str | Path, scene: Scene, post: Posterior,
         arrays[k][nodes] = v
     muscle = np.setdiff1d(used, nodes)
     if len(muscle):
-        Gm = scene.values["muscle"]["shear_modulus"]
+        Gm = scene.config.muscle.shear_modulus
         for k in ("G_mean", "G_q025", "G_q975"):
             arrays[k][muscle] = Gm
     vertices = np.unique(tets)

@@ -25,16 +25,16 @@ WALL_CLEARANCE = 0.05  # sample volumes stay this fraction of the radius off the
 def lumen_radius_at(scene: Scene, z: np.ndarray) -> np.ndarray:
     """Lumen radius at axial positions ``z`` (m), the stenosis narrowing included."""
     a = scene.length("lumen_radius")
-    g = scene.values["geometry"]
+    g = scene.config.geometry
     z = np.asarray(z, dtype=float)
-    if g["kind"] != "stenosis":
+    if g.kind != "stenosis":
         return np.full(z.shape, a)
-    zc, w = g["stenosis_center_z"] * scene.unit, g["stenosis_width"] * scene.unit
-    return a * (1.0 - g["stenosis_severity"] * np.exp(-(((z - zc) / w) ** 2)))
+    zc, w = g.stenosis_center_z * scene.unit, g.stenosis_width * scene.unit
+    return a * (1.0 - g.stenosis_severity * np.exp(-(((z - zc) / w) ** 2)))
 
 
 def _rng(scene: Scene, stream: int) -> np.random.Generator:
-    return np.random.default_rng([scene.values["measurements"]["seed"], stream])
+    return np.random.default_rng([scene.config.measurements.seed, stream])
 
 
 def _annulus(rng, n: int, r_in: np.ndarray | float, r_out: float, z: np.ndarray) -> np.ndarray:
@@ -87,12 +87,12 @@ def _has_header(path: Path) -> bool:
 def _given_points(scene: Scene, kind: str) -> np.ndarray | None:
     """Points from ``measurements.<kind>_points_file``, or None when they are to be drawn."""
     key = f"{kind}_points_file"
-    path = scene.values["measurements"][key]
+    path = getattr(scene.config.measurements, key)
     if path is not None:
         return load_points(path, scene.unit, f"measurements.{key}")
-    if scene.values["measurements"][f"{kind}_points"] == 0:
+    if getattr(scene.config.measurements, f"{kind}_points") == 0:
         return np.zeros((0, 3))
-    if scene.values["geometry"]["kind"] == "mesh":
+    if scene.config.geometry.kind == "mesh":
         raise ValueError(f"scene key `measurements.{key}` is required when "
                          "`geometry.kind` = 'mesh' (points cannot be drawn in a user mesh)")
     return None
@@ -106,7 +106,7 @@ def velocity_points(scene: Scene) -> np.ndarray:
     given = _given_points(scene, "velocity")
     if given is not None:
         return given
-    n = scene.values["measurements"]["velocity_points"]
+    n = scene.config.measurements.velocity_points
     rng = _rng(scene, 1)
     L = scene.length("length")
     z = rng.uniform(0.0, L, n)
@@ -125,9 +125,9 @@ def displacement_points(scene: Scene) -> np.ndarray:
     given = _given_points(scene, "displacement")
     if given is not None:
         return given
-    m = scene.values["measurements"]
-    n, sections, fraction = m["displacement_points"], m["displacement_sections"], \
-        m["displacement_fraction"]
+    m = scene.config.measurements
+    n, sections, fraction = m.displacement_points, m.displacement_sections, \
+        m.displacement_fraction
     rng = _rng(scene, 2)
     L = scene.length("length")
     outer = scene.radii[-1]

@@ -70,7 +70,7 @@ def _fail(where: str, msg: str) -> DataFileError:
 
 def _unit_hint(scene: Scene, xyz: np.ndarray) -> str:
     """' (they fit the geometry in <unit>: multiply by <factor>)' when another unit fits."""
-    own = scene.values["scene"]["length_unit"]
+    own = scene.config.scene.length_unit
     for name, size in LENGTH_UNITS.items():
         if name == own:
             continue
@@ -83,10 +83,10 @@ def _unit_hint(scene: Scene, xyz: np.ndarray) -> str:
 
 def _outside(scene: Scene, x: np.ndarray, where: str) -> np.ndarray:
     """Rows of ``x`` (scene units) outside the lumen (``"velocity"``), the solid or both."""
-    if scene.values["geometry"]["kind"] == "mesh":  # located in the mesh by the operator
+    if scene.config.geometry.kind == "mesh":  # located in the mesh by the operator
         return np.zeros(len(x), dtype=bool)
     u = scene.unit
-    L = scene.values["geometry"]["length"]
+    L = scene.config.geometry.length
     r = np.hypot(x[:, 0], x[:, 1])
     z = x[:, 2]
     tol = 1e-9 * L
@@ -183,7 +183,7 @@ def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where:
         if len(bad):
             raise _fail(where, f"{row(bad[0])}: `{c}` must be a finite number, but is "
                                f"{col[c][bad[0]]}")
-    period = scene.values["load"]["period"]
+    period = scene.config.load.period
     bad = np.flatnonzero((col["time"] < 0) | (col["time"] > period))
     if len(bad):
         raise _fail(where, f"{row(bad[0])}: `time` must lie in the pressure record [0, "
@@ -232,7 +232,7 @@ def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where:
         out = _outside(scene, xyz[rows], m)
         if out.any():
             i = np.flatnonzero(rows)[np.argmax(out)]
-            unit = scene.values["scene"]["length_unit"]
+            unit = scene.config.scene.length_unit
             what = "the lumen" if m == "velocity" else "the wall or muscle"
             raise _fail(where, f"{row(i)}: the {m} point {xyz[i].tolist()} ({unit}) lies outside "
                                f"{what}{_unit_hint(scene, xyz[rows])}")
@@ -255,7 +255,7 @@ def observation_from_table(table: Mapping[str, np.ndarray], scene: Scene, where:
 
 
 def _assemble(scene, col, xyz, direction, radius, where, counts):
-    ref = scene.values["measurements"].get("reference_time")
+    ref = scene.config.measurements.reference_time
     value, sigma = col["value"], col["sigma"]
     times = np.unique(col["time"])
     if ref is not None and col["modality"].tolist().count("displacement"):
@@ -263,7 +263,7 @@ def _assemble(scene, col, xyz, direction, radius, where, counts):
     p = len(times)
     tindex = {t: j for j, t in enumerate(times)}
     nodes, qw = sample_volume_rule()
-    size = scene.values["geometry"]["length"]
+    size = scene.config.geometry.length
     rows_out, points_out, dense = {}, {}, {}
     for m in MODALITIES:
         keep = np.flatnonzero((col["modality"] == m) & np.isfinite(value))

@@ -78,10 +78,10 @@ def generate_mesh(scene: Scene, use_cache: bool = True) -> RawMesh:
     """
     import gmsh
 
-    geometry = scene.values["geometry"]
+    geometry = scene.config.geometry
     extra = [MESH_FORMAT_VERSION, gmsh.__version__]
-    if geometry["kind"] == "mesh":
-        path = Path(geometry["mesh_file"])
+    if geometry.kind == "mesh":
+        path = Path(geometry.mesh_file)
         if not path.is_file():
             raise ValueError(
                 f"scene key `geometry.mesh_file` must name an existing .msh file, "
@@ -98,8 +98,8 @@ def generate_mesh(scene: Scene, use_cache: bool = True) -> RawMesh:
         arrays = load_npz(path_npz) if use_cache else None
         if arrays is not None:
             return RawMesh(**arrays)
-        if geometry["kind"] == "mesh":
-            raw = read_msh(Path(geometry["mesh_file"]), unit=scene.unit)
+        if geometry.kind == "mesh":
+            raw = read_msh(Path(geometry.mesh_file), unit=scene.unit)
         else:
             raw = _mesh_with_gmsh(scene)
         save_npz(path_npz, raw.arrays())
@@ -118,12 +118,12 @@ def solid_volumes(scene: Scene, raw: RawMesh) -> tuple[str, ...]:
     ValueError
         Naming ``geometry.muscle_outer_radius`` when it contradicts the mesh.
     """
-    if scene.values["geometry"]["kind"] != "mesh":
+    if scene.config.geometry.kind != "mesh":
         return ("wall", "muscle") if scene.has_muscle else ("wall",)
     present = {VOLUMES[i] for i in np.unique(raw.tet_volume)}
     if scene.has_muscle and "muscle" not in present:
         raise ValueError("scene key `geometry.muscle_outer_radius` is given, but the mesh "
-                         f"{scene.values['geometry']['mesh_file']} has no `muscle` volume: "
+                         f"{scene.config.geometry.mesh_file} has no `muscle` volume: "
                          "drop the key, or add the muscle to the mesh")
     return tuple(v for v in ("wall", "muscle") if v in present)
 
@@ -140,17 +140,17 @@ def export_msh(scene: Scene, path: str | Path) -> None:
 def _mesh_with_gmsh(scene: Scene, write_to: Path | None = None) -> RawMesh:
     import gmsh
 
-    g, m = scene.values["geometry"], scene.values["mesh"]
+    g, m = scene.config.geometry, scene.config.mesh
     u = scene.unit
-    L, a, b = g["length"] * u, g["lumen_radius"] * u, g["wall_outer_radius"] * u
-    c = g["muscle_outer_radius"] * u if scene.has_muscle else None
+    L, a, b = g.length * u, g.lumen_radius * u, g.wall_outer_radius * u
+    c = g.muscle_outer_radius * u if scene.has_muscle else None
     gmsh.initialize(["-noenv"], readConfigFiles=False)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.NumThreads", 1)
         gmsh.model.add(scene.name)
         occ = gmsh.model.occ
-        if g["kind"] == "stenosis":
+        if g.kind == "stenosis":
             volumes = _revolved_stenosis(occ, scene, L, a, b, c)
         else:
             volumes = [occ.addCylinder(0, 0, 0, 0, 0, L, r) for r in (a, b, c) if r]
@@ -166,7 +166,7 @@ def _mesh_with_gmsh(scene: Scene, write_to: Path | None = None) -> RawMesh:
         gmsh.option.setNumber("Mesh.Optimize", 1)
         gmsh.option.setNumber("Mesh.RandomSeed", 1.0)
         gmsh.model.mesh.generate(3)
-        if m["order"] == 2:
+        if m.order == 2:
             gmsh.model.mesh.setOrder(2)
         if write_to is not None:
             gmsh.model.mesh.affineTransform([1 / u, 0, 0, 0, 0, 1 / u, 0, 0, 0, 0, 1 / u, 0])
@@ -178,9 +178,9 @@ def _mesh_with_gmsh(scene: Scene, write_to: Path | None = None) -> RawMesh:
 
 def _revolved_stenosis(occ, scene: Scene, L: float, a: float, b: float, c: float | None):
     """Blood, wall, muscle as solids of revolution of an (r, z) profile."""
-    g = scene.values["geometry"]
-    s, zc, w = g["stenosis_severity"], g["stenosis_center_z"] * scene.unit, \
-        g["stenosis_width"] * scene.unit
+    g = scene.config.geometry
+    s, zc, w = g.stenosis_severity, g.stenosis_center_z * scene.unit, \
+        g.stenosis_width * scene.unit
     zs = np.linspace(0.0, L, 41)
     rs = a * (1.0 - s * np.exp(-(((zs - zc) / w) ** 2)))
     profile = [occ.addPoint(r, 0.0, z) for r, z in zip(rs, zs, strict=True)]
@@ -237,16 +237,16 @@ def _name_entities(L: float, radii: list[float]) -> None:
 def _size_fields(scene: Scene, a: float, b: float) -> None:
     import gmsh
 
-    m = scene.values["mesh"]
+    m = scene.config.mesh
     u = scene.unit
-    f = m["refinement"]  # scales every size below, the wall's and the lumen's too
-    size, fine = m["size"] * u * f, m["refine_size"] * u * f
-    wall_h = min(m["size"] * u, (b - a) / m["wall_layers"]) * f
+    f = m.refinement  # scales every size below, the wall's and the lumen's too
+    size, fine = m.size * u * f, m.refine_size * u * f
+    wall_h = min(m.size * u, (b - a) / m.wall_layers) * f
     field = gmsh.model.mesh.field
     ball = field.add("Ball")
-    cx, cy, cz = (v * u for v in m["refine_center"])
-    for k, v in dict(XCenter=cx, YCenter=cy, ZCenter=cz, Radius=m["refine_radius"] * u,
-                     Thickness=m["refine_radius"] * u, VIn=fine, VOut=size).items():
+    cx, cy, cz = (v * u for v in m.refine_center)
+    for k, v in dict(XCenter=cx, YCenter=cy, ZCenter=cz, Radius=m.refine_radius * u,
+                     Thickness=m.refine_radius * u, VIn=fine, VOut=size).items():
         field.setNumber(ball, k, v)
     cyl = field.add("Cylinder")
     for k, v in dict(Radius=b * (1 + 1e-3), VIn=wall_h, VOut=size, XAxis=0, YAxis=0,

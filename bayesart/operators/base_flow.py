@@ -48,8 +48,8 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
         The flow mesh's nodes on the lumen surface.
     """
     wall_nodes = np.unique(flow.wall_dofs // 3)
-    ld = scene.values["load"]
-    amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+    ld = scene.config.load
+    amp, drop = ld.pressure_amplitude, ld.axial_pressure_drop
     probe = []  # the pressure at the lumen's quadrature points, built on first use
 
     def wall_force(p_in, p_out):
@@ -66,7 +66,7 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
         return solid.load_stiffness((probe[0] @ pressure).reshape(probe[1]))
 
     loads, rates, velocities = [], [], []
-    if scene.values["blood"]["model"] == "stokes":
+    if scene.config.blood.model == "stokes":
         # Stokes is linear in the end pressures: every time is w(t) times one flow
         w, dw = waveform(scene, scene.times), waveform(scene, scene.times, 1)
         f1, s1 = wall_force(amp, amp - drop)

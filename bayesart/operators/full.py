@@ -105,7 +105,7 @@ class FullOrderOperator:
         self._reference: Factorized | None = None
         self._factorization: Factorized | None = None
         self.last_solve: dict = {}
-        stokes = scene.values["blood"]["model"] == "stokes"
+        stokes = scene.config.blood.model == "stokes"
         if flow_perturbation is None:
             flow_perturbation = "mesh-derivative" if stokes else "transpiration"
         if flow_perturbation not in FLOW_PERTURBATIONS:
@@ -120,14 +120,14 @@ class FullOrderOperator:
             raise ValueError(f"`parameters` must be distinct names from {PARAMETERS}, "
                              f"but got {tuple(parameters)}")
         start = time.perf_counter()
-        if scene.values["load"].get("pressure_file") is not None:  # checked before any numerics
-            read_pressure_trace(scene.values["load"]["pressure_file"],
-                                scene.values["load"]["period"])
+        if scene.config.load.pressure_file is not None:  # checked before any numerics
+            read_pressure_trace(scene.config.load.pressure_file,
+                                scene.config.load.period)
         self.scene = scene
         self.parameters = tuple(parameters)
         self.times = scene.times
-        m = scene.values["measurements"]
-        observes_velocity = m["velocity_points_file"] is not None or m["velocity_points"] > 0
+        m = scene.config.measurements
+        observes_velocity = m.velocity_points_file is not None or m.velocity_points > 0
         self.displacement_points = displacement_points(scene)
         self.velocity_points = velocity_points(scene) if observes_velocity else np.zeros((0, 3))
         self.n_velocity = len(self.velocity_points)
@@ -141,8 +141,8 @@ class FullOrderOperator:
         self._strain_checked = False
         self.flow = None
         w, dw = _waveform(scene, self.times)
-        ld = scene.values["load"]
-        amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+        ld = scene.config.load
+        amp, drop = ld.pressure_amplitude, ld.axial_pressure_drop
         self._w, self._dw = w, dw
         self._base: BaseFlow | None = None
         if self.n_velocity == 0:
@@ -196,9 +196,9 @@ class FullOrderOperator:
 
     def end_pressures(self, j: int) -> tuple[float, float, float, float]:
         """Inlet and outlet pressure (Pa) at time index ``j``, and w(t_j), dw/dt(t_j)."""
-        ld = self.scene.values["load"]
+        ld = self.scene.config.load
         w = self._w[j]
-        amp, drop = ld["pressure_amplitude"], ld["axial_pressure_drop"]
+        amp, drop = ld.pressure_amplitude, ld.axial_pressure_drop
         return amp * w, (amp - drop) * w, w, self._dw[j]
 
     def _theta(self, theta) -> dict[str, float]:
@@ -216,7 +216,7 @@ class FullOrderOperator:
         stiffening, (G_s - G_0) exp(-alpha |x - x0|^2) in the wall.
         """
         if self._reference is None:
-            G_0 = self.scene.values["wall.shear_modulus"]["G_0"]
+            G_0 = self.scene.config.wall.shear_modulus.G_0
             self._reference = Factorized(self.solid.system(self.solid.shear_modulus({"G_s": G_0})),
                                          symmetric=True)
         return self._reference

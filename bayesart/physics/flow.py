@@ -171,8 +171,8 @@ class FlowModel:
         quadrature = get_quadrature(mesh.elem.refdom, self.quadrature_order)
         self.u = Basis(mesh, ElementVector(ElementTetP2()), quadrature=quadrature)
         self.p = Basis(mesh, ElementTetP1(), quadrature=quadrature, mapping=self.u.mapping)
-        blood = self.scene.values["blood"]
-        self.viscosity, self.density = blood["viscosity"], blood["density"]
+        blood = self.scene.config.blood
+        self.viscosity, self.density = blood.viscosity, blood.density
         nu = self.u.N
         comp = dof_components(self.u)
         self.component = comp
@@ -237,7 +237,7 @@ class FlowModel:
 
         Stokes flow is never stabilized (Taylor-Hood is stable, and nothing is convected).
         """
-        if self.scene.values["blood"]["stabilization"] == "none":
+        if self.scene.config.blood.stabilization == "none":
             return None
         return StabilizedFlow(self.u, self.p, self.viscosity, self.density)
 
@@ -385,7 +385,7 @@ class FlowModel:
 
     def solve(self, p_in: float, p_out: float) -> FlowSolution:
         """The scene's flow model (``blood.model``) at the given end pressures."""
-        if self.scene.values["blood"]["model"] == "navier-stokes":
+        if self.scene.config.blood.model == "navier-stokes":
             return self.solve_navier_stokes(p_in, p_out)
         return self.solve_stokes(p_in, p_out)
 
@@ -466,7 +466,7 @@ class FlowModel:
         """
         load = sol.inlet_pressure * self.end_load["inlet"] \
             + sol.outlet_pressure * self.end_load["outlet"]
-        if self.scene.values["blood"]["model"] == "navier-stokes":
+        if self.scene.config.blood.model == "navier-stokes":
             r = self.momentum_residual(sol.velocity, sol.pressure, load)[0]
         else:
             r = self.A @ sol.velocity + self.B.T @ sol.pressure - load

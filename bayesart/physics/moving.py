@@ -172,9 +172,9 @@ class MovingLumen:
               ) -> tuple[FlowModel, FlowSolution]:
         """Stokes flow on the moved lumen; the wall moves with velocity ``rate`` (flow dofs)."""
         fm = self.moved_model(d)
-        if fm.scene.values["blood"]["model"] != "stokes":
+        if fm.scene.config.blood.model != "stokes":
             raise ValueError("flow on a moved lumen is built for `blood.model` = 'stokes', "
-                             f"but got {fm.scene.values['blood']['model']!r}")
+                             f"but got {fm.scene.config.blood.model!r}")
         wall_velocity = None if rate is None else self.wall_only(rate)
         u, p = fm._solve_linear(fm.linearized(None), fm._load(p_in, p_out), np.zeros(fm.p.N),
                                 wall_velocity)

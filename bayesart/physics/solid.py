@@ -110,7 +110,7 @@ class SolidModel:
         nf, npr = len(self.free), sp_.n_pressure
         layer = sp_.element_layer()
         names = sp_.region.volumes
-        self.poisson = np.array([sc.values["wall" if n == "wall" else "muscle"]["poisson_ratio"]
+        self.poisson = np.array([(sc.config.wall if n == "wall" else sc.config.muscle).poisson_ratio
                                  for n in names])[layer]
         # theta-independent blocks
         B = asm(_divergence, u, sp_.p).tocsr()[:, self.free]
@@ -149,8 +149,8 @@ class SolidModel:
         return fixed_dofs(self.scene, self.spaces, comp)
 
     def _rigid_constraints(self) -> sp.csr_matrix | None:
-        ld = self.scene.values["load"]
-        if ld["outer"] == "fixed" or ld["ends"] == "clamped":
+        ld = self.scene.config.load
+        if ld.outer == "fixed" or ld.ends == "clamped":
             return None
 
         rows = [asm(LinearForm(lambda v, w, k=k: _rigid(v, w)[k]), self.spaces.u)
@@ -180,7 +180,7 @@ class SolidModel:
         names = self.spaces.region.volumes
         if "muscle" in names:
             muscle = self.spaces.region.mesh.subdomains["muscle"]
-            G[muscle] = self.scene.values["muscle"]["shear_modulus"]
+            G[muscle] = self.scene.config.muscle.shear_modulus
         return G
 
     # --- the system ---------------------------------------------------------------
@@ -388,7 +388,7 @@ def solve_solid(scene: Scene, theta: Mapping[str, float] | None = None,
     field = scene.stiffness(theta)
     model.resolution(0.0 if field.G_s == field.G_0 else field.alpha, center=field.center)
     u, p = model.solve(model.shear_modulus(theta), lumen_pressure=1.0)
-    peak = 2.0 * scene.values["load"]["pressure_amplitude"]
+    peak = 2.0 * scene.config.load.pressure_amplitude
     check_small_strain(peak * model.max_strain(u))
     return SolidResult(
         times=scene.times,
@@ -410,14 +410,14 @@ def fixed_dofs(scene: Scene, spaces: SolidSpaces, comp: np.ndarray | None = None
     The ends slide (only the axial component fixed) or are clamped; a fixed outer surface
     fixes all of its dofs. ``comp`` is :func:`dof_components` of ``spaces.u``.
     """
-    ld = scene.values["load"]
+    ld = scene.config.load
     mesh = spaces.region.mesh
     u = spaces.u
     comp = dof_components(u) if comp is None else comp
     fixed = []
     for name in (n for n in END_FACES if n in mesh.boundaries):
         dofs = u.get_dofs(mesh.boundaries[name]).flatten()
-        fixed.append(dofs if ld["ends"] == "clamped" else dofs[comp[dofs] == 2])
-    if ld["outer"] == "fixed":
+        fixed.append(dofs if ld.ends == "clamped" else dofs[comp[dofs] == 2])
+    if ld.outer == "fixed":
         fixed.append(u.get_dofs(mesh.boundaries["outer"]).flatten())
     return np.unique(np.concatenate(fixed)) if fixed else np.zeros(0, dtype=np.int64)

@@ -25,13 +25,13 @@ __all__ = ["read_pressure_trace", "waveform"]
 
 def waveform(scene, t, derivative: int = 0) -> np.ndarray:
     """w(t), or its ``derivative``-th time derivative (0, 1 or 2), at the times ``t`` (s)."""
-    ld = scene.values["load"]
-    T = ld["period"]
+    ld = scene.config.load
+    T = ld.period
     t = np.asarray(t, dtype=float)
-    if ld.get("pressure_file") is not None:
-        spline = _spline(str(ld["pressure_file"]), float(T), Path(ld["pressure_file"]).stat()
+    if ld.pressure_file is not None:
+        spline = _spline(str(ld.pressure_file), float(T), Path(ld.pressure_file).stat()
                          .st_mtime_ns)
-        A = ld["pressure_amplitude"]
+        A = ld.pressure_amplitude
         return spline(np.mod(t, T), derivative) / A
     k = 2 * math.pi / T
     if derivative == 0:

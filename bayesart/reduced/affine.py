@@ -166,7 +166,7 @@ class AffineSolid:
                              "layer (the pressure block is not affine in G otherwise)")
         self.solid, self.eim = solid, eim
         sc = solid.scene
-        self.G_ref = float(sc.values["wall.shear_modulus"]["G_0"])
+        self.G_ref = float(sc.config.wall.shear_modulus.G_0)
         self.row = si_row(sc)
         wall, xq = _wall_points(solid)
         shape = solid.spaces.p.dx.shape

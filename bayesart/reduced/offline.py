@@ -144,8 +144,8 @@ def _eim_tol(scene, box: dict, tol: float, spot_box: dict) -> float:
     """
     if list(spot_box) == ["alpha"]:
         return EIM_TOL
-    G_ref = scene.values["wall.shear_modulus"]["G_0"]
-    Gs = box.get("G_s", (scene.values["wall.shear_modulus"]["G_s"],) * 2)
+    G_ref = scene.config.wall.shear_modulus.G_0
+    Gs = box.get("G_s", (scene.config.wall.shear_modulus.G_s,) * 2)
     G0 = box.get("G_0", (G_ref, G_ref))
     contrast = max(abs(Gs[1] - G0[0]), abs(Gs[0] - G0[1])) / G_ref
     beta = min(1.0, Gs[0] / G_ref, G0[0] / G_ref)
@@ -188,7 +188,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     sc = op.scene
     st = Structure(op)
     solid, nf = op.solid, st.nf
-    G_0 = sc.values["wall.shear_modulus"]["G_0"]  # the reference wall modulus
+    G_0 = sc.config.wall.shear_modulus.G_0  # the reference wall modulus
     spot_box = {k: box[k] for k in SPOT_PARAMETERS if k in op.parameters}
     eim_error = 0.0
     eim_start = time.perf_counter()

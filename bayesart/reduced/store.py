@@ -39,8 +39,8 @@ ROM_VERSION = "6"
 
 def observes_velocity(scene: Scene) -> bool:
     """Whether the scene measures velocity (the flow is modelled only then)."""
-    m = scene.values["measurements"]
-    return m["velocity_points_file"] is not None or m["velocity_points"] > 0
+    m = scene.config.measurements
+    return m.velocity_points_file is not None or m.velocity_points > 0
 
 
 def basis_key(scene: Scene, parameters, box, tol, options) -> str:
@@ -65,7 +65,7 @@ def _key(scene: Scene, parameters, target: dict, options) -> str:
     fixed = {k: (None if k in parameters else v) for k, v in scene.parameter_values.items()}
     values["wall.shear_modulus"] = fixed
     extra = {"parameters": parameters, **target, "options": options,
-             "version": ROM_VERSION, "unit": scene.values["scene"]["length_unit"]}
+             "version": ROM_VERSION, "unit": scene.config.scene.length_unit}
     blob = json.dumps([values, extra], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -72,9 +72,8 @@ class Structure:
             c[2, 1], c[2, 2] = w**3, w * dw
             self.vel_coef = c
         if op.flow is not None:
-            sc = op.scene.values["load"]
-            self.p_unit = (sc["pressure_amplitude"], sc["pressure_amplitude"]
-                           - sc["axial_pressure_drop"])
+            ld = op.scene.config.load
+            self.p_unit = (ld.pressure_amplitude, ld.pressure_amplitude - ld.axial_pressure_drop)
             self.base_unit = op.base_flow.velocity[0] / w[0]  # the base flow at p_unit
             self.grad_scale = w[0]
 
@@ -137,7 +136,7 @@ def output_arrays(st: Structure, V: np.ndarray, fields: np.ndarray, motion: np.n
     own = reference is None
     if own:
         solid = op.solid
-        G_0 = op.scene.values["wall.shear_modulus"]["G_0"]
+        G_0 = op.scene.config.wall.shear_modulus.G_0
         reference = Factorized(solid.system(solid.shear_modulus({"G_s": G_0})), symmetric=True)
     out = {"Cu": np.ascontiguousarray(op.C_u[:, op.solid.free] @ V),
            "M": np.zeros((0, 0, V.shape[1])), "v0": np.zeros(0),

@@ -115,12 +115,12 @@ def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1
     """G(x) along the wall through the spot's centre (the line parallel to the axis)."""
     field = scene.shear_modulus
     x0 = np.asarray(field.center)
-    length = scene.values["geometry"]["length"] * scene.unit
+    length = scene.config.geometry.length * scene.unit
     z = np.linspace(0.0, length, n)
     x = np.vstack([np.full(n, x0[0]), np.full(n, x0[1]), z])
     G = stiffness_draws(scene, post, x, draws) * 1e-6
     lo, mid, hi = np.quantile(G, [0.025, 0.5, 0.975], axis=0)
-    u = scene.values["scene"]["length_unit"]
+    u = scene.config.scene.length_unit
     fig, ax = figure(figsize=(6.4, 3.6))
     zs = z / scene.unit
     ax.fill_between(zs, lo, hi, color="C0", alpha=0.25, label="95 % credible band")
@@ -146,7 +146,7 @@ def run_figures(out: str | Path, scene: Scene, post: Posterior, tree: xr.DataTre
                 threshold: float = 1.1) -> list[Path]:
     """Write ``predictive.png``, ``prior_posterior.png``, ``rank.png``, ``stiffness.png``."""
     out = Path(out)
-    u = scene.values["scene"]["length_unit"]
+    u = scene.config.scene.length_unit
     figs = {"prior_posterior": prior_posterior_figure(post, tree, u),
             "rank": rank_figure(post, unit_name=u),
             "stiffness": stiffness_profile_figure(scene, post, threshold)}

@@ -21,7 +21,7 @@ def cases_table(rows: list[dict]) -> str:
 def stability_report(scene: Scene, plan: Plan, s: dict) -> str:
     """The stability run's ``report.md``."""
     c = s["counts"]
-    st = plan.values["stability"]
+    st = plan.config.stability
     text = [
         f"# Stability on scene `{scene.name}`",
         "",
@@ -33,7 +33,7 @@ def stability_report(scene: Scene, plan: Plan, s: dict) -> str:
            "**Some cases are wrong or at fault.**"),
         "",
         "References: the layered Lamé tube (analytic) for homogeneous walls, Poiseuille flow for "
-        f"the straight lumen, a full-order model with element sizes x {st['refinement']:g} "
+        f"the straight lumen, a full-order model with element sizes x {st.refinement:g} "
         "otherwise; estimates (maximum likelihood on the reduced operator) are judged in "
         "Cramér-Rao standard deviations from the truth. `cond.` is the 1-norm condition "
         "estimate of the solid's saddle-point matrix in SI units (or of the Fisher matrix), "

@@ -15,10 +15,14 @@ from typing import Any
 
 import numpy as np
 
+from .config import config_type, freeze, from_values, thaw
 from .parameters import centre, check_parameter, scene_parameters
 from .schema import LENGTH_UNITS, SCHEMA, did_you_mean, scene_keys, validate
 
-__all__ = ["Scene", "ShearModulusField", "load_scene", "parse_override"]
+__all__ = ["Scene", "SceneConfig", "ShearModulusField", "load_scene", "parse_override"]
+
+SceneConfig = config_type("Scene", SCHEMA)
+"""The typed view of a scene's values: ``scene.config.load.period``."""
 
 
 @dataclass(frozen=True)
@@ -52,20 +56,24 @@ class Scene:
     """A validated scene, all quantities in SI units.
 
     Build one with :func:`load_scene`. ``values`` holds the validated file
-    values (in the file's ``length_unit``); the attributes hold SI values. A scene
-    is immutable: ``values`` is a read-only mapping of read-only sections (lists
-    become tuples); :meth:`with_values` makes a changed copy.
+    values (in the file's ``length_unit``); ``config`` is their typed view
+    (``scene.config.load.period``, ``scene.config.wall.shear_modulus.G_0``); the
+    other attributes hold SI values. A scene is immutable: ``values`` is a read-only
+    mapping of read-only sections (lists become tuples); :meth:`with_values` makes a
+    changed copy.
     """
 
     values: Mapping[str, Mapping[str, Any]]
     source: str | None = None
     unit: float = field(init=False)
+    config: SceneConfig = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "values", MappingProxyType(
-            {s: MappingProxyType({k: _frozen(v) for k, v in t.items()})
+            {s: MappingProxyType({k: freeze(v) for k, v in t.items()})
              for s, t in self.values.items()}))
         object.__setattr__(self, "unit", LENGTH_UNITS[self.values["scene"]["length_unit"]])
+        object.__setattr__(self, "config", from_values(SceneConfig, self.values))
 
     def __reduce__(self):
         """Pickled as plain dictionaries (read-only mappings do not pickle), frozen again."""
@@ -197,19 +205,6 @@ class Scene:
         return _nested(self.values)
 
 
-def _frozen(v: Any) -> Any:
-    """Lists as tuples (recursively): a scene's values cannot be changed in place."""
-    if isinstance(v, list | tuple):
-        return tuple(_frozen(x) for x in v)
-    return v
-
-
-def _thawed(v: Any) -> Any:
-    if isinstance(v, tuple):
-        return [_thawed(x) for x in v]
-    return copy.deepcopy(v)
-
-
 def _split(dotted: str) -> tuple[str, str]:
     section, _, key = dotted.rpartition(".")
     if section not in SCHEMA or key not in SCHEMA[section]:
@@ -226,7 +221,7 @@ def _nested(values: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
         node = out
         for part in section.split("."):
             node = node.setdefault(part, {})
-        node.update({k: _thawed(v) for k, v in table.items() if v is not None})
+        node.update({k: thaw(v) for k, v in table.items() if v is not None})
     return out
 
 

@@ -45,6 +45,11 @@ class Field:
     choices: tuple[str, ...] | None = None
     doc: str = ""
 
+    @property
+    def required(self) -> bool:
+        """Whether the key must be given (it has no default)."""
+        return self.default is _MISSING
+
     def allowed(self) -> str:
         """Describe the allowed values in words."""
         if self.choices is not None:

@@ -129,7 +129,7 @@ def partitioned_fsi(operator: FullOrderOperator, theta, time_index: int, tol: fl
     zero = np.zeros(operator.flow.u.N)
     d, u_solid, residuals = _fixed_point(operator, A, 1.0, None, zero, tol, max_iterations,
                                          time_index)
-    if abs(dw) * operator.scene.values["load"]["period"] > 1e-12 * w:  # the wall moves
+    if abs(dw) * operator.scene.config.load.period > 1e-12 * w:  # the wall moves
         first = (dw / w) * d
         dp, _, _ = _fixed_point(operator, A, 1 + rate_step, first, d, tol, max_iterations,
                                 time_index)
