@@ -177,13 +177,13 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         est = estimate(rom, data, method=method, box=box, grid=v.estimators.grid)
         # residual over noise variance: ~1 when the model fits to the noise (warns if not)
         ratio = misfit_ratio(rom, data, est.x)
-        estimates[method] = {"value": est.as_dict(), "success": est.success,
+        estimates[method] = {"value": est.theta, "success": est.success,
                              "message": est.message, "wall_time_s": est.wall_time_s,
                              "evaluations": est.n_evaluations,
                              "noise": {k: (x if math.isfinite(x) else None)
                                        for k, x in est.noise.items()},
                              "misfit_ratio": ratio}
-        say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.as_dict().items())
+        say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.theta.items())
             + f"  ({est.wall_time_s * 1e3:.0f} ms, {est.n_evaluations} evaluations)")
     # the bound at the truth with the data's noise; for measured data at the MLE, with the
     # MLE's noise where the file gives no sds

@@ -146,7 +146,7 @@ def run_trial(rom: ReducedOperator, point: StudyPoint, trial: int, spec: TrialSp
         est = estimate(op, data, method=method, box=spec.box, grid=spec.grid)
         if method == "mle":
             mle = est.x
-        rows.append({**base, "method": method, **est.as_dict(), "success": bool(est.success),
+        rows.append({**base, "method": method, **est.theta, "success": bool(est.success),
                      "evaluations": int(est.n_evaluations), "wall_time_s": est.wall_time_s,
                      "fit": goodness_of_fit(op.predict(est.x), noisy),
                      "noise_displacement": finite_or_none(est.noise.get("displacement")),

@@ -149,6 +149,27 @@ def test_conjugate_posterior_equals_the_closed_form(toy, rng, moves):
         assert ci[p][1] == pytest.approx(hi, abs=0.1 * sd[i])
 
 
+def test_every_result_gives_theta_by_name_and_the_operator_takes_it(toy, rng):
+    # one shape of theta out of every result: a mapping by name, which predicts as the array does
+    from bayesart.estimation import estimate
+
+    data, priors, mean, cov = _conjugate(toy, rng)
+    est = estimate(toy, data, method="ls-trust-region", box={"a": (-5, 5), "b": (-5, 5)})
+    lap = laplace(toy, data, priors)
+    grid = grid_posterior(toy, data, priors, n=41)
+    post = sample_posterior(toy, data, priors, n_walkers=16, max_steps=20000, check_every=500,
+                            seed=3)
+    for theta, array in [(est.theta, est.x), (lap.theta, lap.mode), (grid.mean, None),
+                         (post.mean, None)]:
+        assert tuple(theta) == toy.parameters and all(isinstance(v, float) for v in theta.values())
+        if array is not None:
+            np.testing.assert_array_equal([theta[p] for p in toy.parameters], array)
+        by_name = toy.predict(theta)
+        by_order = toy.predict(np.array([theta[p] for p in toy.parameters]))
+        np.testing.assert_array_equal(by_name.displacement, by_order.displacement)
+        np.testing.assert_array_equal(by_name.velocity, by_order.velocity)
+
+
 def test_grid_posterior_equals_the_closed_form(toy, rng):
     """Midpoint grid in prior quantile, zoomed to the mass: conjugate mean, sd and quantiles."""
     from scipy import stats

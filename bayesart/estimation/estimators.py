@@ -49,7 +49,8 @@ class Estimate:
     Attributes
     ----------
     x : ndarray
-        Estimated free parameters, in the order of ``parameters``.
+        Estimated free parameters, in the order of ``parameters`` (by name:
+        :attr:`theta`).
     parameters : tuple of str
     method : str
     cov : ndarray or None
@@ -81,8 +82,9 @@ class Estimate:
     cost: float
     x0: np.ndarray = field(repr=False, default=None)
 
-    def as_dict(self) -> dict[str, float]:
-        """Estimated parameters by name."""
+    @property
+    def theta(self) -> dict[str, float]:
+        """The estimate by name, as every result gives theta (``x`` is the array)."""
         return dict(zip(self.parameters, self.x.tolist(), strict=True))
 
 

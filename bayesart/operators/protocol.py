@@ -16,7 +16,11 @@ Theta is one thing everywhere: the free values in the order of ``parameters``
 (an array), or a mapping of them, in the units of
 :mod:`bayesart.scene.parameters` (G_s in Pa, alpha per length_unit^2, z0 in
 length_unit, phi0 in rad; the scene's unit, mm for the default scenes).
-:func:`parse_theta` and :func:`theta_rows` hold the one validation rule.
+:func:`parse_theta` and :func:`theta_rows` hold the one validation rule. Results give
+theta back the one way, as a mapping by name that every operator accepts:
+``Estimate.theta``, ``Laplace.theta`` (its mode), ``Posterior.mean``,
+``GridPosterior.mean``; their arrays (``Estimate.x``, ``Laplace.mode``) are in the
+order of ``parameters``.
 """
 
 from __future__ import annotations

@@ -49,6 +49,11 @@ class Laplace:
     transforms: tuple[str, ...] = ()
     noise: dict = field(default_factory=dict)
 
+    @property
+    def theta(self) -> dict[str, float]:
+        """The mode by name, as every result gives theta."""
+        return dict(zip(self.parameters, np.asarray(self.mode, dtype=float).tolist(), strict=True))
+
     def _logs(self) -> np.ndarray:
         t = self.transforms or ("identity",) * len(self.parameters)
         return np.array([x == "log" for x in t])

@@ -50,13 +50,13 @@ class LinearOperator:
         self.displacement_points = np.zeros((len(self.Gu), 3))
         self.velocity_points = np.zeros((len(self.Gv), 3))
 
-    def predict(self, theta) -> Measurements:
-        """Predicted entries at ``theta``."""
-        t = np.asarray(theta, dtype=float)
+    def predict(self, theta: Theta) -> Measurements:
+        """Predicted entries at ``theta`` (an array, or a mapping of every free parameter)."""
+        t = theta_array(theta, self.parameters)
         return Measurements(self.times, self.bu + self.Gu @ t, self.bv + self.Gv @ t,
                             self.displacement_points, self.velocity_points)
 
-    def jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+    def jacobian(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
         """The design arrays (the Jacobian does not depend on ``theta``)."""
         return self.Gu, self.Gv
 
