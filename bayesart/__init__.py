@@ -22,6 +22,8 @@ _LAZY = {
     "sample_posterior": "bayesart.posterior",
     "laplace": "bayesart.posterior",
     "load_run": "bayesart.runs",
+    "load_plan": "bayesart.plan",
+    "run_plan": "bayesart.run",
 }
 
 __all__ = ["Scene", "__version__", "load_scene", *_LAZY]

@@ -189,4 +189,5 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
             "source": (f"finer reduced operator (basis {finer.size})"
                        if c.source == "finer-reduced" else "the model itself"),
             "reduced_operator": {"basis_size": rom.size},
-            "timing": timing, "wall_time_s": wall}
+            "timing": timing, "wall_time_s": wall,
+            "files": ["calibration.csv", "coverage.png", "parts/", "report.md", "summary.json"]}

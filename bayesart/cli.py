@@ -99,24 +99,17 @@ def _run(args) -> int:
     scene = _scene(args)
     out = Path(args.out) if args.out else Path("out") / scene.name / plan.name
     log.info(f"bayesart run: scene {scene.name}, plan {plan.name} -> {out}")
-    summary = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
-                       workers=args.workers, progress=args.progress)
-    if plan.config.plan.kind == "calibration":
-        print(f"calibration: {summary['verdict']}")
-    if plan.config.plan.kind in ("study", "design", "calibration", "detection"):
-        print(f"report: {out / 'report.md'}")
-        return 0
-    if plan.config.plan.kind == "stability":  # exit status 1 when a case is wrong
-        return 0 if summary["ok"] else 1
-    inside = summary["truth_inside_95"]
-    if inside is None:  # measured data: no truth to compare with
-        print(f"report: {out / 'report.md'}")
-        return 0
-    print("truth inside the 95 % intervals: " + "; ".join(
-        f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"
-        for p, v in inside.items()))
-    print(f"report: {out / 'report.md'}")
-    return 0
+    done = run_plan(scene, plan, out, resume=args.resume, scheduler=args.scheduler,
+                    workers=args.workers, progress=args.progress)
+    if done.kind == "calibration":
+        print(f"calibration: {done.summary['verdict']}")
+    inside = done.summary.get("truth_inside_95")
+    if inside:
+        print("truth inside the 95 % intervals: " + "; ".join(
+            f"{p} HDI {'yes' if v['hdi'] else 'no'}, equal-tailed {'yes' if v['eti'] else 'no'}"
+            for p, v in inside.items()))
+    print(f"report: {done.report}")
+    return 1 if done.kind == "stability" and not done.passed else 0  # a wrong case: status 1
 
 
 def _split_sets(sets: list[str]) -> tuple[list[str], dict[str, object]]:

@@ -153,7 +153,8 @@ def _summary(plan: Plan, rows: list[dict], rom: ReducedOperator, wall: float) ->
                                             if r["snr_db"] == snr))})
     return {"plan": plan.as_dict(), "parameters": list(plan.parameters), "per_snr": per,
             "reduced_operator": {"basis_size": rom.size}, "wall_time_s": wall,
-            "datasets": len(rows)}
+            "datasets": len(rows),
+            "files": ["detection.csv", "parts/", "report.md", "roc.png", "summary.json"]}
 
 
 def _figure(s: dict, rows: list[dict], path: Path) -> Path:

@@ -28,8 +28,8 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,50 +53,110 @@ from .posterior.tree import inference_tree
 from .reduced import ReducedOperator
 from .reports.posterior_plots import run_figures
 from .reports.run import run_report
+from .runs import Run, load_run
 from .scene import Scene
+from .scene.config import freeze
 from .stability import run_stability
 from .study import run_study
 
-__all__ = ["run_plan"]
+__all__ = ["PlanRun", "run_plan"]
 
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class PlanRun:
+    """What :func:`run_plan` did, the same for every kind of plan.
+
+    Attributes
+    ----------
+    kind : str
+        The plan's kind (:data:`~bayesart.plan_schema.PLAN_KINDS`).
+    path : Path
+        The output folder.
+    summary : mapping
+        The content of ``summary.json`` (read-only).
+    """
+
+    kind: str
+    path: Path
+    summary: Mapping[str, Any]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "summary", freeze(self.summary))
+
+    @property
+    def report(self) -> Path:
+        """``report.md``, which shows the results with their plots."""
+        return self.path / "report.md"
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        """Every file the run wrote (summary.json names them)."""
+        return tuple(self.path / f for f in self.summary.get("files", ()))
+
+    @property
+    def passed(self) -> bool | None:
+        """The run's check, where its kind has one (None otherwise).
+
+        Stability: no case wrong or faulted. Posterior on simulated data: the truth is
+        inside both 95 % intervals of every parameter (None on measured data).
+        """
+        if self.kind == "stability":
+            return bool(self.summary["ok"])
+        if self.kind == "posterior" and self.summary["truth_inside_95"] is not None:
+            return all(v["hdi"] and v["eti"] for v in self.summary["truth_inside_95"].values())
+        return None
+
+    def load(self) -> Run:
+        """The posterior run read back (:func:`bayesart.load_run`): posterior plans only."""
+        if self.kind != "posterior":
+            raise ValueError(f"only a posterior run can be loaded as a Run, but this is a "
+                             f"{self.kind} run (its results: {self.path / 'summary.json'})")
+        return load_run(self.path)
+
+
 def run_plan(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
              say: Callable[[str], None] | None = None, scheduler: str | None = None,
-             workers: int | None = None, progress: bool | None = None) -> dict[str, Any]:
+             workers: int | None = None, progress: bool | None = None) -> PlanRun:
     """Run ``plan`` on ``scene`` and write its results to ``out`` (see the module notes).
 
     A study plan (``plan.kind = "study"``) runs its trials on dask
     (:func:`bayesart.study.run_study`: ``scheduler``, ``workers``). Progress lines go to
     ``say`` (default: this module's logger, at INFO); ``progress`` shows progress bars on
     the sampler and the trials (default: when stderr is a terminal).
+
+    Returns
+    -------
+    PlanRun
+        The kind, the folder and the summary, whatever the plan's kind.
     """
+    return PlanRun(plan.kind, Path(out), _dispatch(scene, plan, out, resume, say, scheduler,
+                                                   workers, progress))
+
+
+def _dispatch(scene: Scene, plan: Plan, out: str | Path, resume: bool, say, scheduler,
+              workers, progress) -> dict[str, Any]:
     say = say or log.info
     progress = sys.stderr.isatty() if progress is None else progress
     if plan.config.scene_values:  # the plan's scene keys (e.g. its measurement points)
         scene = scene.with_values(dict(plan.config.scene_values))
-    if plan.config.plan.kind == "study":
-
+    if plan.kind == "study":
         return run_study(scene, plan, out, resume=resume, scheduler=scheduler,
                          workers=workers, say=say, progress=progress)
     if scheduler is not None or workers is not None:
         raise ValueError("--scheduler and --workers are for study plans (plan.kind = 'study'); "
-                         f"a {plan.config.plan.kind} plan runs in this process")
-    if plan.config.plan.kind == "stability":
-
+                         f"a {plan.kind} plan runs in this process")
+    if plan.kind == "stability":
         return run_stability(scene, plan, out, resume=resume, say=say)
-    if plan.config.plan.kind == "design":
+    if plan.kind == "design":
         from .design.workflow import run_design
-
         return run_design(scene, plan, out, say=say)
-    if plan.config.plan.kind == "calibration":
+    if plan.kind == "calibration":
         from .calibration import run_calibration
-
         return run_calibration(scene, plan, out, resume=resume, say=say)
-    if plan.config.plan.kind == "detection":
+    if plan.kind == "detection":
         from .detection import run_detection
-
         return run_detection(scene, plan, out, resume=resume, say=say)
     return _run_posterior(scene, plan, Path(out), resume, say, progress)
 
@@ -149,8 +209,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         truth = None
     else:
         t = time.perf_counter()
-        snr = {k: d[f"snr_db_{k}"] for k in ("displacement", "velocity")
-               if d[f"snr_db_{k}"] is not None}
+        snr = {k: getattr(d, f"snr_db_{k}") for k in ("displacement", "velocity")
+               if getattr(d, f"snr_db_{k}") is not None}
         data = simulate(scene, seed=d.seed, source=d.source, snr_db=snr or None,
                         operator=rom if d.source == "same" else None)
         data_file = data.save(out / "data.npz")

@@ -67,7 +67,8 @@ def _points(scene: Scene, plan: Plan, rom: ReducedOperator, clean) -> list[Study
     st, d = plan.config.study, plan.config.data
     m = scene.config.measurements
     snr = {"displacement": m.snr_db_displacement, "velocity": m.snr_db_velocity}
-    snr.update({k: d[f"snr_db_{k}"] for k in snr if d[f"snr_db_{k}"] is not None})
+    snr.update({k: getattr(d, f"snr_db_{k}") for k in snr
+                if getattr(d, f"snr_db_{k}") is not None})
     sweep = st.sweep
     out = []
     order = {k: np.random.default_rng([st.seed, 7, i]).permutation(n) for i, (k, n) in

@@ -76,7 +76,7 @@ def _layout(scene, n_velocity: int) -> dict[str, np.ndarray]:
                 add("displacement", t, x, comp, (np.nan,) * 3, 0.0)
     centres = velocity_points(scene) / unit
     r = np.hypot(centres[:, 0], centres[:, 1])
-    keep = r < scene.values["geometry"]["lumen_radius"] - SAMPLE_RADIUS / 2
+    keep = r < scene.config.geometry.lumen_radius - SAMPLE_RADIUS / 2
     for x in centres[keep][:n_velocity]:
         for t in TIMES:
             add("velocity", t, x, "beam", beam, SAMPLE_RADIUS)
@@ -95,12 +95,12 @@ def measure(scene, truth: dict, rng, n_velocity: int, finer: bool = True
     obs = load_data(_tmp_csv(table), scene).observed  # the rows as the package reads them
     model = FullOrderOperator(scene_for(finer_scene(scene) if finer else scene, obs))
     pred = model.predict(truth)  # the finer FSI (linear wall): the velocity
-    ld = scene.values["load"]
+    ld = scene.config.load
     solid = model.solid
     G = model.shear_modulus(truth)
     disp = np.empty_like(pred.displacement)
     for j, t in enumerate(obs.times):  # the finite-strain wall under the mean lumen pressure
-        p = (ld["pressure_amplitude"] - ld["axial_pressure_drop"] / 2) * waveform(scene, t)
+        p = (ld.pressure_amplitude - ld.axial_pressure_drop / 2) * waveform(scene, t)
         u = solve_finite_strain(solid, G, float(p)).displacement
         disp[:, :, j] = (model.C_u @ u).reshape(-1, 3)
     clean = {"displacement": obs.displacement.matrix @ disp.ravel(),
@@ -128,7 +128,8 @@ def main(coarse: bool = False, out: str | Path = "out/measured_data", formats=("
     overrides.update({"load.pressure_file": str(trace),
                       "measurements.reference_time": REFERENCE_TIME})
     scene = bayesart.load_scene(ROOT / "models" / "coronary.toml", overrides)
-    truth = {k: scene.values["wall.shear_modulus"][k] for k in ("G_s", "alpha")}
+    g = scene.config.wall.shear_modulus
+    truth = {"G_s": g.G_s, "alpha": g.alpha}
     # each sample volume is 42 quadrature points of the flow: 200 volumes (40 coarse); the
     # coarse (test) mode measures on the scene's own mesh, which halves its cost
     table = measure(scene, truth, np.random.default_rng(2026), 40 if coarse else 200,

@@ -30,7 +30,7 @@ def main() -> dict:
               f"{post.mean[p]:.4g}  95 % HDI [{hdi[p][0]:.4g}, {hdi[p][1]:.4g}]  "
               f"Cramér-Rao sd {crb.sd[i]:.3g}")
     print(post.run["message"])
-    return {"truth": data.truth, "mle": mle.as_dict(), "mean": post.mean, "hdi": hdi,
+    return {"truth": data.truth, "mle": mle.theta, "mean": post.mean, "hdi": hdi,
             "crlb_sd": dict(zip(rom.parameters, crb.sd.tolist(), strict=True)),
             "diagnostics": post.diagnostics()}
 

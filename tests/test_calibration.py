@@ -56,6 +56,7 @@ def test_data_from_the_model_itself_give_calibrated_grid_posteriors(tmp_path, ca
         flag = f"{c['parameter']}_covered_{c['probability']:g}"
         assert np.mean([r[flag] in (True, "True") for r in sel]) == pytest.approx(c["coverage"])
     assert (tmp_path / "coverage.png").stat().st_size > 0
+    assert all((tmp_path / f).exists() for f in s["files"]), s["files"]
     assert "Calibration under misspecification" in (tmp_path / "report.md").read_text()
     # the plan's misfit is the checked interpolant: it passes its check at 15 dB
     assert {r["likelihood"] for r in rows if r["snr_db"] == 15.0} == {"interpolated"}

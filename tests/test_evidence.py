@@ -176,7 +176,8 @@ def test_detection_plan_writes_its_roc_and_resumes(rom, tmp_path, capsys):
     s = json.loads((tmp_path / "summary.json").read_text())
     low, high = s["per_snr"]
     assert high["auc"] > low["auc"] and high["auc"] > 0.8, s["per_snr"]
-    for f in ("detection.csv", "roc.png", "report.md"):
+    assert {"detection.csv", "roc.png", "report.md"} <= set(s["files"])
+    for f in s["files"]:  # every file the summary names (as PlanRun.files gives them)
         assert (tmp_path / f).exists(), f
     first = (tmp_path / "parts" / "snr_1_spot_0.json").read_text()
     (tmp_path / "parts" / "snr_0_healthy_0.json").unlink()

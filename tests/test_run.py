@@ -173,6 +173,20 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["sampler"]["start"] == "checkpoint"
     assert again["posterior_mean"] == s["posterior_mean"]
+    # the same run through the Python API: one result type, whatever the plan's kind
+    from bayesart import load_scene
+    from bayesart.plan import load_plan
+    from bayesart.run import run_plan
+
+    plan = load_plan(PLAN, {"reduced.tol": 1e-4, "data.source": "same", "sampler.walkers": 16,
+                            "data.snr_db_velocity": 50, "data.snr_db_displacement": 50})
+    done = run_plan(load_scene(ROOT / "models" / "coronary.toml", COARSE), plan, tmp_path,
+                    resume=True, say=lambda _: None, progress=False)
+    assert done.kind == "posterior" and done.report == tmp_path / "report.md"
+    assert dict(done.summary["posterior_mean"]) == s["posterior_mean"]
+    assert done.passed is True  # the truth inside both intervals of both parameters (above)
+    assert {f.name for f in done.files} == set(s["files"]) and all(f.exists() for f in done.files)
+    assert done.load().posterior.mean == pytest.approx(s["posterior_mean"], rel=1e-12)
 
 
 @pytest.mark.slow

@@ -198,10 +198,10 @@ def _forecast(rom: ReducedOperator, d: PointDesign, plan: Plan, dz: Any,
     return f
 
 
-def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, dict]:
+def _what_it_takes(d: PointDesign, dz: Any, snr_db: float, rng) -> tuple[dict, dict]:
     """The sd against n (optimal and random orders), and the n or SNR that meets the target."""
     B, F0, theta = d.blocks[0], d.base[0], d.theta[0]
-    j = d.parameters.index(dz["target"])
+    j = d.parameters.index(dz.target)
     greedy = optimal_design(d.blocks, len(B), "c", base=d.base, scale=theta, target=j,
                             exchange=False, frank_wolfe=0)
     path = sd_along(greedy.order, B, F0, theta)
@@ -209,11 +209,11 @@ def _what_it_takes(d: PointDesign, dz: dict, snr_db: float, rng) -> tuple[dict, 
                      for _ in range(max(len(d.random_sd), 1))], axis=0)
     takes = {}
     for label, sd in (("optimal", path[:, j]), ("random", rnd[:, j])):
-        k = smallest_n(sd, dz["target_sd"])
-        takes[label] = {"n": k, "sd_at_n": float(sd[dz["n"] - 1]),
-                        "snr_db_at_n": snr_needed(float(sd[dz["n"] - 1]), snr_db,
-                                                  dz["target_sd"]),
-                        "snr_db_at_all": snr_needed(float(sd[-1]), snr_db, dz["target_sd"])}
+        k = smallest_n(sd, dz.target_sd)
+        takes[label] = {"n": k, "sd_at_n": float(sd[dz.n - 1]),
+                        "snr_db_at_n": snr_needed(float(sd[dz.n - 1]), snr_db,
+                                                  dz.target_sd),
+                        "snr_db_at_all": snr_needed(float(sd[-1]), snr_db, dz.target_sd)}
     ns = np.arange(1, len(B) + 1)
     return {"n": ns, "optimal": path, "random": rnd}, takes
 

@@ -79,7 +79,7 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
             stiffness.append(wj * D1)
         solvers = [perturbation_matrix(flow, None)] * len(w)
     else:
-        h = 1e-4 * ld["period"]
+        h = 1e-4 * ld.period
         solvers, stiffness = [], []
         for t in scene.times:
             wj = waveform(scene, np.array([t, t - h, t + h]))
