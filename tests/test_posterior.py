@@ -170,6 +170,23 @@ def test_every_result_gives_theta_by_name_and_the_operator_takes_it(toy, rng):
         np.testing.assert_array_equal(by_name.velocity, by_order.velocity)
 
 
+def test_a_posterior_of_displacement_alone_writes_its_run(rng, tmp_path):
+    # no velocity measured: the start estimate has no velocity noise, and the run's record
+    # (which summary.json holds) says so with None, not NaN that JSON refuses
+    from bayesart.io import write_json
+
+    op = LinearOperator(0.3 * rng.standard_normal((6, 3, 2, 2)), np.zeros((0, 3, 2, 2)),
+                        parameters=("a", "b"))
+    data = Dataset(add_noise(op.predict(TRUTH), NOISE, rng), dict(NOISE))
+    priors = Priors({"a": Normal(1.0, 1.5), "b": Normal(0.0, 2.0)})
+    post = sample_posterior(op, data, priors, n_walkers=16, max_steps=20000, check_every=500,
+                            seed=3)
+    assert post.run["noise"] == "known" and post.run["start"] == "estimate"
+    assert post.run["start_noise"]["velocity"] is None
+    assert post.run["start_noise"]["displacement"] > 0
+    write_json(tmp_path / "run.json", post.run)
+
+
 def test_grid_posterior_equals_the_closed_form(toy, rng):
     """Midpoint grid in prior quantile, zoomed to the mass: conjugate mean, sd and quantiles."""
     from scipy import stats

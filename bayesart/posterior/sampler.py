@@ -167,8 +167,11 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
             method = "ls-trust-region"
         est = estimate(op, data, method=method, box=box)
         x0 = est.x
+        # the estimate's noise variances (None for a modality without data); "noise" is
+        # the run's treatment of the noise
         info = {"start": "estimate", "method": method, "x": est.x.tolist(),
-                "success": est.success, "noise": est.noise}
+                "success": est.success,
+                "start_noise": {m: (v if math.isfinite(v) else None) for m, v in est.noise.items()}}
         noise = est.noise
         sd = np.sqrt(np.diag(est.cov)) if est.cov is not None else None
     else:
