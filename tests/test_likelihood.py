@@ -48,7 +48,12 @@ def _agree(op, truth, noise, rng, rtol):
     np.testing.assert_allclose(S, [_direct(op, data, t) for t in T], rtol=rtol)
     np.testing.assert_allclose(misfit.sum(T[0]), S[0], rtol=1e-12)
     w = (1 / noise["displacement"], 1 / noise["velocity"])
-    np.testing.assert_allclose(misfit.weighted(T, w), S @ np.array(w), rtol=1e-12)
+    # the projected misfit is ||y||^2 - 2 y.a + a.M a: its rounding is eps times the data's
+    # weighted norm, not times the (smaller) misfit; 1e-13 of that scale is ~450 eps
+    m = data.measurements
+    scale = w[0] * np.sum(m.displacement**2) + w[1] * np.sum(m.velocity**2)
+    np.testing.assert_allclose(misfit.weighted(T, w), S @ np.array(w), rtol=1e-12,
+                               atol=1e-13 * scale)
     n = misfit.n
     gauss = -0.5 * sum(S[:, j] / noise[m] + n[m] * math.log(2 * math.pi * noise[m])
                        for j, m in enumerate(("displacement", "velocity")))
