@@ -47,8 +47,9 @@ from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators.protocol import ForwardOperator
 from .outputs import csv_text, prepare_output, run_identity
 from .plan import Plan
-from .posterior.calibration import rank_pvalue, truth_rank
+from .posterior.calibration import rank_pvalue, sampled_rank, truth_rank
 from .posterior.grid import grid_posterior
+from .posterior.sampler import sample_posterior
 from .reduced import ReducedOperator
 from .reports.calibration import calibration_figure, calibration_report
 from .scene import Scene
@@ -57,6 +58,7 @@ __all__ = ["CALIBRATION_VERSION", "run_calibration"]
 
 CALIBRATION_VERSION = "1"
 TOLERANCE = 0.05  # coverage within the interval's probability +- this is calibrated
+RANK_P = 0.01  # a rank p-value above this: uniform ranks
 CHUNK = 20  # datasets per part file (the unit of --resume)
 
 
@@ -106,7 +108,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
                 before += len(chunk)
             else:
                 chunk = _datasets(rom, source, errors, priors, snr, j,
-                                  range(first, min(first + CHUNK, c.datasets)), c)
+                                  range(first, min(first + CHUNK, c.datasets)), c, v.sampler)
                 write_json(part, {"snr_db": float(snr), "rows": chunk})
             rows += chunk
         say(f"SNR {snr:g} dB: {c.datasets} datasets x {len(errors)} error models"
@@ -114,6 +116,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
             + f" [{time.perf_counter() - t0:.0f} s]")
     summary = _summary(plan, rows, error_info, timing, time.perf_counter() - start, rom, finer)
     columns = ["snr_db", "error_model", "dataset", "seconds", "likelihood",
+               *(["steps", "converged", "r_hat_max"] if c.posterior == "sampler" else []),
                *[f"{p}_{k}" for p in names for k in ("truth", "rank")],
                *[f"{p}_covered_{q:g}" for p in names for q in c.probabilities]]
     (out / "calibration.csv").write_text(csv_text(rows, columns))
@@ -125,7 +128,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
 
 
 def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, priors,
-              snr: float, j: int, which: range, c: Any) -> list[dict]:
+              snr: float, j: int, which: range, c: Any, sampler: Any) -> list[dict]:
     """The rows of datasets ``which`` of SNR number ``j`` under every error model."""
     rows = []
     names = tuple(rom.parameters)
@@ -137,20 +140,42 @@ def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, prior
         y = add_noise(clean, noise, rng)
         for kind, err in errors.items():
             t = time.perf_counter()
-            with warnings.catch_warnings():  # an interpolant that fails its check: the row
-                warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
-                g = grid_posterior(rom, Dataset(y, noise, model_error=err), priors,
-                                   n=c.cells, likelihood=c.likelihood)
-            F, hit = truth_rank(g, truth, c.probabilities)
+            data = Dataset(y, noise, model_error=err)
+            if c.posterior == "grid":
+                with warnings.catch_warnings():  # an interpolant that fails its check: the row
+                    warnings.filterwarnings("ignore", "the misfit's interpolant is not used")
+                    g = grid_posterior(rom, data, priors, n=c.cells, likelihood=c.likelihood)
+                F, hit = truth_rank(g, truth, c.probabilities)
+                extra: dict[str, Any] = {"likelihood": g.likelihood}
+            else:
+                F, hit, extra = _sampled(rom, data, priors, truth, c.probabilities, sampler,
+                                         seed=i)
             row: dict[str, Any] = {"snr_db": float(snr), "error_model": kind, "dataset": i,
-                                   "seconds": time.perf_counter() - t,
-                                   "likelihood": g.likelihood}
+                                   "seconds": time.perf_counter() - t, **extra}
             for k, p in enumerate(names):
                 row[f"{p}_truth"], row[f"{p}_rank"] = float(truth[k]), float(F[k])
                 for a, q in enumerate(c.probabilities):
                     row[f"{p}_covered_{q:g}"] = bool(hit[a, k])
             rows.append(row)
     return rows
+
+
+def _sampled(rom: ReducedOperator, data: Dataset, priors, truth: np.ndarray, probs,
+             s: Any, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The truth's rank and coverage in an emcee posterior run with the plan's [sampler]."""
+    with warnings.catch_warnings():  # a chain that stops at max_steps: the row says so
+        warnings.filterwarnings("ignore", "the chain did not converge")
+        post = sample_posterior(rom, data, priors, noise="known", n_walkers=s.walkers,
+                                max_steps=s.max_steps, check_every=s.check_every,
+                                tau_multiple=s.tau_multiple, burn_in_tau=s.burn_in_tau,
+                                seed=seed, ball=s.ball, likelihood=s.likelihood,
+                                coordinates=s.coordinates, moves=s.moves)
+    k = len(rom.parameters)
+    F, hit = sampled_rank(post.draws[:, :k], truth, probs)
+    r_hat = post.diagnostics(warn=False)["r_hat"]
+    return F, hit, {"likelihood": post.run["likelihood"]["method"],
+                    "steps": int(post.run["steps"]), "converged": post.run["stopping"] == "converged",
+                    "r_hat_max": float(np.nanmax(list(r_hat.values())))}
 
 
 def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
@@ -175,17 +200,32 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
                                   "rank_pvalue": float(pv[k]),
                                   "interpolated": sum(r.get("likelihood") == "interpolated"
                                                       for r in sel),
-                                  "grid_seconds_median": float(np.median(
-                                      [r["seconds"] for r in sel])) if n else math.nan})
-    misfit = [x for x in cells if x["error_model"] != "none" and not x["calibrated"]]
-    verdict = ("every error model's coverage within ±5 % of its probability at every SNR"
+                                  "seconds_median": float(np.median(
+                                      [r["seconds"] for r in sel])) if n else math.nan,
+                                  **({"converged": sum(r["converged"] for r in sel),
+                                      "r_hat_max": max(r["r_hat_max"] for r in sel)}
+                                     if c.posterior == "sampler" and n else {})})
+    # data from the model itself (simulation-based calibration): every posterior, the plain
+    # one too, is exact, so its coverage and its ranks are judged; data from another model:
+    # the error models' coverage (their ranks are uniform only as far as the error model is
+    # the truth)
+    same = c.source == "same"
+    judged = [x for x in cells if x["error_model"] != "none" or same]
+    misfit = [x for x in judged if not x["calibrated"]]
+    ranks = [x for x in judged if same and not x["rank_pvalue"] > RANK_P]
+    verdict = ("every judged coverage within ±5 % of its probability at every SNR"
                if not misfit else
-               f"{len(misfit)} of {sum(x['error_model'] != 'none' for x in cells)} error-model "
-               f"coverages outside ±5 % (e.g. {misfit[0]['error_model']}, "
-               f"{misfit[0]['parameter']}, {misfit[0]['snr_db']:g} dB: "
-               f"{misfit[0]['coverage']:.3f} for {misfit[0]['probability']:g})")
+               f"{len(misfit)} of {len(judged)} judged coverages outside ±5 % (e.g. "
+               f"{misfit[0]['error_model']}, {misfit[0]['parameter']}, "
+               f"{misfit[0]['snr_db']:g} dB: {misfit[0]['coverage']:.3f} for "
+               f"{misfit[0]['probability']:g})")
+    if same:
+        verdict += ("; every rank p-value above " if not ranks else
+                    f"; {len({(x['snr_db'], x['error_model'], x['parameter']) for x in ranks})} "
+                    "rank p-values at or below ") + f"{RANK_P:g}"
     return {"plan": plan.as_dict(), "parameters": list(names), "coverage": cells,
-            "verdict": verdict, "tolerance": TOLERANCE, "error_models": error_info,
+            "verdict": verdict, "calibrated": not misfit and not ranks,
+            "tolerance": TOLERANCE, "rank_p": RANK_P, "error_models": error_info,
             "source": (f"finer reduced operator (basis {finer.size})"
                        if c.source == "finer-reduced" else "the model itself"),
             "reduced_operator": {"basis_size": rom.size},

@@ -200,12 +200,13 @@ def _validate(data: dict[str, Any]) -> Plan:
                              "'ls-trust-region' and 'ls-nelder-mead' (the error-inclusive MLE "
                              "of known noise)")
     if kind == "calibration":
-        if len(priors.parameters) > 2:
-            raise ValueError(f"a calibration plan computes grid posteriors of 1 or 2 free "
-                             f"parameters, but [parameters] frees {len(priors.parameters)}: "
-                             f"{', '.join(priors.parameters)}")
+        if values["calibration"]["posterior"] == "grid" and len(priors.parameters) > 2:
+            raise ValueError(f"plan key `calibration.posterior` = 'grid' computes grid posteriors "
+                             f"of 1 or 2 free parameters, but [parameters] frees "
+                             f"{len(priors.parameters)}: {', '.join(priors.parameters)}; set "
+                             "`calibration.posterior` = 'sampler' for emcee's")
         if values["noise"]["treatment"] != "known":
-            raise ValueError("a calibration plan's grid posteriors (and its error models) take "
+            raise ValueError("a calibration plan's posteriors (and its error models) take "
                              "the known noise: `noise.treatment` must be 'known', but got "
                              f"{values['noise']['treatment']!r}")
     if values["evidence"]["compare"] != "none":

@@ -182,6 +182,9 @@ PLAN_SCHEMA["calibration"] = {  # kind = "calibration" only: calibration under m
     "source": Field("str", "finer-reduced", choices=("finer-reduced", "same"),
                     doc="where the data come from: the finer scene's reduced operator (the "
                         "model is misspecified), or the model itself (a check of the grid)"),
+    "posterior": Field("str", "grid", choices=("grid", "sampler"),
+                       doc="each dataset's posterior: the zoomed grid (1 or 2 free parameters), "
+                           "or emcee's chain with the plan's [sampler] (any number)"),
     "cells": Field("int", 61, low=11, high=2001,
                    doc="cells per parameter of each grid posterior"),
     "probabilities": Field("floats", [0.5, 0.9], low=0.0, high=1.0, low_open=True,

@@ -101,9 +101,13 @@ class PlanRun:
 
         Stability: no case wrong or faulted. Posterior on simulated data: the truth is
         inside both 95 % intervals of every parameter (None on measured data).
+        Calibration: every judged coverage within its tolerance (the plain likelihood's
+        only on the model's own data, where the rank p-values must also exceed 0.01).
         """
         if self.kind == "stability":
             return bool(self.summary["ok"])
+        if self.kind == "calibration":
+            return bool(self.summary["calibrated"])
         if self.kind == "posterior" and self.summary["truth_inside_95"] is not None:
             return all(v["hdi"] and v["eti"] for v in self.summary["truth_inside_95"].values())
         return None

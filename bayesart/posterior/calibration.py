@@ -20,8 +20,8 @@ from .grid import GridPosterior, grid_posterior
 from .priors import Priors
 from .sampler import sample_posterior
 
-__all__ = ["Calibration", "grid_calibration", "rank_pvalue", "simulation_based_calibration",
-           "truth_rank"]
+__all__ = ["Calibration", "grid_calibration", "rank_pvalue", "sampled_rank",
+           "simulation_based_calibration", "truth_rank"]
 
 
 @dataclass(frozen=True)
@@ -151,6 +151,30 @@ def truth_rank(grid: GridPosterior, truth: np.ndarray, probs) -> tuple[np.ndarra
     """
     F = np.array([grid.cdf(p, truth[j]) for j, p in enumerate(grid.parameters)])
     covered = np.array([[(1 - q) / 2 <= f <= (1 + q) / 2 for f in F] for q in probs])
+    return F, covered
+
+
+def sampled_rank(draws: np.ndarray, truth: np.ndarray, probs) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`truth_rank` for a sampled posterior: F is the share of ``draws`` below the truth.
+
+    Parameters
+    ----------
+    draws : ndarray, shape (n, k)
+        Posterior draws after burn-in (correlated draws estimate F without bias).
+    truth : ndarray, shape (k,)
+    probs : sequence of float
+
+    Returns
+    -------
+    F : ndarray, shape (k,)
+    covered : ndarray of bool, shape (len(probs), k)
+        Whether each equal-tailed interval (the draws' quantiles) holds the truth.
+    """
+    draws = np.asarray(draws, dtype=float)
+    truth = np.asarray(truth, dtype=float)
+    F = np.mean(draws < truth, axis=0)
+    covered = np.array([(np.quantile(draws, (1 - q) / 2, axis=0) <= truth)
+                        & (truth <= np.quantile(draws, (1 + q) / 2, axis=0)) for q in probs])
     return F, covered
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -50,10 +51,21 @@ def calibration_figure(s: dict, path: str | Path) -> Path:
 def calibration_report(s: dict) -> str:
     """Markdown: what was run, the verdict, the coverage table and the error models."""
     c = s["plan"]["calibration"]
-    lines = [f"# Calibration under misspecification: `{s['plan']['plan']['name']}`", "",
+    title = ("Simulation-based calibration" if c["source"] == "same"
+             else "Calibration under misspecification")
+    if c.get("posterior", "grid") == "grid":
+        how = f"grid posteriors of {c['cells']} cells per parameter"
+    else:
+        sp = s["plan"]["sampler"]
+        conv = sum(x.get("converged", 0) for x in s["coverage"]) / len(s["parameters"]) / len(
+            c["probabilities"])
+        how = (f"emcee posteriors ({sp['walkers']} walkers, at most {sp['max_steps']} steps; "
+               f"{conv:.0f} of {len(c['snr_db']) * len(c['error_models']) * c['datasets']} "
+               f"chains met the stopping rule, worst r_hat "
+               f"{max(x.get('r_hat_max', math.nan) for x in s['coverage']):.3f})")
+    lines = [f"# {title}: `{s['plan']['plan']['name']}`", "",
              f"Data from the {s['source']}; {c['datasets']} datasets per SNR, truths from the "
-             f"priors; grid posteriors of {c['cells']} cells per parameter. Verdict: "
-             f"{s['verdict']}.", ""]
+             f"priors; {how}. Verdict: {s['verdict']}.", ""]
     header = ["SNR (dB)", "error model"] + [f"{p} {q:g}" for p in s["parameters"]
                                             for q in c["probabilities"]] + \
         [f"{p} rank p" for p in s["parameters"]]
