@@ -43,6 +43,7 @@ from .evidence import check_healthy_in_prior, compare_with_healthy
 from .io import write_json
 from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
+from .likelihood.noise import known_variances
 from .measure.files import load_for_plan
 from .plan import Plan
 from .posterior import laplace, sample_posterior
@@ -244,8 +245,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
         estimates[method] = {"value": est.theta, "success": est.success,
                              "message": est.message, "wall_time_s": est.wall_time_s,
                              "evaluations": est.n_evaluations,
-                             "noise": {k: (x if math.isfinite(x) else None)
-                                       for k, x in est.noise.items()},
+                             "noise": known_variances(est.noise),
                              "misfit_ratio": ratio}
         say(f"{method:16s} " + ", ".join(f"{k} = {x:.4g}" for k, x in est.theta.items())
             + f"  ({est.wall_time_s * 1e3:.0f} ms, {est.n_evaluations} evaluations)")

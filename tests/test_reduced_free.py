@@ -1,5 +1,7 @@
 """The reduced operator with more free parameters: the healthy wall's G_0, the spot's centre."""
 
+import warnings
+
 import numpy as np
 import pytest
 from conftest import COARSE
@@ -89,3 +91,48 @@ def test_a_moving_spot_is_certified_over_its_window(rom_moving, rng):
         assert _relative(a, b) < 1e-12
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = .* outside"):
         rom_moving.error_bound([8e6, 7.5, 0.0])
+
+
+@pytest.mark.slow
+def test_the_centres_posterior_is_drawn_on_the_unrolled_wall(rom_moving, tmp_path):
+    # data from the reduced operator itself at 30 dB: the posterior of the centre covers
+    # the truth, centre.png shows its draws around the truth's star on the unrolled wall,
+    # and the stiffness profile runs through the posterior's mean centre
+    from bayesart.measure.dataset import Dataset, add_noise, noise_variances
+    from bayesart.posterior import Priors, sample_posterior
+    from bayesart.posterior.tree import inference_tree
+    from bayesart.reports import posterior_plots as plots
+
+    rng = np.random.default_rng(3)
+    truth = np.array([9e6, 6.55, 0.08])
+    clean = rom_moving.predict(truth)
+    noise = noise_variances(clean, {"displacement": 30.0, "velocity": 30.0})
+    data = Dataset(add_noise(clean, noise, rng), noise,
+                   truth=dict(zip(rom_moving.parameters, truth, strict=True)))
+    priors = Priors({k: {"kind": "uniform", "low": WINDOW[k][0], "high": WINDOW[k][1]}
+                     for k in rom_moving.parameters})
+    with warnings.catch_warnings():  # tau's 1 % settling may need more steps: r_hat below
+        warnings.filterwarnings("ignore", "the chain did not converge")
+        post = sample_posterior(rom_moving, data, priors, n_walkers=16, max_steps=4000,
+                                check_every=1000, seed=2)
+    assert max(post.diagnostics()["r_hat"].values()) <= 1.01
+    for p, x in zip(rom_moving.parameters, truth, strict=True):
+        a, b = post.interval(0.99, "eti")[p]
+        assert a <= x <= b, (p, a, x, b)
+    tree = inference_tree(post, rom_moving, data, draws=20, prior_draws=20)
+    files = plots.run_figures(tmp_path, rom_moving.scene, post, tree)
+    assert tmp_path / "centre.png" in files and (tmp_path / "centre.png").stat().st_size > 5000
+    fig = plots.centre_figure(rom_moving.scene, post, tree)
+    whole, close = fig.axes[:2]
+    assert whole.get_xlabel() == "angle around the axis [deg]"
+    assert whole.get_ylabel() == "axial position z [mm]"
+    star = [c for c in close.collections if c.get_label() == "truth"][0].get_offsets()[0]
+    assert np.asarray(star).tolist() == pytest.approx([np.degrees(0.08), 6.55])
+    pts = [c for c in whole.collections if c.get_label() == "displacement points"][0]
+    assert len(pts.get_offsets()) == len(data.observed.displacement_points)
+    drawn = np.asarray([c for c in close.collections
+                        if c.get_label() == "posterior draws"][0].get_offsets())
+    assert np.allclose(np.sort(drawn[:, 1]), np.sort(post.draws[:, 1]))
+    x0 = np.mean(np.exp(1j * post.draws[:, 2]))
+    prof = plots.stiffness_profile_figure(rom_moving.scene, post)
+    assert f"y = {1.5 * np.sin(np.angle(x0)):g}" in prof.axes[0].get_xlabel()

@@ -27,7 +27,7 @@ import numpy as np
 from .gaussian import MODALITIES
 
 __all__ = ["LOG_VAR_NAMES", "NOISE_MODES", "KnownNoise", "MarginalNoise", "NoiseModel",
-           "SampledNoise", "noise_model"]
+           "SampledNoise", "known_variances", "noise_model"]
 
 NOISE_MODES = ("known", "marginal", "sample")
 LOG_VAR_NAMES = ("log_var_displacement", "log_var_velocity")
@@ -141,3 +141,8 @@ def noise_model(name: str, n: Mapping[str, int], variances: Mapping[str, float])
     if name == "known":
         return KnownNoise(n, variances)
     return MarginalNoise(n) if name == "marginal" else SampledNoise(n)
+
+
+def known_variances(noise: Mapping[str, float]) -> dict[str, float | None]:
+    """Noise variances per modality with None for one not known (nan: no data), for JSON."""
+    return {m: (float(v) if math.isfinite(v) else None) for m, v in noise.items()}

@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 
 from ..cache import atomic_path
 from ..estimation import cramer_rao, estimate
+from ..likelihood.noise import known_variances
 from ..measure.dataset import Dataset
 from ..operators.protocol import ForwardOperator, HasJacobian, Projecting
 from .density import COORDINATES, LogPosterior, SamplingCoordinates, check_likelihood
@@ -171,7 +172,7 @@ def _start(coords: SamplingCoordinates, start, n_walkers: int, rng: np.random.Ge
         # the run's treatment of the noise
         info = {"start": "estimate", "method": method, "x": est.x.tolist(),
                 "success": est.success,
-                "start_noise": {m: (v if math.isfinite(v) else None) for m, v in est.noise.items()}}
+                "start_noise": known_variances(est.noise)}
         noise = est.noise
         sd = np.sqrt(np.diag(est.cov)) if est.cov is not None else None
     else:

@@ -19,7 +19,7 @@ from ..posterior.results import Posterior, axis_unit
 from ..scene import Scene
 from .figures import figure, save_png
 
-__all__ = ["SHOWN", "predictive_figure", "prior_posterior_figure", "rank_figure",
+__all__ = ["SHOWN", "centre_figure", "predictive_figure", "prior_posterior_figure", "rank_figure",
            "run_figures", "stiffness_profile_figure"]
 
 SHOWN = {"displacement": (1e6, "µm"), "velocity": (1e2, "cm/s")}
@@ -112,9 +112,17 @@ def rank_figure(post: Posterior, groups: int = 4, bins: int = 20,
 
 def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1.1,
                              draws: int = 1000, n: int = 300) -> Figure:
-    """G(x) along the wall through the spot's centre (the line parallel to the axis)."""
+    """G(x) along the wall through the spot's centre (the line parallel to the axis).
+
+    With the centre free, the line passes through the posterior's mean centre, and the
+    truth is drawn with its own centre.
+    """
     field = scene.shear_modulus
     x0 = np.asarray(field.center)
+    if {"z0", "phi0"} & set(post.parameters):
+        phi, _ = _centre_values(scene, post)
+        a, r0 = float(np.angle(np.mean(np.exp(1j * phi)))), scene.parameter_values["r0"]
+        x0 = np.array([r0 * np.cos(a), r0 * np.sin(a), 0.0]) * scene.unit
     length = scene.config.geometry.length * scene.unit
     z = np.linspace(0.0, length, n)
     x = np.vstack([np.full(n, x0[0]), np.full(n, x0[1]), z])
@@ -127,9 +135,7 @@ def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1
     ax.plot(zs, G.mean(axis=0), "C0-", label="posterior mean")
     ax.plot(zs, mid, "C0:", lw=1, label="posterior median")
     if post.truth:
-        true = {k: post.truth.get(k) for k in ("G_s", "alpha")}
-        Gt = field(x, G_s=true["G_s"], alpha=None if true["alpha"] is None
-                   else true["alpha"] / scene.unit**2) * 1e-6
+        Gt = scene.stiffness(post.truth)(x) * 1e-6
         ax.plot(zs, Gt, "C3--", lw=1.2, label="truth")
     ax.axhline(field.G_0 * 1e-6, color="0.4", lw=0.8, label="G_0 (healthy wall)")
     ax.axhline(threshold * field.G_0 * 1e-6, color="0.4", lw=0.8, ls=":",
@@ -142,14 +148,72 @@ def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1
     return fig
 
 
+def _centre_values(scene: Scene, post: Posterior) -> tuple[np.ndarray, np.ndarray]:
+    """Each draw's centre angle (rad) and axial position (scene units), free or fixed."""
+    fixed = scene.parameter_values
+    cols = {p: post.draws[:, i] for i, p in enumerate(post.parameters)}
+    n = len(post.draws)
+    return (cols.get("phi0", np.full(n, fixed["phi0"])), cols.get("z0", np.full(n, fixed["z0"])))
+
+
+def centre_figure(scene: Scene, post: Posterior, tree: xr.DataTree | None = None) -> Figure:
+    """The posterior of the spot's centre on the unrolled wall: angle against z.
+
+    Left, the whole wall with the measured points (``tree``'s constant data), the draws
+    and the truth; right, the draws close up with their mean. Angles are drawn around
+    the draws' circular mean, so a posterior across +-180 degrees stays in one piece.
+    """
+    phi, z = _centre_values(scene, post)
+    mid = float(np.angle(np.mean(np.exp(1j * phi))))
+
+    def deg(a):  # degrees within +-180 of the draws' circular mean
+        return np.degrees(mid + np.angle(np.exp(1j * (np.asarray(a) - mid))))
+
+    truth = None
+    if post.truth:
+        fixed = scene.parameter_values
+        truth = (post.truth.get("phi0", fixed["phi0"]), post.truth.get("z0", fixed["z0"]))
+    u = scene.config.scene.length_unit
+    fig, axes = figure(1, 2, figsize=(10.0, 4.0), squeeze=False)
+    for ax, whole in zip(axes[0], (True, False), strict=True):
+        if whole and tree is not None and "constant_data" in tree.children:
+            for m, colour in (("displacement", "0.6"), ("velocity", "tab:cyan")):
+                key = f"{m}_points"
+                if key in tree["constant_data"].data_vars:
+                    x = tree["constant_data"][key].values
+                    ax.scatter(deg(np.arctan2(x[:, 1], x[:, 0])), x[:, 2], s=2, c=colour,
+                               label=f"{m} points")
+        ax.scatter(deg(phi), z, s=1, c="C0", alpha=0.2, label="posterior draws")
+        if not whole:
+            ax.scatter(deg(np.angle(np.mean(np.exp(1j * phi)))), z.mean(), s=60, marker="+",
+                       c="k", label="posterior mean")
+        if truth is not None:
+            ax.scatter(deg(truth[0]), truth[1], s=140, marker="*", c="C3", label="truth")
+        ax.set_xlabel("angle around the axis [deg]")
+        ax.set_ylabel(f"axial position z [{u}]")
+        ax.set_title("the wall, unrolled" if whole else "the centre's posterior", fontsize=9)
+    axes[0, 0].set_xlim(np.degrees(mid) - 180, np.degrees(mid) + 180)
+    axes[0, 0].set_ylim(0.0, scene.config.geometry.length)
+    for ax in axes[0]:
+        ax.legend(fontsize=7, loc="upper right", markerscale=3)
+    fig.tight_layout()
+    return fig
+
+
 def run_figures(out: str | Path, scene: Scene, post: Posterior, tree: xr.DataTree,
                 threshold: float = 1.1) -> list[Path]:
-    """Write ``predictive.png``, ``prior_posterior.png``, ``rank.png``, ``stiffness.png``."""
+    """Write the run's pictures; ``centre.png`` only when the run frees the spot's centre.
+
+    Always ``prior_posterior.png``, ``rank.png`` and ``stiffness.png``; ``predictive.png``
+    when ``tree`` holds the posterior predictive.
+    """
     out = Path(out)
     u = scene.config.scene.length_unit
     figs = {"prior_posterior": prior_posterior_figure(post, tree, u),
             "rank": rank_figure(post, unit_name=u),
             "stiffness": stiffness_profile_figure(scene, post, threshold)}
+    if {"z0", "phi0"} & set(post.parameters):
+        figs["centre"] = centre_figure(scene, post, tree)
     if "posterior_predictive" in tree.children:
         figs["predictive"] = predictive_figure(tree, u)
     return [save_png(fig, out / f"{name}.png") for name, fig in figs.items()]

@@ -115,6 +115,8 @@ def run_report(s: dict) -> str:
                        ("stiffness", "Where the wall is stiff: G along the wall through the "
                                      "spot's centre (stiffness.vtu has it on the whole mesh "
                                      "for ParaView; points.vtp the residuals)"),
+                       ("centre", "Where the spot is: the centre's posterior on the unrolled "
+                                  "wall, with the measured points"),
                        ("marginals", None), ("prior_posterior", "Prior against posterior"),
                        ("pair", None), ("trace", None), ("rank", "Rank histograms")):
         if f"{name}.png" in files:
