@@ -52,10 +52,11 @@ def test_calibration_example(rom, capsys):  # a few datasets of the coarse opera
 
 @pytest.mark.slow
 def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basis, built once
-    import h5py
+    import bayesart
+    from bayesart.measure.files import load_data
 
     s = runpy.run_path(str(EXAMPLES / "measured_data.py"))["main"](
-        coarse=True, out=tmp_path, formats=("csv", "vtu"))
+        coarse=True, out=tmp_path, formats=("csv",))
     assert 0.03 < s["missing"] < 0.07  # 5 % of the entries left out
     summary = s["summaries"]["csv"]
     for p in ("G_s", "alpha"):  # data of another model: the truth inside the 95 % HDI
@@ -66,16 +67,19 @@ def test_measured_data_example(rom, tmp_path, capsys):  # `rom`: the coarse basi
     # the new point set read the cached basis (its cost is printed by the run, not timed here)
     rom_info = summary["reduced_operator"]
     assert Path(rom_info["outputs_file"]).is_file() and rom_info["output_maps_s"] > 0
-    # the same data as CSV and VTU give the same chain (the NPZ's observation equals the
-    # CSV's: test_data_files)
-    chains = []
-    for kind in ("csv", "vtu"):
-        with h5py.File(tmp_path / f"run-{kind}" / "chain.h5") as f:
-            chains.append({k: f[k][...] for k in f if isinstance(f[k], h5py.Dataset)})
-    for other in chains[1:]:
-        assert other.keys() == chains[0].keys()
-        for k in chains[0]:
-            np.testing.assert_array_equal(other[k], chains[0][k])
+    # the example's VTU and VTP files hold the CSV's observation, entry for entry (missing
+    # ones too), so a run on either is the CSV's run (test_data_files: the four formats)
+    scene = bayesart.load_run(tmp_path / "run-csv").scene
+    ref = load_data(s["files"]["csv"], scene).observed
+    for kind in ("vtu", "vtp", "npz"):
+        obs = load_data(s["files"][kind], scene).observed
+        assert np.array_equal(obs.times, ref.times), kind
+        for m in ("displacement", "velocity"):
+            assert np.array_equal(getattr(obs, f"{m}_points"), getattr(ref, f"{m}_points"))
+            a, b = obs.rows(m), ref.rows(m)
+            assert (a.matrix != b.matrix).nnz == 0
+            assert np.array_equal(a.value, b.value, equal_nan=True), (kind, m)
+            assert np.array_equal(a.sigma, b.sigma, equal_nan=True), (kind, m)
     assert "truth inside: yes" in capsys.readouterr().out
 
 

@@ -190,7 +190,7 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("kind", "draws"), [("approximation", 3), ("conditional", 7)])
+@pytest.mark.parametrize(("kind", "draws"), [("approximation", 3), ("conditional", 4)])
 def test_a_run_with_the_approximation_error(rom, tmp_path, capsys, kind, draws):
     # data from the finer model at 60 dB on the coarse scene, a few reference draws: the
     # run names the error model, its bound is the error-inclusive one (wider than the
@@ -215,8 +215,9 @@ def test_a_run_with_the_approximation_error(rom, tmp_path, capsys, kind, draws):
         assert me["rank"] == {"displacement": 2, "velocity": 2}
         assert "approximation error: rank 2 (displacement) and 2 (velocity)" in out
         assert "Likelihood with the approximation error against the finer" in report
-    else:  # at most (7 - 1) // 3 = 2 features, chosen by cross-validation
-        assert all(0 <= f <= 2 for f in me["features"].values())
+    else:  # at most (4 - 1) // 3 = 1 feature, chosen by cross-validation (the first three
+        # reference draws are the approximation run's, from the cache)
+        assert all(0 <= f <= 1 for f in me["features"].values())
         assert (f"conditional on {me['features']['displacement']} and "
                 f"{me['features']['velocity']} features") in out
         assert "Likelihood with the conditional approximation error" in report
