@@ -94,9 +94,7 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
         draws = spaced[rng.choice(len(spaced), n, replace=False)]
         deciles.append(np.sum(draws < truth, axis=0) * 10 // (n + 1))
         # equal-tailed interval: the quantiles of all draws after burn-in
-        ci = np.quantile(post.chain[:, :, :k].reshape(-1, k), [(1 - prob) / 2, (1 + prob) / 2],
-                         axis=0)
-        covered.append((ci[0] <= truth) & (truth <= ci[1]))
+        covered.append(sampled_rank(post.chain[:, :, :k].reshape(-1, k), truth, (prob,))[1][0])
         truths.append(truth)
     deciles = np.array(deciles)
     pvalues = np.array([stats.chisquare(np.bincount(deciles[:, j], minlength=10)).pvalue

@@ -57,10 +57,11 @@ def calibration_report(s: dict) -> str:
         how = f"grid posteriors of {c['cells']} cells per parameter"
     else:
         sp = s["plan"]["sampler"]
-        conv = sum(x.get("converged", 0) for x in s["coverage"]) / len(s["parameters"]) / len(
-            c["probabilities"])
+        # one cell per SNR and error model counts its chains (every parameter's is the same)
+        conv = sum(x["converged"] for x in s["coverage"] if x["parameter"] == s["parameters"][0]
+                   and x["probability"] == c["probabilities"][0])
         how = (f"emcee posteriors ({sp['walkers']} walkers, at most {sp['max_steps']} steps; "
-               f"{conv:.0f} of {len(c['snr_db']) * len(c['error_models']) * c['datasets']} "
+               f"{conv} of {len(c['snr_db']) * len(c['error_models']) * c['datasets']} "
                f"chains met the stopping rule, worst r_hat "
                f"{max(x.get('r_hat_max', math.nan) for x in s['coverage']):.3f})")
     lines = [f"# {title}: `{s['plan']['plan']['name']}`", "",

@@ -120,8 +120,7 @@ def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1
     field = scene.shear_modulus
     x0 = np.asarray(field.center)
     if {"z0", "phi0"} & set(post.parameters):
-        phi, _ = _centre_values(scene, post)
-        a, r0 = float(np.angle(np.mean(np.exp(1j * phi)))), scene.parameter_values["r0"]
+        a, r0 = _circular_mean(_centre_values(scene, post)[0]), scene.parameter_values["r0"]
         x0 = np.array([r0 * np.cos(a), r0 * np.sin(a), 0.0]) * scene.unit
     length = scene.config.geometry.length * scene.unit
     z = np.linspace(0.0, length, n)
@@ -148,6 +147,11 @@ def stiffness_profile_figure(scene: Scene, post: Posterior, threshold: float = 1
     return fig
 
 
+def _circular_mean(phi: np.ndarray) -> float:
+    """The mean direction of angles ``phi`` (rad), in (-pi, pi]."""
+    return float(np.angle(np.mean(np.exp(1j * np.asarray(phi)))))
+
+
 def _centre_values(scene: Scene, post: Posterior) -> tuple[np.ndarray, np.ndarray]:
     """Each draw's centre angle (rad) and axial position (scene units), free or fixed."""
     fixed = scene.parameter_values
@@ -164,7 +168,7 @@ def centre_figure(scene: Scene, post: Posterior, tree: xr.DataTree | None = None
     the draws' circular mean, so a posterior across +-180 degrees stays in one piece.
     """
     phi, z = _centre_values(scene, post)
-    mid = float(np.angle(np.mean(np.exp(1j * phi))))
+    mid = _circular_mean(phi)
 
     def deg(a):  # degrees within +-180 of the draws' circular mean
         return np.degrees(mid + np.angle(np.exp(1j * (np.asarray(a) - mid))))
@@ -185,7 +189,7 @@ def centre_figure(scene: Scene, post: Posterior, tree: xr.DataTree | None = None
                                label=f"{m} points")
         ax.scatter(deg(phi), z, s=1, c="C0", alpha=0.2, label="posterior draws")
         if not whole:
-            ax.scatter(deg(np.angle(np.mean(np.exp(1j * phi)))), z.mean(), s=60, marker="+",
+            ax.scatter(deg(mid), z.mean(), s=60, marker="+",
                        c="k", label="posterior mean")
         if truth is not None:
             ax.scatter(deg(truth[0]), truth[1], s=140, marker="*", c="C3", label="truth")
