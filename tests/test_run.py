@@ -383,3 +383,18 @@ def test_a_plan_sets_scene_keys_and_the_command_line_wins(models_dir):
                                          r"a scene key; did you mean "
                                          r"`measurements.displacement_points`\?"):
         load_plan(PLAN, {"scene_values.measurements.displacement_point": 40})
+
+
+def test_the_four_parameter_calibration_calibrates_the_locate_plans_reduced_operator():
+    # the same scene values, priors' box and build options: one basis key, one cached build
+    from bayesart.reduced.store import basis_key
+    from bayesart.scene import load_scene
+
+    keys = []
+    for name in ("locate", "locate_calibration"):
+        plan = load_plan(ROOT / "inference" / f"{name}.toml")
+        scene = load_scene(ROOT / "models" / "coronary.toml", dict(plan.config.scene_values))
+        options = {k: v for k, v in plan.reduced.items() if k != "tol"}
+        keys.append(basis_key(scene, plan.parameters, plan.priors.box(), plan.reduced["tol"],
+                              options))
+    assert keys[0] == keys[1]
