@@ -10,8 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .bench_error import bench_model_error, conditional_line
-from .estimation import cramer_rao, estimate
+from .bench_error import bench_mle_bias, bench_model_error, conditional_line
 from .estimation.data import finer_scene
 from .io import write_json
 from .likelihood import GaussianMisfit
@@ -19,7 +18,7 @@ from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators import DEFAULT_PARAMETERS, FullOrderOperator
 from .plan import Plan
 from .posterior import LogPosterior, Priors
-from .reduced import ReducedOperator
+from .reduced import ReducedOperator, reduced_operator
 from .reduced.bound import ErrorBound
 from .reduced.offline import DEFAULT_BOX, stage_summary
 from .reports.figures import figure, save_png
@@ -119,7 +118,7 @@ def run_bench(scene: Scene, out: str | Path, repeats: int = 5, rom_tests: int = 
         rom = _bench_reduced(scene, free, report, repeats, rom_tests, build, seed)
         if ladder:
             _bench_ladder(scene, op, rom, report, repeats, seed, out, n_theta=ladder_thetas)
-        _bench_mle_bias(scene, rom, report)
+        bench_mle_bias(scene, rom, report)
     write_json(out / "bench.json", {k: v for k, v in report.items() if k != "lines"})
     return report
 
@@ -289,44 +288,6 @@ def _bench_ladder(scene: Scene, op: FullOrderOperator, rom: ReducedOperator, rep
     _plot_ladder(rungs, out / "ladder.png")
 
 
-def _bench_mle_bias(scene: Scene, rom: ReducedOperator, report: dict, snr_db: float = 40.0,
-                    n_displacement: int = 1000) -> None:
-    """Bias the reduced operator's error puts into the MLE, in Cramér-Rao standard deviations.
-
-    At the most demanding study point (``snr_db`` on both modalities,
-    ``n_displacement`` displacement points and the scene's velocity points): the
-    full-order operator's noise-free data at the scene's parameters are fitted
-    by maximum likelihood with known variances (weighted least squares) with the
-    reduced operator; the full-order fit of its own noise-free data is the truth.
-    """
-    start = time.perf_counter()
-    demanding = scene.with_values({"measurements.displacement_points": n_displacement})
-    fom = FullOrderOperator(demanding, rom.parameters)
-    truth = np.array([scene.parameter_values[p] for p in rom.parameters])
-    clean = fom.predict(truth)
-    noise = noise_variances(clean, {"displacement": snr_db, "velocity": snr_db})
-    red = rom.at_displacement_points(fom.displacement_points)
-    est = estimate(red, Dataset(clean, noise), method="ls-trust-region", x0=truth)
-    crb = cramer_rao(red, truth, noise)
-    if not crb.identifiable:
-        report["mle_bias_message"] = crb.message
-        return
-    bias = (est.x - truth) / crb.sd
-    report.update({
-        "mle_bias_in_crlb_sd": float(np.max(np.abs(bias))),
-        "mle_bias_in_crlb_sd_per_parameter": dict(zip(rom.parameters, bias.tolist(), strict=True)),
-        "mle_bias_point": {"snr_db": snr_db, "displacement_points": n_displacement,
-                           "velocity_points": int(fom.n_velocity),
-                           "crlb_sd": dict(zip(rom.parameters, crb.sd.tolist(), strict=True))},
-        "mle_bias_time_s": time.perf_counter() - start,
-    })
-    report["lines"].append(
-        f"MLE bias from the reduced operator's error at {snr_db:g} dB, {n_displacement} + "
-        f"{fom.n_velocity} points: " + ", ".join(f"{p} {b:+.2e}" for p, b in
-                                                zip(rom.parameters, bias, strict=True))
-        + " Cramér-Rao sd")
-
-
 def _plot_ladder(rungs: list[dict], path: Path) -> None:
     fig, ax = figure(figsize=(6.4, 4.4))
     full = [g for g in rungs if g["model"] == "full-order"]
@@ -352,7 +313,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     """Reduced-operator figures: accuracy and bound against ``op``, online speed."""
     import timeit
 
-    rom = ReducedOperator.build(scene, **build)
+    rom = reduced_operator(scene, **build)  # one, or one per tile (`reduced.tiles_*`)
     rng = np.random.default_rng(seed)
     box = build["box"]
     thetas = np.column_stack([np.exp(rng.uniform(*np.log(box[k]), n_test)) if k == "alpha"
@@ -414,10 +375,11 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
     })
     if r.get("cached_load_s") is None:  # time a reload from the cache just written
         start = time.perf_counter()
-        ReducedOperator.build(scene, **build)
+        reduced_operator(scene, **build)
         report["cached_load_s"] = time.perf_counter() - start
     report["lines"] += [
-        f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms, "
+        f"reduced operator: {f'{r["tiles"]} tiles, basis up to ' if 'tiles' in r else 'basis '}"
+        f"{rom.size}, {rom.n_terms} affine terms, "
         f"offline {report['offline_build_s'] or float('nan'):.0f} s, "
         f"cached load {report['cached_load_s']:.2f} s; box "
         + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in box.items()),

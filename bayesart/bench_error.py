@@ -1,4 +1,4 @@
-"""``bayesart bench``: the misfit's cost with an approximation-error model (constant and conditional)."""
+"""``bayesart bench``: the MLE bias from the reduction; the misfit's cost with an error model."""
 
 from __future__ import annotations
 
@@ -7,14 +7,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .estimation import cramer_rao, estimate
 from .likelihood import GaussianMisfit, ModelError
-from .measure.dataset import Dataset
+from .measure.dataset import Dataset, noise_variances
+from .operators import FullOrderOperator
 from .posterior import LogPosterior, Priors
 
 if TYPE_CHECKING:
     from .reduced import ReducedOperator
+    from .reduced.tiles import TiledOperator
+    from .scene import Scene
 
-__all__ = ["bench_model_error", "conditional_line"]
+__all__ = ["bench_mle_bias", "bench_model_error", "conditional_line"]
 
 
 def bench_model_error(rom: ReducedOperator, data, noise, batch, thetas, med, plain: float) -> dict:
@@ -76,3 +80,48 @@ def conditional_line(f: dict) -> str:
             f"{f['loglik_conditional_batched_median_s_per_theta'] * 1e6:.2f} us per theta, "
             f"interpolated {ti * 1e6 if ti is not None else float('nan'):.2f} us (interpolant "
             f"{f['conditional_interpolant_build_s'] or float('nan'):.2f} s)")
+
+
+def bench_mle_bias(scene: Scene, rom: ReducedOperator | TiledOperator,
+                   report: dict, snr_db: float = 40.0,
+                    n_displacement: int = 1000) -> None:
+    """Bias the reduced operator's error puts into the MLE, in Cramér-Rao standard deviations.
+
+    At the most demanding study point (``snr_db`` on both modalities,
+    ``n_displacement`` displacement points and the scene's velocity points): the
+    full-order operator's noise-free data at the scene's parameters are fitted
+    by maximum likelihood with known variances (weighted least squares) with the
+    reduced operator; the full-order fit of its own noise-free data is the truth. The
+    truth is the scene's parameters, or where one lies outside the operator's box, the
+    box's centre in it (geometric for alpha).
+    """
+    start = time.perf_counter()
+    demanding = scene.with_values({"measurements.displacement_points": n_displacement})
+    fom = FullOrderOperator(demanding, rom.parameters)
+    truth = np.array([scene.parameter_values[p] for p in rom.parameters])
+    for i, (lo, hi) in enumerate(rom.box.values()):
+        if not lo <= truth[i] <= hi:
+            truth[i] = np.sqrt(lo * hi) if rom.parameters[i] == "alpha" else 0.5 * (lo + hi)
+    clean = fom.predict(truth)
+    noise = noise_variances(clean, {"displacement": snr_db, "velocity": snr_db})
+    red = rom.at_displacement_points(fom.displacement_points)
+    est = estimate(red, Dataset(clean, noise), method="ls-trust-region", x0=truth)
+    crb = cramer_rao(red, truth, noise)
+    if not crb.identifiable:
+        report["mle_bias_message"] = crb.message
+        return
+    bias = (est.x - truth) / crb.sd
+    report.update({
+        "mle_bias_in_crlb_sd": float(np.max(np.abs(bias))),
+        "mle_bias_in_crlb_sd_per_parameter": dict(zip(rom.parameters, bias.tolist(), strict=True)),
+        "mle_bias_point": {"snr_db": snr_db, "displacement_points": n_displacement,
+                           "theta": dict(zip(rom.parameters, truth.tolist(), strict=True)),
+                           "velocity_points": int(fom.n_velocity),
+                           "crlb_sd": dict(zip(rom.parameters, crb.sd.tolist(), strict=True))},
+        "mle_bias_time_s": time.perf_counter() - start,
+    })
+    report["lines"].append(
+        f"MLE bias from the reduced operator's error at {snr_db:g} dB, {n_displacement} + "
+        f"{fom.n_velocity} points: " + ", ".join(f"{p} {b:+.2e}" for p, b in
+                                                zip(rom.parameters, bias, strict=True))
+        + " Cramér-Rao sd")

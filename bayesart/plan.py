@@ -94,9 +94,16 @@ class Plan:
 
     @property
     def reduced(self) -> dict[str, Any]:
-        """The reduced operator's build options (``tol``, ``max_size``), as keywords."""
+        """The reduced operator's build options (``tol``, ``max_size``, ``tiles``), as keywords.
+
+        ``tiles`` (the tiles along z0 and phi0) only when the plan splits its box.
+        """
         r = self.config.reduced
-        return {"tol": float(r.tol), "max_size": int(r.max_size)}
+        out: dict[str, Any] = {"tol": float(r.tol), "max_size": int(r.max_size)}
+        tiles = {k: int(n) for k, n in (("z0", r.tiles_z0), ("phi0", r.tiles_phi0)) if n > 1}
+        if tiles:
+            out["tiles"] = tiles
+        return out
 
     def with_scene_values(self, extra: dict[str, Any]) -> Plan:
         """The same plan setting also the scene keys ``extra`` (they win over its own)."""
@@ -230,6 +237,16 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError("a detection plan's evidences take the known noise: "
                              "`noise.treatment` must be 'known', but got "
                              f"{values['noise']['treatment']!r}")
+    for key in ("tiles_z0", "tiles_phi0"):
+        n = values["reduced"][key]
+        if n > 1 and key[6:] not in priors.parameters:
+            raise ValueError(f"plan key `reduced.{key}` = {n} tiles the box along "
+                             f"{key[6:]!r}, which the plan does not free (its free parameters: "
+                             f"{priors.parameters}): set it to 1 or free {key[6:]}")
+        if n > 1 and kind != "posterior":
+            raise ValueError(f"plan key `reduced.{key}` (a tiled reduced operator) is served by "
+                             f"`plan.kind` = 'posterior' only so far, but the plan's kind is "
+                             f"{kind!r}: set it to 1")
     s = values["sampler"]
     ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
     if s["walkers"] < 2 * ndim:

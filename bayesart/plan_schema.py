@@ -77,6 +77,10 @@ PLAN_SCHEMA: dict[str, dict[str, Field]] = {
         "max_size": Field("int", 150, low=2, high=10**4,
                           doc="largest basis size of the greedy (a moving spot's many EIM "
                               "terms may need a smaller one to fit in memory)"),
+        "tiles_z0": Field("int", 1, low=1, high=64,
+                          doc="tiles of the box along z0: one reduced operator per tile, each "
+                              "theta served by its tile's (bayesart.reduced.TiledOperator)"),
+        "tiles_phi0": Field("int", 1, low=1, high=64, doc="tiles of the box along phi0"),
     },
     "evidence": {  # posterior plans: is there a stiff spot at all?
         "compare": Field("str", "none", choices=("none", "healthy"),

@@ -51,7 +51,7 @@ from .posterior.checks import predictive_check
 from .posterior.identification import identification
 from .posterior.modes import find_modes
 from .posterior.tree import inference_tree
-from .reduced import ReducedOperator
+from .reduced import reduced_operator
 from .reports.posterior_plots import run_figures
 from .reports.run import run_report
 from .runs import Run, load_run
@@ -193,13 +193,15 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
             + f" at {len(measured.observed.times)} times [{timing['data_s']:.1f} s]")
     # --- the forward model ---------------------------------------------------------
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=plan.parameters, box=box, **plan.reduced,
-                                progress=lambda s: say(f"  {s}"))
+    rom = reduced_operator(scene, parameters=plan.parameters, box=box, **plan.reduced,
+                           progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
     rep = rom.report
     how = ("loaded from the cache" if "cached_load_s" in rep else
            "the cached basis read at a new point set" if rep.get("new_point_set") else "built")
-    say(f"reduced operator: basis {rom.size}, {rom.n_terms} affine terms ({how} in "
+    shape = (f"{rep['tiles']} tiles, basis up to {rom.size}, up to" if "tiles" in rep
+             else f"basis {rom.size},")
+    say(f"reduced operator: {shape} {rom.n_terms} affine terms ({how} in "
         f"{timing['reduced_operator_s']:.1f} s)")
     if rep.get("new_point_set"):
         say(f"  new point set: output maps in {rep['output_maps_s']:.1f} s (of which the "
@@ -379,7 +381,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                              "output_maps_s": rep.get("output_maps_s"),
                              "new_point_set": bool(rep.get("new_point_set")),
                              "cache_file": rep.get("cache_file"),
-                             "outputs_file": rep.get("outputs_file")},
+                             "outputs_file": rep.get("outputs_file"),
+                             "tiles": rep.get("splits"), "basis_sizes": rep.get("basis_sizes")},
         "timing": timing,
         "files": sorted(["summary.json", "report.md", data_file.name, "chain.h5", "posterior.nc",
                          "stiffness.vtu", "points.vtp", *series]

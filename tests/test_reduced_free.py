@@ -91,6 +91,13 @@ def test_a_moving_spot_is_certified_over_its_window(rom_moving, rng):
         assert _relative(a, b) < 1e-12
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = .* outside"):
         rom_moving.error_bound([8e6, 7.5, 0.0])
+    # the box is the build's, not the span of its Sobol training set (which stops short of
+    # it): the box's corner is certified, and a search may start there
+    assert rom_moving.box == {k: WINDOW[k] for k in rom_moving.parameters}
+    corner = np.array([WINDOW[k][1] for k in rom_moving.parameters])
+    assert rom_moving.error_bound(corner).displacement > 0
+    full, red = rom_moving.full_order.predict(corner), rom_moving.predict(corner)
+    assert _relative(red.displacement, full.displacement) <= rom_moving.error_bound(corner).displacement
 
 
 @pytest.mark.slow
@@ -136,3 +143,59 @@ def test_the_centres_posterior_is_drawn_on_the_unrolled_wall(rom_moving, tmp_pat
     x0 = np.mean(np.exp(1j * post.draws[:, 2]))
     prof = plots.stiffness_profile_figure(rom_moving.scene, post)
     assert f"y = {1.5 * np.sin(np.angle(x0)):g}" in prof.axes[0].get_xlabel()
+
+
+def test_tile_boxes_split_the_box_evenly_and_name_bad_counts():
+    from bayesart.reduced.tiles import tile_boxes
+
+    box = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 4.0), "z0": (5.5, 7.5)}
+    tiles = tile_boxes(box, {"z0": 2, "alpha": 2})
+    assert len(tiles) == 4 and all(t["G_s"] == box["G_s"] for t in tiles)
+    assert [t["alpha"] for t in tiles[::2]] == [(1.0, 2.0), (2.0, 4.0)]  # even in log alpha
+    assert [t["z0"] for t in tiles[:2]] == [(5.5, 6.5), (6.5, 7.5)]  # the last varies fastest
+    with pytest.raises(ValueError, match=r"`tiles` names 'phi0', which is not a free"):
+        tile_boxes(box, {"phi0": 2})
+    with pytest.raises(ValueError, match=r"`tiles\['z0'\]` must be an integer >= 1, but got 0"):
+        tile_boxes(box, {"z0": 0})
+
+
+@pytest.fixture(scope="module")
+def tiled(models_dir, rom_moving):
+    """Two tiles along z0: the first is rom_moving's window (read from the cache)."""
+    from bayesart.reduced.tiles import TiledOperator
+
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
+    box = {"G_s": WINDOW["G_s"], "z0": (6.2, 7.4), "phi0": WINDOW["phi0"]}
+    return TiledOperator.build(scene, ("G_s", "z0", "phi0"), box, {"z0": 2}, tol=1e-3,
+                               max_size=40)
+
+
+@pytest.mark.slow
+def test_a_tiled_operator_serves_each_theta_by_its_tile(tiled, rom_moving, rng):
+    from bayesart.likelihood import GaussianMisfit
+    from bayesart.measure.dataset import add_noise, noise_variances
+
+    first, second = tiled.tiles
+    assert np.array_equal(first.basis.V, rom_moving.basis.V)  # the same build, cached
+    assert second.box["z0"] == (6.8, 7.4) and tiled.box["z0"] == (6.2, 7.4)
+    T = np.column_stack([rng.uniform(4e6, 1.2e7, 8), rng.uniform(6.2, 7.4, 8),
+                         rng.uniform(-0.2, 0.2, 8)])
+    T[0, 1], T[1, 1] = 6.8, 7.4  # the edge goes to the tile above it; the top stays inside
+    tile = tiled.tile_of(T)
+    assert tile.tolist() == (T[:, 1] >= 6.8).astype(int).tolist()
+    for t, theta in zip(tile, T, strict=True):
+        np.testing.assert_array_equal(tiled.predict(theta).displacement,
+                                      tiled.tiles[t].predict(theta).displacement)
+    # the batched projected misfit over rows of both tiles is the sum of squared residuals
+    clean = tiled.predict([8e6, 6.9, 0.05])
+    noise = noise_variances(clean, {"displacement": 30.0, "velocity": 30.0})
+    misfit = GaussianMisfit(tiled, add_noise(clean, noise, rng))
+    plain = np.array([np.sum((misfit.yu - misfit.Su @ np.ravel(tiled.predict(t).displacement))**2)
+                      for t in T])
+    np.testing.assert_allclose(misfit.sums(T)[:, 0], plain, rtol=1e-8)
+    # the second tile is certified against the full order over its own box
+    theta = np.array([1.1e7, 7.3, -0.15])
+    full, red = second.full_order.predict(theta), tiled.predict(theta)
+    assert _relative(red.displacement, full.displacement) <= tiled.error_bound(theta).displacement
+    with pytest.raises(ValueError, match=r"`theta\['z0'\]` = 7.5 lies outside \[6.2, 7.4\]"):
+        tiled.error_bound([8e6, 7.5, 0.0])

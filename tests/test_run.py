@@ -398,3 +398,18 @@ def test_the_four_parameter_calibration_calibrates_the_locate_plans_reduced_oper
         keys.append(basis_key(scene, plan.parameters, plan.priors.box(), plan.reduced["tol"],
                               options))
     assert keys[0] == keys[1]
+
+
+def test_a_plan_tiles_the_box_of_a_free_centre_only():
+    plan = load_plan(ROOT / "inference" / "locate.toml", {"reduced.tiles_z0": 2,
+                                                          "reduced.tiles_phi0": 3})
+    assert plan.reduced == {"tol": 1e-3, "max_size": 34, "tiles": {"z0": 2, "phi0": 3}}
+    assert "tiles" not in load_plan(ROOT / "inference" / "locate.toml").reduced
+    with pytest.raises(ValueError, match=r"`reduced.tiles_z0` = 2 tiles the box along 'z0', "
+                                         r"which the plan does not free"):
+        load_plan(PLAN, {"reduced.tiles_z0": 2})
+    with pytest.raises(ValueError, match=r"`reduced.tiles_phi0` \(a tiled reduced operator\) "
+                                         r"is served by `plan.kind` = 'posterior' only"):
+        load_plan(ROOT / "inference" / "locate_calibration.toml", {"reduced.tiles_phi0": 2})
+    with pytest.raises(ValueError, match=r"`reduced.tiles_z0`"):
+        load_plan(ROOT / "inference" / "locate.toml", {"reduced.tiles_z0": 0})

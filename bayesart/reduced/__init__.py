@@ -4,6 +4,8 @@ from .affine import AffineSolid, spot_eim
 from .bound import ErrorBound
 from .eim import EmpiricalInterpolation, empirical_interpolation
 from .operator import ReducedOperator
+from .tiles import TiledOperator, reduced_operator, tile_boxes
 
 __all__ = ["AffineSolid", "EmpiricalInterpolation", "ErrorBound", "ReducedOperator",
-           "empirical_interpolation", "spot_eim"]
+           "TiledOperator", "empirical_interpolation", "reduced_operator", "spot_eim",
+           "tile_boxes"]

@@ -62,6 +62,9 @@ class ReducedBasis:
         m.
     training_theta, chosen_theta : ndarray, (n_train, k) and (n_greedy, k)
         The greedy's training grid and the parameters it chose.
+    trained_box : ndarray, (k, 2)
+        The bounds of each free parameter the build was asked for (the training grid
+        lies inside them: a Sobol set for more than two parameters stops short of them).
     greedy_history : ndarray, (n_greedy,)
         The largest training bound after each greedy step.
     flow_fields : ndarray, (n_m, N_flow, r)
@@ -104,6 +107,7 @@ class ReducedBasis:
     displacement_points: np.ndarray
     velocity_points: np.ndarray
     training_theta: np.ndarray
+    trained_box: np.ndarray
     chosen_theta: np.ndarray
     greedy_history: np.ndarray
     flow_fields: np.ndarray
@@ -123,6 +127,9 @@ class ReducedBasis:
             a.setdefault("flow_fields", np.zeros((0, 0, r)))
             a.setdefault("mesh_motion", np.zeros((0, r)))
             a.setdefault("base_unit", np.zeros(0))
+        if "trained_box" not in a and "training_theta" in a:  # saved before it was kept
+            T = np.asarray(a["training_theta"])
+            a["trained_box"] = np.column_stack([T.min(axis=0), T.max(axis=0)])
         missing = [n for n in names if n not in a]
         if missing:
             raise ValueError(f"the reduced operator's arrays lack {missing}")

@@ -89,9 +89,12 @@ def stage_summary(report: dict) -> str | None:
         if k == "solid solves" and report.get("corrections_skipped"):
             extra += f", {int(report['corrections_skipped'])} correction solves skipped"
         parts.append(f"{k} {v:.1f} s ({100 * v / build:.0f} %{extra})")
+    maps = report.get("output_maps_s", float("nan"))
+    other = build - sum(stages.values()) - maps
     return ("offline build by stage: " + ", ".join(parts)
-            + f", full-order set-up {report.get('full_order_setup_s', float('nan')):.1f} s, "
-              f"output maps {report.get('output_maps_s', float('nan')):.1f} s, of {build:.1f} s")
+            + f", output maps {maps:.1f} s, the rest {other:.1f} s, of {build:.1f} s "
+              f"(and the full-order set-up {report.get('full_order_setup_s', float('nan')):.1f} s "
+              "before it)")
 
 
 def training_grid(parameters: tuple[str, ...], box: dict[str, tuple[float, float]],
@@ -257,7 +260,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     theta = np.array([np.sqrt(lo * hi) if k == "alpha" else 0.5 * (lo + hi)
                       for k, (lo, hi) in ((k, box[k]) for k in op.parameters)])
     stages = dict.fromkeys(("solid_system", "solid_factorization", "solid_solves",
-                            "responses", "riesz", "bound"), 0.0)
+                            "responses", "projections", "riesz", "gram", "bound"),
+                           0.0)
 
     def timed(stage, fn, *args):
         t0 = time.perf_counter()
@@ -274,9 +278,9 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         for key, val in r.items():
             if not key.startswith("P"):  # the correction loads are kept by ``proj``
                 resp.setdefault(key, []).append(val)
-        KVk = np.column_stack([Kq[q] @ v for q in range(Q)])
+        KVk = timed("projections", lambda: np.column_stack([Kq[q] @ v for q in range(Q)]))
         Pk = np.column_stack([r[f"P{i}"] for i in range(nb)])
-        proj.add(V.array, KVk, Pk)
+        timed("projections", proj.add, V.array, KVk, Pk)
         G.append(KVk)
         labels.extend(("K", q, k) for q in range(Q))
         G.append(Pk)
@@ -287,13 +291,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         if G.size == n_old:
             return gram
         z_new = timed("riesz", riesz, G.array[:, n_old:])
-        cross = G.array.T @ z_new  # (n, n_new)
-        n = G.size
-        grown = np.zeros((n, n))
-        grown[:n_old, :n_old] = gram
-        grown[:, n_old:] = cross
-        grown[n_old:, :n_old] = cross[:n_old].T
-        return 0.5 * (grown + grown.T)
+        return timed("gram", _grown, gram, G.array, z_new, n_old)
 
     fact = None
     iterations = []
@@ -358,7 +356,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                 add(v, size_peak)
         gram = grow_gram(gram, n_old)
         added = V.size - n_step
-        arrays = assemble(st, V.array, proj, labels, gram, nb, Q)
+        arrays = timed("gram", assemble, st, V.array, proj, labels, gram, nb, Q)
         # --- bound over the training grid ---------------------------------------
         bounds = timed("bound", energy_bounds, arrays, train_c, train_Gs, train_G0, G_0,
                        eim_error)
@@ -388,6 +386,7 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         "V": V, "flow_fields": fields, "mesh_motion": motion,
         "base_unit": st.base_unit if op.flow is not None else np.zeros(0),
         "training_theta": train, "chosen_theta": np.array(chosen),
+        "trained_box": np.array([box[k] for k in op.parameters], dtype=float),
         "greedy_history": np.array(history),
     })
     report = {"basis_size": int(V.shape[1]), "eim_terms": int(len(magic_x)),
@@ -401,6 +400,17 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
                   "krylov_iterations_max": int(max(iterations))} if iterations else {}),
               **{f"stage_{k}_s": v for k, v in stages.items()}, "stage_affine_terms_s": eim_s}
     return OfflineResult(arrays, report)
+
+
+def _grown(gram: np.ndarray, pieces: np.ndarray, z_new: np.ndarray, n_old: int) -> np.ndarray:
+    """The Gram matrix of ``pieces`` from that of its first ``n_old`` and the new Riesz vectors."""
+    cross = pieces.T @ z_new  # (n, n_new)
+    n = pieces.shape[1]
+    grown = np.zeros((n, n))
+    grown[:n_old, :n_old] = gram
+    grown[:, n_old:] = cross
+    grown[n_old:, :n_old] = cross[:n_old].T
+    return 0.5 * (grown + grown.T)
 
 
 def _correction_bound(proj, gram, index, coords, i, c, Gs, G0, G_ref, eim_error) -> float:

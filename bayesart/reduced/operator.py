@@ -356,9 +356,8 @@ class ReducedOperator:
     @property
     def box(self) -> dict[str, tuple[float, float]]:
         """Bounds of each free parameter the operator was built (and certified) for."""
-        T = self.basis.training_theta
-        return {k: (float(T[:, i].min()), float(T[:, i].max()))
-                for i, k in enumerate(self.parameters)}
+        return {k: (float(lo), float(hi))
+                for k, (lo, hi) in zip(self.parameters, self.basis.trained_box, strict=True)}
 
     @property
     def field_free(self) -> bool:

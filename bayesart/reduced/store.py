@@ -137,6 +137,8 @@ def load_parts(path: Path) -> tuple[dict, dict] | None:
     if arrays is None or str(arrays.get("version", "")) != ROM_VERSION:
         return None
     report = _report(arrays)
+    if "trained_box" not in arrays and "box" in arrays:  # saved before it was kept
+        arrays = {**arrays, "trained_box": arrays["box"]}
     skip = {"version", "family", "box", "tol"}
     return {k: v for k, v in arrays.items() if k not in skip and not k.startswith("report_")
             }, report

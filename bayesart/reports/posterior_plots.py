@@ -199,7 +199,10 @@ def centre_figure(scene: Scene, post: Posterior, tree: xr.DataTree | None = None
     axes[0, 0].set_xlim(np.degrees(mid) - 180, np.degrees(mid) + 180)
     axes[0, 0].set_ylim(0.0, scene.config.geometry.length)
     for ax in axes[0]:
-        ax.legend(fontsize=7, loc="upper right", markerscale=3)
+        legend = ax.legend(fontsize=7, loc="best")
+        for handle in legend.legend_handles:  # one size for every marker, opaque
+            handle.set_sizes([24.0])
+            handle.set_alpha(1.0)
     fig.tight_layout()
     return fig
 

@@ -1,0 +1,276 @@
+"""Reduced operators over tiles of the box: a moving spot served by local bases.
+
+A spot that moves is the hard case of linear reduction: over locate.toml's window (z0
+over 2 mm, phi0 over 0.8 rad) one basis needs about 100 vectors and 214 EIM terms for a
+relative error of 1e-4 (docs/benchmarks.md), more than the error bound's pieces and the
+online cost allow. Over a quarter of the window it needs about 50 vectors and 140 terms.
+:class:`TiledOperator` splits the box along some free parameters (``tiles = {"z0": 2,
+"phi0": 2}``), builds one :class:`ReducedOperator` per tile (each certified over its own
+box, cached on its own) and serves each theta by the tile that holds it.
+
+The likelihood is the tile's: across a tile's edge the prediction jumps by at most the
+two tiles' errors, which their error bounds bound, so a posterior sampled across edges
+sees a misfit discontinuous by that much and no more.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..measure.measurements import Measurements
+from ..measure.observation import Observation
+from ..operators.protocol import Theta, check_box, theta_array, theta_rows
+from ..scene import Scene
+from .bound import ErrorBound
+from .operator import ReducedOperator
+
+__all__ = ["TiledOperator", "TiledProjection", "reduced_operator", "tile_boxes"]
+
+
+def _splits(parameters: Sequence[str], tiles: Mapping[str, int]) -> dict[str, int]:
+    """``tiles`` checked: free parameters with integer counts >= 1 (the others 1)."""
+    if not isinstance(tiles, Mapping):
+        raise ValueError(f"`tiles` must be a table of parameter = number of tiles, but got "
+                         f"{tiles!r}")
+    for k, n in tiles.items():
+        if k not in parameters:
+            raise ValueError(f"`tiles` names {k!r}, which is not a free parameter; the free "
+                             f"parameters are {tuple(parameters)}")
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"`tiles[{k!r}]` must be an integer >= 1, but got {n!r}")
+    return {k: int(tiles.get(k, 1)) for k in parameters}
+
+
+def _edges(name: str, lo: float, hi: float, n: int) -> np.ndarray:
+    """The tiles' edges along one parameter: even in log for alpha, else linear.
+
+    Rounded to 12 significant digits, so that a tile's box reads as it would be written
+    (z0 in [6.2, 6.8], not [6.2, 6.800000000000001]) and a plan over it shares its build;
+    the ends are the box's own.
+    """
+    e = (np.exp(np.linspace(np.log(lo), np.log(hi), n + 1)) if name == "alpha"
+         else np.linspace(lo, hi, n + 1))
+    e = np.array([float(f"{x:.12g}") for x in e])
+    e[0], e[-1] = lo, hi
+    return e
+
+
+def tile_boxes(box: Mapping[str, tuple[float, float]], tiles: Mapping[str, int]
+               ) -> list[dict[str, tuple[float, float]]]:
+    """The boxes of the tiles of ``box``, split ``tiles[k]`` times along each parameter k.
+
+    In C order of the parameters of ``box`` (the last varies fastest); edges even in the
+    parameter (in log alpha). A parameter ``tiles`` leaves out is not split.
+    """
+    names = tuple(box)
+    n = _splits(names, tiles)
+    edges = {k: _edges(k, *box[k], n[k]) for k in names}
+    out = []
+    for index in np.ndindex(*(n[k] for k in names)):
+        out.append({k: (float(edges[k][i]), float(edges[k][i + 1]))
+                    for k, i in zip(names, index, strict=True)})
+    return out
+
+
+class TiledProjection:
+    """The misfit of one dataset, each row of theta through its tile's projection."""
+
+    def __init__(self, parts: Sequence, tile_of: Callable[[np.ndarray], np.ndarray],
+                 parameters: Sequence[str]):
+        self.parts, self._tile_of, self.parameters = list(parts), tile_of, tuple(parameters)
+
+    def sums(self, thetas: ArrayLike) -> np.ndarray:
+        """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""
+        T = theta_rows(thetas, self.parameters)
+        out = np.empty((len(T), 2))
+        tile = self._tile_of(T)
+        for t in np.unique(tile):
+            rows = tile == t
+            out[rows] = self.parts[t].sums(T[rows])
+        return out
+
+    def sum(self, theta: Theta) -> tuple[float, float]:
+        """The two sums of squares at one theta."""
+        s = self.sums(theta_array(theta, self.parameters)[None])[0]
+        return float(s[0]), float(s[1])
+
+    def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
+        """w_u S_u + w_v S_v for each row of ``thetas``, shape (n,)."""
+        T = theta_rows(thetas, self.parameters)
+        out = np.empty(len(T))
+        tile = self._tile_of(T)
+        for t in np.unique(tile):
+            rows = tile == t
+            out[rows] = self.parts[t].weighted(T[rows], weights)
+        return out
+
+
+class TiledOperator:
+    """One reduced operator per tile of the box; each theta served by the tile holding it.
+
+    Parameters
+    ----------
+    tiles : sequence of ReducedOperator
+        Built over the boxes of :func:`tile_boxes` (``box``, ``splits``), in its order,
+        for the same scene, free parameters, points and times.
+    box : mapping
+        The whole box.
+    splits : mapping
+        Number of tiles along each free parameter.
+
+    Attributes
+    ----------
+    parameters, times, displacement_points, velocity_points
+        As every forward operator's (the tiles').
+    box : dict
+        The whole box, which the tiles cover.
+    """
+
+    def __init__(self, tiles: Sequence[ReducedOperator], box: Mapping[str, tuple[float, float]],
+                 splits: Mapping[str, int]):
+        self.tiles = list(tiles)
+        first = self.tiles[0]
+        self.parameters = first.parameters
+        self.box = check_box(self.parameters, box)
+        self.splits = _splits(self.parameters, splits)
+        expected = tile_boxes(self.box, self.splits)
+        if len(expected) != len(self.tiles):
+            raise ValueError(f"`tiles` holds {len(self.tiles)} operators, but `splits` "
+                             f"{self.splits} make {len(expected)} tiles")
+        for t, b in zip(self.tiles, expected, strict=True):
+            if t.parameters != self.parameters or not all(
+                    np.allclose(t.box[k], b[k], rtol=1e-12, atol=0) for k in self.parameters):
+                raise ValueError(f"a tile's operator has parameters {t.parameters} over "
+                                 f"{t.box}; expected {self.parameters} over {b}")
+        self.scene: Scene = first.scene
+        self.times = first.times
+        self.displacement_points = first.displacement_points
+        self.velocity_points = first.velocity_points
+        self._edges = [_edges(k, *self.box[k], self.splits[k]) for k in self.parameters]
+
+    @classmethod
+    def build(cls, scene: Scene, parameters: Sequence[str], box: Mapping[str, tuple[float, float]],
+              tiles: Mapping[str, int], tol: float = 1e-6, cache: bool = True,
+              progress: Callable[[str], None] | None = None, **options) -> TiledOperator:
+        """Build (or load from the cache) one :class:`ReducedOperator` per tile of ``box``.
+
+        ``tol``, ``cache`` and ``**options`` are those of :meth:`ReducedOperator.build`;
+        ``tiles`` the number of tiles along some free parameters, e.g. ``{"z0": 2,
+        "phi0": 2}``. Each tile's build is cached on its own: a rerun after an
+        interruption builds only the tiles not yet built.
+        """
+        parameters = tuple(parameters)
+        box = check_box(parameters, box)
+        splits = _splits(parameters, tiles)  # before any build
+        say = progress or (lambda s: None)
+        boxes = tile_boxes(box, splits)
+        built = []
+        for i, b in enumerate(boxes):
+            say(f"tile {i + 1} of {len(boxes)}: "
+                + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in b.items() if splits[k] > 1))
+            built.append(ReducedOperator.build(scene, parameters, box=b, tol=tol, cache=cache,
+                                               progress=progress, **options))
+        return cls(built, box, splits)
+
+    def tile_of(self, thetas: ArrayLike) -> np.ndarray:
+        """The tile of each row of ``thetas``, as an index into ``tiles``.
+
+        A theta on an edge between tiles goes to the tile above it; a theta outside the
+        box to the nearest tile (whose box then refuses an error bound).
+        """
+        T = theta_rows(thetas, self.parameters)
+        index = [np.clip(np.searchsorted(e, T[:, j], side="right") - 1, 0, len(e) - 2)
+                 for j, e in enumerate(self._edges)]
+        return np.ravel_multi_index(index, [len(e) - 1 for e in self._edges])
+
+    def _tile(self, theta: Theta) -> ReducedOperator:
+        return self.tiles[int(self.tile_of(theta_array(theta, self.parameters)[None])[0])]
+
+    def predict(self, theta: Theta) -> Measurements:
+        """Predicted measurements at ``theta`` by the tile that holds it."""
+        return self._tile(theta).predict(theta)
+
+    def jacobian(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of the tile's predictions in theta."""
+        return self._tile(theta).jacobian(theta)
+
+    def error_bound(self, theta: Theta) -> ErrorBound:
+        """The error bound of the tile that holds ``theta`` (refused outside the box)."""
+        T = theta_array(theta, self.parameters)
+        for k, a in zip(self.parameters, T, strict=True):
+            lo, hi = self.box[k]
+            if not lo - 1e-12 * abs(lo) <= a <= hi + 1e-12 * abs(hi):
+                raise ValueError(f"`theta[{k!r}]` = {a} lies outside [{lo}, {hi}], the box "
+                                 "this tiled operator was built for: no error bound there")
+        return self._tile(theta).error_bound(theta)
+
+    def project(self, data: Observation | Measurements, error=None) -> TiledProjection:
+        """The misfit of ``data`` projected by every tile (see :class:`TiledProjection`)."""
+        parts = [t.project(data) if error is None else t.project(data, error=error)
+                 for t in self.tiles]
+        return TiledProjection(parts, self.tile_of, self.parameters)
+
+    def at_displacement_points(self, points: np.ndarray) -> TiledOperator:
+        """The same tiles observing displacement at ``points`` (m)."""
+        return TiledOperator([t.at_displacement_points(points) for t in self.tiles], self.box,
+                             self.splits)
+
+    def observing(self, displacement=None, velocity=None, times=None) -> TiledOperator:
+        """The same tiles observing a subset of the points and times (``ReducedOperator.observing``)."""
+        return TiledOperator([t.observing(displacement, velocity, times) for t in self.tiles],
+                             self.box, self.splits)
+
+    @property
+    def n_velocity(self) -> int:
+        """Number of velocity points."""
+        return self.tiles[0].n_velocity
+
+    @property
+    def size(self) -> int:
+        """The largest basis size of the tiles."""
+        return max(t.size for t in self.tiles)
+
+    @property
+    def n_terms(self) -> int:
+        """The largest number of affine terms of the tiles."""
+        return max(t.n_terms for t in self.tiles)
+
+    @property
+    def report(self) -> dict[str, Any]:
+        """The tiles' build reports, summed (times) and at their worst (bounds)."""
+        reps = [t.report for t in self.tiles]
+
+        def total(key):
+            vals = [r.get(key) for r in reps]
+            return None if any(v is None for v in vals) else float(sum(vals))
+
+        out: dict[str, Any] = {
+            "tiles": len(reps), "splits": dict(self.splits),
+            "basis_sizes": [t.size for t in self.tiles],
+            "eim_terms_per_tile": [t.n_terms for t in self.tiles],
+            "training_bound": max(float(r.get("training_bound", np.nan)) for r in reps),
+            "offline_build_s": total("offline_build_s"),
+            "output_maps_s": total("output_maps_s"),
+        }
+        loads = [r.get("cached_load_s") for r in reps]
+        if all(v is not None for v in loads):
+            out["cached_load_s"] = float(sum(loads))
+        for k in {k for r in reps for k in r if k.startswith("stage_") and k.endswith("_s")}:
+            out[k] = float(sum(r.get(k, 0.0) for r in reps))
+        return out
+
+
+def reduced_operator(scene: Scene, parameters: Sequence[str],
+                     box: Mapping[str, tuple[float, float]] | None = None, tol: float = 1e-6,
+                     tiles: Mapping[str, int] | None = None, **kwargs
+                     ) -> ReducedOperator | TiledOperator:
+    """A :class:`ReducedOperator`, or a :class:`TiledOperator` when ``tiles`` split the box."""
+    if tiles and any(n != 1 for n in _splits(tuple(parameters), tiles).values()):
+        if box is None:
+            raise ValueError("`tiles` split a box: give the box (`box`)")
+        return TiledOperator.build(scene, parameters, box, tiles, tol=tol, **kwargs)
+    return ReducedOperator.build(scene, parameters, box=box, tol=tol, **kwargs)
