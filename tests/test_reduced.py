@@ -147,6 +147,30 @@ def test_projections_grown_one_vector_at_a_time_equal_the_direct_ones(rng):
         np.testing.assert_allclose(proj.P[i], V.T @ P[i] @ V, rtol=0, atol=1e-12)
 
 
+def test_pieces_kept_on_the_wall_rows_give_the_whole_pieces_products(rng):
+    # pieces zero off the wall keep only its rows; their products with vectors and the
+    # pieces given back equal those of the whole columns
+    from bayesart.reduced.pieces import Pieces
+
+    n, wall = 30, np.sort(rng.choice(30, 11, replace=False))
+    rest = np.setdiff1d(np.arange(n), wall)
+    pieces, whole = Pieces(n, wall), []
+    for dense, m in ((True, 1), (False, 3), (True, 2), (False, 4), (True, 1)):
+        cols = rng.standard_normal((n, m))
+        if not dense:
+            cols[rest] = 0.0
+        pieces.append(cols, dense)
+        whole.append(cols)
+    G = np.column_stack(whole)
+    z = rng.standard_normal((n, 5))
+    assert pieces.size == G.shape[1] == 11
+    np.testing.assert_allclose(pieces.cross(z), G.T @ z, rtol=1e-13, atol=1e-13)
+    for start in (0, 1, 4, 8, 10):
+        np.testing.assert_array_equal(pieces.columns(start), G[:, start:])
+    with pytest.raises(ValueError, match="not zero off the wall"):
+        pieces.append(rng.standard_normal((n, 1)), dense=False)
+
+
 def test_eim_numba_update_equals_numpy(rng):
     x = np.linspace(0, 1, 301)
     S = np.exp(-np.outer((x - 0.3) ** 2, rng.uniform(1, 60, 77)))

@@ -44,7 +44,7 @@ from ..scene.parameters import PARAMETERS
 from .affine import AffineSolid, eim_check_error, si_row, spot_eim, spot_samples
 from .bound import energy_bounds
 from .coefficients import SPOT_PARAMETERS
-from .pieces import Columns, Projections, assemble, check_memory
+from .pieces import Columns, Pieces, Projections, assemble, check_memory
 from .structure import Structure, output_arrays
 
 __all__ = ["BUILD_DEFAULTS", "DEFAULT_BOX", "REDUCED_PARAMETERS", "OfflineResult", "build_offline",
@@ -213,8 +213,12 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         A = sp.csr_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
         return A[:nf, :nf].tocsr()
 
+    # the free rows the wall's elements touch: the spot's terms are zero off them
+    row_of = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr))
+    wall_rows = np.unique(row_of[aff.positions])
+    wall_rows = wall_rows[wall_rows < nf]
     check_memory(nf, 1 + aff.n_terms, st.n_corrections, max_size,
-                 aff.n_terms - int(aff.coef.wall_term), 2.5 * aff.terms.nbytes)
+                 aff.n_terms - int(aff.coef.wall_term), 2.5 * aff.terms.nbytes, len(wall_rows))
 
     def term_block(k):  # the wall's entries only: a term is zero elsewhere
         A = block(aff.term_data(k))
@@ -237,11 +241,11 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     # the order they were added (``labels``), and their Gram matrix g_m . X^-1 g_n
     V = Columns(nf)
     W = Columns(pattern.shape[0] - nf)  # the basis vectors' pressures and constraints
-    G = Columns(nf)
-    G.append(st.f1[:, None])
+    G = Pieces(nf, wall_rows)
+    G.append(st.f1[:, None], dense=True)
     resp: dict[str, list[np.ndarray]] = {}
     labels = [("f", -1, -1)]
-    gram = G.array.T @ riesz(st.f1[:, None])
+    gram = G.cross(riesz(st.f1[:, None]))
     proj = Projections(nf, Q, nb)
     size_peak = None
     train = training_grid(op.parameters, box, n_train)
@@ -281,17 +285,18 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
         KVk = timed("projections", lambda: np.column_stack([Kq[q] @ v for q in range(Q)]))
         Pk = np.column_stack([r[f"P{i}"] for i in range(nb)])
         timed("projections", proj.add, V.array, KVk, Pk)
-        G.append(KVk)
+        G.append(KVk[:, :1], dense=True)  # the base: the whole solid
+        G.append(KVk[:, 1:], dense=False)  # the terms: the wall only
         labels.extend(("K", q, k) for q in range(Q))
-        G.append(Pk)
+        G.append(Pk, dense=True)
         labels.extend(("P", i, k) for i in range(nb))
 
     def grow_gram(gram, n_old):
         """The Gram matrix with the residual pieces added since column ``n_old``."""
         if G.size == n_old:
             return gram
-        z_new = timed("riesz", riesz, G.array[:, n_old:])
-        return timed("gram", _grown, gram, G.array, z_new, n_old)
+        z_new = timed("riesz", riesz, G.columns(n_old))
+        return timed("gram", _grown, gram, G, z_new, n_old)
 
     fact = None
     iterations = []
@@ -402,10 +407,10 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     return OfflineResult(arrays, report)
 
 
-def _grown(gram: np.ndarray, pieces: np.ndarray, z_new: np.ndarray, n_old: int) -> np.ndarray:
+def _grown(gram: np.ndarray, pieces: Pieces, z_new: np.ndarray, n_old: int) -> np.ndarray:
     """The Gram matrix of ``pieces`` from that of its first ``n_old`` and the new Riesz vectors."""
-    cross = pieces.T @ z_new  # (n, n_new)
-    n = pieces.shape[1]
+    cross = pieces.cross(z_new)  # (n, n_new)
+    n = pieces.size
     grown = np.zeros((n, n))
     grown[:n_old, :n_old] = gram
     grown[:, n_old:] = cross

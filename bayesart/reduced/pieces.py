@@ -11,19 +11,23 @@ import os
 
 import numpy as np
 
-__all__ = ["Columns", "Projections", "assemble", "check_memory"]
+__all__ = ["Columns", "Pieces", "Projections", "assemble", "check_memory"]
 
 
 def check_memory(nf: int, Q: int, nb: int, max_size: int, eim_terms: int,
-                 term_bytes: float = 0.0) -> None:
+                 term_bytes: float = 0.0, wall_rows: int | None = None) -> None:
     """Refuse a greedy whose residual pieces would not fit in memory at ``max_size``.
 
-    The error bound keeps every piece f, K_q v_k, P_i v_k (nf values each) and their Gram
-    matrix: (1 + (Q + nb) r)(nf + 1 + (Q + nb) r) values at basis size r, three times over
-    for the Gram's growth; ``term_bytes`` are the affine terms' own (data and blocks).
+    The error bound keeps every piece f, K_q v_k, P_i v_k and their Gram matrix: at basis
+    size r, 1 + (1 + nb) r pieces of nf values (f, K_0 v_k, P_i v_k), (Q - 1) r pieces of
+    ``wall_rows`` values (the spot's terms, zero off the wall; nf when not given) and
+    (1 + (Q + nb) r)^2 values of the Gram, three times over for its growth;
+    ``term_bytes`` are the affine terms' own (data and blocks).
     """
     n = 1 + (Q + nb) * max_size
-    need = 8.0 * n * (nf + 3 * n) + term_bytes
+    dense = 1 + (1 + nb) * max_size
+    nw = nf if wall_rows is None else wall_rows
+    need = 8.0 * (dense * nf + (n - dense) * nw + 3.0 * n * n) + term_bytes
     have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > 0.5 * have:
         raise ValueError(
@@ -55,6 +59,53 @@ class Columns:
     def array(self) -> np.ndarray:
         """The columns so far (a view)."""
         return self._data[:, :self.size]
+
+
+class Pieces:
+    """The residual's pieces as growing columns, the wall's rows kept apart.
+
+    The spot's affine terms are zero off the wall's rows (37 % of the free dofs on the
+    default mesh), so their pieces K_q v_k keep only those rows; the others (f, K_0 v_k,
+    P_i v_k: "dense") keep all. :meth:`cross` is the pieces' products with vectors,
+    :meth:`columns` gives pieces back whole.
+    """
+
+    def __init__(self, n_rows: int, wall_rows: np.ndarray):
+        self.n_rows = n_rows
+        self.wall = np.asarray(wall_rows, dtype=np.int64)
+        self.rest = np.setdiff1d(np.arange(n_rows), self.wall)
+        self._wall = Columns(len(self.wall))
+        self._rest = Columns(len(self.rest))
+        self._dense: list[bool] = []
+
+    @property
+    def size(self) -> int:
+        """Number of pieces."""
+        return len(self._dense)
+
+    def append(self, cols: np.ndarray, dense: bool) -> None:
+        """Append the columns of ``cols`` (n_rows, m); not ``dense``: zero off the wall."""
+        if not dense and np.any(cols[self.rest]):
+            raise ValueError("a piece appended as the wall's only is not zero off the wall")
+        self._wall.append(cols[self.wall])
+        if dense:
+            self._rest.append(cols[self.rest])
+        self._dense.extend([dense] * cols.shape[1])
+
+    def columns(self, start: int) -> np.ndarray:
+        """The pieces from ``start`` on, whole: shape (n_rows, size - start)."""
+        out = np.zeros((self.n_rows, self.size - start))
+        out[self.wall] = self._wall.array[:, start:]
+        dense = np.flatnonzero(self._dense)
+        j = np.searchsorted(dense, start)  # the dense pieces from ``start`` on
+        out[np.ix_(self.rest, dense[j:] - start)] = self._rest.array[:, j:]
+        return out
+
+    def cross(self, z: np.ndarray) -> np.ndarray:
+        """g_n . z_m for every piece g_n and column z_m of ``z`` (n_rows, m): (size, m)."""
+        out = self._wall.array.T @ z[self.wall]
+        out[np.flatnonzero(self._dense)] += self._rest.array.T @ z[self.rest]
+        return out
 
 
 class Projections:
