@@ -226,7 +226,7 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
     return {"plan": plan.as_dict(), "parameters": list(names), "coverage": cells,
             "verdict": verdict, "calibrated": not misfit and not ranks,
             "tolerance": TOLERANCE, "rank_p": RANK_P, "error_models": error_info,
-            "source": (f"finer reduced operator (basis {finer.size})"
+            "source": (f"the finer reduced operator (basis {finer.size})"
                        if c.source == "finer-reduced" else "the model itself"),
             "reduced_operator": {"basis_size": rom.size},
             "timing": timing, "wall_time_s": wall,

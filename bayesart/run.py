@@ -51,7 +51,7 @@ from .posterior.checks import predictive_check
 from .posterior.identification import identification
 from .posterior.modes import find_modes
 from .posterior.tree import inference_tree
-from .reduced import reduced_operator
+from .reduced import TiledOperator, reduced_operator
 from .reports.posterior_plots import run_figures
 from .reports.run import run_report
 from .runs import Run, load_run
@@ -345,7 +345,8 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
                         data.observed.predicted(rom.predict(mean)), bound_noise, scene.unit)
     series = []
     if o.displacement_series:
-        pvd = write_displacement_series(out, rom, mean)
+        tile = rom.at(mean) if isinstance(rom, TiledOperator) else rom  # the fields' basis
+        pvd = write_displacement_series(out, tile, mean)
         series = [pvd.name] + [f"displacement_{j:03d}.vtu" for j in range(len(rom.times))]
     figures = run_figures(out, given_scene, post, tree, threshold=o.stiff_threshold)
     timing["fields_and_figures_s"] = time.perf_counter() - t

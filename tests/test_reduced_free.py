@@ -153,6 +153,10 @@ def test_tile_boxes_split_the_box_evenly_and_name_bad_counts():
     assert len(tiles) == 4 and all(t["G_s"] == box["G_s"] for t in tiles)
     assert [t["alpha"] for t in tiles[::2]] == [(1.0, 2.0), (2.0, 4.0)]  # even in log alpha
     assert [t["z0"] for t in tiles[:2]] == [(5.5, 6.5), (6.5, 7.5)]  # the last varies fastest
+    # edges as written, not as the floating-point arithmetic leaves them
+    assert [t["z0"] for t in tile_boxes({"z0": (6.2, 7.4)}, {"z0": 2})] == [(6.2, 6.8), (6.8, 7.4)]
+    assert [t["phi0"] for t in tile_boxes({"phi0": (-0.3, 0.3)}, {"phi0": 3})] == [
+        (-0.3, -0.1), (-0.1, 0.1), (0.1, 0.3)]
     with pytest.raises(ValueError, match=r"`tiles` names 'phi0', which is not a free"):
         tile_boxes(box, {"phi0": 2})
     with pytest.raises(ValueError, match=r"`tiles\['z0'\]` must be an integer >= 1, but got 0"):
@@ -199,3 +203,42 @@ def test_a_tiled_operator_serves_each_theta_by_its_tile(tiled, rom_moving, rng):
     assert _relative(red.displacement, full.displacement) <= tiled.error_bound(theta).displacement
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = 7.5 lies outside \[6.2, 7.4\]"):
         tiled.error_bound([8e6, 7.5, 0.0])
+
+
+@pytest.mark.slow
+def test_a_posterior_plan_runs_on_tiles(tiled, models_dir, tmp_path):
+    # the plan's tiles are the fixture's (one cache): the run builds nothing, samples over
+    # both tiles, and writes its fields through the tile of the posterior mean
+    import json
+
+    from bayesart.plan import load_plan
+    from bayesart.run import run_plan
+
+    plan = tmp_path / "tiled.toml"
+    plan.write_text(
+        '[plan]\nname = "tiled"\nkind = "posterior"\n'
+        '[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
+        'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'
+        'phi0 = {kind = "uniform", low = -0.2, high = 0.2}\n'
+        '[data]\nsource = "same"\nseed = 3\nsnr_db_displacement = 30.0\n'
+        '[noise]\ntreatment = "known"\n[estimators]\nmethods = ["ls-trust-region"]\n'
+        '[sampler]\nwalkers = 16\nmax_steps = 3000\n'
+        '[reduced]\ntol = 1e-3\nmax_size = 40\ntiles_z0 = 2\n')
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
+    lines = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "the chain did not converge")
+        done = run_plan(scene.with_values({"wall.shear_modulus.center": [1.5, 0.0, 6.81]}),
+                        load_plan(plan), tmp_path / "out", say=lines.append)
+    assert any("reduced operator: 2 tiles, basis up to" in s and "loaded from the cache" in s
+               for s in lines), lines
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["reduced_operator"]["tiles"] == {"z0": 2}
+    assert summary["reduced_operator"]["basis_sizes"] == [t.size for t in tiled.tiles]
+    assert all(done.summary["truth_inside_95"][p]["eti"] for p in ("G_s", "z0", "phi0"))
+    assert (tmp_path / "out" / "displacement.pvd").is_file()
+    assert (tmp_path / "out" / "centre.png").is_file()
+    from bayesart.runs import load_run
+
+    draws = load_run(tmp_path / "out").posterior.draws  # a truth by the edge: both tiles
+    assert set(np.unique(tiled.tile_of(draws)).tolist()) == {0, 1}

@@ -48,13 +48,13 @@ def _splits(parameters: Sequence[str], tiles: Mapping[str, int]) -> dict[str, in
 def _edges(name: str, lo: float, hi: float, n: int) -> np.ndarray:
     """The tiles' edges along one parameter: even in log for alpha, else linear.
 
-    Rounded to 12 significant digits, so that a tile's box reads as it would be written
-    (z0 in [6.2, 6.8], not [6.2, 6.800000000000001]) and a plan over it shares its build;
-    the ends are the box's own.
+    Rounded to 1e-12 of the box's width, so that a tile's box reads as it would be written
+    (z0 in [6.2, 6.8], not [6.2, 6.800000000000001]; phi0 0, not 1e-17) and a plan over
+    it shares its build; the ends are the box's own.
     """
     e = (np.exp(np.linspace(np.log(lo), np.log(hi), n + 1)) if name == "alpha"
          else np.linspace(lo, hi, n + 1))
-    e = np.array([float(f"{x:.12g}") for x in e])
+    e = np.round(e, 12 - int(np.floor(np.log10(hi - lo))))
     e[0], e[-1] = lo, hi
     return e
 
@@ -187,16 +187,17 @@ class TiledOperator:
                  for j, e in enumerate(self._edges)]
         return np.ravel_multi_index(index, [len(e) - 1 for e in self._edges])
 
-    def _tile(self, theta: Theta) -> ReducedOperator:
+    def at(self, theta: Theta) -> ReducedOperator:
+        """The tile's reduced operator that serves ``theta`` (its basis, its fields)."""
         return self.tiles[int(self.tile_of(theta_array(theta, self.parameters)[None])[0])]
 
     def predict(self, theta: Theta) -> Measurements:
         """Predicted measurements at ``theta`` by the tile that holds it."""
-        return self._tile(theta).predict(theta)
+        return self.at(theta).predict(theta)
 
     def jacobian(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
         """Derivatives of the tile's predictions in theta."""
-        return self._tile(theta).jacobian(theta)
+        return self.at(theta).jacobian(theta)
 
     def error_bound(self, theta: Theta) -> ErrorBound:
         """The error bound of the tile that holds ``theta`` (refused outside the box)."""
@@ -206,7 +207,7 @@ class TiledOperator:
             if not lo - 1e-12 * abs(lo) <= a <= hi + 1e-12 * abs(hi):
                 raise ValueError(f"`theta[{k!r}]` = {a} lies outside [{lo}, {hi}], the box "
                                  "this tiled operator was built for: no error bound there")
-        return self._tile(theta).error_bound(theta)
+        return self.at(theta).error_bound(theta)
 
     def project(self, data: Observation | Measurements, error=None) -> TiledProjection:
         """The misfit of ``data`` projected by every tile (see :class:`TiledProjection`)."""
@@ -249,7 +250,7 @@ class TiledOperator:
             return None if any(v is None for v in vals) else float(sum(vals))
 
         out: dict[str, Any] = {
-            "tiles": len(reps), "splits": dict(self.splits),
+            "tiles": len(reps), "splits": {k: n for k, n in self.splits.items() if n > 1},
             "basis_sizes": [t.size for t in self.tiles],
             "eim_terms_per_tile": [t.n_terms for t in self.tiles],
             "training_bound": max(float(r.get("training_bound", np.nan)) for r in reps),

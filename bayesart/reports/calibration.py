@@ -43,7 +43,7 @@ def calibration_figure(s: dict, path: str | Path) -> Path:
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, title="error model")
-    fig.suptitle(f"Data from the {s['source']}: coverage (2 binomial sd), ±{s['tolerance']:g} band")
+    fig.suptitle(f"Data from {s['source']}: coverage (2 binomial sd), ±{s['tolerance']:g} band")
     fig.tight_layout()
     return save_png(fig, path)
 
@@ -65,7 +65,7 @@ def calibration_report(s: dict) -> str:
                f"chains met the stopping rule, worst r_hat "
                f"{max(x.get('r_hat_max', math.nan) for x in s['coverage']):.3f})")
     lines = [f"# {title}: `{s['plan']['plan']['name']}`", "",
-             f"Data from the {s['source']}; {c['datasets']} datasets per SNR, truths from the "
+             f"Data from {s['source']}; {c['datasets']} datasets per SNR, truths from the "
              f"priors; {how}. Verdict: {s['verdict']}.", ""]
     header = ["SNR (dB)", "error model"] + [f"{p} {q:g}" for p in s["parameters"]
                                             for q in c["probabilities"]] + \
