@@ -1,11 +1,10 @@
 r"""The reduced-order forward operator: certified, numba-accelerated, cached.
 
 Online, for theta = (G_s, alpha): EIM coefficients c(alpha) from the field at
-a few magic points, A_r = A_base + (G_s - G_0) sum_m c_m A_m (r x r, SPD),
-one Cholesky factorization, the reduced states z = (a, b_1, ...) and the
-measurements as fixed linear maps of z (see :mod:`bayesart.reduced.offline`).
-The Gaussian misfit is a quadratic form in z, so the data are projected once
-and each log-likelihood costs O(r^2), whatever the number of points.
+a few magic points, A_r = A_base + (G_s - G_0) sum_m c_m A_m (r x r, SPD), one Cholesky
+factorization, the reduced states z = (a, b_1, ...) and the measurements as fixed linear
+maps of z (see :mod:`bayesart.reduced.offline`). The Gaussian misfit is a quadratic form
+in z: the data are projected once, a log-likelihood costs O(r^2) whatever the points.
 """
 
 from __future__ import annotations
@@ -249,6 +248,10 @@ class ReducedOperator:
         if self._full_order is None:
             self._full_order = FullOrderOperator(self.scene, self.parameters)
         return self._full_order
+
+    def release_full_order(self) -> None:
+        """Drop the full-order operator a fresh build keeps; :attr:`full_order` sets it up again."""
+        self._full_order = None
 
     def truncated(self, size: int | None = None, eim_terms: int | None = None
                   ) -> ReducedOperator:

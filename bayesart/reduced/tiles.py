@@ -172,8 +172,10 @@ class TiledOperator:
         for i, b in enumerate(boxes):
             say(f"tile {i + 1} of {len(boxes)}: "
                 + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in b.items() if splits[k] > 1))
-            built.append(ReducedOperator.build(scene, parameters, box=b, tol=tol, cache=cache,
-                                               progress=progress, **options))
+            tile = ReducedOperator.build(scene, parameters, box=b, tol=tol, cache=cache,
+                                         progress=progress, **options)
+            tile.release_full_order()  # ~1.5 GB each on the default mesh: not kept for all tiles
+            built.append(tile)
         return cls(built, box, splits)
 
     def tile_of(self, thetas: ArrayLike) -> np.ndarray:
