@@ -65,7 +65,7 @@ def test_reduce_builds_then_loads_from_the_cache(models_dir, tmp_path, capsys):
     assert first["snapshot_solver"] == "krylov" and first["krylov_solves"] >= 1
     assert first["stage_solid_factorization_s"] == 0
     stages = [v for k, v in first.items() if k.startswith("stage_")]
-    assert len(stages) == 7 and all(v >= 0 for v in stages)  # with the affine terms' (and EIM)
+    assert len(stages) == 9 and all(v >= 0 for v in stages)  # with the affine terms' (and EIM)
     assert sum(stages) + first["output_maps_s"] <= first["offline_build_s"]
     assert first["affine_terms"] == 1 and first["training_bound"] <= 1e-5
     assert main(args) == 0
