@@ -115,8 +115,9 @@ class TiledOperator:
     Parameters
     ----------
     tiles : sequence of ReducedOperator
-        Built over the boxes of :func:`tile_boxes` (``box``, ``splits``), in its order,
-        for the same scene, free parameters, points and times.
+        Built over the boxes of :func:`tile_boxes` (``box``, ``splits``), in its order, or
+        over boxes that hold them (a cached larger build), for the same scene, free
+        parameters, points and times.
     box : mapping
         The whole box.
     splits : mapping
@@ -141,9 +142,11 @@ class TiledOperator:
         if len(expected) != len(self.tiles):
             raise ValueError(f"`tiles` holds {len(self.tiles)} operators, but `splits` "
                              f"{self.splits} make {len(expected)} tiles")
-        for t, b in zip(self.tiles, expected, strict=True):
+        for t, b in zip(self.tiles, expected, strict=True):  # a cached larger box serves too
             if t.parameters != self.parameters or not all(
-                    np.allclose(t.box[k], b[k], rtol=1e-12, atol=0) for k in self.parameters):
+                    t.box[k][0] <= b[k][0] + 1e-12 * (b[k][1] - b[k][0])
+                    and t.box[k][1] >= b[k][1] - 1e-12 * (b[k][1] - b[k][0])
+                    for k in self.parameters):
                 raise ValueError(f"a tile's operator has parameters {t.parameters} over "
                                  f"{t.box}; expected {self.parameters} over {b}")
         self.scene: Scene = first.scene
