@@ -79,19 +79,23 @@ def tile_boxes(box: Mapping[str, tuple[float, float]], tiles: Mapping[str, int]
 class TiledProjection:
     """The misfit of one dataset, each row of theta through its tile's projection."""
 
-    def __init__(self, parts: Sequence, tile_of: Callable[[np.ndarray], np.ndarray],
-                 parameters: Sequence[str]):
-        self.parts, self._tile_of, self.parameters = list(parts), tile_of, tuple(parameters)
+    def __init__(self, parts: Sequence, edges: Sequence[np.ndarray], parameters: Sequence[str]):
+        self.parts, self._edges, self.parameters = list(parts), list(edges), tuple(parameters)
+
+    def _by_tile(self, thetas: ArrayLike, part: Callable[[Any, np.ndarray], np.ndarray],
+                 shape: tuple[int, ...]) -> np.ndarray:
+        """``part(projection, rows)`` of each tile's rows of ``thetas``, put back in order."""
+        T = theta_rows(thetas, self.parameters)
+        out = np.empty((len(T), *shape))
+        tile = _tile_index(self._edges, T)
+        for t in np.unique(tile):
+            rows = tile == t
+            out[rows] = part(self.parts[t], T[rows])
+        return out
 
     def sums(self, thetas: ArrayLike) -> np.ndarray:
         """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""
-        T = theta_rows(thetas, self.parameters)
-        out = np.empty((len(T), 2))
-        tile = self._tile_of(T)
-        for t in np.unique(tile):
-            rows = tile == t
-            out[rows] = self.parts[t].sums(T[rows])
-        return out
+        return self._by_tile(thetas, lambda p, T: p.sums(T), (2,))
 
     def sum(self, theta: Theta) -> tuple[float, float]:
         """The two sums of squares at one theta."""
@@ -100,13 +104,14 @@ class TiledProjection:
 
     def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
         """w_u S_u + w_v S_v for each row of ``thetas``, shape (n,)."""
-        T = theta_rows(thetas, self.parameters)
-        out = np.empty(len(T))
-        tile = self._tile_of(T)
-        for t in np.unique(tile):
-            rows = tile == t
-            out[rows] = self.parts[t].weighted(T[rows], weights)
-        return out
+        return self._by_tile(thetas, lambda p, T: p.weighted(T, weights), ())
+
+
+def _tile_index(edges: Sequence[np.ndarray], T: np.ndarray) -> np.ndarray:
+    """The tile of each (checked) row of ``T``: the edge's theta to the tile above it."""
+    index = [np.clip(np.searchsorted(e, T[:, j], side="right") - 1, 0, len(e) - 2)
+             for j, e in enumerate(edges)]
+    return np.ravel_multi_index(index, [len(e) - 1 for e in edges])
 
 
 class TiledOperator:
@@ -187,10 +192,7 @@ class TiledOperator:
         A theta on an edge between tiles goes to the tile above it; a theta outside the
         box to the nearest tile (whose box then refuses an error bound).
         """
-        T = theta_rows(thetas, self.parameters)
-        index = [np.clip(np.searchsorted(e, T[:, j], side="right") - 1, 0, len(e) - 2)
-                 for j, e in enumerate(self._edges)]
-        return np.ravel_multi_index(index, [len(e) - 1 for e in self._edges])
+        return _tile_index(self._edges, theta_rows(thetas, self.parameters))
 
     def at(self, theta: Theta) -> ReducedOperator:
         """The tile's reduced operator that serves ``theta`` (its basis, its fields)."""
@@ -218,7 +220,7 @@ class TiledOperator:
         """The misfit of ``data`` projected by every tile (see :class:`TiledProjection`)."""
         parts = [t.project(data) if error is None else t.project(data, error=error)
                  for t in self.tiles]
-        return TiledProjection(parts, self.tile_of, self.parameters)
+        return TiledProjection(parts, self._edges, self.parameters)
 
     def at_displacement_points(self, points: np.ndarray) -> TiledOperator:
         """The same tiles observing displacement at ``points`` (m)."""
