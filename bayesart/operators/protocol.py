@@ -25,6 +25,7 @@ order of ``parameters``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
@@ -173,6 +174,9 @@ def theta_rows(thetas: ArrayLike, parameters: Sequence[str]) -> np.ndarray:
     k = len(parameters)
     if T.ndim != 2 or T.shape[1] != k:
         raise ValueError(f"`thetas` must have shape (n, {k}), but got {np.shape(thetas)}")
+    low, high = _domain(tuple(parameters))
+    if np.all((T >= low) & (T <= high)):  # every row in the domain: one pass (NaN fails it)
+        return T
     for i, name in enumerate(parameters):
         v = T[:, i]
         known = name in PARAMETERS  # an operator of the verification code has its own names
@@ -183,6 +187,18 @@ def theta_rows(thetas: ArrayLike, parameters: Sequence[str]) -> np.ndarray:
                 raise ValueError(f"`theta[{name!r}]` must be finite, but row {row} got {v[row]}")
             check_parameter(name, float(v[row]), f"row {row} ")
     return T
+
+
+@functools.cache
+def _domain(parameters: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Closed bounds of each parameter's domain (:func:`in_domain`) as float64 arrays.
+
+    Finite means within +-the largest float; a modulus > 0 means >= the smallest one.
+    """
+    big, tiny = np.finfo(float).max, np.nextafter(0.0, 1.0)
+    low = [tiny if k in ("G_s", "G_0") else 0.0 if k in ("alpha", "r0") else -big
+           for k in parameters]
+    return np.array(low), np.full(len(parameters), big)
 
 
 def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]

@@ -76,8 +76,6 @@ class ReducedOperator:
         self._si = np.array([1.0, 1 / self.unit2, scene.unit, 1.0, scene.unit, 1.0])
         self._row = np.array([self._fixed[k] for k in PARAMETERS]) * self._si
         self._cols = np.array([PARAMETERS.index(k) for k in self.parameters])
-        self._positive = np.array([k in ("G_s", "G_0") for k in self.parameters])
-        self._nonneg = np.array([k in ("alpha", "r0") for k in self.parameters])
         self.A_base = np.ascontiguousarray(b.A_base)
         self.A_terms = np.ascontiguousarray(b.A_terms)
         self.f = np.ascontiguousarray(b.f)
@@ -378,17 +376,15 @@ class ReducedOperator:
 
         SI units, in the order of :data:`~bayesart.scene.parameters.PARAMETERS`: shape (n, 6).
         """
-        k = len(self.parameters)
-        if isinstance(T, np.ndarray) and T.dtype == np.float64 and T.ndim <= 2 \
-                and T.shape[-1:] == (k,) and np.all(np.isfinite(T)) \
-                and np.all(T[..., self._positive] > 0) and np.all(T[..., self._nonneg] >= 0):
-            T = T.reshape(-1, k)  # plainly valid: no general parser
+        if isinstance(T, np.ndarray) and T.shape == (len(self.parameters),):
+            T = theta_rows(T[None], self.parameters)  # one theta as an array: the fast check
         elif isinstance(T, Mapping) or np.ndim(T) == 1:
             p = parse_theta(T, self.parameters, self._fixed)
             T = np.array([[p[k] for k in self.parameters]])
         else:
             T = theta_rows(T, self.parameters)
-        P = np.tile(self._row, (len(T), 1))
+        P = np.empty((len(T), len(self._row)))
+        P[:] = self._row
         P[:, self._cols] = T * self._si[self._cols]
         return P
 

@@ -103,12 +103,12 @@ class ReducedProjection:
                                    np.ascontiguousarray(wu * self.g[0] + wv * self.g[1]))
         return self._weighted[key]
 
-    def _quadratic(self, T: np.ndarray, H: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """z^T H z - 2 g^T z for the states z of each row of T (one form, or stacked)."""
+    def _quadratic(self, P: np.ndarray, H: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """z^T H z - 2 g^T z for the states z of each row of P (``op.rows``; one form, or stacked)."""
         single = np.ndim(g) == 1
         H = np.ascontiguousarray(H[None] if single else H)
         g = np.ascontiguousarray(g[None] if single else g)
-        out = self.op.kernels.quadratic_batch(self.op.rows(T), H, g)
+        out = self.op.kernels.quadratic_batch(P, H, g)
         return out[:, 0] if single else out
 
     def direct(self, theta: Theta) -> tuple[float, float]:
@@ -136,23 +136,28 @@ class ReducedProjection:
 
     def sums(self, thetas: ArrayLike) -> np.ndarray:
         """Both sums for each row of ``thetas``: shape (n, 2), one states computation per row."""
-        T = theta_rows(thetas, self.op.parameters)
-        out = self._quadratic(T, self.H, self.g) + self.c
+        P = self.op.rows(thetas)  # checked, once
+        out = self._quadratic(P, self.H, self.g) + self.c
         cu, cv = self.c
         small = np.flatnonzero((out[:, 0] < CANCELLATION * cu) | (out[:, 1] < CANCELLATION * cv))
-        for i in small:
-            out[i] = self.direct(T[i])
+        if len(small):
+            T = theta_rows(thetas, self.op.parameters)
+            for i in small:
+                out[i] = self.direct(T[i])
         return out
 
     def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
         """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for the rows of ``thetas``."""
-        T = theta_rows(thetas, self.op.parameters)
+        P = self.op.rows(thetas)  # checked, once
         wu, wv = (float(w) for w in weights)
         total = wu * self.c[0] + wv * self.c[1]
-        out = self._quadratic(T, *self._form(wu, wv)) + total
-        for i in np.flatnonzero(out < CANCELLATION * total):
-            su, sv = self.direct(T[i])
-            out[i] = wu * su + wv * sv
+        out = self._quadratic(P, *self._form(wu, wv)) + total
+        small = np.flatnonzero(out < CANCELLATION * total)
+        if len(small):
+            T = theta_rows(thetas, self.op.parameters)
+            for i in small:
+                su, sv = self.direct(T[i])
+                out[i] = wu * su + wv * sv
         return out
 
 
