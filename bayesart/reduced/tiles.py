@@ -264,10 +264,15 @@ class TiledOperator:
             "offline_build_s": total("offline_build_s"),
             "output_maps_s": total("output_maps_s"),
         }
-        loads = [r.get("cached_load_s") for r in reps]
-        if all(v is not None for v in loads):
-            out["cached_load_s"] = float(sum(loads))
-        for k in {k for r in reps for k in r if k.startswith("stage_") and k.endswith("_s")}:
+        for key in ("cached_load_s", "full_order_setup_s", "greedy_steps", "krylov_solves",
+                    "corrections_skipped"):
+            if total(key) is not None:
+                out[key] = total(key)
+        if all(r.get("krylov_iterations_max") is not None for r in reps):
+            out["krylov_iterations_max"] = max(r["krylov_iterations_max"] for r in reps)
+        stages = dict.fromkeys(k for r in reps for k in r  # in the builds' order
+                               if k.startswith("stage_") and k.endswith("_s"))
+        for k in stages:
             out[k] = float(sum(r.get(k, 0.0) for r in reps))
         return out
 
