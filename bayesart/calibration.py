@@ -50,7 +50,7 @@ from .plan import Plan
 from .posterior.calibration import rank_pvalue, sampled_rank, truth_rank
 from .posterior.grid import grid_posterior
 from .posterior.sampler import sample_posterior
-from .reduced import ReducedOperator
+from .reduced import ReducedOperator, TiledOperator, reduced_operator
 from .reports.calibration import calibration_figure, calibration_report
 from .scene import Scene
 
@@ -75,13 +75,16 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     names, priors = plan.parameters, plan.priors.ordered(plan.parameters)
     timing: dict[str, float] = {}
     t = time.perf_counter()
-    rom = ReducedOperator.build(scene, parameters=names, box=priors.box(), **plan.reduced,
-                                progress=lambda s: say(f"  {s}"))
+    rom = reduced_operator(scene, parameters=names, box=priors.box(), **plan.reduced,
+                           progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
-    say(f"reduced operator: basis {rom.size} [{timing['reduced_operator_s']:.1f} s]")
+    tiles = isinstance(rom, TiledOperator)
+    say(f"reduced operator: {f'{len(rom.tiles)} tiles, basis up to' if tiles else 'basis'} "
+        f"{rom.size} [{timing['reduced_operator_s']:.1f} s]")
     t = time.perf_counter()
     finer = None
-    if c.source == "finer-reduced" or v.likelihood.reference == "finer-reduced":
+    if c.source == "finer-reduced" or (v.likelihood.reference == "finer-reduced"
+                                       and set(c.error_models) != {"none"}):
         finer = finer_operator(scene, names, priors, v.reduced.tol, say)
         say(f"finer reduced operator: basis {finer.size} [{time.perf_counter() - t:.1f} s]")
     timing["reference_s"] = time.perf_counter() - t
@@ -127,7 +130,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     return summary
 
 
-def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, priors,
+def _datasets(rom: ReducedOperator | TiledOperator, source: ForwardOperator, errors: dict, priors,
               snr: float, j: int, which: range, c: Any, sampler: Any) -> list[dict]:
     """The rows of datasets ``which`` of SNR number ``j`` under every error model."""
     rows = []
@@ -160,7 +163,7 @@ def _datasets(rom: ReducedOperator, source: ForwardOperator, errors: dict, prior
     return rows
 
 
-def _sampled(rom: ReducedOperator, data: Dataset, priors, truth: np.ndarray, probs,
+def _sampled(rom: ReducedOperator | TiledOperator, data: Dataset, priors, truth: np.ndarray, probs,
              s: Any, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The truth's rank and coverage in an emcee posterior run with the plan's [sampler]."""
     with warnings.catch_warnings():  # a chain that stops at max_steps: the row says so
@@ -179,7 +182,8 @@ def _sampled(rom: ReducedOperator, data: Dataset, priors, truth: np.ndarray, pro
 
 
 def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall: float,
-             rom: ReducedOperator, finer: ReducedOperator | None) -> dict[str, Any]:
+             rom: ReducedOperator | TiledOperator, finer: ReducedOperator | None
+             ) -> dict[str, Any]:
     """Coverage per SNR, error model, parameter and probability, with binomial sds and verdicts."""
     c = plan.config.calibration
     names = plan.parameters
@@ -228,6 +232,9 @@ def _summary(plan: Plan, rows: list[dict], error_info: dict, timing: dict, wall:
             "tolerance": TOLERANCE, "rank_p": RANK_P, "error_models": error_info,
             "source": (f"the finer reduced operator (basis {finer.size})"
                        if c.source == "finer-reduced" else "the model itself"),
-            "reduced_operator": {"basis_size": rom.size},
+            "reduced_operator": {"basis_size": rom.size,
+                                 **({"tiles": rom.report["splits"],
+                                     "basis_sizes": rom.report["basis_sizes"]}
+                                    if isinstance(rom, TiledOperator) else {})},
             "timing": timing, "wall_time_s": wall,
             "files": ["calibration.csv", "coverage.png", "parts/", "report.md", "summary.json"]}

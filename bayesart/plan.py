@@ -243,10 +243,17 @@ def _validate(data: dict[str, Any]) -> Plan:
             raise ValueError(f"plan key `reduced.{key}` = {n} tiles the box along "
                              f"{key[6:]!r}, which the plan does not free (its free parameters: "
                              f"{priors.parameters}): set it to 1 or free {key[6:]}")
-        if n > 1 and kind != "posterior":
+        if n > 1 and kind not in ("posterior", "calibration"):
             raise ValueError(f"plan key `reduced.{key}` (a tiled reduced operator) is served by "
-                             f"`plan.kind` = 'posterior' only so far, but the plan's kind is "
-                             f"{kind!r}: set it to 1")
+                             f"`plan.kind` = 'posterior' or 'calibration' only so far, but the "
+                             f"plan's kind is {kind!r}: set it to 1")
+        c = values["calibration"]
+        if n > 1 and kind == "calibration" and (c["source"] != "same"
+                                                or list(c["error_models"]) != ["none"]):
+            raise ValueError(f"plan key `reduced.{key}`: a calibration on tiles takes the tiles' "
+                             "own data without an error model (`calibration.source` = 'same', "
+                             "`calibration.error_models` = ['none']), but got "
+                             f"{c['source']!r} and {list(c['error_models'])}")
     s = values["sampler"]
     ndim = len(priors.parameters) + (2 if values["noise"]["treatment"] == "sample" else 0)
     if s["walkers"] < 2 * ndim:
