@@ -203,6 +203,16 @@ def test_a_tiled_operator_serves_each_theta_by_its_tile(tiled, rom_moving, rng):
     assert _relative(red.displacement, full.displacement) <= tiled.error_bound(theta).displacement
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = 7.5 lies outside \[6.2, 7.4\]"):
         tiled.error_bound([8e6, 7.5, 0.0])
+    # on the edge the two tiles' predictions differ by at most the sum of their bounds (both
+    # are within their own bound of the full order there)
+    for edge in ([9e6, 6.8, 0.1], [5e6, 6.8, -0.18]):
+        full = second.full_order.predict(edge).displacement
+        jump = np.linalg.norm(first.predict(edge).displacement
+                              - second.predict(edge).displacement) / np.linalg.norm(full)
+        assert 0 < jump <= (first.error_bound(edge).displacement
+                            + second.error_bound(edge).displacement)
+    report = tiled.report  # the tiles' builds summed
+    assert report["greedy_steps"] == sum(t.report["greedy_steps"] for t in tiled.tiles)
 
 
 @pytest.mark.slow
@@ -242,3 +252,38 @@ def test_a_posterior_plan_runs_on_tiles(tiled, models_dir, tmp_path):
 
     draws = load_run(tmp_path / "out").posterior.draws  # a truth by the edge: both tiles
     assert set(np.unique(tiled.tile_of(draws)).tolist()) == {0, 1}
+
+
+@pytest.mark.slow
+def test_a_calibration_plan_runs_on_tiles(tiled, models_dir, tmp_path):
+    # simulation-based calibration on the fixture's two tiles (one cache, nothing built): the
+    # truths drawn over the whole box, so the datasets come from both tiles
+    import csv
+    import json
+
+    from bayesart.plan import load_plan
+    from bayesart.run import run_plan
+
+    plan = tmp_path / "sbc.toml"
+    plan.write_text(
+        '[plan]\nname = "sbc"\nkind = "calibration"\n'
+        '[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
+        'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'
+        'phi0 = {kind = "uniform", low = -0.2, high = 0.2}\n'
+        '[noise]\ntreatment = "known"\n'
+        '[calibration]\nsnr_db = [30.0]\ndatasets = 8\nsource = "same"\n'
+        'error_models = ["none"]\nposterior = "sampler"\nprobabilities = [0.9]\n'
+        '[sampler]\nwalkers = 16\nmax_steps = 600\ncheck_every = 300\n'
+        '[reduced]\ntol = 1e-3\nmax_size = 40\ntiles_z0 = 2\n')
+    scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
+    lines = []
+    run_plan(scene, load_plan(plan), tmp_path / "out", say=lines.append)
+    assert any("reduced operator: 2 tiles, basis up to" in s for s in lines), lines
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["reduced_operator"] == {"basis_size": tiled.size, "tiles": {"z0": 2},
+                                           "basis_sizes": [t.size for t in tiled.tiles]}
+    with open(tmp_path / "out" / "calibration.csv") as f:
+        rows = list(csv.DictReader(f))
+    truths = np.array([[float(r[f"{p}_truth"]) for p in ("G_s", "z0", "phi0")] for r in rows])
+    assert len(rows) == 8 and set(tiled.tile_of(truths).tolist()) == {0, 1}
+    assert all(0 <= float(r[f"{p}_rank"]) <= 1 for r in rows for p in ("G_s", "z0", "phi0"))

@@ -388,28 +388,38 @@ def test_a_plan_sets_scene_keys_and_the_command_line_wins(models_dir):
 def test_the_four_parameter_calibration_calibrates_the_locate_plans_reduced_operator():
     # the same scene values, priors' box and build options: one basis key, one cached build
     from bayesart.reduced.store import basis_key
+    from bayesart.reduced.tiles import tile_boxes
     from bayesart.scene import load_scene
 
     keys = []
     for name in ("locate", "locate_calibration"):
         plan = load_plan(ROOT / "inference" / f"{name}.toml")
         scene = load_scene(ROOT / "models" / "coronary.toml", dict(plan.config.scene_values))
-        options = {k: v for k, v in plan.reduced.items() if k != "tol"}
-        keys.append(basis_key(scene, plan.parameters, plan.priors.box(), plan.reduced["tol"],
-                              options))
-    assert keys[0] == keys[1]
+        options = {k: v for k, v in plan.reduced.items() if k not in ("tol", "tiles")}
+        keys.append([basis_key(scene, plan.parameters, box, plan.reduced["tol"], options)
+                     for box in tile_boxes(plan.priors.box(), plan.reduced.get("tiles", {}))])
+    assert len(keys[0]) == 4 and keys[0] == keys[1]  # each tile's
 
 
 def test_a_plan_tiles_the_box_of_a_free_centre_only():
-    plan = load_plan(ROOT / "inference" / "locate.toml", {"reduced.tiles_z0": 2,
-                                                          "reduced.tiles_phi0": 3})
-    assert plan.reduced == {"tol": 1e-3, "max_size": 34, "tiles": {"z0": 2, "phi0": 3}}
-    assert "tiles" not in load_plan(ROOT / "inference" / "locate.toml").reduced
+    plan = load_plan(ROOT / "inference" / "locate.toml", {"reduced.tiles_phi0": 3})
+    assert plan.reduced == {"tol": 2.5e-4, "max_size": 60, "tiles": {"z0": 2, "phi0": 3}}
+    assert "tiles" not in load_plan(ROOT / "inference" / "locate.toml",
+                                    {"reduced.tiles_z0": 1, "reduced.tiles_phi0": 1}).reduced
     with pytest.raises(ValueError, match=r"`reduced.tiles_z0` = 2 tiles the box along 'z0', "
                                          r"which the plan does not free"):
         load_plan(PLAN, {"reduced.tiles_z0": 2})
-    with pytest.raises(ValueError, match=r"`reduced.tiles_phi0` \(a tiled reduced operator\) "
-                                         r"is served by `plan.kind` = 'posterior' only"):
-        load_plan(ROOT / "inference" / "locate_calibration.toml", {"reduced.tiles_phi0": 2})
+    with pytest.raises(ValueError, match=r"`reduced.tiles_z0` \(a tiled reduced operator\) "
+                                         r"is served by `plan.kind` = 'posterior' or "
+                                         r"'calibration' only so far, but the plan's kind is "
+                                         r"'design'"):
+        load_plan(ROOT / "inference" / "locate.toml", {"plan.kind": "design"})
+    calibration = ROOT / "inference" / "locate_calibration.toml"
+    with pytest.raises(ValueError, match=r"`reduced.tiles_z0`: a calibration on tiles takes the "
+                                         r"tiles' own data .* but got 'finer-reduced' and "
+                                         r"\['none'\]"):
+        load_plan(calibration, {"calibration.source": "finer-reduced"})
+    with pytest.raises(ValueError, match=r"but got 'same' and \['none', 'approximation'\]"):
+        load_plan(calibration, {"calibration.error_models": ["none", "approximation"]})
     with pytest.raises(ValueError, match=r"`reduced.tiles_z0`"):
         load_plan(ROOT / "inference" / "locate.toml", {"reduced.tiles_z0": 0})
