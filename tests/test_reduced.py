@@ -191,3 +191,17 @@ def test_eim_residual_update_equals_the_interpolation_error(rng):
         Q, P = e.basis[:, :m], e.points[:m]
         r = S - Q @ np.linalg.solve(Q[P], S[P])
         assert abs(np.max(np.abs(r)) / np.max(np.abs(S)) - e.training_errors[m]) < 1e-9
+
+
+def test_the_stage_line_reads_a_single_build_and_a_tiled_one():
+    from bayesart.reduced.offline import stage_summary
+
+    one = {"offline_build_s": 100.0, "stage_solid_solves_s": 40.0, "stage_riesz_s": 30.0,
+           "output_maps_s": 5.0, "full_order_setup_s": 4.0, "greedy_steps": 3,
+           "krylov_solves": 5, "krylov_iterations_median": 9.0, "krylov_iterations_max": 12}
+    line = stage_summary(one)
+    assert "solid solves 40.0 s (40 %, 5 Krylov solves of 9 iterations (median; max 12))" in line
+    assert "the rest 25.0 s, of 100.0 s (and the full-order set-up 4.0 s before it)" in line
+    tiled = {k: v for k, v in one.items() if k != "krylov_iterations_median"}  # tiles: no median
+    assert "5 Krylov solves of at most 12 iterations)" in stage_summary(tiled)
+    assert stage_summary({"offline_build_s": None, "stage_riesz_s": 1.0}) is None  # from cache

@@ -206,9 +206,7 @@ def test_a_tiled_operator_serves_each_theta_by_its_tile(tiled, rom_moving, rng):
     # on the edge the two tiles' predictions differ by at most the sum of their bounds (both
     # are within their own bound of the full order there)
     for edge in ([9e6, 6.8, 0.1], [5e6, 6.8, -0.18]):
-        full = second.full_order.predict(edge).displacement
-        jump = np.linalg.norm(first.predict(edge).displacement
-                              - second.predict(edge).displacement) / np.linalg.norm(full)
+        jump = _relative(first.predict(edge).displacement, second.predict(edge).displacement)
         assert 0 < jump <= (first.error_bound(edge).displacement
                             + second.error_bound(edge).displacement)
     report = tiled.report  # the tiles' builds summed

@@ -84,11 +84,10 @@ def stage_summary(report: dict) -> str | None:
             extra = f", {n} snapshots, {v / n:.2f} s each"
         if k == "solid solves" and report.get("krylov_solves"):
             median = report.get("krylov_iterations_median")  # a tiled build's: the max only
-            extra = (f", {int(report['krylov_solves'])} Krylov solves of "
-                     + (f"{median:.0f} iterations (median; max " if median is not None else
-                        "at most ")
-                     + f"{int(report['krylov_iterations_max'])}" + (")" if median is not None
-                                                                     else " iterations"))
+            most = int(report["krylov_iterations_max"])
+            its = (f"{median:.0f} iterations (median; max {most})" if median is not None
+                   else f"at most {most} iterations")
+            extra = f", {int(report['krylov_solves'])} Krylov solves of {its}"
         if k == "solid solves" and report.get("corrections_skipped"):
             extra += f", {int(report['corrections_skipped'])} correction solves skipped"
         parts.append(f"{k} {v:.1f} s ({100 * v / build:.0f} %{extra})")
