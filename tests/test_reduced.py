@@ -205,3 +205,29 @@ def test_the_stage_line_reads_a_single_build_and_a_tiled_one():
     tiled = {k: v for k, v in one.items() if k != "krylov_iterations_median"}  # tiles: no median
     assert "5 Krylov solves of at most 12 iterations)" in stage_summary(tiled)
     assert stage_summary({"offline_build_s": None, "stage_riesz_s": 1.0}) is None  # from cache
+
+
+def test_a_terms_free_block_from_its_wall_entries_equals_the_sliced_whole(rng):
+    # the offline stage builds each spot term's free block from the wall's entries alone:
+    # the same matrix as the whole one sliced, on a random pattern with zeros among them
+    import scipy.sparse as sp
+
+    from bayesart.reduced.offline import free_block_at
+
+    n, nf = 60, 45
+    pattern = sp.random(n, n, density=0.2, random_state=1, format="csr")
+    pattern = (pattern + pattern.T + sp.eye(n)).tocsr()
+    pattern.sort_indices()
+    positions = np.sort(rng.choice(pattern.nnz, pattern.nnz // 3, replace=False))
+    values = rng.standard_normal(len(positions))
+    values[::7] = 0.0  # explicit zeros are dropped either way
+    whole = np.zeros(pattern.nnz)
+    whole[positions] = values
+    old = sp.csr_matrix((whole, pattern.indices, pattern.indptr), shape=pattern.shape)[:nf, :nf]
+    old = old.tocsr()
+    old.eliminate_zeros()
+    block = free_block_at(pattern, positions, nf)
+    for _ in range(2):  # the block's arrays are its own: a second call is the same
+        new = block(values)
+        assert new.shape == (nf, nf) and np.array_equal(new.indptr, old.indptr)
+        assert np.array_equal(new.indices, old.indices) and np.array_equal(new.data, old.data)

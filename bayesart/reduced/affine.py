@@ -154,8 +154,7 @@ class AffineSolid:
         The positions in the CSR data that the wall's elements fill: a term is zero
         elsewhere, and is stored only there.
     terms : ndarray, shape (n_terms, len(positions))
-        CSR data of the terms at ``positions``, in the order of the coefficients
-        (:meth:`term_data` expands one).
+        CSR data of the terms at ``positions``, in the order of the coefficients.
     coef : SpotCoefficients
     """
 
@@ -213,12 +212,6 @@ class AffineSolid:
     def coefficients(self, row: np.ndarray) -> np.ndarray:
         """Coefficients of the terms at one SI row of the six parameters."""
         return self.coef.batch(np.asarray(row, dtype=float)[None])[0]
-
-    def term_data(self, k: int) -> np.ndarray:
-        """The full CSR data of term ``k``."""
-        out = np.zeros_like(self.base_data)
-        out[self.positions] = self.terms[k]
-        return out
 
     def system_data(self, row: np.ndarray) -> np.ndarray:
         """CSR data of the saddle-point matrix at one SI row of the six parameters."""

@@ -67,6 +67,29 @@ class OfflineResult:
     report: dict
 
 
+def free_block_at(pattern: sp.csr_matrix, positions: np.ndarray, nf: int
+                  ) -> Callable[[np.ndarray], sp.csr_matrix]:
+    """The [:nf, :nf] block of a matrix zero off ``positions`` of ``pattern``'s CSR data.
+
+    The returned function takes the values at ``positions`` (sorted) and builds the block
+    from them alone, explicit zeros dropped: the matrix that slicing the whole one gives,
+    without a whole one per term (the wall's positions are a third of the solid's).
+    """
+    row_of = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr))
+    inside = (row_of[positions] < nf) & (pattern.indices[positions] < nf)
+    kept = positions[inside]
+    cols = pattern.indices[kept]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row_of[kept], minlength=nf))])
+
+    def block(values: np.ndarray) -> sp.csr_matrix:
+        A = sp.csr_matrix((np.asarray(values)[inside], cols.copy(), indptr.copy()),
+                          shape=(nf, nf))
+        A.eliminate_zeros()
+        return A
+
+    return block
+
+
 def stage_summary(report: dict) -> str | None:
     """One line: the offline build's time by stage (None for an operator loaded from cache)."""
     stages = {k[6:-2].replace("_", " "): v for k, v in report.items()
@@ -222,12 +245,8 @@ def build_offline(op: FullOrderOperator, box: dict[str, tuple[float, float]], to
     check_memory(nf, 1 + aff.n_terms, st.n_corrections, max_size,
                  aff.n_terms - int(aff.coef.wall_term), 2.5 * aff.terms.nbytes, len(wall_rows))
 
-    def term_block(k):  # the wall's entries only: a term is zero elsewhere
-        A = block(aff.term_data(k))
-        A.eliminate_zeros()
-        return A
-
-    Kq = [block(aff.base_data)] + [term_block(k) for k in range(aff.n_terms)]
+    term_block = free_block_at(pattern, aff.positions, nf)  # a term is zero off the wall
+    Kq = [block(aff.base_data)] + [term_block(aff.terms[k]) for k in range(aff.n_terms)]
     X = block(aff.reference_data)  # the energy inner product: the wall at G_ref
     reference = Factorized(sp.csr_matrix((aff.reference_data, pattern.indices, pattern.indptr),
                                          shape=pattern.shape), symmetric=True)
