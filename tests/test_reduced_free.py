@@ -284,4 +284,8 @@ def test_a_calibration_plan_runs_on_tiles(tiled, models_dir, tmp_path):
         rows = list(csv.DictReader(f))
     truths = np.array([[float(r[f"{p}_truth"]) for p in ("G_s", "z0", "phi0")] for r in rows])
     assert len(rows) == 8 and set(tiled.tile_of(truths).tolist()) == {0, 1}
-    assert all(0 <= float(r[f"{p}_rank"]) <= 1 for r in rows for p in ("G_s", "z0", "phi0"))
+    for r in rows:  # the 90 % interval holds the truth when its rank is inside [0.05, 0.95]
+        for p in ("G_s", "z0", "phi0"):  # (away from the ends, where draws' quantiles round)
+            F, covered = float(r[f"{p}_rank"]), r[f"{p}_covered_0.9"] == "True"
+            if 0.06 < F < 0.94 or F < 0.04 or F > 0.96:
+                assert covered == (0.06 < F < 0.94), (p, F, covered)
