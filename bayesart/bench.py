@@ -18,7 +18,7 @@ from .measure.dataset import Dataset, add_noise, noise_variances
 from .operators import DEFAULT_PARAMETERS, FullOrderOperator
 from .plan import Plan
 from .posterior import LogPosterior, Priors
-from .reduced import ReducedOperator, reduced_operator
+from .reduced import ReducedOperator, describe, reduced_operator
 from .reduced.bound import ErrorBound
 from .reduced.offline import DEFAULT_BOX, stage_summary
 from .reports.figures import figure, save_png
@@ -378,8 +378,7 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         reduced_operator(scene, **build)
         report["cached_load_s"] = time.perf_counter() - start
     report["lines"] += [
-        f"reduced operator: {f'{r["tiles"]} tiles, basis up to ' if 'tiles' in r else 'basis '}"
-        f"{rom.size}, {rom.n_terms} affine terms, "
+        f"reduced operator: {describe(rom)}, "
         f"offline {report['offline_build_s'] or float('nan'):.0f} s, "
         f"cached load {report['cached_load_s']:.2f} s; box "
         + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in box.items()),

@@ -50,7 +50,7 @@ from .plan import Plan
 from .posterior.calibration import rank_pvalue, sampled_rank, truth_rank
 from .posterior.grid import grid_posterior
 from .posterior.sampler import sample_posterior
-from .reduced import ReducedOperator, TiledOperator, reduced_operator
+from .reduced import ReducedOperator, TiledOperator, describe, reduced_operator
 from .reports.calibration import calibration_figure, calibration_report
 from .scene import Scene
 
@@ -78,9 +78,7 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
     rom = reduced_operator(scene, parameters=names, box=priors.box(), **plan.reduced,
                            progress=lambda s: say(f"  {s}"))
     timing["reduced_operator_s"] = time.perf_counter() - t
-    tiles = isinstance(rom, TiledOperator)
-    say(f"reduced operator: {f'{len(rom.tiles)} tiles, basis up to' if tiles else 'basis'} "
-        f"{rom.size} [{timing['reduced_operator_s']:.1f} s]")
+    say(f"reduced operator: {describe(rom)} [{timing['reduced_operator_s']:.1f} s]")
     t = time.perf_counter()
     finer = None
     if c.source == "finer-reduced" or (v.likelihood.reference == "finer-reduced"

@@ -51,7 +51,7 @@ from .posterior.checks import predictive_check
 from .posterior.identification import identification
 from .posterior.modes import find_modes
 from .posterior.tree import inference_tree
-from .reduced import TiledOperator, reduced_operator
+from .reduced import TiledOperator, describe, reduced_operator
 from .reports.posterior_plots import run_figures
 from .reports.run import run_report
 from .runs import Run, load_run
@@ -199,10 +199,7 @@ def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,
     rep = rom.report
     how = ("loaded from the cache" if "cached_load_s" in rep else
            "the cached basis read at a new point set" if rep.get("new_point_set") else "built")
-    shape = (f"{rep['tiles']} tiles, basis up to {rom.size}, up to" if "tiles" in rep
-             else f"basis {rom.size},")
-    say(f"reduced operator: {shape} {rom.n_terms} affine terms ({how} in "
-        f"{timing['reduced_operator_s']:.1f} s)")
+    say(f"reduced operator: {describe(rom)} ({how} in {timing['reduced_operator_s']:.1f} s)")
     if rep.get("new_point_set"):
         say(f"  new point set: output maps in {rep['output_maps_s']:.1f} s (of which the "
             f"full-order set-up {rep['output_maps_setup_s']:.1f} s), "

@@ -163,6 +163,13 @@ def test_tile_boxes_split_the_box_evenly_and_name_bad_counts():
         tile_boxes(box, {"z0": 0})
 
 
+# the fixture's box and build as plan text: a plan with them reads its two tiles from the cache
+TILED_PRIORS = ('[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
+                'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'
+                'phi0 = {kind = "uniform", low = -0.2, high = 0.2}\n')
+TILED_REDUCED = '[reduced]\ntol = 1e-3\nmax_size = 40\ntiles_z0 = 2\n'
+
+
 @pytest.fixture(scope="module")
 def tiled(models_dir, rom_moving):
     """Two tiles along z0: the first is rom_moving's window (read from the cache)."""
@@ -224,14 +231,10 @@ def test_a_posterior_plan_runs_on_tiles(tiled, models_dir, tmp_path):
 
     plan = tmp_path / "tiled.toml"
     plan.write_text(
-        '[plan]\nname = "tiled"\nkind = "posterior"\n'
-        '[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
-        'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'
-        'phi0 = {kind = "uniform", low = -0.2, high = 0.2}\n'
-        '[data]\nsource = "same"\nseed = 3\nsnr_db_displacement = 30.0\n'
+        '[plan]\nname = "tiled"\nkind = "posterior"\n' + TILED_PRIORS
+        + '[data]\nsource = "same"\nseed = 3\nsnr_db_displacement = 30.0\n'
         '[noise]\ntreatment = "known"\n[estimators]\nmethods = ["ls-trust-region"]\n'
-        '[sampler]\nwalkers = 16\nmax_steps = 3000\n'
-        '[reduced]\ntol = 1e-3\nmax_size = 40\ntiles_z0 = 2\n')
+        '[sampler]\nwalkers = 16\nmax_steps = 3000\n' + TILED_REDUCED)
     scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
     lines = []
     with warnings.catch_warnings():
@@ -264,15 +267,11 @@ def test_a_calibration_plan_runs_on_tiles(tiled, models_dir, tmp_path):
 
     plan = tmp_path / "sbc.toml"
     plan.write_text(
-        '[plan]\nname = "sbc"\nkind = "calibration"\n'
-        '[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
-        'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'
-        'phi0 = {kind = "uniform", low = -0.2, high = 0.2}\n'
-        '[noise]\ntreatment = "known"\n'
+        '[plan]\nname = "sbc"\nkind = "calibration"\n' + TILED_PRIORS
+        + '[noise]\ntreatment = "known"\n'
         '[calibration]\nsnr_db = [30.0]\ndatasets = 8\nsource = "same"\n'
         'error_models = ["none"]\nposterior = "sampler"\nprobabilities = [0.9]\n'
-        '[sampler]\nwalkers = 16\nmax_steps = 600\ncheck_every = 300\n'
-        '[reduced]\ntol = 1e-3\nmax_size = 40\ntiles_z0 = 2\n')
+        '[sampler]\nwalkers = 16\nmax_steps = 600\ncheck_every = 300\n' + TILED_REDUCED)
     scene = load_scene(models_dir / "coronary.toml", {**COARSE, "measurements.velocity_points": 0})
     lines = []
     run_plan(scene, load_plan(plan), tmp_path / "out", say=lines.append)

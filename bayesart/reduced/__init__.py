@@ -4,8 +4,8 @@ from .affine import AffineSolid, spot_eim
 from .bound import ErrorBound
 from .eim import EmpiricalInterpolation, empirical_interpolation
 from .operator import ReducedOperator
-from .tiles import TiledOperator, reduced_operator, tile_boxes
+from .tiles import TiledOperator, describe, reduced_operator, tile_boxes
 
 __all__ = ["AffineSolid", "EmpiricalInterpolation", "ErrorBound", "ReducedOperator",
-           "TiledOperator", "empirical_interpolation", "reduced_operator", "spot_eim",
-           "tile_boxes"]
+           "TiledOperator", "describe", "empirical_interpolation", "reduced_operator",
+           "spot_eim", "tile_boxes"]

@@ -28,7 +28,7 @@ from ..scene import Scene
 from .bound import ErrorBound
 from .operator import ReducedOperator
 
-__all__ = ["TiledOperator", "TiledProjection", "reduced_operator", "tile_boxes"]
+__all__ = ["TiledOperator", "TiledProjection", "describe", "reduced_operator", "tile_boxes"]
 
 
 def _splits(parameters: Sequence[str], tiles: Mapping[str, int]) -> dict[str, int]:
@@ -287,3 +287,13 @@ def reduced_operator(scene: Scene, parameters: Sequence[str],
             raise ValueError("`tiles` split a box: give the box (`box`)")
         return TiledOperator.build(scene, parameters, box, tiles, tol=tol, **kwargs)
     return ReducedOperator.build(scene, parameters, box=box, tol=tol, **kwargs)
+
+
+def describe(rom: ReducedOperator | TiledOperator) -> str:
+    """A reduced operator's size as the log lines name it.
+
+    "basis 32, 214 affine terms", or "4 tiles, basis up to 55, up to 141 affine terms".
+    """
+    if isinstance(rom, TiledOperator):
+        return f"{len(rom.tiles)} tiles, basis up to {rom.size}, up to {rom.n_terms} affine terms"
+    return f"basis {rom.size}, {rom.n_terms} affine terms"
