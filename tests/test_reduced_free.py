@@ -7,7 +7,9 @@ import pytest
 from conftest import COARSE
 
 from bayesart import load_scene
+from bayesart.likelihood import GaussianMisfit
 from bayesart.reduced import ReducedOperator
+from bayesart.reduced.kernels import field_values
 
 WINDOW = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 3.0), "z0": (6.2, 6.8), "phi0": (-0.2, 0.2),
           "G_0": (4e6, 8e6)}
@@ -89,6 +91,17 @@ def test_a_moving_spot_is_certified_over_its_window(rom_moving, rng):
     for theta in T[:2]:
         a, b = rom_moving.predict(theta).displacement, twin.predict(theta).displacement
         assert _relative(a, b) < 1e-12
+    # the compiled misfit sums the terms folded into the field's values at the magic points
+    # (B^-T A), the NumPy twin the EIM coefficients times the terms: the same systems
+    k, P = rom_moving.kernels, rom_moving.rows(T)
+    V_fold = field_values(P, k.x, k.wall_term) @ k.G_packed
+    V = k.coefficients_batch(P) @ k.A_packed
+    assert np.abs(V_fold - V).max() <= 1e-13 * np.abs(V).max()
+    data = rom_moving.predict(T[0])
+    noise = {"displacement": 1e-2 * np.mean(data.displacement**2), "velocity": 1.0}
+    np.testing.assert_allclose(GaussianMisfit(rom_moving, data).log_likelihood(T[1:], noise),
+                               GaussianMisfit(twin, data).log_likelihood(T[1:], noise),
+                               rtol=1e-11)
     with pytest.raises(ValueError, match=r"`theta\['z0'\]` = .* outside"):
         rom_moving.error_bound([8e6, 7.5, 0.0])
     # the box is the build's, not the span of its Sobol training set (which stops short of

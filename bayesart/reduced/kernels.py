@@ -9,7 +9,9 @@ each pair equal). Both work on one operator's arrays:
 - ``states``: the reduced states Z = (a, b_1, ...) of A_base + sum_m c_m A_m;
 - ``outputs``: the displacement and velocity of the compressed output maps;
 - ``quadratic_batch``: z^T H z - 2 g^T z of the states of many parameters, the
-  projected Gaussian misfit.
+  projected Gaussian misfit. The compiled one sums the terms in the spot field's values
+  at the magic points (``fold_interpolation``): the EIM's triangular solve is done once
+  on the terms, not once per parameter.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 
 from .coefficients import SpotCoefficients, coefficients_numba, coefficients_numpy
 
-__all__ = ["KERNELS", "Kernels", "NumbaKernels", "OutputMaps", "compress", "pack_lower"]
+__all__ = ["KERNELS", "Kernels", "NumbaKernels", "OutputMaps", "compress", "fold_interpolation",
+           "pack_lower"]
 
 OUTPUT_TOL = 1e-7  # truncation of the compressed output maps (see `compress`)
 
@@ -76,6 +79,7 @@ class Kernels:
         self.wall_term = bool(coef.wall_term)
         self.A_base, self.A_terms, self.f, self.P = A_base, A_terms, f, P
         self.A_packed = pack_lower(A_terms)  # the numba kernels' form of the terms
+        self.G_packed = fold_interpolation(coef, self.A_packed)
         self.disp_coef, self.vel_coef, self.v0w = disp_coef, vel_coef, v0w
 
     def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
@@ -131,8 +135,8 @@ class NumbaKernels(Kernels):
 
     @override
     def quadratic_batch(self, P: np.ndarray, H: np.ndarray, g: np.ndarray) -> np.ndarray:
-        return quadratic_batch_numba(np.ascontiguousarray(P, dtype=float), self.B, self.x,
-                                     self.wall_term, self.A_base, self.A_packed, self.f,
+        return quadratic_batch_numba(np.ascontiguousarray(P, dtype=float), self.x,
+                                     self.wall_term, self.A_base, self.G_packed, self.f,
                                      self.P, H, g)
 
 
@@ -197,6 +201,40 @@ def states_numpy(A_base, A_terms, f, P, c):
     if len(P) == 0:
         return a[:, None]
     return np.column_stack([a, cho(L, np.column_stack([Pi @ a for Pi in P]))])
+
+
+def fold_interpolation(coef: SpotCoefficients, A_packed: np.ndarray) -> np.ndarray:
+    """The packed terms in the spot field's values at the magic points: (n_terms, r (r + 1) / 2).
+
+    The EIM coefficients are e = B^-1 g(x_P) times (G_s - G_0), so the sum of the terms is
+    ``(G_s - G_0) g(x_P)^T (B^-T A_spot)``: one triangular solve here, with every column of
+    the terms at once, spares one per parameter online. The wall's G_0 term (first, when
+    G_0 is free) is kept as it is. B is unit lower triangular and well conditioned (a
+    condition number below 100 on locate.toml's tiles), so the fold costs no digits.
+    """
+    from scipy.linalg import solve_triangular
+
+    lead = int(coef.wall_term)
+    spot = solve_triangular(np.asarray(coef.B, dtype=float), A_packed[lead:], lower=True,
+                            trans="T", check_finite=False)
+    return np.ascontiguousarray(np.vstack([A_packed[:lead], spot]))
+
+
+@numba.njit(cache=True)
+def field_values(P, x, wall_term):
+    """[G_0,] (G_s - G_0) exp(-alpha |x_P - x0|^2) of each row of ``P``: the folded coefficients."""
+    n, M = P.shape[0], x.shape[0]
+    lead = 1 if wall_term else 0
+    C = np.empty((n, M + lead))
+    for k in range(n):
+        G_s, alpha, z0, phi0, r0, G_0 = P[k, 0], P[k, 1], P[k, 2], P[k, 3], P[k, 4], P[k, 5]
+        cx, cy = r0 * np.cos(phi0), r0 * np.sin(phi0)
+        if wall_term:
+            C[k, 0] = G_0
+        for i in range(M):
+            d2 = (x[i, 0] - cx) ** 2 + (x[i, 1] - cy) ** 2 + (x[i, 2] - z0) ** 2
+            C[k, lead + i] = (G_s - G_0) * np.exp(-alpha * d2)
+    return C
 
 
 def pack_lower(A_terms: np.ndarray) -> np.ndarray:
@@ -275,12 +313,11 @@ def quadratic_batch_numpy(A_base, A_terms, f, P, C, H, g):
 
 
 @numba.njit(cache=True)
-def quadratic_batch_numba(T, B, x, wall_term, A_base, A_packed, f, P, H, g):
+def quadratic_batch_numba(T, x, wall_term, A_base, G_packed, f, P, H, g):
     n_theta = T.shape[0]
     n_forms = H.shape[0]
     out = np.empty((n_theta, n_forms))
-    C = coefficients_numba(T, B, x, wall_term)
-    V = C @ A_packed  # all the systems in one matrix product
+    V = field_values(T, x, wall_term) @ G_packed  # all the systems in one matrix product
     for n in range(n_theta):
         Z = states_from_matrix(unpack_symmetric(A_base, np.ascontiguousarray(V[n])), f, P)
         z = Z.T.copy().ravel()

@@ -371,12 +371,15 @@ class ReducedOperator:
         return len(self.A_terms)
 
     # --- the parameters ------------------------------------------------------------
-    def rows(self, T) -> np.ndarray:
+    def rows(self, T, checked: bool = False) -> np.ndarray:
         """All six parameters of the rows of free values ``T`` (or of one theta), checked.
 
         SI units, in the order of :data:`~bayesart.scene.parameters.PARAMETERS`: shape (n, 6).
+        ``checked``: ``T`` is an array that :func:`theta_rows` returned (not checked again).
         """
-        if isinstance(T, np.ndarray) and T.shape == (len(self.parameters),):
+        if checked:
+            T = np.asarray(T)
+        elif isinstance(T, np.ndarray) and T.shape == (len(self.parameters),):
             T = theta_rows(T[None], self.parameters)  # one theta as an array: the fast check
         elif isinstance(T, Mapping) or np.ndim(T) == 1:
             p = parse_theta(T, self.parameters, self._fixed)

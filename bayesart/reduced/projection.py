@@ -134,9 +134,12 @@ class ReducedProjection:
             return self.direct(theta)
         return float(su), float(sv)
 
-    def sums(self, thetas: ArrayLike) -> np.ndarray:
-        """Both sums for each row of ``thetas``: shape (n, 2), one states computation per row."""
-        P = self.op.rows(thetas)  # checked, once
+    def sums(self, thetas: ArrayLike, checked: bool = False) -> np.ndarray:
+        """Both sums for each row of ``thetas``: shape (n, 2), one states computation per row.
+
+        ``checked``: ``thetas`` is an array that :func:`theta_rows` returned.
+        """
+        P = self.op.rows(thetas, checked)  # checked, once
         out = self._quadratic(P, self.H, self.g) + self.c
         cu, cv = self.c
         small = np.flatnonzero((out[:, 0] < CANCELLATION * cu) | (out[:, 1] < CANCELLATION * cv))
@@ -146,9 +149,10 @@ class ReducedProjection:
                 out[i] = self.direct(T[i])
         return out
 
-    def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
-        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for the rows of ``thetas``."""
-        P = self.op.rows(thetas)  # checked, once
+    def weighted(self, thetas: ArrayLike, weights: tuple[float, float],
+                 checked: bool = False) -> np.ndarray:
+        """w_u ||y_u - a_u||^2 + w_v ||y_v - a_v||^2 for the rows of ``thetas`` (as in ``sums``)."""
+        P = self.op.rows(thetas, checked)  # checked, once
         wu, wv = (float(w) for w in weights)
         total = wu * self.c[0] + wv * self.c[1]
         out = self._quadratic(P, *self._form(wu, wv)) + total

@@ -84,7 +84,10 @@ class TiledProjection:
 
     def _by_tile(self, thetas: ArrayLike, part: Callable[[Any, np.ndarray], np.ndarray],
                  shape: tuple[int, ...]) -> np.ndarray:
-        """``part(projection, rows)`` of each tile's rows of ``thetas``, put back in order."""
+        """``part(projection, rows)`` of each tile's rows of ``thetas``, put back in order.
+
+        ``thetas`` is checked here, once: each tile's projection gets its rows as checked.
+        """
         T = theta_rows(thetas, self.parameters)
         out = np.empty((len(T), *shape))
         tile = _tile_index(self._edges, T)
@@ -95,7 +98,7 @@ class TiledProjection:
 
     def sums(self, thetas: ArrayLike) -> np.ndarray:
         """||y_u - a_u||^2 and ||y_v - a_v||^2 for each row of ``thetas``, shape (n, 2)."""
-        return self._by_tile(thetas, lambda p, T: p.sums(T), (2,))
+        return self._by_tile(thetas, lambda p, T: p.sums(T, checked=True), (2,))
 
     def sum(self, theta: Theta) -> tuple[float, float]:
         """The two sums of squares at one theta."""
@@ -104,7 +107,7 @@ class TiledProjection:
 
     def weighted(self, thetas: ArrayLike, weights: tuple[float, float]) -> np.ndarray:
         """w_u S_u + w_v S_v for each row of ``thetas``, shape (n,)."""
-        return self._by_tile(thetas, lambda p, T: p.weighted(T, weights), ())
+        return self._by_tile(thetas, lambda p, T: p.weighted(T, weights, checked=True), ())
 
 
 def _tile_index(edges: Sequence[np.ndarray], T: np.ndarray) -> np.ndarray:
