@@ -134,6 +134,25 @@ def test_numba_refill_equals_numpy_and_generic_assembly(coarse_model, rng):
     assert abs(K[:nf, :nf] - generic).max() <= 1e-12 * scale
 
 
+def test_a_restricted_refill_is_the_refill_with_the_modulus_zero_elsewhere(coarse_model, rng):
+    m = coarse_model
+    wall = m.spaces.region.mesh.subdomains["wall"]
+    G = np.zeros(m.spaces.p.dx.shape)
+    G[wall] = rng.uniform(1e6, 2e7, size=G[wall].shape)
+    whole = np.zeros(m.pattern.nnz)
+    refill_numba(m.elasticity, G, whole)
+    sub, positions = m.elasticity.restricted(wall)
+    assert np.all(np.diff(positions) > 0) and positions[-1] < m.pattern.nnz
+    part, twin = np.zeros(len(positions)), np.zeros(len(positions))
+    refill_numba(sub, G[wall], part)
+    assert np.array_equal(part, whole[positions])  # the same sums, element by element
+    refill_numpy(sub, G[wall], twin)
+    assert np.max(np.abs(twin - part)) <= 1e-12 * np.abs(part).max()
+    outside = np.ones(m.pattern.nnz, dtype=bool)
+    outside[positions] = False
+    assert np.all(whole[outside] == 0.0)  # nothing the wall does not fill
+
+
 def test_system_refill_matches_fresh_setup_at_other_parameters(coarse_model):
     m = coarse_model
     u1, _ = m.solve(m.shear_modulus({"G_s": 1.2e7, "alpha": 1}))

@@ -87,6 +87,21 @@ class ElasticityPattern:
         del found, keep, rows, cols
         return cls(grads=grads, weights=weights, slots=np.ascontiguousarray(slots.transpose(2, 0, 1)))
 
+    def restricted(self, elements: np.ndarray) -> tuple[ElasticityPattern, np.ndarray]:
+        """The refill of ``elements`` alone, into the data at the positions they fill.
+
+        Returns the pattern and those positions (sorted, into this pattern's ``data``): a
+        refill of the returned pattern into ``data[positions]`` adds what a refill of this
+        one adds with the shear modulus zero outside ``elements``, at a fraction of the cost.
+        """
+        slots = self.slots[elements]
+        positions = np.unique(slots[slots >= 0])
+        local = np.where(slots >= 0, np.searchsorted(positions, slots), -1).astype(slots.dtype)
+        sub = ElasticityPattern(grads=np.ascontiguousarray(self.grads[elements]),
+                                weights=np.ascontiguousarray(self.weights[elements]),
+                                slots=np.ascontiguousarray(local))
+        return sub, positions
+
 
 def refill_numpy(pattern: ElasticityPattern, shear_modulus: np.ndarray, data: np.ndarray) -> None:
     """Add K(G) to ``data`` in place (NumPy reference).

@@ -176,16 +176,12 @@ class AffineSolid:
             base[wall] = 0.0
         self.base_data = solid.stiffness_data(base)
 
-        slots = solid.elasticity.slots[wall]
-        self.positions = np.unique(slots[slots >= 0])
-        data = np.zeros_like(self.base_data)
+        wall_pattern, self.positions = solid.elasticity.restricted(wall)
+        wall_shape = (len(wall), shape[1])
 
-        def term(values, out):
-            G = np.zeros(shape)
-            G[wall] = values.reshape(G[wall].shape)
-            data[:] = 0.0
-            refill_numba(solid.elasticity, G, data)
-            out[:] = data[self.positions]
+        def term(values, out):  # the wall's elements alone: a term is zero elsewhere
+            out[:] = 0.0
+            refill_numba(wall_pattern, values.reshape(wall_shape), out)
 
         if eim is None:
             fields = [_fields(xq, self.row[None])[:, 0]]
