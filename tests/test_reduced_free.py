@@ -9,7 +9,7 @@ from conftest import COARSE
 from bayesart import load_scene
 from bayesart.likelihood import GaussianMisfit
 from bayesart.reduced import ReducedOperator
-from bayesart.reduced.kernels import field_values
+from bayesart.reduced.coefficients import field_values
 
 WINDOW = {"G_s": (4e6, 1.2e7), "alpha": (1.0, 3.0), "z0": (6.2, 6.8), "phi0": (-0.2, 0.2),
           "G_0": (4e6, 8e6)}

@@ -27,7 +27,8 @@ from scipy.linalg import solve_triangular
 
 from ..scene.parameters import PARAMETERS
 
-__all__ = ["SPOT_PARAMETERS", "SpotCoefficients", "coefficients_numba", "coefficients_numpy"]
+__all__ = ["SPOT_PARAMETERS", "SpotCoefficients", "coefficients_numba", "coefficients_numpy",
+           "field_values"]
 
 SPOT_PARAMETERS = ("alpha", "z0", "phi0", "r0")
 """The parameters that move or reshape the spot's field (an EIM is built over the free ones)."""
@@ -111,9 +112,13 @@ def coefficients_numpy(P, B, x, wall_term):
 
 
 @numba.njit(cache=True)
-def coefficients_numba(P, B, x, wall_term):
-    """The compiled twin of :func:`coefficients_numpy`."""
-    n, M = P.shape[0], B.shape[0]
+def field_values(P, x, wall_term):
+    """[G_0,] (G_s - G_0) exp(-alpha |x_P - x0|^2) of each row of ``P``: the field at the points.
+
+    The coefficients before the EIM's triangular solve (the folded form of the terms
+    takes them as they are; see :func:`~bayesart.reduced.kernels.fold_interpolation`).
+    """
+    n, M = P.shape[0], x.shape[0]
     lead = 1 if wall_term else 0
     C = np.empty((n, M + lead))
     for k in range(n):
@@ -123,10 +128,19 @@ def coefficients_numba(P, B, x, wall_term):
             C[k, 0] = G_0
         for i in range(M):
             d2 = (x[i, 0] - cx) ** 2 + (x[i, 1] - cy) ** 2 + (x[i, 2] - z0) ** 2
-            s = np.exp(-alpha * d2)
+            C[k, lead + i] = (G_s - G_0) * np.exp(-alpha * d2)
+    return C
+
+
+@numba.njit(cache=True)
+def coefficients_numba(P, B, x, wall_term):
+    """The compiled twin of :func:`coefficients_numpy`: the field's values, then B^-1 of them."""
+    C = field_values(P, x, wall_term)
+    lead = 1 if wall_term else 0
+    for k in range(C.shape[0]):
+        for i in range(B.shape[0]):
+            s = C[k, lead + i]
             for j in range(i):
                 s -= B[i, j] * C[k, lead + j]
             C[k, lead + i] = s / B[i, i]
-        for i in range(M):
-            C[k, lead + i] *= G_s - G_0
     return C

@@ -22,7 +22,7 @@ from typing import override
 import numba
 import numpy as np
 
-from .coefficients import SpotCoefficients, coefficients_numba, coefficients_numpy
+from .coefficients import SpotCoefficients, coefficients_numba, coefficients_numpy, field_values
 
 __all__ = ["KERNELS", "Kernels", "NumbaKernels", "OutputMaps", "compress", "fold_interpolation",
            "pack_lower"]
@@ -79,7 +79,6 @@ class Kernels:
         self.wall_term = bool(coef.wall_term)
         self.A_base, self.A_terms, self.f, self.P = A_base, A_terms, f, P
         self.A_packed = pack_lower(A_terms)  # the numba kernels' form of the terms
-        self.G_packed = fold_interpolation(coef, self.A_packed)
         self.disp_coef, self.vel_coef, self.v0w = disp_coef, vel_coef, v0w
 
     def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
@@ -108,7 +107,14 @@ class Kernels:
 
 
 class NumbaKernels(Kernels):
-    """The compiled twins of :class:`Kernels` (same arithmetic, one call per evaluation)."""
+    """The compiled twins of :class:`Kernels` (same arithmetic, one call per evaluation).
+
+    The misfit's twin sums the terms folded into the field's values (``G_packed``).
+    """
+
+    def __init__(self, coef: SpotCoefficients, *arrays: np.ndarray):
+        super().__init__(coef, *arrays)
+        self.G_packed = fold_interpolation(coef, self.A_packed)
 
     @override
     def coefficients_batch(self, P: np.ndarray) -> np.ndarray:
@@ -218,23 +224,6 @@ def fold_interpolation(coef: SpotCoefficients, A_packed: np.ndarray) -> np.ndarr
     spot = solve_triangular(np.asarray(coef.B, dtype=float), A_packed[lead:], lower=True,
                             trans="T", check_finite=False)
     return np.ascontiguousarray(np.vstack([A_packed[:lead], spot]))
-
-
-@numba.njit(cache=True)
-def field_values(P, x, wall_term):
-    """[G_0,] (G_s - G_0) exp(-alpha |x_P - x0|^2) of each row of ``P``: the folded coefficients."""
-    n, M = P.shape[0], x.shape[0]
-    lead = 1 if wall_term else 0
-    C = np.empty((n, M + lead))
-    for k in range(n):
-        G_s, alpha, z0, phi0, r0, G_0 = P[k, 0], P[k, 1], P[k, 2], P[k, 3], P[k, 4], P[k, 5]
-        cx, cy = r0 * np.cos(phi0), r0 * np.sin(phi0)
-        if wall_term:
-            C[k, 0] = G_0
-        for i in range(M):
-            d2 = (x[i, 0] - cx) ** 2 + (x[i, 1] - cy) ** 2 + (x[i, 2] - z0) ** 2
-            C[k, lead + i] = (G_s - G_0) * np.exp(-alpha * d2)
-    return C
 
 
 def pack_lower(A_terms: np.ndarray) -> np.ndarray:
