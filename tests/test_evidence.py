@@ -207,3 +207,45 @@ def test_the_healthy_evidence_with_g_0_free_equals_the_closed_form(rng):
     assert h["log_evidence"] == pytest.approx(exact, abs=1e-4)
     assert h["spread"] < 1e-4
     assert h["theta"][0] == h["theta"][1] == h["G_0"]
+
+
+def test_the_evidence_is_the_density_of_the_data_with_weights_and_an_error_model(rng):
+    """Per-entry sds and an approximation-error model: log Z = log N(y; mean, covariance)
+    with y = S (G theta + b + e_bar) + noise, covariance diag(sigma_k^2) + S C_e S^T +
+    G P G^T under the normal priors; the grid to 1e-6, dynesty within three of its sd."""
+    from bayesart.likelihood import ModelError
+    from bayesart.measure.observation import Observation
+
+    op = _linear(rng)
+    clean = op.predict(TRUTH)
+    E = {"displacement": 0.1 * rng.standard_normal((6, op.Gu[..., 0].size)) + 0.05,
+         "velocity": 0.3 * rng.standard_normal((6, op.Gv[..., 0].size))}
+    error = ModelError.from_discrepancies(E, energy=1.0)
+    y = add_noise(clean, NOISE, rng)
+    sigma = {m: np.sqrt(NOISE[m]) * rng.uniform(0.6, 1.5, np.shape(getattr(y, m)))
+             for m in NOISE}
+    obs = Observation.entries(y, sigma)
+    data = Dataset(y, {m: obs.rows(m).reference_variance for m in NOISE}, observation=obs,
+                   model_error=error)
+    G = np.vstack([op.Gu.reshape(-1, 2), op.Gv.reshape(-1, 2)])
+    b = np.concatenate([op.bu.ravel(), op.bv.ravel()])
+    values = np.concatenate([y.displacement.ravel(), y.velocity.ravel()])
+    sd = np.concatenate([sigma["displacement"].ravel(), sigma["velocity"].ravel()])
+    e_bar = np.concatenate([error.mean[m] for m in ("displacement", "velocity")])
+    C = np.zeros((len(values), len(values)))
+    nu = op.Gu[..., 0].size
+    for m, cut in (("displacement", slice(0, nu)), ("velocity", slice(nu, None))):
+        U, lam = error.basis[m], error.variances[m]
+        C[cut, cut] = (U * lam) @ U.T
+    mu, P = np.array([1.0, 0.0]), np.diag([1.5**2, 2.0**2])
+    exact = stats.multivariate_normal(b + e_bar + G @ mu,
+                                      np.diag(sd**2) + C + G @ P @ G.T).logpdf(values)
+    # the entries' rows are in the dense order (points, components, times) of each modality
+    rows_u = obs.rows("displacement").matrix.toarray()
+    assert np.array_equal(rows_u, np.eye(nu))
+    grid = grid_posterior(op, data, PRIORS, n=401)
+    print(f"log Z exact {exact:.6f}, grid {grid.log_evidence:.6f}")
+    assert grid.log_evidence == pytest.approx(exact, abs=1e-6)
+    nested = nested_evidence(op, data, PRIORS, n_live=400, seed=2)
+    print(f"nested {nested.log_evidence:.4f} +- {nested.log_evidence_err:.4f}")
+    assert abs(nested.log_evidence - exact) < 3 * nested.log_evidence_err

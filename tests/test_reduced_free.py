@@ -176,6 +176,33 @@ def test_tile_boxes_split_the_box_evenly_and_name_bad_counts():
         tile_boxes(box, {"z0": 0})
 
 
+def test_an_angle_a_turn_away_goes_to_the_tile_of_its_own_angle():
+    from bayesart.reduced.tiles import _edges, _tile_index
+
+    names = ("G_s", "phi0")
+    edges = [_edges("G_s", 4e6, 1.2e7, 1), _edges("phi0", -0.4, 0.4, 2)]
+    T = np.array([[5e6, -0.3], [5e6, 0.3], [5e6, 0.0], [5e6, 0.4]])
+    tile = _tile_index(edges, T, names)
+    assert tile.tolist() == [0, 1, 1, 1]  # the edge to the tile above; the top end inside
+    for turns in (-2, -1, 1, 3):  # the same angles a whole number of turns away
+        shifted = T + [0.0, 2 * np.pi * turns]
+        assert _tile_index(edges, shifted, names).tolist() == tile.tolist(), turns
+    # just outside the window stays outside, on its own side (not wrapped to the far end)
+    assert _tile_index(edges, np.array([[5e6, -0.45], [5e6, 0.45]]), names).tolist() == [0, 1]
+
+
+def test_dynesty_wraps_an_angle_only_when_its_prior_is_one_turn():
+    from bayesart.posterior import Normal, Priors, Uniform
+    from bayesart.posterior.nested import periodic_coordinates
+
+    names = ("G_s", "phi0")
+    base = {"G_s": Uniform(4e6, 1.2e7)}
+    whole = Priors({**base, "phi0": Uniform(-np.pi, np.pi)})
+    assert periodic_coordinates(whole, names) == [1]
+    for other in (Uniform(-0.4, 0.4), Uniform(-4.0, 4.0), Normal(0.0, 1.0)):
+        assert periodic_coordinates(Priors({**base, "phi0": other}), names) == [], other
+
+
 # the fixture's box and build as plan text: a plan with them reads its two tiles from the cache
 TILED_PRIORS = ('[parameters]\nG_s = {kind = "uniform", low = 4e6, high = 1.2e7}\n'
                 'z0 = {kind = "uniform", low = 6.2, high = 7.4}\n'

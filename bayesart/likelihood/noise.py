@@ -5,12 +5,17 @@ Each model takes the sums of squares S = (S_u, S_v) of rows of theta (from a
 sampled variances, the extra coordinates of each row:
 
 - :class:`KnownNoise`: the dataset's per-entry variances,
-  -1/2 (S / sigma^2 + n log(2 pi sigma^2)) per modality;
+  -1/2 (S / sigma^2 + n log(2 pi sigma^2) - sum_k log w_k) per modality;
 - :class:`MarginalNoise`: each variance integrated out under the Jeffreys prior
-  p(sigma^2) ~ 1/sigma^2, which leaves -n/2 log S per modality;
+  p(sigma^2) ~ 1/sigma^2, which leaves -1/2 (n log S - sum_k log w_k) per modality;
 - :class:`SampledNoise`: log sigma_u^2, log sigma_v^2 sampled with the parameters
   (flat in the log, the same Jeffreys prior), named ``log_var_displacement`` and
   ``log_var_velocity``.
+
+sum_k log w_k are the dataset's ``log_weights`` (the misfit's: the per-entry weights' log
+sum, less the log det an approximation-error model adds), so that with known noise
+the log-likelihood is the normalized density of the data and evidences compare across
+weightings and error models; a model without them takes every weight as 1.
 
 ``error_weights`` converts an error of S to an error of the log-likelihood (nats per
 unit of S), for the check of the misfit's interpolant.
@@ -59,9 +64,12 @@ class _Noise:
     name = ""
     names: tuple[str, ...] = ()
 
-    def __init__(self, n: Mapping[str, int]):
+    def __init__(self, n: Mapping[str, int], log_weights: Mapping[str, float] | None = None):
         self.n = {m: int(n[m]) for m in MODALITIES}
         self.active = [m for m in MODALITIES if self.n[m] > 0]
+        lw = log_weights or {}
+        # +1/2 sum_k log w_k of the active modalities: the density's normalization
+        self.constant = 0.5 * sum(float(lw.get(m, 0.0)) for m in self.active)
 
     def error_weights(self, minimum: np.ndarray) -> np.ndarray:
         """The bound n / (2 S_min) per modality.
@@ -78,8 +86,9 @@ class KnownNoise(_Noise):
 
     name = "known"
 
-    def __init__(self, n: Mapping[str, int], variances: Mapping[str, float]):
-        super().__init__(n)
+    def __init__(self, n: Mapping[str, int], variances: Mapping[str, float],
+                 log_weights: Mapping[str, float] | None = None):
+        super().__init__(n, log_weights)
         bad = [m for m in self.active if not (variances.get(m, math.nan) > 0)]
         if bad:
             raise ValueError(f"`noise` = 'known' needs a positive variance of {bad[0]} in "
@@ -88,8 +97,8 @@ class KnownNoise(_Noise):
         self.variances = {m: float(variances[m]) for m in self.active}
 
     def log_likelihood(self, S: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """-1/2 (S / sigma^2 + n log(2 pi sigma^2)), summed over the modalities."""
-        ll = np.zeros(len(S))
+        """-1/2 (S / sigma^2 + n log(2 pi sigma^2) - sum log w), summed over the modalities."""
+        ll = np.full(len(S), self.constant)
         for j, m in enumerate(MODALITIES):
             if self.n[m]:
                 s2 = self.variances[m]
@@ -107,8 +116,8 @@ class MarginalNoise(_Noise):
     name = "marginal"
 
     def log_likelihood(self, S: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """-n/2 log S, summed over the modalities."""
-        ll = np.zeros(len(S))
+        """-1/2 (n log S - sum log w), summed over the modalities."""
+        ll = np.full(len(S), self.constant)
         for j, m in enumerate(MODALITIES):
             if self.n[m]:
                 ll -= 0.5 * self.n[m] * np.log(np.maximum(S[:, j], np.finfo(float).tiny))
@@ -120,13 +129,13 @@ class SampledNoise(_Noise):
 
     name = "sample"
 
-    def __init__(self, n: Mapping[str, int]):
-        super().__init__(n)
+    def __init__(self, n: Mapping[str, int], log_weights: Mapping[str, float] | None = None):
+        super().__init__(n, log_weights)
         self.names = tuple(LOG_VAR_NAMES[MODALITIES.index(m)] for m in self.active)
 
     def log_likelihood(self, S: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """-1/2 (S e^-v + n (v + log 2 pi)) with v the sampled log-variance of each modality."""
-        ll = np.zeros(len(S))
+        """-1/2 (S e^-v + n (v + log 2 pi) - sum log w), v each modality's sampled log-variance."""
+        ll = np.full(len(S), self.constant)
         for j, m in enumerate(MODALITIES):
             if self.n[m]:
                 lv = extra[:, self.active.index(m)]
@@ -134,13 +143,18 @@ class SampledNoise(_Noise):
         return ll
 
 
-def noise_model(name: str, n: Mapping[str, int], variances: Mapping[str, float]) -> NoiseModel:
-    """The noise model called ``name`` for a dataset with ``n`` entries and ``variances``."""
+def noise_model(name: str, n: Mapping[str, int], variances: Mapping[str, float],
+                log_weights: Mapping[str, float] | None = None) -> NoiseModel:
+    """The noise model called ``name`` for a dataset with ``n`` entries and ``variances``.
+
+    ``log_weights`` (the misfit's, :attr:`GaussianMisfit.log_weights`) normalize it.
+    """
     if name not in NOISE_MODES:
         raise ValueError(f"`noise` must be one of {NOISE_MODES}, but got {name!r}")
     if name == "known":
-        return KnownNoise(n, variances)
-    return MarginalNoise(n) if name == "marginal" else SampledNoise(n)
+        return KnownNoise(n, variances, log_weights)
+    cls = MarginalNoise if name == "marginal" else SampledNoise
+    return cls(n, log_weights)
 
 
 def known_variances(noise: Mapping[str, float]) -> dict[str, float | None]:

@@ -44,7 +44,7 @@ from ..scene.parameters import (
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
            "Projecting", "Projection", "Theta", "check_box", "parse_theta", "theta_array",
-           "theta_rows"]
+           "theta_rows", "wrap_periodic"]
 
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
@@ -199,6 +199,27 @@ def _domain(parameters: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     low = [tiny if k in ("G_s", "G_0") else 0.0 if k in ("alpha", "r0") else -big
            for k in parameters]
     return np.array(low), np.full(len(parameters), big)
+
+
+def wrap_periodic(T: np.ndarray, parameters: Sequence[str],
+                  box: Mapping[str, Sequence[float]]) -> np.ndarray:
+    """Rows ``T`` with each angle (phi0) moved by whole turns to lie nearest its box's centre.
+
+    phi0 and phi0 + 2 pi are the same centre: a box's angle window reads each at the
+    turn that is closest to it (inside the box when the angle is). Other columns are
+    returned as they are; ``T`` is not changed.
+    """
+    cols = [j for j, k in enumerate(parameters) if k in PERIODIC and k in box]
+    if not cols:
+        return T
+    T = np.array(T, dtype=float, copy=True)
+    for j in cols:
+        lo, hi = (float(x) for x in box[parameters[j]])
+        c = 0.5 * (lo + hi)
+        d = T[..., j] - c
+        far = np.abs(d) > np.pi  # only those: an angle within half a turn keeps its bits
+        T[..., j] = np.where(far, c + np.mod(d + np.pi, 2 * np.pi) - np.pi, T[..., j])
+    return T
 
 
 def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]

@@ -81,7 +81,8 @@ class LogPosterior:
         self.active = [m for m in MODALITIES if self.n[m] > 0]
         if not self.active:
             raise ValueError("the dataset has no displacement and no velocity values")
-        self.noise_model: NoiseModel = noise_model(noise, self.n, data.noise)
+        self.noise_model: NoiseModel = noise_model(noise, self.n, data.noise,
+                                                   self.misfit.log_weights)
         self.names = tuple(operator.parameters) + self.noise_model.names
         self.calls = 0
         self.interpolant: MisfitInterpolant | None = None

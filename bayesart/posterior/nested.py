@@ -9,12 +9,15 @@ and the Bayes factor of two models is the ratio of their evidences. Nested sampl
 from the prior above a rising likelihood contour and shrinks the contour's prior
 volume by about exp(-1 / n_live) per step. dynesty's static sampler does it here, with
 multi-ellipsoid bounds (which hold several modes) and the prior transform from the unit
-cube given by each prior's quantile function; an angle (``phi0``) is periodic in it.
+cube given by each prior's quantile function; an angle (``phi0``) is periodic in it when
+its prior spans the whole turn (over a window it is not: u = 0 and u = 1 differ).
 
 L is the misfit's log-likelihood as :class:`~bayesart.posterior.LogPosterior` defines it,
 the same function :func:`~bayesart.posterior.grid_posterior` integrates for its own
 ``log_evidence``, which is the check of this one with one or two free parameters. With
-known noise L is normalized, so Z is a probability density of the data; with
+known noise L is the normalized density of the data (the per-entry weights and an
+approximation-error model's log det included), so Z is a probability density of the data
+and compares across weightings and error models; with
 ``noise = "marginal"`` (the variances integrated out under Jeffreys' improper prior) Z
 is defined up to a factor shared by every model of the same dataset, which a Bayes
 factor cancels.
@@ -35,7 +38,7 @@ from ..scene.parameters import PERIODIC
 from .density import LogPosterior
 from .priors import Priors
 
-__all__ = ["NestedEvidence", "bayes_factor", "nested_evidence"]
+__all__ = ["NestedEvidence", "bayes_factor", "nested_evidence", "periodic_coordinates"]
 
 
 @dataclass(frozen=True)
@@ -141,7 +144,7 @@ def nested_evidence(operator: ForwardOperator, data: Dataset, priors: Priors,
     names = tuple(operator.parameters)
     log_lik, transform = _LogLikelihood(log_post), _PriorTransform(log_post.priors)
 
-    periodic = [i for i, p in enumerate(names) if p in PERIODIC] or None
+    periodic = periodic_coordinates(log_post.priors, names) or None
     path = None if checkpoint is None else str(checkpoint)
     start = time.perf_counter()
     if path is not None and Path(path).exists():
@@ -160,6 +163,22 @@ def nested_evidence(operator: ForwardOperator, data: Dataset, priors: Priors,
         information=float(res["information"][-1]), samples=np.asarray(res["samples"]),
         weights=w / w.sum(), n_live=int(n_live), n_calls=int(np.sum(res["ncall"])),
         wall_s=time.perf_counter() - start)
+
+
+def periodic_coordinates(priors: Priors, names) -> list[int]:
+    """The coordinates dynesty may wrap: an angle whose prior spans exactly one turn.
+
+    dynesty's periodic boundary glues u = 0 to u = 1, that is the prior's two ends. They
+    are the same angle only when the support is one turn long: over a window (less than
+    2 pi), a longer interval or an unbounded prior they are different angles.
+    """
+    out = []
+    for i, p in enumerate(names):
+        if p in PERIODIC:
+            lo, hi = priors[p].support
+            if math.isfinite(hi - lo) and abs((hi - lo) - 2 * math.pi) <= 1e-9 * 2 * math.pi:
+                out.append(i)
+    return out
 
 
 class _LogLikelihood:

@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike
 
 from ..measure.measurements import Measurements
 from ..measure.observation import Observation
-from ..operators.protocol import Theta, check_box, theta_array, theta_rows
+from ..operators.protocol import Theta, check_box, theta_array, theta_rows, wrap_periodic
 from ..scene import Scene
 from .bound import ErrorBound
 from .operator import ReducedOperator
@@ -90,7 +90,7 @@ class TiledProjection:
         """
         T = theta_rows(thetas, self.parameters)
         out = np.empty((len(T), *shape))
-        tile = _tile_index(self._edges, T)
+        tile = _tile_index(self._edges, T, self.parameters)
         for t in np.unique(tile):
             rows = tile == t
             out[rows] = part(self.parts[t], T[rows])
@@ -110,8 +110,14 @@ class TiledProjection:
         return self._by_tile(thetas, lambda p, T: p.weighted(T, weights, checked=True), ())
 
 
-def _tile_index(edges: Sequence[np.ndarray], T: np.ndarray) -> np.ndarray:
-    """The tile of each (checked) row of ``T``: the edge's theta to the tile above it."""
+def _tile_index(edges: Sequence[np.ndarray], T: np.ndarray,
+                parameters: Sequence[str]) -> np.ndarray:
+    """The tile of each (checked) row of ``T``: the edge's theta to the tile above it.
+
+    An angle is read at the turn nearest the box (phi0 + 2 pi is phi0's tile).
+    """
+    T = wrap_periodic(T, parameters, {k: (e[0], e[-1]) for k, e in zip(parameters, edges,
+                                                                        strict=True)})
     index = [np.clip(np.searchsorted(e, T[:, j], side="right") - 1, 0, len(e) - 2)
              for j, e in enumerate(edges)]
     return np.ravel_multi_index(index, [len(e) - 1 for e in edges])
@@ -195,7 +201,7 @@ class TiledOperator:
         A theta on an edge between tiles goes to the tile above it; a theta outside the
         box to the nearest tile (whose box then refuses an error bound).
         """
-        return _tile_index(self._edges, theta_rows(thetas, self.parameters))
+        return _tile_index(self._edges, theta_rows(thetas, self.parameters), self.parameters)
 
     def at(self, theta: Theta) -> ReducedOperator:
         """The tile's reduced operator that serves ``theta`` (its basis, its fields)."""
