@@ -12,7 +12,8 @@ For a posterior plan the run writes, in ``out``:
   what the sampler did, the reduced operator used and the timing;
 - ``data.npz`` (the dataset), ``chain.h5`` (the sampler checkpoint),
   ``posterior.nc`` (the ArviZ DataTree of :mod:`bayesart.posterior.tree`: posterior,
-  sample_stats, observed_data, log_likelihood, posterior_predictive, prior, constant_data;
+  sample_stats (the whole chain), observed_data, prior, constant_data, and the child tree
+  ``thinned`` (log_likelihood, posterior_predictive of the thinned draws);
   :func:`bayesart.load_run` reads a run back), ``trace.png``, ``pair.png``,
   ``marginals.png``;
 - ``report.md``, which shows all of it with the plots.

@@ -36,8 +36,9 @@ class Run:
     summary : dict
         ``summary.json``.
     tree : xarray.DataTree
-        ``posterior.nc``: posterior, sample_stats, observed_data, log_likelihood,
-        posterior_predictive, prior, constant_data.
+        ``posterior.nc``: the whole chain in posterior and sample_stats, observed_data,
+        prior, constant_data, and the child tree ``thinned`` (the thinned draws with
+        their log_likelihood and posterior_predictive).
     posterior : Posterior
         The whole chain after burn-in (from ``chain.h5``), in the parameters' units, with
         the run's sampler record, truth and priors: the draws the summary was computed

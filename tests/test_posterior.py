@@ -518,9 +518,12 @@ def test_the_trees_pointwise_log_likelihood_sums_to_the_gaussian(toy, rng, noise
         post = sample_posterior(toy, data, priors, noise=noise, n_walkers=8, max_steps=400,
                                 check_every=200, seed=1)
     tree = inference_tree(post, toy, data, noise=noise, draws=24, prior_draws=50)
-    assert {"posterior", "sample_stats", "observed_data", "log_likelihood",
-            "posterior_predictive", "prior", "constant_data"} <= set(tree.children)
-    draws = tree["posterior"]["draw"].values
+    assert {"posterior", "sample_stats", "observed_data", "prior", "constant_data",
+            "thinned"} <= set(tree.children)
+    assert {"posterior", "observed_data", "log_likelihood",
+            "posterior_predictive"} <= set(tree["thinned"].children)
+    np.testing.assert_array_equal(tree["posterior"]["a"].values.T, post.chain[:, :, 0])
+    draws = tree["thinned"]["posterior"]["draw"].values
     n = data.n_entries
     for w in (0, 5):
         for d, step in enumerate(draws[:3]):
@@ -537,14 +540,14 @@ def test_the_trees_pointwise_log_likelihood_sums_to_the_gaussian(toy, rng, noise
                 else:  # the conditional maximum-likelihood variance
                     s2 = r2 / n[m]
                 total += -0.5 * (r2 / s2 + n[m] * math.log(2 * math.pi * s2))
-                got = float(tree["log_likelihood"][m].values[w, d].astype(float).sum())
+                got = float(tree["thinned"]["log_likelihood"][m].values[w, d].sum())
                 assert got == pytest.approx(-0.5 * (r2 / s2 + n[m] * math.log(2 * math.pi * s2)),
-                                            rel=1e-5)  # float32 storage
+                                            rel=1e-12)  # float64 storage
             if noise != "marginal":  # the sampler's own log-likelihood is the same Gaussian
                 lp = post.log_prob[step, w] - float(post.priors.logpdf(theta[None])[0])
                 assert total == pytest.approx(lp, rel=1e-5)
     if noise == "known":  # the predictive scatters around each draw's prediction by the noise
-        pp = tree["posterior_predictive"]["displacement"].values
+        pp = tree["thinned"]["posterior_predictive"]["displacement"].values
         z = [(pp[w, d] - toy.predict(post.chain[s, w, :2]).displacement.ravel())
              / math.sqrt(data.noise["displacement"])
              for w in range(pp.shape[0]) for d, s in enumerate(draws)]

@@ -165,6 +165,7 @@ def test_run_writes_the_summary_report_and_resumes(rom, tmp_path, capsys):
     assert f"Predictive check: {fit['message']}." in (tmp_path / "report.md").read_text()
     _check_the_arviz_file_and_reload(tmp_path, s)
     _check_the_fields_and_figures(tmp_path, s)
+    _check_arviz_compares_two_runs(tmp_path, args)
     # resume: the checkpoint of the finished run is complete, so the run ends at once
     capsys.readouterr()
     assert main(["-q", *args, "--resume"]) == 0  # quiet: the result lines, no progress
@@ -222,8 +223,10 @@ def test_a_run_with_the_approximation_error(rom, tmp_path, capsys, kind, draws):
                 f"{me['features']['velocity']} features") in out
         assert "Likelihood with the conditional approximation error" in report
     run = bayesart.load_run(tmp_path)
-    assert "log_likelihood" not in run.tree.children
-    assert "posterior_predictive" in run.tree.children
+    assert "log_likelihood" not in run.tree["thinned"].children
+    assert "posterior_predictive" in run.tree["thinned"].children
+    assert {"displacement_error_factor", "velocity_error_factor"} <= set(
+        run.tree["constant_data"].data_vars)
     theta = [s["truth"]["G_s"], s["truth"]["alpha"]]
     plain = bayesart.cramer_rao(rom, theta, run.data.noise, observation=run.data.observed)
     for i, p in enumerate(("G_s", "alpha")):
@@ -239,42 +242,77 @@ def _check_the_arviz_file_and_reload(out: Path, s: dict) -> None:
     import bayesart
 
     dt = az.from_netcdf(out / "posterior.nc")
-    assert {"posterior", "sample_stats", "observed_data", "log_likelihood",
-            "posterior_predictive", "prior", "constant_data"} <= set(dt.children)
+    assert {"posterior", "sample_stats", "observed_data", "prior", "constant_data",
+            "thinned"} <= set(dt.children)
+    thin = dt["thinned"]
+    assert {"posterior", "observed_data", "log_likelihood",
+            "posterior_predictive"} <= set(thin.children)
     assert dt["posterior"]["G_s"].attrs["units"] == "Pa"
     assert dt["posterior"]["alpha"].attrs["units"] == "1/mm^2"
     assert dt["observed_data"]["velocity"].attrs["units"] == "m/s"
+    # the root's posterior is the whole chain after burn-in: ArviZ's own summary of the
+    # file is the run's (its mean, r_hat and ESS are computed from the same draws)
+    assert dt["posterior"].sizes["draw"] == s["sampler"]["steps"] - s["sampler"]["burn_in"]
     summary = az.summary(dt, var_names=["G_s", "alpha"], round_to="none")
-    # the file's draws, thinned from the chain: their mean is the chain's within their MC error
-    n_draws = dt["posterior"].sizes["chain"] * dt["posterior"].sizes["draw"]
     for p in ("G_s", "alpha"):
-        error = abs(summary.loc[p, "mean"] - s["posterior_mean"][p])
-        assert error < 4 * s["posterior_sd"][p] / math.sqrt(n_draws), p
-    n = dt["observed_data"]["displacement"].size
-    loo = az.loo(dt, var_name="displacement")
-    assert loo.n_data_points == n and loo.n_samples == dt["posterior"].sizes["draw"] * 16
-    assert math.isfinite(loo.elpd) and np.mean(loo.pareto_k.values < 0.7) > 0.95
+        assert summary.loc[p, "mean"] == pytest.approx(s["posterior_mean"][p], rel=1e-12)
+        assert abs(summary.loc[p, "r_hat"] - s["diagnostics"]["r_hat"][p]) < 1e-9, p
+        assert summary.loc[p, "ess_bulk"] == pytest.approx(s["diagnostics"]["ess_bulk"][p],
+                                                           rel=1e-9)
+    n = thin["observed_data"]["displacement"].size
+    assert thin["log_likelihood"]["displacement"].dtype == np.float64
+    for m in ("displacement", "velocity"):  # ArviZ's LOO on the thinned draws of each modality
+        loo = az.loo(thin, var_name=m)
+        assert loo.n_samples == thin["posterior"].sizes["draw"] * 16
+        assert loo.n_data_points == thin["observed_data"][m].size
+        assert math.isfinite(loo.elpd) and np.mean(loo.pareto_k.values < 0.7) > 0.95
     # the observed displacement predicted: its posterior-predictive distribution holds it
-    pp = dt["posterior_predictive"]["displacement"].values.reshape(-1, n)
-    inside = np.mean((np.quantile(pp, 0.025, axis=0) <= dt["observed_data"]["displacement"].values)
-                     & (dt["observed_data"]["displacement"].values <= np.quantile(pp, 0.975,
-                                                                                   axis=0)))
+    pp = thin["posterior_predictive"]["displacement"].values.reshape(-1, n)
+    y = thin["observed_data"]["displacement"].values
+    inside = np.mean((np.quantile(pp, 0.025, axis=0) <= y) & (y <= np.quantile(pp, 0.975,
+                                                                               axis=0)))
     assert 0.9 < inside <= 1.0, inside
-    pc = azp.plot_ppc_dist(dt, var_names=["displacement"], backend="matplotlib")
+    pc = azp.plot_ppc_dist(thin, var_names=["displacement"], backend="matplotlib")
     pc.savefig(out / "ppc_check.png")
     (out / "ppc_check.png").unlink()
     run = bayesart.load_run(out)
     assert run.summary == s
-    # the file's draws are the chain's, thinned; load_run's posterior is the whole chain
-    draws = dt["posterior"]["draw"].values
+    # the thinned draws are the chain's; load_run's posterior is the whole chain, the root's
+    draws = thin["posterior"]["draw"].values
     np.testing.assert_array_equal(run.posterior.chain[draws, :, 0],
-                                  dt["posterior"]["G_s"].values.T)
+                                  thin["posterior"]["G_s"].values.T)
+    np.testing.assert_array_equal(run.posterior.chain[:, :, 0], dt["posterior"]["G_s"].values.T)
     assert run.posterior.mean == pytest.approx(s["posterior_mean"], rel=1e-12)
     assert run.posterior.interval(0.95, "hdi")["G_s"] == pytest.approx(
         tuple(s["credible_intervals"]["G_s"]["hdi95"]), rel=1e-12)
     np.testing.assert_array_equal(run.data.measurements.displacement,
                                   bayesart.Dataset.load(out / "data.npz").measurements.displacement)
     assert run.scene.name == s["scene"]
+
+
+def _check_arviz_compares_two_runs(out: Path, args: list[str]) -> None:
+    """arviz.compare of two runs' files (known noise against its variance integrated out)
+    ranks them by the same ELPD that arviz.loo gives each file."""
+    import arviz as az
+
+    other = out / "marginal"
+    i = args.index("--out")
+    assert main(["-q", *args[:i + 1], str(other), *args[i + 2:],
+                 "--set", "noise.treatment=marginal"]) == 0
+    trees = {"known": az.from_netcdf(out / "posterior.nc")["thinned"],
+             "marginal": az.from_netcdf(other / "posterior.nc")["thinned"]}
+    for m in ("displacement", "velocity"):
+        table = az.compare(trees, var_name=m, round_to="none")
+        assert set(table.index) == {"known", "marginal"}
+        assert table["weight"].sum() == pytest.approx(1.0, abs=1e-9)
+        for name, tree in trees.items():
+            assert table.loc[name, "elpd"] == pytest.approx(az.loo(tree, var_name=m).elpd,
+                                                            rel=1e-12)
+        best = table["elpd"].max()  # elpd_diff: each model's distance to the best one
+        for name in trees:
+            assert abs(table.loc[name, "elpd_diff"]) == pytest.approx(
+                best - table.loc[name, "elpd"], abs=1e-9)
+        assert np.isfinite(table["dse"]).all()
 
 
 def _check_the_fields_and_figures(out: Path, s: dict) -> None:

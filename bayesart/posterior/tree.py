@@ -1,37 +1,45 @@
 r"""The run's ArviZ DataTree: every group ArviZ's diagnostics, LOO and predictive checks read.
 
-ArviZ takes the draws of ``posterior`` and ``log_likelihood`` to be the same ones (its LOO
-divides the posterior's effective sample size by the log-likelihood's draws), and a
-pointwise log-likelihood of every draw would be large (15 000 scalars on the default
-scene). So every group holds one thinned set of draws: ``draws`` of them (every walker,
-evenly spaced steps, hundreds of autocorrelation times apart and so nearly independent).
-The full chain stays in ``chain.h5`` (:func:`bayesart.load_run` reads it), and the run's
-summary is computed from it. Groups:
+The root holds the whole chain after burn-in, so that ``arviz.summary`` of the file gives
+the run's own r_hat and ESS (the run computes them from the same draws). A pointwise
+log-likelihood of every draw would be large (15 000 scalars a draw on the default
+scene), and ArviZ's LOO takes the draws of ``posterior`` and ``log_likelihood`` to be the
+same ones (it divides the posterior's effective sample size by the log-likelihood's
+draws). So the thinned draws, with their log-likelihood and predictive samples, are a
+tree of their own, the child ``thinned``: ``arviz.loo(tree["thinned"], var_name=m)``,
+``arviz.compare`` of two runs' ``thinned`` trees and ``arviz.loo_pit`` read it as they
+read any model's. Groups of the root:
 
-- ``posterior``: the draws, in the parameters' units; ``sample_stats``: ``lp`` and
-  ``acceptance`` (the fraction of steps the walker moved in the interval since the
-  previous kept draw);
-
+- ``posterior``: every draw after burn-in, in the parameters' units; ``sample_stats``:
+  ``lp`` and ``acceptance`` (1 where the walker moved at that step, else 0);
 - ``observed_data``: the measured scalars of each modality (dims ``displacement_obs``,
   ``velocity_obs``), with where and when each was measured as coordinates: ``x``, ``y``,
   ``z`` (scene units; a sample volume's centre), ``time`` (s), ``reference_time`` (s, or
   nan: the frame a displacement is measured from) and ``dir_x``, ``dir_y``, ``dir_z`` (the
   measured direction: a component's axis or a Doppler beam). They are read off the
   observation's rows, so synthetic and file data are described the same way;
-- ``log_likelihood``: log N(y_k | (S a(theta))_k, sigma_k^2) of every scalar (float32),
-  with sigma_k^2 = sigma_ref^2 / w_k: the dataset's variances (``noise = "known"``), the
-  sampled ones (``"sample"``), or for ``"marginal"`` the conditional maximum-likelihood
-  variance S_m(theta) / n_m at each draw (the variance itself was integrated out).
-  Left out with an approximation-error model (the dataset's ``model_error``): its
-  covariance correlates the scalars, so their log-likelihoods do not factor;
-- ``posterior_predictive``: y_rep = S a(theta) + sigma_k z (float32), plus S e with e
-  drawn from the approximation-error model when the dataset has one;
 - ``prior``: draws of the free parameters from their priors (an improper prior on the
   sampled log-variances has no draws);
 - ``constant_data``: the points (scene units), the times, each row's sd and the
-  reference variance of each modality;
+  reference variance of each modality, and with an approximation-error model its
+  factor on the rows, ``{modality}_error_factor`` = S U diag(sqrt(lambda)) (rows, modes:
+  the error's covariance on the rows is its product with its transpose);
 
-and ``units`` attributes on every variable, and the run's identity (scene, plan, package
+and of ``thinned`` (``draws`` of them: every walker, evenly spaced steps, hundreds of
+autocorrelation times apart and so nearly independent):
+
+- ``posterior``: the thinned draws; ``observed_data``: the root's;
+- ``log_likelihood``: log N(y_k | (S a(theta))_k, sigma_k^2) of every scalar (float64:
+  across draws an entry's log-likelihood varies by as little as 1e-5 of itself, which
+  float32 rounds flat and PSIS refuses), with sigma_k^2 = sigma_ref^2 / w_k: the
+  dataset's variances (``noise = "known"``), the sampled ones (``"sample"``), or for
+  ``"marginal"`` the conditional maximum-likelihood variance S_m(theta) / n_m at each draw
+  (the variance itself was integrated out). Left out with an approximation-error model:
+  its covariance correlates the scalars, so their log-likelihoods do not factor;
+- ``posterior_predictive``: y_rep = S a(theta) + sigma_k z (float32), plus S e with e
+  drawn from the approximation-error model when the dataset has one;
+
+``units`` attributes on every variable, and the run's identity (scene, plan, package
 version, reduced operator) on the root.
 """
 
@@ -49,10 +57,12 @@ from ..measure.observation import Observation
 from ..operators.protocol import ForwardOperator
 from .results import Posterior
 
-__all__ = ["MODALITY_UNITS", "inference_tree", "row_coordinates", "thinned_steps"]
+__all__ = ["MODALITY_UNITS", "THINNED", "inference_tree", "row_coordinates", "thinned_steps",
+           "thinned_tree"]
 
 MODALITIES = ("displacement", "velocity")
 MODALITY_UNITS = {"displacement": "m", "velocity": "m/s"}
+THINNED = "thinned"  # the child tree of the thinned draws
 LOG_VARIANCE_UNITS = dict(zip(LOG_VAR_NAMES, ("log(m^2)", "log(m^2/s^2)"), strict=True))
 
 
@@ -96,6 +106,11 @@ def row_coordinates(obs: Observation, modality: str, unit: float) -> dict[str, n
     return out
 
 
+def thinned_tree(tree: xr.DataTree) -> xr.DataTree:
+    """The tree of the thinned draws (``tree["thinned"]``; a tree without one, itself)."""
+    return tree[THINNED] if THINNED in tree.children else tree
+
+
 def thinned_steps(steps: int, walkers: int, draws: int) -> np.ndarray:
     """Evenly spaced steps so that every walker gives about ``draws / walkers`` draws."""
     per = max(1, min(steps, math.ceil(draws / walkers)))
@@ -137,9 +152,8 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
     unit, unit_name : float, str
         The scene's length unit (m) and its name: the points' unit and alpha's.
     draws : int
-        About how many draws (over all walkers) every group holds; 0 keeps the whole
-        chain in ``posterior`` and leaves out ``log_likelihood`` and
-        ``posterior_predictive``.
+        About how many draws (over all walkers) the ``thinned`` tree holds; 0 leaves it
+        out (no pointwise log-likelihood, no predictive samples).
     prior_draws : int
         Draws of the prior (0: no ``prior`` group).
     seed : int
@@ -176,20 +190,17 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
                            for n, v in values.items()}, coords=coords)
 
     chain_draw = ("chain", "draw")
-    keep = sel if len(sel) else np.arange(steps)
-    coords = {"chain": np.arange(walkers), "draw": keep}
-    posterior = dataset({n: post.chain[keep, :, i].T for i, n in enumerate(post.names)},
-                        dict.fromkeys(post.names, chain_draw), units, coords)
+    full = {"chain": np.arange(walkers), "draw": np.arange(steps)}
+    posterior = dataset({n: post.chain[:, :, i].T for i, n in enumerate(post.names)},
+                        dict.fromkeys(post.names, chain_draw), units, full)
     moved = np.ones((steps, walkers))
     moved[1:] = np.any(post.chain[1:] != post.chain[:-1], axis=-1)
-    since = np.concatenate([[0], keep[:-1] + 1])  # the steps since the previous kept draw
-    rate = np.add.reduceat(moved, since, axis=0) / np.maximum(keep - since + 1, 1)[:, None]
-    stats = xr.Dataset({"lp": xr.DataArray(post.log_prob[keep].T, dims=chain_draw,
+    stats = xr.Dataset({"lp": xr.DataArray(post.log_prob.T, dims=chain_draw,
                                            attrs={"units": "log density"}),
-                        "acceptance": xr.DataArray(rate.T, dims=chain_draw, attrs={
-                            "units": "", "meaning": "fraction of the steps since the previous "
-                                                    "kept draw in which the walker moved"})},
-                       coords=coords)
+                        "acceptance": xr.DataArray(moved.T, dims=chain_draw, attrs={
+                            "units": "", "meaning": "1 where the walker moved at this step "
+                                                    "(the first step counts as moved)"})},
+                       coords=full)
     active = [m for m in MODALITIES if obs.n_entries[m]]
     obs_dims = {m: (f"{m}_obs",) for m in active}
     obs_coords = {}
@@ -199,16 +210,17 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
                 "units": unit_name if c in "xyz" else "s" if "time" in c else ""})
     observed = dataset({m: obs.rows(m).value for m in active}, obs_dims, MODALITY_UNITS,
                        obs_coords)
-    thin = coords
+    thin = {"chain": np.arange(walkers), "draw": sel}
     loglik, predictive = {}, {}
     for m in active:
         w = obs.rows(m).weights
         var = s2[m][:, :, None] / w  # sigma_k^2, (walkers, draws, K)
-        # float32 keeps the file small (1e-7 relative: ample for LOO and predictive checks)
-        loglik[m] = (-0.5 * (r2[m] / var + np.log(2 * math.pi * var))).astype(np.float32)
+        # float64: an entry's log-likelihood varies across draws by as little as 1e-5 of
+        # itself, which float32's 6e-8 rounds to a few levels (PSIS then refuses the tail)
+        loglik[m] = -0.5 * (r2[m] / var + np.log(2 * math.pi * var))
         rep = pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
         if err is not None:  # y_rep = S (a + e) + noise, e ~ N(e_bar(theta), C_e)
-            B = obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m]))
+            B = np.asarray(obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m])))
             rep += error_mean[m] + rng.standard_normal((*var.shape[:2], B.shape[1])) @ B.T
         predictive[m] = rep.astype(np.float32)
     pred_dims = {m: (*chain_draw, f"{m}_obs") for m in active}
@@ -216,9 +228,13 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
     posterior_predictive = dataset(predictive, pred_dims, MODALITY_UNITS, thin)
     groups = {"posterior": posterior, "sample_stats": stats, "observed_data": observed}
     if len(sel):
-        groups["posterior_predictive"] = posterior_predictive
-        if data.model_error is None:  # with one, the entries' log-likelihoods do not factor
-            groups["log_likelihood"] = log_likelihood
+        thinned = dataset({n: post.chain[sel, :, i].T for i, n in enumerate(post.names)},
+                          dict.fromkeys(post.names, chain_draw), units, thin)
+        groups[f"{THINNED}/posterior"] = thinned
+        groups[f"{THINNED}/observed_data"] = observed
+        groups[f"{THINNED}/posterior_predictive"] = posterior_predictive
+        if err is None:  # with one, the entries' log-likelihoods do not factor
+            groups[f"{THINNED}/log_likelihood"] = log_likelihood
     if post.priors is not None and prior_draws:
         x = post.priors.ordered(post.parameters).sample(rng, prior_draws)
         groups["prior"] = dataset({p: x[None, :, i] for i, p in enumerate(post.parameters)},
@@ -234,13 +250,19 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
             const[f"{m}_sigma"] = ((f"{m}_obs",), np.sqrt(ref / obs.rows(m).weights),
                                    MODALITY_UNITS[m])
             const[f"{m}_reference_variance"] = ((), ref, f"({MODALITY_UNITS[m]})^2")
+        if err is not None:  # the error's covariance on the rows: F F^T
+            F = obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m]))
+            const[f"{m}_error_factor"] = ((f"{m}_obs", f"{m}_error_mode"), np.asarray(F),
+                                          MODALITY_UNITS[m])
     groups["constant_data"] = xr.Dataset(
         {n: xr.DataArray(v, dims=d, attrs={"units": u}) for n, (d, v, u) in const.items()},
         coords={"xyz": ["x", "y", "z"]})
     tree = xr.DataTree.from_dict(groups)
-    tree.attrs.update({"draws": int(walkers * len(keep)),
-                       "draws_note": f"{len(keep)} evenly spaced steps of each of the "
-                                     f"{walkers} walkers; the full chain is in chain.h5",
+    tree.attrs.update({"draws": int(walkers * steps), "thinned_draws": int(walkers * len(sel)),
+                       "draws_note": f"posterior: every step after burn-in ({steps}) of each of "
+                                     f"the {walkers} walkers; thinned: {len(sel)} evenly spaced "
+                                     "steps of each, with their pointwise log-likelihood and "
+                                     "predictive samples (arviz.loo(tree['thinned']))",
                        "noise": noise,
                        **(attrs or {})})
     return tree

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 
 from ..io.stiffness import stiffness_draws
 from ..posterior.results import Posterior, axis_unit
+from ..posterior.tree import thinned_tree
 from ..scene import Scene
 from .figures import figure, save_png
 
@@ -34,6 +35,7 @@ def predictive_figure(tree: xr.DataTree, unit_name: str = "mm") -> Figure:
     where measured against predicted is a bare diagonal). Bottom row: (measured -
     mean) / sd of the predictive distribution against the axial position z, with +-1.96.
     """
+    tree = thinned_tree(tree)
     modalities = [m for m in SHOWN if m in tree["observed_data"].data_vars]
     fig, axes = figure(2, len(modalities), figsize=(5.2 * len(modalities), 7.6), squeeze=False)
     for col, m in enumerate(modalities):
@@ -221,6 +223,6 @@ def run_figures(out: str | Path, scene: Scene, post: Posterior, tree: xr.DataTre
             "stiffness": stiffness_profile_figure(scene, post, threshold)}
     if {"z0", "phi0"} & set(post.parameters):
         figs["centre"] = centre_figure(scene, post, tree)
-    if "posterior_predictive" in tree.children:
+    if "posterior_predictive" in thinned_tree(tree).children:
         figs["predictive"] = predictive_figure(tree, u)
     return [save_png(fig, out / f"{name}.png") for name, fig in figs.items()]
