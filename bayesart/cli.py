@@ -148,8 +148,8 @@ def _serve(args) -> int:
     scene = _scene(args)
     models = models_for(scene, plan, data=args.data, say=lambda s: log.info(f"  {s}"))
     log.info(f"bayesart serve: scene {scene.name}, plan {plan.name}: UM-Bridge models "
-             + ", ".join(m.name for m in models) + f" on port {args.port}")
-    serve(models, port=args.port)
+             + ", ".join(m.name for m in models) + f" on {args.host}:{args.port}")
+    serve(models, port=args.port, host=args.host)
     return 0
 
 
@@ -225,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="measured data (CSV, NPZ, VTU/VTK/VTP): the forward model predicts its rows "
                         "and a 'posterior' model gives their log posterior density")
     p.add_argument("--port", type=int, default=4242, help="TCP port (default 4242)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to listen on (default 127.0.0.1, this machine only; "
+                        "0.0.0.0 for every interface: the server has no authentication)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scene or plan key")
     p.set_defaults(func=_serve)

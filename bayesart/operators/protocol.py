@@ -43,8 +43,8 @@ from ..scene.parameters import (
 )
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
-           "Projecting", "Projection", "Theta", "check_box", "parse_theta", "theta_array",
-           "theta_rows", "wrap_periodic"]
+           "Projecting", "Projection", "Theta", "check_box", "check_inside", "parse_theta",
+           "theta_array", "theta_rows", "wrap_periodic"]
 
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
@@ -220,6 +220,31 @@ def wrap_periodic(T: np.ndarray, parameters: Sequence[str],
         far = np.abs(d) > np.pi  # only those: an angle within half a turn keeps its bits
         T[..., j] = np.where(far, c + np.mod(d + np.pi, 2 * np.pi) - np.pi, T[..., j])
     return T
+
+
+def check_inside(T: np.ndarray, parameters: Sequence[str],
+                 box: Mapping[str, Sequence[float]], what: str = "this operator") -> None:
+    """Refuse rows ``T`` (free values, shape (n, k) or (k,)) with a value outside ``box``.
+
+    The error names the parameter, its value and the box. An angle is read at the turn
+    nearest the box (:func:`wrap_periodic`); a bound holds to 1e-12 of the box's scale
+    (the round-off of a point computed on the edge), and a value that is not finite is
+    outside every box.
+    """
+    T = np.atleast_2d(wrap_periodic(np.asarray(T, dtype=float), parameters, box))
+    for j, k in enumerate(parameters):
+        if k not in box:
+            continue
+        lo, hi = (float(x) for x in box[k])
+        slack = 1e-12 * max(abs(lo), abs(hi), hi - lo)
+        col = T[:, j]
+        bad = ~((col >= lo - slack) & (col <= hi + slack))
+        if bad.any():
+            v = float(col[np.argmax(bad)])
+            raise ValueError(f"`theta[{k!r}]` = {v:.6g} lies outside [{lo:.6g}, {hi:.6g}], the "
+                             f"box {what} was built on: its prediction there is an "
+                             "extrapolation that no error bound covers (pass "
+                             "`extrapolate=True` to have it anyway)")
 
 
 def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]

@@ -8,6 +8,7 @@ instants, n_u and n_v the displacement and velocity points, n_m the velocity map
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -155,3 +156,33 @@ class ReducedBasis:
     def replace(self, **changes) -> ReducedBasis:
         """A copy with some arrays replaced (the views of a reduced operator)."""
         return dataclasses.replace(self, **changes)
+
+    def truncated(self, size: int, eim_terms: int, field_free: bool) -> ReducedBasis:
+        """The basis of its first ``size`` vectors and ``eim_terms`` EIM terms.
+
+        Both are hierarchical, so this is the basis an earlier greedy step (and a shorter
+        EIM) gave. Fewer EIM terms than built leave the EIM's error unknown (nan).
+        """
+        R, r = self.size, size
+        Q = len(self.A_terms)  # the affine terms: the EIM's, and the wall's G_0 if free
+        lead = Q - len(self.eim_x) if field_free else 0
+        q = eim_terms + lead if field_free else Q
+        # Gram matrix ordered [f | K_0 V | K_1 V ... | P_0 V | ...]: keep the kept pieces
+        keep = [0]
+        for k in range(1 + q):
+            keep += list(range(1 + k * R, 1 + k * R + r))
+        start = 1 + (1 + Q) * R
+        for i in range(len(self.P)):
+            keep += list(range(start + i * R, start + i * R + r))
+        changes = {"A_base": self.A_base[:r, :r], "A_terms": self.A_terms[:q, :r, :r],
+                   "f": self.f[:r], "P": self.P[:, :r, :r], "Cu": self.Cu[:, :r],
+                   "M": self.M[:, :, :r], "V": self.V[:, :r],
+                   "gram": self.gram[np.ix_(keep, keep)],
+                   "flow_fields": self.flow_fields[:, :, :r],
+                   "mesh_motion": self.mesh_motion[:, :r]}
+        if field_free:
+            changes.update(eim_B=self.eim_B[:eim_terms, :eim_terms],
+                           eim_x=self.eim_x[:eim_terms])
+        if q != Q:
+            changes["eim_error"] = math.nan
+        return self.replace(**changes)

@@ -26,6 +26,7 @@ from ..operators.protocol import (
     PARAMETERS,
     Theta,
     check_box,
+    check_inside,
     parse_theta,
     theta_rows,
 )
@@ -37,8 +38,15 @@ from .coefficients import SPOT_PARAMETERS, SpotCoefficients
 from .kernels import KERNELS, OutputMaps, cho, compress
 from .offline import BUILD_DEFAULTS, DEFAULT_BOX, REDUCED_PARAMETERS, build_offline
 from .projection import ReducedProjection
-from .store import cache_paths, covering_basis, family_key, load_parts, outputs_path_of, save_parts
-from .structure import Structure, output_arrays
+from .store import (
+    cache_paths,
+    covering_basis,
+    family_key,
+    load_parts,
+    outputs_at_new_points,
+    outputs_path_of,
+    save_parts,
+)
 
 __all__ = ["ErrorBound", "ReducedOperator"]
 
@@ -210,20 +218,9 @@ class ReducedOperator:
     def _new_points(cls, scene: Scene, parameters: tuple, arrays: dict, report: dict,
                     outputs_path: Path) -> ReducedOperator:
         """The cached basis read at ``scene``'s points and times (no greedy)."""
-        start = time.perf_counter()
-        op = FullOrderOperator(scene, parameters)
-        st = Structure(op)
-        if tuple(str(m) for m in np.atleast_1d(arrays["maps"])) != tuple(st.maps):
-            raise ValueError("the cached basis has velocity maps "
-                             f"{list(np.atleast_1d(arrays['maps']))}, the scene's model "
-                             f"{st.maps}: rebuild it (remove {outputs_path.parent})")
-        outputs = output_arrays(st, arrays["V"], arrays["flow_fields"], arrays["mesh_motion"])
-        elapsed = time.perf_counter() - start
-        report = dict(report, output_maps_s=elapsed, output_maps_setup_s=op.setup_time_s,
-                      new_point_set=1.0)
-        save_parts(None, outputs_path, outputs, report)
-        basis = ReducedBasis.from_arrays({**arrays, **outputs})
-        rom = cls(scene, parameters, basis, dict(report, outputs_file=str(outputs_path)))
+        op, arrays, report = outputs_at_new_points(scene, parameters, arrays, report,
+                                                   outputs_path)
+        rom = cls(scene, parameters, ReducedBasis.from_arrays(arrays), report)
         rom._full_order = op
         return rom
 
@@ -269,25 +266,9 @@ class ReducedOperator:
         if not 1 + lead <= q <= Q or (q != Q and not self._field_free):
             raise ValueError(f"`eim_terms` must be in [{1 + lead}, {Q}] (the spot's field free) "
                              f"or {Q}, but got {q}")
-        b, r = self.basis, size
-        # Gram matrix ordered [f | K_0 V | K_1 V ... | P_0 V | ...]: keep the kept pieces
-        keep = [0]
-        for k in range(1 + q):
-            keep += list(range(1 + k * R, 1 + k * R + r))
-        start = 1 + (1 + Q) * R
-        for i in range(len(b.P)):
-            keep += list(range(start + i * R, start + i * R + r))
-        changes = {"A_base": b.A_base[:r, :r], "A_terms": b.A_terms[:q, :r, :r], "f": b.f[:r],
-                   "P": b.P[:, :r, :r], "Cu": b.Cu[:, :r], "M": b.M[:, :, :r],
-                   "V": b.V[:, :r], "gram": b.gram[np.ix_(keep, keep)],
-                   "flow_fields": b.flow_fields[:, :, :r], "mesh_motion": b.mesh_motion[:, :r]}
-        if self._field_free:
-            changes.update(eim_B=b.eim_B[:q - lead, :q - lead], eim_x=b.eim_x[:q - lead])
-        if q != Q:
-            changes["eim_error"] = math.nan
+        b, r = self.basis.truncated(size, q - lead, self._field_free), size
         report = dict(self.report, basis_size=r, eim_terms=q - lead if self._field_free else 0)
-        return type(self)(self.scene, self.parameters, b.replace(**changes), report,
-                          self.backend)
+        return type(self)(self.scene, self.parameters, b, report, self.backend)
 
     def at_displacement_points(self, points: np.ndarray) -> ReducedOperator:
         """The same reduced operator observing the displacement at other ``points`` (n, 3; m).
@@ -441,18 +422,34 @@ class ReducedOperator:
         """Displacement (3 n_u, p) and velocity (3 n_v, p) of the reduced states ``Z``."""
         return self.kernels.outputs(Z, *self.output_maps())
 
-    def predict(self, theta) -> Measurements:
-        """Predicted displacement and velocity at the measurement points (SI)."""
+    def _rows_inside(self, theta, extrapolate: bool) -> np.ndarray:
+        """:meth:`rows` of ``theta``, refused outside the box unless ``extrapolate``."""
+        P = self.rows(theta)
+        if not extrapolate:
+            check_inside(P[:, self._cols] / self._si[self._cols], self.parameters, self.box,
+                         "this reduced operator")
+        return P
+
+    def predict(self, theta, *, extrapolate: bool = False) -> Measurements:
+        """Predicted displacement and velocity at the measurement points (SI).
+
+        Outside the box the operator was trained on its prediction is an extrapolation
+        that its error bound does not cover: refused (a ``ValueError`` naming the
+        parameter, its value and the box) unless ``extrapolate`` is True.
+        """
+        P = self._rows_inside(theta, extrapolate)
         # numba: one compiled call for all of it
-        disp, vel = self.kernels.predict(self.rows(theta)[0], *self.output_maps())
+        disp, vel = self.kernels.predict(P[0], *self.output_maps())
         p = len(self.times)
         return Measurements(times=self.times, displacement=disp.reshape(-1, 3, p),
                             velocity=vel.reshape(-1, 3, p),
                             displacement_points=self.displacement_points,
                             velocity_points=self.velocity_points)
 
-    def jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+    def jacobian(self, theta, *, extrapolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Derivatives of the predictions in the free parameters.
+
+        Outside the box: refused as by :meth:`predict`.
 
         Returns
         -------
@@ -461,7 +458,8 @@ class ReducedOperator:
             Per unit of each free parameter (Pa; per length_unit^2), in the
             order of ``parameters``.
         """
-        c, p = self.coefficients(theta)
+        P = self._rows_inside(theta, extrapolate)
+        c, p = self.kernels.coefficients_batch(P)[0], P[0]
         dc = self.coef.derivatives(p, self.parameters) * self._si[self._cols, None]
         A = self.A_base + np.tensordot(c, self.A_terms, 1)
         L = np.linalg.cholesky(A)

@@ -19,18 +19,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
 from ..cache import cache_dir, load_npz, save_npz
 from ..measure.points import displacement_points, velocity_points
+from ..operators.full import FullOrderOperator
 from ..physics.waveform import waveform
 from ..scene import Scene
-from .structure import OUTPUT_FIELDS
+from .structure import OUTPUT_FIELDS, Structure, output_arrays
 
 __all__ = ["ROM_VERSION", "basis_key", "cache_paths", "covering_basis", "family_key",
-           "load_parts", "observes_velocity", "outputs_path_of", "points_key", "save_parts"]
+           "load_parts", "observes_velocity", "outputs_at_new_points", "outputs_path_of",
+           "points_key", "save_parts"]
 
 # 2: mesh derivative at fixed points; 3: the wall-velocity terms' rates; 4: basis and outputs
 # apart, the flow fields kept; 5: the exact mesh derivative, Krylov snapshots
@@ -158,3 +161,24 @@ def save_parts(basis_path: Path | None, outputs_path: Path, arrays: dict, report
         save_npz(basis_path, {**{k: v for k, v in arrays.items() if k not in OUTPUT_FIELDS},
                               **tag, **rep, **(identity or {})})
     save_npz(outputs_path, {**{k: arrays[k] for k in OUTPUT_FIELDS}, **tag, **rep})
+
+
+def outputs_at_new_points(scene: Scene, parameters: tuple, arrays: dict, report: dict,
+                          outputs_path: Path) -> tuple[FullOrderOperator, dict, dict]:
+    """A cached basis's output maps at ``scene``'s points and times (no greedy), saved.
+
+    Returns the full-order operator set up for them, the basis's arrays with the new
+    outputs, and the report.
+    """
+    start = time.perf_counter()
+    op = FullOrderOperator(scene, parameters)
+    st = Structure(op)
+    if tuple(str(m) for m in np.atleast_1d(arrays["maps"])) != tuple(st.maps):
+        raise ValueError("the cached basis has velocity maps "
+                         f"{list(np.atleast_1d(arrays['maps']))}, the scene's model "
+                         f"{st.maps}: rebuild it (remove {outputs_path.parent})")
+    outputs = output_arrays(st, arrays["V"], arrays["flow_fields"], arrays["mesh_motion"])
+    report = dict(report, output_maps_s=time.perf_counter() - start,
+                  output_maps_setup_s=op.setup_time_s, new_point_set=1.0)
+    save_parts(None, outputs_path, outputs, report)
+    return op, {**arrays, **outputs}, dict(report, outputs_file=str(outputs_path))

@@ -23,7 +23,14 @@ from numpy.typing import ArrayLike
 
 from ..measure.measurements import Measurements
 from ..measure.observation import Observation
-from ..operators.protocol import Theta, check_box, theta_array, theta_rows, wrap_periodic
+from ..operators.protocol import (
+    Theta,
+    check_box,
+    check_inside,
+    theta_array,
+    theta_rows,
+    wrap_periodic,
+)
 from ..scene import Scene
 from .bound import ErrorBound
 from .operator import ReducedOperator
@@ -207,13 +214,24 @@ class TiledOperator:
         """The tile's reduced operator that serves ``theta`` (its basis, its fields)."""
         return self.tiles[int(self.tile_of(theta_array(theta, self.parameters)[None])[0])]
 
-    def predict(self, theta: Theta) -> Measurements:
-        """Predicted measurements at ``theta`` by the tile that holds it."""
-        return self.at(theta).predict(theta)
+    def predict(self, theta: Theta, *, extrapolate: bool = False) -> Measurements:
+        """Predicted measurements at ``theta`` by the tile that holds it.
 
-    def jacobian(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
-        """Derivatives of the tile's predictions in theta."""
-        return self.at(theta).jacobian(theta)
+        Outside the tiles' box: refused unless ``extrapolate``, as by
+        :meth:`ReducedOperator.predict`.
+        """
+        if not extrapolate:
+            check_inside(theta_array(theta, self.parameters), self.parameters, self.box,
+                         "this tiled operator")
+        return self.at(theta).predict(theta, extrapolate=extrapolate)
+
+    def jacobian(self, theta: Theta, *, extrapolate: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of the tile's predictions in theta (outside the box: as :meth:`predict`)."""
+        if not extrapolate:
+            check_inside(theta_array(theta, self.parameters), self.parameters, self.box,
+                         "this tiled operator")
+        return self.at(theta).jacobian(theta, extrapolate=extrapolate)
 
     def error_bound(self, theta: Theta) -> ErrorBound:
         """The error bound of the tile that holds ``theta`` (refused outside the box)."""
