@@ -362,8 +362,9 @@ def _bench_reduced(scene: Scene, op: FullOrderOperator, report: dict, repeats: i
         "error_bound_min_ratio": float(np.min(bounds / errors)),
         "error_bound_median_effectivity": float(np.median(bounds / errors)),
         # the output "bounds" are estimators (see ErrorBound): checked here, not certified
-        "error_bound_kind": "estimator of the output error (rigorous for the energy of the "
-                            "unit-load state only); estimated ingredients: "
+        "error_bound_kind": "estimator of the output error (the energy of the unit-load "
+                            "state is bounded, with the EIM's error taken as its largest "
+                            "over check points of the box); estimated ingredients: "
                             + ", ".join(ErrorBound.estimated),
         "predict_median_s": t_predict,
         "loglik_median_s": t_ll1,

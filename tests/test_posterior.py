@@ -552,3 +552,14 @@ def test_the_trees_pointwise_log_likelihood_sums_to_the_gaussian(toy, rng, noise
              / math.sqrt(data.noise["displacement"])
              for w in range(pp.shape[0]) for d, s in enumerate(draws)]
         assert abs(np.std(z) - 1) < 0.1 and abs(np.mean(z)) < 0.1
+
+
+@pytest.mark.parametrize("n_draws", [50, 98, 100, 5])
+def test_calibration_refuses_draw_counts_whose_rank_deciles_are_not_uniform(n_draws):
+    # a rank takes n + 1 values; their deciles r * 10 // (n + 1) are equally often hit
+    # only when n + 1 is a multiple of 10 (98 draws: deciles of 10 and 9 values)
+    for n, uniform in ((99, True), (19, True), (n_draws, False)):
+        counts = np.bincount(np.arange(n + 1) * 10 // (n + 1), minlength=10)
+        assert bool(counts.min() == counts.max()) == uniform, (n, counts)
+    with pytest.raises(ValueError, match=rf"`n_draws` must be 9, 19, 29.*got {n_draws}"):
+        simulation_based_calibration(None, None, None, n_draws=n_draws)

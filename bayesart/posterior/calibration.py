@@ -68,7 +68,10 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
     simulate : callable
         ``simulate(theta, seed) -> Dataset`` for free values ``theta``.
     n_datasets, n_draws : int
-        Datasets, and near-independent draws per posterior (taken 2 tau apart).
+        Datasets, and near-independent draws per posterior (taken 2 tau apart). A rank
+        takes the n_draws + 1 values 0..n_draws, so its deciles are uniform only when
+        n_draws + 1 is a multiple of 10 (9, 19, ..., 99, ...): other values are refused.
+        A chain with fewer spaced draws gives the largest such number it has.
     prob : float
         Probability of the equal-tailed intervals whose coverage is counted.
     seed : int
@@ -78,6 +81,9 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
     """
     from scipy import stats
 
+    if not (isinstance(n_draws, int) and n_draws >= 9 and (n_draws + 1) % 10 == 0):
+        raise ValueError(f"`n_draws` must be 9, 19, 29, ... (n_draws + 1 a multiple of 10, "
+                         f"so that the rank deciles are uniform), but got {n_draws!r}")
     priors = priors.ordered(operator.parameters)
     rng = np.random.default_rng(seed)
     k = len(operator.parameters)
@@ -90,7 +96,11 @@ def simulation_based_calibration(operator: ForwardOperator, priors: Priors, simu
             post = sample_posterior(operator, data, priors, seed=i, **sampler)
         tau = int(np.ceil(np.nanmax(post.run["tau"])))
         spaced = post.chain[::max(1, 2 * tau), :, :k].reshape(-1, k)
-        n = min(n_draws, len(spaced))
+        n = min(n_draws, 10 * ((len(spaced) + 1) // 10) - 1)  # n + 1 a multiple of 10
+        if n < 9:
+            raise ValueError(f"dataset {i}: the chain has {len(spaced)} draws 2 tau apart, "
+                             "fewer than the 9 a rank decile needs: sample longer "
+                             "(`max_steps`)")
         draws = spaced[rng.choice(len(spaced), n, replace=False)]
         deciles.append(np.sum(draws < truth, axis=0) * 10 // (n + 1))
         # equal-tailed interval: the quantiles of all draws after burn-in

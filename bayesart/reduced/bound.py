@@ -23,12 +23,15 @@ class ErrorBound:
 
     What is rigorous and what is estimated:
 
-    - the energy error of the unit-load state ``a`` is bounded rigorously: the
-      residual's dual norm (exact, from the Gram matrix of its affine pieces), the
-      EIM error of the field (its largest value over a check set of the trained box of
-      the spot's free parameters; outside that box :meth:`ReducedOperator.error_bound`
-      refuses) and the coercivity lower bound min(1, G_s / G_ref, G_0 / G_ref), G_ref
-      the wall's reference modulus;
+    - the energy error of the unit-load state ``a`` is bounded by the residual's dual
+      norm (exact, from the Gram matrix of its affine pieces) and the coercivity lower
+      bound min(1, G_s / G_ref, G_0 / G_ref), G_ref the wall's reference modulus, plus
+      the EIM error of the field. That term is the EIM's largest error over check
+      points of the trained box of the spot's shape and centre (2001 along alpha alone,
+      512 with the centre free), not its supremum over the box, so the energy bound is
+      rigorous only with the field fixed (G_s or G_0 alone free: one exact term), and
+      otherwise as far as those points find the box's worst case (outside the box
+      :meth:`ReducedOperator.error_bound` refuses);
     - the correction states add gamma times that error, with gamma from 15 power
       iterations (a Ritz value: it converges from below), an estimate;
     - the output errors multiply by the norms of the output maps: sigma_u from a

@@ -8,9 +8,12 @@ online cost allow. Over a quarter of the window it needs about 50 vectors and 14
 "phi0": 2}``), builds one :class:`ReducedOperator` per tile (each certified over its own
 box, cached on its own) and serves each theta by the tile that holds it.
 
-The likelihood is the tile's: across a tile's edge the prediction jumps by at most the
-two tiles' errors, which their error bounds bound, so a posterior sampled across edges
-sees a misfit discontinuous by that much and no more.
+The likelihood is the tile's: across a tile's edge the prediction jumps by the difference
+of the two tiles' errors there. Each tile's output "bounds" are estimators of its error
+(norms estimated from below; see :class:`~bayesart.reduced.bound.ErrorBound`), so they
+estimate the jump's size, they do not bound it; a posterior sampled across edges sees a
+misfit discontinuous by that much (docs/api.md: median 0.06 nats, at most 0.28 near the
+truth at 30 dB).
 """
 
 from __future__ import annotations
