@@ -30,6 +30,7 @@ from bayesart.design import (
     snr_needed,
 )
 from bayesart.design.workflow import design_table, unrolled_wall_figure
+from bayesart.estimation.crlb import parameter_scales
 from bayesart.io.vtp import write_vtp
 from bayesart.measure.files import write_csv
 from bayesart.reduced import ReducedOperator
@@ -60,11 +61,11 @@ def main(candidates: int = 5000, n: int = 250, snr: float = 15.0, out="out/desig
     # the smallest n for sd(G_s) <= target: the greedy for G_s's variance, and random orders
     B, F0, theta = d.blocks[0], d.base[0], d.theta[0]
     j = names.index("G_s")
-    greedy = optimal_design(B, len(B), "c", base=F0, scale=theta, target=j, exchange=False,
-                            frank_wolfe=0)
-    path_opt = sd_along(greedy.order, B, F0, theta)[:, j]
+    greedy = optimal_design(B, len(B), "c", base=F0, scale=parameter_scales(theta, names),
+                            target=j, exchange=False, frank_wolfe=0)
+    path_opt = sd_along(greedy.order, B, F0, theta, names)[:, j]
     rng = np.random.default_rng(1)
-    paths = np.array([sd_along(rng.permutation(len(B)), B, F0, theta)[:, j] for _ in range(20)])
+    paths = np.array([sd_along(rng.permutation(len(B)), B, F0, theta, names)[:, j] for _ in range(20)])
     path_rnd = np.median(paths, axis=0)
     found = {}
     for label, path in (("G_s-optimal order", path_opt), ("random (median)", path_rnd)):

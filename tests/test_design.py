@@ -93,7 +93,7 @@ def test_point_designs_on_the_reduced_operator(rom):
                                full["displacement"] + full["velocity"], rtol=1e-10)
     np.testing.assert_allclose(d.base[0], full["velocity"], rtol=1e-10)
     # all candidates in any order give the bound of all points
-    every = sd_along(np.arange(60), d.blocks[0], d.base[0], theta)[-1]
+    every = sd_along(np.arange(60), d.blocks[0], d.base[0], theta, d.parameters)[-1]
     np.testing.assert_allclose(every, np.sqrt(cramer_rao(rom, theta, d.noise).relative_crlb),
                                rtol=1e-8)
     # the chosen points are the operator's, the criterion beats every random placement
@@ -107,7 +107,7 @@ def test_point_designs_on_the_reduced_operator(rom):
     assert s == pytest.approx(15.0 + 20 * math.log10(2))
     noise = {k: v * 10 ** (-(s - 15.0) / 10) for k, v in d.noise.items()}
     Bu, Fv = point_information(rom, theta, noise)
-    sd = sd_along(d.design.chosen, Bu, Fv, theta)[-1]
+    sd = sd_along(d.design.chosen, Bu, Fv, theta, d.parameters)[-1]
     assert sd[0] == pytest.approx(target, rel=1e-9)
     # (point, time) candidates: each point's blocks over the times add up to its block
     p = len(rom.times)

@@ -1,5 +1,6 @@
 """The reduced operator with more free parameters: the healthy wall's G_0, the spot's centre."""
 
+import math
 import warnings
 
 import numpy as np
@@ -328,3 +329,37 @@ def test_a_calibration_plan_runs_on_tiles(tiled, models_dir, tmp_path):
             F, covered = float(r[f"{p}_rank"]), r[f"{p}_covered_0.9"] == "True"
             if 0.06 < F < 0.94 or F < 0.04 or F > 0.96:
                 assert covered == (0.06 < F < 0.94), (p, F, covered)
+
+
+def test_a_bound_and_a_design_with_the_centre_free_at_phi0_zero(rom_moving):
+    # the default centre gives phi0 = 0 exactly: steps and scales relative to |phi0| were 0
+    from bayesart.design import design_points
+    from bayesart.estimation import cramer_rao
+    from bayesart.measure.dataset import noise_variances
+
+    theta = np.array([8e6, 6.5, 0.0])
+    assert rom_moving.scene.parameter_values["phi0"] == 0.0
+    snr = {"displacement": 30.0, "velocity": math.inf}
+    noise = noise_variances(rom_moving.predict(theta), snr)
+    reduced = cramer_rao(rom_moving, theta, noise)  # the reduced operator's own Jacobian
+    full = cramer_rao(rom_moving.full_order, theta, noise, step=1e-4)  # differences of solves
+    differenced = cramer_rao(rom_moving, theta, noise, step=1e-4)
+    assert reduced.identifiable and full.identifiable, full.message
+    sd = np.sqrt(np.diag(reduced.crlb))
+    print("Cramér-Rao sd, reduced", sd, "full-order", np.sqrt(np.diag(full.crlb)))
+    # the same operator, differenced with steps of 1e-4 of each scale, and its own Jacobian
+    np.testing.assert_allclose(differenced.crlb / np.outer(sd, sd),
+                               reduced.crlb / np.outer(sd, sd), atol=1e-6)
+    # against the full-order model's differences: as close as this fixture's reduced
+    # operator (tol 1e-3) is to it, -0.2, 2.6 and 0.7 % in the three sds (at the default
+    # tol 1e-6, built in 469 s over this window, 1.4e-6, 5.7e-5 and 7.8e-6)
+    np.testing.assert_allclose(np.sqrt(np.diag(full.crlb)), sd, rtol=0.05)
+    # designs at the default centre: D (unit-free), A and c on the angle, sds relative to
+    # one radian and one length unit for the centre
+    for criterion, target in (("D", None), ("A", None), ("c", "phi0")):
+        d = design_points(rom_moving, 12, snr, theta=theta, criterion=criterion,
+                          target=target, n_random=5)
+        assert d.design.value >= d.random_value.max() and np.all(np.isfinite(d.sd))
+    np.testing.assert_allclose(d.sd[1:], np.sqrt(np.diag(cramer_rao(
+        rom_moving.observing(displacement=d.design.chosen), theta, noise).crlb))[1:],
+        rtol=1e-8)

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..estimation.crlb import parameter_scales
 from ..estimation.estimators import estimate
 from ..measure.dataset import Dataset, add_noise
 from ..posterior.priors import Priors
@@ -72,7 +73,8 @@ class DesignCheck:
             se = sd.std(axis=0, ddof=1) / np.sqrt(len(sd)) if len(sd) > 1 else np.full_like(
                 post, np.nan)
             fc = self.forecast[k]
-            rmse = np.sqrt(np.mean((self.mle[k] - self.truth) ** 2, axis=0)) / np.abs(self.truth)
+            rmse = (np.sqrt(np.mean((self.mle[k] - self.truth) ** 2, axis=0))
+                    / parameter_scales(self.truth, self.parameters))
             out[k] = {p: {"predicted_sd": float(pred[i]), "forecast_sd": float(fc.mean[i]),
                           "forecast_se": float(fc.standard_error[i]),
                           "posterior_sd_mean": float(post[i]), "posterior_sd_se": float(se[i]),
@@ -151,7 +153,7 @@ def check_design(scene: Scene, d: PointDesign, rom: ReducedOperator, priors: Pri
             est.append(estimate(op, ds, method="ls-trust-region").x)
             post = sample_posterior(op, ds, priors, seed=seed + i, **(sampler or {}))
             sds.append([post.sd[p] for p in d.parameters])
-        post_sd[name] = np.array(sds) / np.abs(theta)
+        post_sd[name] = np.array(sds) / parameter_scales(theta, d.parameters)
         mles[name] = np.array(est)
         say(f"  {name} placement: " + ", ".join(
             f"{p} sd: Cramér-Rao {pred[name][j]:.3g}, forecast {fcast[name].mean[j]:.3g}, "

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.crlb import fisher_information
+from ..estimation.crlb import fisher_information, parameter_scales
 from ..measure.dataset import Dataset, add_noise
 from ..operators.protocol import ForwardOperator
 from ..posterior.grid import grid_posterior
@@ -46,9 +46,10 @@ class PosteriorForecast:
     theta : ndarray, shape (k,)
         The truth the datasets were drawn at.
     sd : ndarray, shape (datasets, k)
-        Each simulated dataset's posterior sd, relative to theta.
+        Each simulated dataset's posterior sd, relative to each parameter's scale
+        (:func:`~bayesart.design.points.relative_sd`).
     cramer_rao_sd : ndarray, shape (k,)
-        The relative Cramér-Rao sd at theta (the local prediction).
+        The Cramér-Rao sd at theta (the local prediction), relative the same way.
     cells : int
         Grid cells per parameter.
     seconds : float
@@ -130,6 +131,6 @@ def forecast_posterior_sd(operator: ForwardOperator, theta, noise: Mapping[str, 
                            priors, n=cells, zoom=zoom)
         sd.append([g.sd[p] for p in params])
     info = fisher_information(operator, theta, noise)
-    crb = relative_sd(info["displacement"] + info["velocity"], theta)
-    return PosteriorForecast(params, theta, np.array(sd) / np.abs(theta), crb, cells,
+    crb = relative_sd(info["displacement"] + info["velocity"], theta, params)
+    return PosteriorForecast(params, theta, np.array(sd) / parameter_scales(theta, params), crb, cells,
                              time.perf_counter() - start)

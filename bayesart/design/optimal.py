@@ -11,8 +11,10 @@ one). The criteria, each to be maximized and concave in F:
 
 - ``"D"``: log det F (the Laplace approximation's expected information gain,
   up to a constant, and invariant to the parameters' units);
-- ``"A"``: -sum_j Var_j / theta_j^2, the relative Cramér-Rao variances;
-- ``"c"``: -Var_j / theta_j^2 of one parameter ``target``.
+- ``"A"``: -sum_j Var_j / s_j^2, the Cramér-Rao variances relative to each parameter's
+  scale s_j (the callers pass :func:`~bayesart.estimation.crlb.parameter_scales`: the
+  value of a modulus or alpha, one length unit or radian for the spot's centre);
+- ``"c"``: -Var_j / s_j^2 of one parameter ``target``.
 
 Locally the blocks are those at one theta; Bayesian designs average the
 criterion over prior draws theta_1..theta_m (blocks of shape (m, N, k, k)).

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..estimation.crlb import parameter_scales
 from ..measure.dataset import noise_variances
 from ..operators.protocol import ForwardOperator, HasJacobian, parse_theta
 from .optimal import Design, criterion_value, optimal_design
@@ -58,7 +59,7 @@ class PointDesign:
         Per-entry noise variances used (``displacement`` fixed over all candidates).
     sd : ndarray, shape (k,)
         Cramér-Rao sd of each parameter at the design (at the first theta), relative
-        to its value.
+        to its scale (:func:`relative_sd`).
     random_sd : ndarray, shape (n_random, k)
         The same for random placements of n candidates.
     random_value : ndarray, shape (n_random,)
@@ -121,13 +122,18 @@ def point_information(operator: ForwardOperator, theta, noise: Mapping[str, floa
     return blocks / noise[modality], base
 
 
-def relative_sd(F: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Cramér-Rao sd of each parameter from the Fisher information ``F``, relative to theta."""
+def relative_sd(F: np.ndarray, theta: np.ndarray, parameters) -> np.ndarray:
+    """Cramér-Rao sd of each parameter from the Fisher information ``F``, relative to its scale.
+
+    The scale is :func:`~bayesart.estimation.crlb.parameter_scales`: theta's value for the
+    moduli and alpha, one length unit (z0, r0) or one radian (phi0) for the centre, whose
+    value has no natural origin (phi0 = 0 is the default centre).
+    """
     d = np.sqrt(np.diag(F))
     if np.any(d == 0):
         return np.full(len(theta), np.inf)
     C = np.linalg.inv(F / np.outer(d, d)) / np.outer(d, d)
-    return np.sqrt(np.clip(np.diag(C), 0, None)) / np.abs(theta)
+    return np.sqrt(np.clip(np.diag(C), 0, None)) / parameter_scales(theta, parameters)
 
 
 def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float],
@@ -198,7 +204,8 @@ def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float]
                          for t in T), strict=True)
     B, F0 = np.array(blocks), np.array(base)
     start = time.perf_counter()
-    d = optimal_design(B, int(n), criterion, base=F0, scale=T[0],
+    scale = parameter_scales(T[0], params)
+    d = optimal_design(B, int(n), criterion, base=F0, scale=scale,
                        target=None if target is None else params.index(target),
                        exchange=exchange)
     seconds = time.perf_counter() - start
@@ -207,26 +214,26 @@ def design_points(operator: ForwardOperator, n: int, snr_db: Mapping[str, float]
     for _ in range(n_random):
         pick = rng.choice(n_cand, int(n), replace=False)
         F = F0 + B[:, pick].sum(axis=1)
-        rsd.append(relative_sd(F[0], T[0]))
-        rval.append(float(criterion_value(F, criterion, T[0], None if target is None
+        rsd.append(relative_sd(F[0], T[0], params))
+        rval.append(float(criterion_value(F, criterion, scale, None if target is None
                                           else params.index(target)).mean()))
     where = d.chosen // p if per_time else d.chosen
     when = (np.asarray(operator.times)[d.chosen % p] if per_time
             else np.full(len(d.chosen), np.nan))
     return PointDesign(d, modality, points[where], when, params, T, noise,
-                       relative_sd(d.information[0], T[0]),
+                       relative_sd(d.information[0], T[0], params),
                        np.array(rsd).reshape(-1, len(params)), np.array(rval), seconds, B, F0)
 
 
-def sd_along(order: np.ndarray, blocks: np.ndarray, base: np.ndarray, theta: np.ndarray
-             ) -> np.ndarray:
+def sd_along(order: np.ndarray, blocks: np.ndarray, base: np.ndarray, theta: np.ndarray,
+             parameters) -> np.ndarray:
     """Relative Cramér-Rao sd after each of the candidates ``order`` is added: (len, k).
 
     ``blocks`` (N, k, k) and ``base`` (k, k) at one theta; row j is the design of the
     first j + 1 candidates.
     """
     F = base[None] + np.cumsum(blocks[np.asarray(order)], axis=0)
-    return np.array([relative_sd(f, theta) for f in F])
+    return np.array([relative_sd(f, theta, parameters) for f in F])
 
 
 def smallest_n(sd_path: np.ndarray, target_sd: float) -> int | None:

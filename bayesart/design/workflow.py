@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..cache import atomic_write_bytes
+from ..estimation.crlb import parameter_scales
 from ..io import write_json
 from ..io.vtp import write_vtp
 from ..measure.files import write_csv
@@ -202,10 +203,11 @@ def _what_it_takes(d: PointDesign, dz: Any, snr_db: float, rng) -> tuple[dict, d
     """The sd against n (optimal and random orders), and the n or SNR that meets the target."""
     B, F0, theta = d.blocks[0], d.base[0], d.theta[0]
     j = d.parameters.index(dz.target)
-    greedy = optimal_design(d.blocks, len(B), "c", base=d.base, scale=theta, target=j,
+    greedy = optimal_design(d.blocks, len(B), "c", base=d.base,
+                            scale=parameter_scales(theta, d.parameters), target=j,
                             exchange=False, frank_wolfe=0)
-    path = sd_along(greedy.order, B, F0, theta)
-    rnd = np.median([sd_along(rng.permutation(len(B)), B, F0, theta)
+    path = sd_along(greedy.order, B, F0, theta, d.parameters)
+    rnd = np.median([sd_along(rng.permutation(len(B)), B, F0, theta, d.parameters)
                      for _ in range(max(len(d.random_sd), 1))], axis=0)
     takes = {}
     for label, sd in (("optimal", path[:, j]), ("random", rnd[:, j])):

@@ -109,9 +109,12 @@ def _entry_jacobians(operator: ForwardOperator, theta: np.ndarray, step: float |
         k = Ju.shape[-1]
         return Ju.reshape(-1, k), Jv.reshape(-1, k)
     h = 1e-4 if step is None else step
+    # a step relative to each parameter's scale: its value for the moduli and alpha, one
+    # length unit or radian for the centre (a step relative to z0 = 0 or phi0 = 0 is zero)
+    scales = parameter_scales(theta, operator.parameters)
     cols_u, cols_v = [], []
     for i in range(len(theta)):
-        d = h * max(abs(theta[i]), 1e-12)
+        d = h * scales[i]
         tp, tm = theta.copy(), theta.copy()
         tp[i] += d
         tm[i] -= d
@@ -127,7 +130,9 @@ def fisher_information(operator: ForwardOperator, theta, noise: Mapping[str, flo
     """Fisher information of each modality at ``theta`` (``"displacement"``, ``"velocity"``).
 
     Uses ``operator.jacobian`` when it has one and ``step`` is None, else
-    central differences of ``predict`` with relative step ``step`` (1e-4).
+    central differences of ``predict`` with step ``step`` (1e-4) times each parameter's
+    scale (:func:`parameter_scales`: its value for the moduli and alpha, one length unit
+    for z0 and r0, one radian for phi0).
     A modality without entries, or with infinite variance, carries none. With an
     ``observation`` the information is that of its rows, each with its weight
     (``noise`` then holds the reference variances, as a dataset's ``noise`` does);
@@ -209,7 +214,8 @@ def cramer_rao(operator: ForwardOperator, theta, noise: Mapping[str, float],
     noise : mapping
         Per-entry noise variances ``{"displacement": m^2, "velocity": m^2/s^2}``.
     step : float, optional
-        Relative step of central differences (instead of the analytic Jacobian).
+        Step of central differences (instead of the analytic Jacobian), relative to each
+        parameter's scale (:func:`fisher_information`).
     observation : Observation, optional
         What is measured (a dataset's ``observed``): its rows and weights; every entry
         of the operator's points and times by default.
