@@ -354,3 +354,33 @@ def _projected_equals_residuals(rom, error, rng):
         np.testing.assert_allclose(projected[i], [ru @ ru, rv @ rv], rtol=1e-9)
         np.testing.assert_allclose(misfit.projection.direct(t), projected[i], rtol=1e-9)
     return data, noise, T, projected, misfit
+
+
+def test_the_conditional_errors_leave_one_out_covariance_is_not_optimistic(rng):
+    # few draws of many noisy predictions: principal components computed with the left-out
+    # draw fit it in part, and the residual covariance came out 25 % below the error at new
+    # draws (0.755 +- 0.010 of it over these 200 problems); with the components computed
+    # again in each fold the covariance is the error at an unseen draw, less one draw's
+    # worth of fit (leave-one-out is slightly pessimistic: 1.133 +- 0.016)
+    N, D, scales = 13, 500, np.array([1.0, 0.8, 0.6, 0.4, 0.2])
+    ratios = []
+    for _ in range(200):
+        W, L = rng.standard_normal((D, 5)), rng.standard_normal((D, 5))
+
+        def draw(n, W=W, L=L):
+            z = rng.standard_normal((n, 5)) * scales
+            return (z @ L.T + 2.0 * rng.standard_normal((n, D)),
+                    z @ W.T + 0.5 * rng.standard_normal((n, D)))
+
+        a, e = draw(N)
+        none = np.zeros((N, 0))
+        me = ModelError.fit({"displacement": a, "velocity": none},
+                            {"displacement": e, "velocity": none}, energy=1.0)
+        a_new, e_new = draw(2000)
+        phi = a_new @ me.features["displacement"].T - me.center
+        mean = me.mean["displacement"] + phi @ me.coefficients["displacement"].T
+        ratios.append(me.variances["displacement"].sum()
+                      / np.mean(np.sum((e_new - mean) ** 2, axis=1)))
+    ratio, se = np.mean(ratios), np.std(ratios) / np.sqrt(len(ratios))
+    print(f"leave-one-out covariance / error at new draws: {ratio:.3f} +- {se:.3f}")
+    assert 1.0 - 3 * se < ratio < 1.25

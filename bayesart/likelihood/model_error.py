@@ -36,7 +36,9 @@ phi = V_K x(theta) their K leading principal components over the draws,
 
 C fitted by least squares over the draws, the number of components per modality
 chosen by leave-one-out cross-validation, and C_r the covariance of the
-leave-one-out residuals (the error at a draw the fit has not seen). Since phi
+leave-one-out residuals (the error at a draw the fit has not seen: the principal
+components, their centring and scaling are computed again without that draw, so
+the left-out draw shapes neither the features nor the fit). Since phi
 is linear in the predictions, the corrected model a + C phi(a) is still linear
 in the reduced states: the projected misfit keeps its cost, its Jacobian is
 (I + C V_K) J.
@@ -54,6 +56,7 @@ import numpy as np
 
 from ..measure.observation import MODALITIES, Observation
 from ..operators.protocol import ForwardOperator
+from .regression import cross_validated, leading_eigenpairs, loo_folds, standardized
 
 __all__ = ["ModelError", "RowError", "approximation_error"]
 
@@ -137,7 +140,7 @@ class ModelError:
                 raise ValueError(f"`discrepancies[{m!r}]` must be finite with the same number "
                                  f">= 2 of draws as the other modality, but got shape {E.shape}")
             mean[m] = E.mean(axis=0)
-            basis[m], var[m], kept[m] = _leading((E - mean[m]) / math.sqrt(N - 1), energy,
+            basis[m], var[m], kept[m] = leading_eigenpairs((E - mean[m]) / math.sqrt(N - 1), energy,
                                                  min(N - 1, rank if rank is not None else N))
         return cls(mean, basis, var, int(N), reference, kept, seconds,
                    options={"energy": energy, "rank": rank})
@@ -184,23 +187,20 @@ class ModelError:
                                  f"modality's, but got {A[m].shape} and {E[m].shape}")
         if max_features is not None and not (isinstance(max_features, int) and max_features >= 0):
             raise ValueError(f"`max_features` must be an integer >= 0, but got {max_features!r}")
-        center = {m: A[m].mean(axis=0) for m in MODALITIES}
-        scale = {m: float(np.sqrt(np.mean((A[m] - center[m]) ** 2))) if A[m].size else 0.0
-                 for m in MODALITIES}
-        X = np.hstack([(A[m] - center[m]) / scale[m] if scale[m] > 0 else np.zeros((N, 0))
-                       for m in MODALITIES])
+        center, scale, X = standardized(A)
         U, sv, Vt = np.linalg.svd(X, full_matrices=False)
         K = int(np.count_nonzero(sv > 1e-10 * sv[0])) if sv.size else 0
         K = min(K, (N - 1) // 3 if max_features is None else max_features)
         U, sv, Vt = U[:, :K], sv[:K], Vt[:K]
+        folds = loo_folds(A, K)
         mean, basis, var, kept, coef = {}, {}, {}, {}, {}
         for m in MODALITIES:
             mean[m] = E[m].mean(axis=0)
             Ec = E[m] - mean[m]
-            k, R = _cross_validated(U, Ec)
+            k, R = cross_validated(folds, E[m])
             coef[m] = np.zeros((Ec.shape[1], K))
             coef[m][:, :k] = (Ec.T @ U[:, :k]) / sv[:k]  # phi_j = U_j s_j at the draws
-            basis[m], var[m], kept[m] = _leading(R / math.sqrt(N), energy,
+            basis[m], var[m], kept[m] = leading_eigenpairs(R / math.sqrt(N), energy,
                                                  min(N - 1, rank if rank is not None else N))
         features, offset, start = {}, np.zeros(K), 0
         for m in MODALITIES:
@@ -385,44 +385,6 @@ class RowError:
     def log_det(self, modality: str) -> float:
         """The log det the error adds to the covariance's: sum log(1 + mu / sigma^2)."""
         return self.parts[modality][3]
-
-
-def _leading(X: np.ndarray, energy: float, most: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """The fewest leading eigenpairs of X^T X holding ``energy`` (at most ``most``), and that share."""
-    if X.shape[1] == 0:
-        return np.zeros((0, 0)), np.zeros(0), 1.0
-    _, s, Vt = np.linalg.svd(X, full_matrices=False)
-    lam = s**2
-    total = float(lam.sum())
-    q = int(np.searchsorted(np.cumsum(lam) / total, energy * (1 - 1e-12))) + 1 if total > 0 else 0
-    q = min(q, most, len(lam))
-    return np.ascontiguousarray(Vt[:q].T), lam[:q], float(lam[:q].sum() / total) if total > 0 \
-        else 1.0
-
-
-def _cross_validated(U: np.ndarray, Ec: np.ndarray) -> tuple[int, np.ndarray]:
-    """The number k of leading components with the least leave-one-out error, and its residuals.
-
-    The design [1, U_1 .. U_k] has orthonormal columns (U the predictions' centred
-    left singular vectors), so the fit at k is E_bar + U_k U_k^T Ec, the leverages
-    1/N + sum_j<k U_ij^2, and the leave-one-out residual of draw i is its residual
-    over (1 - leverage).
-    """
-    N = len(Ec)
-    best, residuals, press = 0, None, math.inf
-    R, h = Ec.copy(), np.full(N, 1.0 / N)
-    for k in range(U.shape[1] + 1):
-        if k:
-            u = U[:, k - 1]
-            R -= np.outer(u, u @ Ec)
-            h = h + u**2
-        if np.any(h >= 1 - 1e-9):
-            break
-        loo = R / (1 - h)[:, None]
-        p = float(np.sum(loo**2))
-        if p < press:
-            best, residuals, press = k, loo, p
-    return best, residuals
 
 
 def _entry_rows(idx, per: int) -> np.ndarray | None:
