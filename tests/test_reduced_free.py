@@ -288,6 +288,12 @@ def test_a_posterior_plan_runs_on_tiles(tiled, models_dir, tmp_path):
     assert summary["reduced_operator"]["tiles"] == {"z0": 2}
     assert summary["reduced_operator"]["basis_sizes"] == [t.size for t in tiled.tiles]
     assert all(done.summary["truth_inside_95"][p]["eti"] for p in ("G_s", "z0", "phi0"))
+    # the truth 0.01 mm above the tiles' edge: the Laplace approximation's mode and
+    # curvature are one tile's (differenced across the edge, its jump would add to them)
+    lap = summary["laplace"]
+    ratios = {p: lap["difference"][p]["sd_ratio"] for p in ("G_s", "z0", "phi0")}
+    print("Laplace sd / posterior sd by the tiles' edge:", ratios, lap.get("message"))
+    assert all(abs(r - 1) <= 0.2 for r in ratios.values()), ratios
     assert (tmp_path / "out" / "displacement.pvd").is_file()
     assert (tmp_path / "out" / "centre.png").is_file()
     from bayesart.runs import load_run
@@ -363,3 +369,33 @@ def test_a_bound_and_a_design_with_the_centre_free_at_phi0_zero(rom_moving):
     np.testing.assert_allclose(d.sd[1:], np.sqrt(np.diag(cramer_rao(
         rom_moving.observing(displacement=d.design.chosen), theta, noise).crlb))[1:],
         rtol=1e-8)
+
+
+@pytest.mark.slow
+def test_the_laplace_approximation_on_a_tiles_edge_is_that_tiles(tiled):
+    # noise-free data of the upper tile at a theta on the edge (z0 = 6.8): the tiled
+    # density's mode is there, and across the edge it jumps to the lower tile's density.
+    # Differenced across the jump, the curvature in z0 was not the density's; the Laplace
+    # approximation is the upper tile's own, whose density is smooth across the edge
+    import math
+
+    from bayesart.estimation import Dataset
+    from bayesart.measure.dataset import noise_variances
+    from bayesart.posterior import Priors, laplace
+    from bayesart.posterior.priors import prior_from_dict
+
+    first, second = tiled.tiles
+    truth = np.array([8e6, 6.8, 0.05])
+    assert tiled.tile_of(truth[None])[0] == 1
+    clean = second.predict(truth)
+    noise = noise_variances(clean, {"displacement": 30.0, "velocity": math.inf})
+    data = Dataset(clean, noise)
+    priors = Priors({"G_s": prior_from_dict("G_s", {"kind": "uniform", "low": 4e6, "high": 1.2e7}),
+                     "z0": prior_from_dict("z0", {"kind": "uniform", "low": 6.2, "high": 7.4}),
+                     "phi0": prior_from_dict("phi0", {"kind": "uniform", "low": -0.2,
+                                                      "high": 0.2})})
+    own = laplace(second, data, priors, start=truth)
+    lap = laplace(tiled, data, priors, start=truth)
+    print("Laplace sd, tiled", lap.sd, "the upper tile's", own.sd)
+    np.testing.assert_allclose(own.mode, truth, rtol=1e-6)
+    np.testing.assert_allclose(lap.sd, own.sd, rtol=1e-3)

@@ -43,8 +43,8 @@ from ..scene.parameters import (
 )
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
-           "Projecting", "Projection", "Theta", "check_box", "check_inside", "parse_theta",
-           "theta_array", "theta_rows", "wrap_periodic"]
+           "Projecting", "Projection", "Theta", "Tiled", "check_box", "check_inside",
+           "parse_theta", "theta_array", "theta_rows", "wrap_periodic"]
 
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
@@ -85,6 +85,20 @@ class HasBox(Protocol):
     """An operator built for (and checked over) a box of the free parameters."""
 
     box: Mapping[str, tuple[float, float]]
+
+
+@runtime_checkable
+class Tiled(Protocol):
+    """An operator made of pieces, each serving the thetas of its own part of the box.
+
+    Across a piece's edge its predictions jump (by the pieces' approximation errors);
+    each piece extends smoothly a little past its own part.
+    """
+
+    tiles: Sequence[ForwardOperator]
+
+    def tile_of(self, thetas: ArrayLike) -> np.ndarray:
+        """The index of the piece that serves each row of ``thetas``."""
 
 
 @runtime_checkable

@@ -12,7 +12,7 @@ import scipy.optimize as so
 
 from ..estimation import Dataset, cramer_rao, estimate
 from ..estimation.crlb import SINGULAR_COND
-from ..operators.protocol import ForwardOperator
+from ..operators.protocol import ForwardOperator, Tiled
 from .density import COORDINATES, LogPosterior, SamplingCoordinates
 from .priors import Priors
 from .results import Posterior
@@ -151,12 +151,12 @@ def laplace(operator: ForwardOperator, data: Dataset, priors: Priors | Mapping,
     if start is None:
         start = estimate(operator, known, method="ls-trust-region", box=box).x
     u0 = coords.sampling(np.asarray(start, dtype=float)[None, :])[0]
-    res = so.minimize(lambda s: -float(coords(lo + s * scale)[0]),
-                      np.clip((u0 - lo) / scale, 0, 1), method="Nelder-Mead",
-                      bounds=[(0, 1)] * len(u0), options={"xatol": 1e-10, "fatol": 1e-12,
-                                                          "maxfev": 4000})
-    u = lo + res.x * scale
-    edge = [p for p, s in zip(names, res.x, strict=True) if min(s, 1 - s) < 1e-6]
+    s = _mode(coords, (u0 - lo) / scale, lo, scale)
+    if isinstance(operator, Tiled):  # the mode and the curvature of one tile's density
+        coords, s = _one_tile(operator, coords, known, priors, coordinates == "natural",
+                              s, lo, scale)
+    u = lo + s * scale
+    edge = [p for p, x in zip(names, s, strict=True) if min(x, 1 - x) < 1e-6]
     if edge:
         raise ValueError(f"the Laplace approximation is not defined: the posterior mode lies on "
                          f"the prior's bound in {', '.join(edge)}")
@@ -186,6 +186,41 @@ def laplace(operator: ForwardOperator, data: Dataset, priors: Priors | Mapping,
     cov = np.linalg.inv(H / np.outer(d, d)) / np.outer(d, d)
     return Laplace(mode=mode, cov=0.5 * (cov + cov.T), parameters=tuple(names),
                    transforms=coords.transforms, noise=noise)
+
+
+def _mode(coords: SamplingCoordinates, s0: np.ndarray, lo: np.ndarray, scale: np.ndarray
+          ) -> np.ndarray:
+    """The posterior mode in the prior box scaled to [0, 1] (Nelder-Mead from ``s0``)."""
+    res = so.minimize(lambda s: -float(coords(lo + s * scale)[0]), np.clip(s0, 0, 1),
+                      method="Nelder-Mead", bounds=[(0, 1)] * len(s0),
+                      options={"xatol": 1e-10, "fatol": 1e-12, "maxfev": 4000})
+    return res.x
+
+
+def _one_tile(operator: Tiled, coords: SamplingCoordinates, data: Dataset, priors: Priors,
+              natural: bool, s: np.ndarray, lo: np.ndarray, scale: np.ndarray
+              ) -> tuple[SamplingCoordinates, np.ndarray]:
+    """The density of the tile that holds the mode, and that density's own mode.
+
+    Across a tile's edge the tiled density jumps (by the tiles' approximation errors):
+    a mode search can stop on the edge, and a Hessian differenced across it adds about
+    jump / h^2 to the curvature (a jump of 0.06 nats made a unit Gaussian's Laplace sd
+    0.20). One tile's density is smooth and extends a little past its box, so the mode
+    and the curvature are both taken on it: from the tile of the tiled mode, and if that
+    tile's own mode lies in another tile, that tile's (each tile at most once; a mode on
+    the edge itself ends with the last tile tried). ``coords`` is the tiled density's.
+    """
+    def tile(x):
+        return int(operator.tile_of(coords.natural((lo + x * scale)[None, :]))[0])
+
+    i, tried, piece = tile(s), set(), coords
+    while i not in tried:
+        tried.add(i)
+        piece = SamplingCoordinates(LogPosterior(operator.tiles[i], data, priors, "known"),
+                                    natural=natural)
+        s = _mode(piece, s, lo, scale)
+        i = tile(s)
+    return piece, s
 
 
 def _hessian(f, u: np.ndarray, h: np.ndarray) -> np.ndarray:

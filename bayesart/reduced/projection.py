@@ -113,7 +113,8 @@ class ReducedProjection:
 
     def direct(self, theta: Theta) -> tuple[float, float]:
         """The two sums over the predicted entries (no projection)."""
-        pred = self.op.predict(np.asarray(theta, dtype=float))
+        # the projected forms extend past the box as they are; so does this exact twin
+        pred = self.op.predict(np.asarray(theta, dtype=float), extrapolate=True)
         pu, pv = np.asarray(pred.displacement).ravel(), np.asarray(pred.velocity).ravel()
         au, av = self.rows[0] @ pu, self.rows[1] @ pv
         if self.error is None:
