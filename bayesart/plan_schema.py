@@ -136,6 +136,10 @@ PLAN_SCHEMA["stability"] = {  # kind = "stability" only: the matrix of extreme c
     "noise_free": Field("bool", True, doc="add a noise-free case to the SNR group"),
     "pressure_drop": Field("floats", [50.0, 500.0, 5e3, 5e5], low=0.0, low_open=True,
                            doc="axial pressure drops of the Navier-Stokes cases, Pa"),
+    "stenosis_pressure_drop": Field("floats", [315.0], low=0.0, low_open=True,
+                                    doc="drops of the Navier-Stokes cases in the scene's lumen "
+                                        "narrowed by a 30 % stenosis (the stenosis scene's), Pa: "
+                                        "against Galerkin on the finer mesh"),
     "refinement": Field("float", 0.7, low=0.3, high=1.0, high_open=True,
                         doc="element-size factor of the finer reference"),
     "lame_tolerance": Field("float", 2e-2, low=0.0, low_open=True,
@@ -215,7 +219,7 @@ PLAN_SCHEMA["detection"] = {  # kind = "detection" only: the ROC of the evidence
 }
 ERROR_MODELS = ("none", "approximation", "conditional")
 STABILITY_GROUPS = ("poisson_ratio", "shear_modulus", "contrast", "alpha", "identifiability",
-                    "snr_db", "navier_stokes", "measurements")
+                    "snr_db", "navier_stokes", "navier_stokes_stenosis", "measurements")
 MEASUREMENT_CASES = ("no-velocity", "no-displacement", "none", "one-time")
 DEFAULT_METHODS = ["ls-nelder-mead", "ls-trust-region", "mle"]
 LIST_KEYS = {"stability": {"groups": STABILITY_GROUPS, "measurements": MEASUREMENT_CASES},

@@ -321,7 +321,45 @@ def _case_navier_stokes(ctx, drop, row):
     else:
         row["reference"] = "mass balance (inflow = outflow)"
         row["error"] = abs(q_out - q_in) / abs(q_in)
+    row["reference"] += f"; solved by {_solved_by(sol)}"
     row["tolerance"] = ctx.st.lame_tolerance
+
+
+def _solved_by(sol) -> str:
+    return "SUPG/LSIC (Galerkin did not converge)" if sol.stabilized else "Galerkin"
+
+
+STENOSIS_REFINEMENT = 0.6
+"""Element sizes of the stenosis cases' Galerkin reference (see below)."""
+
+
+def _case_navier_stokes_stenosis(ctx, drop, row):
+    """The default flow in the scene's lumen narrowed, against Galerkin on the finer mesh.
+
+    The narrowing of models/coronary_stenosis.toml: 30 %, a Gaussian of 2 mm half-width
+    at mid-length. The reference's mesh is refined x0.6 (:data:`STENOSIS_REFINEMENT`):
+    at 315 Pa Galerkin converges on the x1 and x0.6 meshes in 7-8 Newton iterations and
+    does not on the x0.7 one (continuation stalls after 127), so it is not ``refinement``.
+    """
+    mm = 1e-3 / ctx.scene.unit
+    scene = ctx.scene.with_values({
+        "geometry.kind": "stenosis", "geometry.stenosis_severity": 0.3,
+        "geometry.stenosis_center_z": 0.5 * ctx.scene.config.geometry.length,
+        "geometry.stenosis_width": 2.0 * mm, "blood.model": "navier-stokes",
+        "load.axial_pressure_drop": drop})
+    flow = FlowModel.from_scene(scene, region=ctx.region(scene, ("blood",)))
+    sol = flow.solve_navier_stokes(drop, 0.0)
+    fine_scene = finer_scene(scene, STENOSIS_REFINEMENT).with_values(
+        {"blood.stabilization": "none"})
+    fine = FlowModel.from_scene(fine_scene, region=ctx.region(fine_scene, ("blood",)))
+    with warnings.catch_warnings():  # the reference's own resolution is not the case's
+        warnings.simplefilter("ignore")
+        ref = fine.solve_navier_stokes(drop, 0.0)
+    q, q_ref = flow.flow_rate(sol, "outlet"), fine.flow_rate(ref, "outlet")
+    row.update(iterations=sol.iterations, reynolds=flow.reynolds_number(sol),
+               error=abs(q - q_ref) / abs(q_ref), tolerance=ctx.st.reference_tolerance,
+               reference=f"flow rate of Galerkin on the mesh refined x{STENOSIS_REFINEMENT:g}; "
+                         f"solved by {_solved_by(sol)}")
 
 
 def _poiseuille_reynolds(scene: Scene, drop: float) -> float:
@@ -335,6 +373,7 @@ CASES: dict[str, Callable] = {
     "poisson_ratio": _case_poisson_ratio, "shear_modulus": _case_shear_modulus,
     "contrast": _case_contrast, "alpha": _case_alpha, "identifiability": _case_identifiability,
     "snr_db": _case_snr_db, "navier_stokes": _case_navier_stokes,
+    "navier_stokes_stenosis": _case_navier_stokes_stenosis,
     "measurements": _case_measurements,
 }
 
@@ -348,7 +387,9 @@ def _cases(st: Any) -> list[tuple[str, Any, str]]:
         elif group == "measurements":
             values = list(st.measurements)
         else:
-            values = list(getattr(st, "pressure_drop" if group == "navier_stokes" else group))
+            key = {"navier_stokes": "pressure_drop",
+                   "navier_stokes_stenosis": "stenosis_pressure_drop"}.get(group, group)
+            values = list(getattr(st, key))
             if group == "snr_db" and st.noise_free:
                 values.append(math.inf)
         for v in values:

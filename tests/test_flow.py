@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 
@@ -81,7 +83,9 @@ def test_navier_stokes_reports_reynolds_and_iterations(scene, flow):
 
 
 def test_navier_stokes_non_convergence_is_an_error(scene, flow):
-    with pytest.raises(RuntimeError, match="did not converge in 1 Newton iterations.*Reynolds"):
+    # one iteration of Galerkin, then one of the stabilized equations (the default "auto")
+    with pytest.raises(RuntimeError, match="did not converge in 2 Newton iterations.*Reynolds"
+                                           ".*Galerkin and stabilized"):
         flow.solve_navier_stokes(8000.0 + 50.0, 8000.0, max_iterations=1)
 
 
@@ -164,28 +168,33 @@ def _poiseuille_gap(flow, sol, drop, R, L, mu):
 
 @pytest.mark.slow
 def test_stabilized_navier_stokes_matches_poiseuille_at_reynolds_1000(scene, flow):
-    """Poiseuille flow is exact for Navier-Stokes in the straight lumen, and SUPG/PSPG/LSIC
-    keeps it a solution. On this lumen mesh (cell Reynolds number about 320) Newton from the
-    Stokes flow converges at Re 1007 and the flow is within 3 % of v_max of Poiseuille
-    (measured 2.2 %). Unstabilized Galerkin does not converge at this drop (continuation
-    stalls at Re ~955) and was 5.9 % off at Re 941.
+    """Poiseuille flow is exact for Navier-Stokes in the straight lumen, and SUPG/LSIC keeps
+    it a solution. On this lumen mesh (cell Reynolds number about 320) Galerkin does not
+    converge at Re 1000 (continuation stalls at Re ~955), so the default solves it again
+    stabilized: within 3 % of v_max of Poiseuille (measured 0.52 %; 2.2 % with PSPG; flow
+    rate 0.17 % off).
     """
     from bayesart.physics.flow import FlowResolutionWarning
 
     dp, R, L, mu = _poiseuille(scene)
     drop = 640.0
     ns = FlowModel(scene.with_values({"blood.model": "navier-stokes"}), flow.region)
-    assert ns.scene.values["blood"]["stabilization"] == "supg"  # the default
+    assert ns.scene.values["blood"]["stabilization"] == "auto"  # the default
     with pytest.warns(FlowResolutionWarning, match="cell Reynolds number"):
         sol = ns.solve_navier_stokes(8000.0 + drop, 8000.0)
     re, gap = ns.reynolds_number(sol), _poiseuille_gap(ns, sol, drop, R, L, mu)
-    print(f"Re {re:.0f}: {sol.iterations} Newton iterations, largest gap to Poiseuille "
-          f"{gap:.2%} of v_max")
-    assert re > 1000 and gap < 0.03
+    print(f"Re {re:.0f}: {sol.iterations} Newton iterations (Galerkin's failed ones included), "
+          f"stabilized {sol.stabilized}, largest gap to Poiseuille {gap:.2%} of v_max")
+    assert sol.stabilized and re > 1000 and gap < 0.03
     assert ns.flow_rate(sol, "outlet") == pytest.approx(-ns.flow_rate(sol, "inlet"), rel=1e-9)
-    # at Re 1 the stabilized flow is Stokes flow up to the discretization (0.13 % vs 0.18 %)
+    # at Re 1 Galerkin converges and is used (0.18 % of v_max off Poiseuille: the mesh's
+    # own error); the stabilized flow differs from it by less than that (0.083 %)
     slow = ns.solve_navier_stokes(8000.5, 8000.0)
-    assert _poiseuille_gap(ns, slow, 0.5, R, L, mu) < 2e-3
+    assert not slow.stabilized and _poiseuille_gap(ns, slow, 0.5, R, L, mu) < 2e-3
+    supg = FlowModel(ns.scene.with_values({"blood.stabilization": "supg"}), flow.region)
+    forced = supg.solve_navier_stokes(8000.5, 8000.0)
+    v_max = np.abs(slow.velocity).max()
+    assert forced.stabilized and np.abs(forced.velocity - slow.velocity).max() < 2e-3 * v_max
 
 
 @pytest.mark.slow
@@ -200,3 +209,15 @@ def test_navier_stokes_converges_in_the_stenosis_at_reynolds_500(models_dir):
         sol = flow.solve_navier_stokes(8000.0 + 315.0, 8000.0)
     q_in, q_out = -flow.flow_rate(sol, "inlet"), flow.flow_rate(sol, "outlet")
     assert q_out == pytest.approx(q_in, rel=1e-9) and q_out > 0
+    # Galerkin converges here, and the default uses it: within 3 % of Galerkin on a mesh
+    # refined x0.6 (measured 0.24 % below; SUPG/LSIC 2.9 % below, 9.5 % with PSPG)
+    assert not sol.stabilized
+    fine = FlowModel.from_scene(sc.with_values({"blood.stabilization": "none",
+                                                "mesh.refinement": 0.6}))
+    with warnings.catch_warnings():  # the finer throat may or may not warn
+        warnings.simplefilter("ignore", FlowResolutionWarning)
+        ref = fine.solve_navier_stokes(8000.0 + 315.0, 8000.0)
+    q_ref = fine.flow_rate(ref, "outlet")
+    print(f"stenosis at 315 Pa: flow rate {q_out:.6e}, x0.6 Galerkin {q_ref:.6e} "
+          f"({(q_out - q_ref) / q_ref:+.2%})")
+    assert q_out == pytest.approx(q_ref, rel=0.03)

@@ -44,7 +44,7 @@ def test_the_stability_plan_loads_and_bad_values_are_named():
     plan = load_plan(PLAN)
     st = plan.config.stability
     assert st.poisson_ratio[-1] == 0.5 and st.contrast == (1e-3, 1e-2, 0.1, 1, 10, 100, 1e3)
-    assert len(stab._cases(st)) == 5 + 6 + 7 + 5 + 1 + 6 + 5 + 4
+    assert len(stab._cases(st)) == 5 + 6 + 7 + 5 + 1 + 6 + 5 + 1 + 4
     with pytest.raises(ValueError, match=r"`stability.groups`.*'flow'"):
         load_plan(PLAN, {"stability.groups": ["flow"]})
     with pytest.raises(ValueError, match=r"`stability.poisson_ratio`"):

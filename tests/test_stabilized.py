@@ -67,15 +67,38 @@ def test_hessian_of_an_affine_quadratic_field_is_exact(lumen, rng):
         Q[:, :, None, None], hess[..., straight, :].shape), atol=1e-8 * np.abs(Q).max())
 
 
-def test_stabilized_residual_vanishes_on_a_field_that_solves_the_strong_equations(lumen):
-    """The stabilization terms are the strong residual weighted: zero where R_M = div u = 0.
+def _poiseuille_residuals(lumen, sign: float = 1.0, viscosity_factor: float = 1.0):
+    """The stabilization terms at Poiseuille flow u_z = U (1 - r^2/R^2), p = p0 - sign G z.
 
-    Uniform flow u = (0, 0, U) with constant pressure solves the strong equations
-    (no convection, no viscous term); every added term must vanish for it.
+    With G = 4 mu U / R^2 this solves the strong equations: -mu lap u + grad p = 0 and
+    (u . grad) u = 0, div u = 0. On straight-sided tetrahedra (the lumen's vertices) P2 and
+    P1 hold u and p exactly, so the residual is round-off; a wrong sign between the viscous
+    term and the pressure gradient (``sign`` = -1) or a wrong viscous scale does not vanish.
     """
-    stab = lumen.stabilization
-    U = 0.3
-    u = np.where(np.arange(lumen.u.N) % 3 == 2, U, 0.0)
-    r_u, r_p = stab.residual(u, np.full(lumen.p.N, 8000.0))
-    scale = lumen.density * U**2 * lumen.region.mesh.p.max()  # a momentum flux per volume * L
-    assert np.abs(r_u).max() < 1e-9 * scale and np.abs(r_p).max() < 1e-12
+    from skfem import MeshTet
+    from skfem.element import ElementTetP1
+
+    from bayesart.physics.stabilized import StabilizedFlow
+
+    m = lumen.u.mesh
+    mesh = MeshTet(m.p, m.t)
+    u_basis = Basis(mesh, ElementVector(ElementTetP2()), intorder=4)
+    p_basis = Basis(mesh, ElementTetP1(), quadrature=u_basis.quadrature)
+    stab = StabilizedFlow(u_basis, p_basis, viscosity_factor * lumen.viscosity, lumen.density)
+    x, xp = u_basis.doflocs, p_basis.doflocs
+    R, U = float(np.hypot(m.p[0], m.p[1]).max()), 0.3
+    G = 4 * lumen.viscosity * U / R**2
+    u = np.where(np.arange(u_basis.N) % 3 == 2, U * (1 - (x[0] ** 2 + x[1] ** 2) / R**2), 0.0)
+    r_u = stab.residual(u, 8000.0 - sign * G * xp[2])
+    return np.abs(r_u).max(), G * R**3  # a force's scale on a dof
+
+
+def test_stabilized_residual_vanishes_on_poiseuille_flow_and_catches_a_sign(lumen):
+    r_u, scale = _poiseuille_residuals(lumen)
+    print(f"Poiseuille: momentum rows {r_u:.3g} (scale {scale:.3g})")
+    assert r_u < 1e-12 * scale
+    # a pressure of the wrong sign, or a viscous term twice too large, leaves R_M != 0
+    flipped, _ = _poiseuille_residuals(lumen, sign=-1.0)
+    doubled, _ = _poiseuille_residuals(lumen, viscosity_factor=2.0)
+    print(f"flipped pressure {flipped:.3g}, doubled viscosity {doubled:.3g}")
+    assert flipped > 1e-4 * scale and doubled > 1e-4 * scale

@@ -90,19 +90,22 @@ def base_flow(scene: Scene, flow: FlowModel, solid: SolidModel, interface: Lumen
             rates.append((fp - fm) / (2 * h))
             velocities.append(sol.velocity)
             stiffness.append(pressure_stiffness(sol.pressure))
-            solvers.append(perturbation_matrix(flow, sol.velocity))
+            solvers.append(perturbation_matrix(flow, sol.velocity, sol.stabilized))
     grads = [flow.nodal_gradient(v, wall_nodes) for v in velocities]
     return (np.array(loads).T, np.array(rates).T, stiffness, BaseFlow(velocities, grads, solvers),
             wall_nodes)
 
 
-def perturbation_matrix(flow: FlowModel, v0: np.ndarray | None):
+def perturbation_matrix(flow: FlowModel, v0: np.ndarray | None, stabilized: bool = False):
     """Factorized linearized flow (Stokes, or Oseen about v0) with Dirichlet wall dofs.
+
+    ``stabilized``: v0 solves the stabilized equations, and the linearization includes
+    their terms (the base flow's own discretization).
 
     Returns the SuperLU factorization of the kept block, the lifting block of the fixed
     dofs, and the kept dofs (free velocity, all pressure).
     """
-    K = flow.linearized(v0).tocsc()
+    K = flow.linearized(v0, stabilized).tocsc()
     nu = flow.u.N
     keep = np.concatenate([flow.free, nu + np.arange(flow.p.N)])
     lu = spla.splu(K[keep][:, keep].tocsc(), permc_spec="COLAMD")

@@ -7,8 +7,10 @@ model). Weak form, for all (v, q):
     int mu grad u : grad v + rho (u . grad u) . v - int p div v = - sum_ends int p_end n . v
     - int q div u = 0
 
-Navier-Stokes is stabilized by SUPG/PSPG/LSIC unless ``blood.stabilization = "none"``
-(:mod:`bayesart.physics.stabilized`); the residual-based terms keep Poiseuille flow exact.
+Navier-Stokes is solved by Galerkin first; where Newton with continuation fails (the
+straight lumen past Re ~950 on the default mesh), by SUPG/LSIC, whose residual-based terms
+keep Poiseuille flow exact (:mod:`bayesart.physics.stabilized`; ``blood.stabilization``:
+"auto", the default, "supg" always, "none" never). The solution says which it is.
 No slip on the lumen surface; at the inlet and outlet the tangential velocity
 is zero and the normal traction is the end pressure. With grad u : grad v
 (not the symmetric gradient) these open ends are exact for developed flow,
@@ -57,15 +59,12 @@ STALL_ITERATIONS = 6  # Newton steps without halving the best update before givi
 CELL_REYNOLDS_LIMIT = 50.0
 """Cell Reynolds number above which steady Navier-Stokes loses accuracy on the lumen mesh.
 
-Measured on the straight default lumen (Poiseuille is exact there). Galerkin
-(``blood.stabilization = "none"``): flow-rate error 3e-4 at cell Reynolds number 26, 1e-2
-at 78, 6e-2 at 241 (element size 0.80 mm); 2e-5 at 13, 1.5e-4 at 39, 1.8e-3 at 129
-(0.41 mm); no convergence at Re 1000 (cell Reynolds number 320). SUPG/PSPG/LSIC (the
-default): 1e-3 at 26, 1.8e-3 at 76, 5.5e-3 at 152, 1.2e-2 at 321 (Re 1007) and 2.2 % of
-v_max. In the stenosis scene at a drop that drives Re 500 through the unobstructed lumen
-(throat cell Reynolds number about 100) the stabilized flow rate is 10 % below Galerkin's,
-which changes by 0.2 % when the mesh is refined x0.6 (the stabilized one by 6.8 %, towards
-it): there the stabilization costs accuracy, and Galerkin, where it converges, is closer."""
+Measured on the straight default lumen (Poiseuille is exact there), Galerkin: flow-rate
+error 3e-4 at cell Reynolds number 26, 1e-2 at 78, 6e-2 at 241 (element size 0.80 mm);
+2e-5 at 13, 1.5e-4 at 39, 1.8e-3 at 129 (0.41 mm); no convergence at Re 1000 (cell
+Reynolds number 320), where the SUPG/LSIC fallback converges (docs/stability.md). In the
+stenosis at a 315 Pa drop (Re ~200, throat cell Reynolds number about 100) Galerkin's flow
+rate is 0.24 % below a x0.6 mesh's, SUPG/LSIC's 2.9 % (9.5 % with PSPG)."""
 
 
 class FlowResolutionWarning(UserWarning):
@@ -138,6 +137,7 @@ class FlowSolution:
     inlet_pressure: float
     outlet_pressure: float
     iterations: int = 0
+    stabilized: bool = False  # solved with the SUPG/LSIC terms (Navier-Stokes only)
 
 
 @dataclass
@@ -232,41 +232,43 @@ class FlowModel:
         return np.concatenate([momentum - (p_in - p_out) * e_in, continuity]), push
 
     @cached_property
-    def stabilization(self) -> StabilizedFlow | None:
-        """The SUPG/PSPG/LSIC terms of steady Navier-Stokes (``blood.stabilization``), or None.
+    def stabilization(self) -> StabilizedFlow:
+        """The SUPG/LSIC terms of steady Navier-Stokes (used as ``blood.stabilization`` says).
 
         Stokes flow is never stabilized (Taylor-Hood is stable, and nothing is convected).
         """
-        if self.scene.config.blood.stabilization == "none":
-            return None
         return StabilizedFlow(self.u, self.p, self.viscosity, self.density)
 
-    def linearized(self, velocity: np.ndarray | None) -> sp.csr_matrix:
+    def linearized(self, velocity: np.ndarray | None, stabilized: bool = False
+                   ) -> sp.csr_matrix:
         """The saddle-point matrix of the flow linearized about ``velocity`` (None: Stokes).
 
-        [[A + C, B^T], [B, 0]] with C the convection Jacobian, plus the stabilization's
-        blocks when the scene's Navier-Stokes is stabilized (their parameters frozen at
-        ``velocity``: see :mod:`bayesart.physics.stabilized`). All dofs, fixed ones included.
+        [[A + C, B^T], [B, 0]] with C the convection Jacobian, plus with ``stabilized`` the
+        stabilization's momentum blocks (their parameters frozen at ``velocity``: see
+        :mod:`bayesart.physics.stabilized`). All dofs, fixed ones included.
         """
         if velocity is None:
             return sp.bmat([[self.A, self.B.T], [self.B, None]], format="csr")
         J = self.A + asm(convection_jacobian, self.u, uk=self.u.interpolate(velocity),
                          rho=self.density)
         blocks = [[J, self.B.T], [self.B, None]]
-        if self.stabilization is not None:
-            (uu, up), (pu, pp) = self.stabilization.jacobian(velocity)
-            blocks = [[J + uu, self.B.T + up], [self.B + pu, pp]]
+        if stabilized:
+            uu, up = self.stabilization.jacobian(velocity)
+            blocks = [[J + uu, self.B.T + up], [self.B, None]]
         return sp.bmat(blocks, format="csr")
 
     def momentum_residual(self, velocity: np.ndarray, pressure: np.ndarray,
-                          load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The steady Navier-Stokes residual (momentum, continuity) with the given end load."""
+                          load: np.ndarray, stabilized: bool = False
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """The steady Navier-Stokes residual (momentum, continuity) with the given end load.
+
+        With ``stabilized`` the SUPG/LSIC terms are added to the momentum rows.
+        """
         r_u = self.A @ velocity + self.B.T @ pressure - load + asm(
             _convection, self.u, uk=self.u.interpolate(velocity), rho=self.density)
         r_p = self.B @ velocity
-        if self.stabilization is not None:
-            s_u, s_p = self.stabilization.residual(velocity, pressure)
-            r_u, r_p = r_u + s_u, r_p + s_p
+        if stabilized:
+            r_u = r_u + self.stabilization.residual(velocity, pressure)
         return r_u, r_p
 
     @property
@@ -305,7 +307,8 @@ class FlowModel:
         return FlowSolution(u, p + p_out, p_in, p_out)
 
     def _newton(self, p_in: float, p_out: float, u: np.ndarray, p: np.ndarray, tol: float,
-                max_iterations: int) -> tuple[np.ndarray, np.ndarray, int, float]:
+                max_iterations: int, stabilized: bool
+                ) -> tuple[np.ndarray, np.ndarray, int, float]:
         """Newton for the steady Navier-Stokes equations from (u, p).
 
         Returns (u, p, iterations, last relative update); the update is above ``tol``
@@ -317,8 +320,8 @@ class FlowModel:
         update, best, stalled = np.inf, np.inf, 0
         it = 0
         for it in range(1, max_iterations + 1):  # noqa: B007 (returned)
-            residual_u, residual_p = self.momentum_residual(u, p, load)
-            du, dp = self._solve_linear(self.linearized(u), -residual_u, -residual_p)
+            residual_u, residual_p = self.momentum_residual(u, p, load, stabilized)
+            du, dp = self._solve_linear(self.linearized(u, stabilized), -residual_u, -residual_p)
             u_new, p_new = u + du, p + dp
             update = np.linalg.norm(du) / max(np.linalg.norm(u_new), 1e-300)
             if not np.isfinite(update):
@@ -339,7 +342,11 @@ class FlowModel:
         Newton starts from the Stokes flow. When it does not converge, the drop
         p_in - p_out is raised in steps from zero (the uniform part of the end
         pressures drives no flow), each step's Newton starting from the last
-        converged flow; a failed step is halved, a converged one lengthened.
+        converged flow; a failed step is halved, a converged one lengthened. With
+        ``blood.stabilization = "auto"`` (the default) this is done for Galerkin first
+        and, only where it fails, for the SUPG/LSIC-stabilized equations; ``"supg"``
+        solves the stabilized ones alone, ``"none"`` Galerkin alone. The solution's
+        ``stabilized`` says which it is.
 
         Raises
         ------
@@ -348,9 +355,36 @@ class FlowModel:
             drop, ``max_steps`` steps or ``max_total`` Newton iterations in all; the message
             gives the Reynolds number and the last update.
         """
+        mode = self.scene.config.blood.stabilization
+        tries = {"auto": (False, True), "supg": (True,), "none": (False,)}[mode]
+        total = 0
+        for stabilized in tries:
+            # before a fallback Galerkin gets a third of the iterations: where it converges
+            # it takes a few (8 in the stenosis at 315 Pa), where it stalls it would spend
+            # them all before the stabilized solve starts
+            budget = max_total // 3 if len(tries) > 1 and not stabilized else max_total
+            u, p, it, update = self._continuation(p_in, p_out, tol, max_iterations, max_steps,
+                                                  budget, stabilized)
+            total += it
+            if update <= tol:
+                sol = FlowSolution(u, p, p_in, p_out, iterations=total, stabilized=stabilized)
+                self.check_resolution(sol, stacklevel=3)
+                return sol
+        sol = self.solve_stokes(p_in, p_out)
+        raise RuntimeError(
+            f"steady Navier-Stokes did not converge in {total} Newton iterations "
+            f"(Reynolds number {self.reynolds_number(sol):.0f} of the Stokes flow, last "
+            f"relative update {update:.2e}), continuation in the pressure drop included"
+            + (", Galerkin and stabilized" if len(tries) > 1 else "") + "; lower "
+            "`load.axial_pressure_drop` or use `blood.model = 'stokes'`")
+
+    def _continuation(self, p_in: float, p_out: float, tol: float, max_iterations: int,
+                      max_steps: int, max_total: int, stabilized: bool
+                      ) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """Newton from the Stokes flow, then continuation in the drop where it fails."""
         sol = self.solve_stokes(p_in, p_out)
         u, p, it, update = self._newton(p_in, p_out, sol.velocity, sol.pressure, tol,
-                                        max_iterations)
+                                        max_iterations, stabilized)
         total = it
         if not update <= tol and max_iterations > 1:  # continuation in the drop
             drop = p_in - p_out
@@ -364,7 +398,7 @@ class FlowModel:
                 else:  # extrapolate the last converged flow to the new drop
                     u0, p0 = u * (t / s), p_out + (p - p_out) * (t / s)
                 un, pn, it, update = self._newton(p_out + t * drop, p_out, u0, p0, tol,
-                                                  max_iterations)
+                                                  max_iterations, stabilized)
                 total += it
                 if update <= tol:
                     s, u, p = t, un, pn
@@ -373,15 +407,7 @@ class FlowModel:
                     ds /= 2
             if s < 1.0 and update <= tol:  # the last step converged, the drop not reached
                 update = np.inf
-        if update <= tol:
-            sol = FlowSolution(u, p, p_in, p_out, iterations=total)
-            self.check_resolution(sol, stacklevel=3)
-            return sol
-        raise RuntimeError(
-            f"steady Navier-Stokes did not converge in {total} Newton iterations "
-            f"(Reynolds number {self.reynolds_number(sol):.0f}, last relative update "
-            f"{update:.2e}), continuation in the pressure drop included; lower "
-            "`load.axial_pressure_drop` or use `blood.model = 'stokes'`")
+        return u, p, total, update
 
     def solve(self, p_in: float, p_out: float) -> FlowSolution:
         """The scene's flow model (``blood.model``) at the given end pressures."""
@@ -444,10 +470,9 @@ class FlowModel:
             warnings.warn(
                 f"cell Reynolds number {re_h:.0f} > {CELL_REYNOLDS_LIMIT:g}: the steady "
                 "Navier-Stokes flow is likely under-resolved on this lumen mesh (in the straight "
-                "default lumen the flow rate is off Poiseuille by 1 % at 78 and 6 % at 241 with "
-                "Galerkin, 0.2 % at 76 and 1.2 % at 321 stabilized; in a stenosis the "
-                "stabilized flow rate can be 10 % low); raise `mesh.wall_layers` (the lumen's "
-                "element size is the wall thickness over it)",
+                "default lumen Galerkin's flow rate is off Poiseuille by 1 % at 78 and 6 % at "
+                "241); raise `mesh.wall_layers` (the lumen's element size is the wall "
+                "thickness over it)",
                 FlowResolutionWarning, stacklevel=stacklevel + 1)
         return re_h
 
@@ -467,7 +492,7 @@ class FlowModel:
         load = sol.inlet_pressure * self.end_load["inlet"] \
             + sol.outlet_pressure * self.end_load["outlet"]
         if self.scene.config.blood.model == "navier-stokes":
-            r = self.momentum_residual(sol.velocity, sol.pressure, load)[0]
+            r = self.momentum_residual(sol.velocity, sol.pressure, load, sol.stabilized)[0]
         else:
             r = self.A @ sol.velocity + self.B.T @ sol.pressure - load
         force = np.zeros(self.u.N)

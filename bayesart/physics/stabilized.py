@@ -1,17 +1,20 @@
-r"""SUPG/PSPG/LSIC stabilization of the steady Navier-Stokes equations (Taylor-Hood P2-P1).
+r"""SUPG/LSIC stabilization of the steady Navier-Stokes equations (Taylor-Hood P2-P1).
 
 Unstabilized Galerkin loses accuracy, and Newton its convergence, when the cell Reynolds
 number is in the hundreds: on the default lumen mesh (0.5 mm elements) Poiseuille flow at
-Re 1000 has cell Reynolds number about 300. The residual-based terms added per element K,
+Re 1000 has cell Reynolds number about 300, and continuation stalls near Re 955. The
+residual-based terms added per element K,
 
     + int_K tau_M rho (u_k . grad v) . R_M(u, p)        (SUPG, momentum rows)
-    - int_K tau_M grad q . R_M(u, p)                     (PSPG, continuity rows)
     + int_K tau_C (div u)(div v)                         (LSIC, momentum rows)
 
     R_M(u, p) = rho (u . grad) u - mu lap u + grad p,
 
 vanish on the exact solution, so Poiseuille flow stays a solution wherever the P2 space
-holds it. That needs the true Laplacian of the discrete velocity: on the curved
+holds it. There is no PSPG term (- int_K tau_M grad q . R_M in the continuity rows):
+P2-P1 satisfies the inf-sup condition without it, and it only adds consistency error
+(in the stenosis at 315 Pa the flow rate with it was 9.5 % below Galerkin's, 2.9 %
+without). The terms need the true Laplacian of the discrete velocity: on the curved
 (isoparametric) tetrahedra of the lumen surface the Hessian of a basis function includes
 the map's own curvature,
 
@@ -21,15 +24,16 @@ the map's own curvature,
 which :class:`ElementTetP2Hessian` supplies (without the second term the Stokes flow of the
 straight lumen moves 0.2 % of v_max off Poiseuille at the wall's elements).
 
-The parameters (Tezduyar's, with h_K / 2 for quadratic elements, h_K skfem's element
-size) are
+The parameters are Shakib, Hughes and Johan's (Comput. Methods Appl. Mech. Eng. 89, 1991)
+for steady flow, with the inverse-estimate constant C_I = 9 (so sqrt(C_I) 4 mu / h^2 =
+12 mu / h^2; Tezduyar's form has 4 nu / h^2 there), h_K / 2 for quadratic elements and
+h_K skfem's element size:
 
     tau_M = [(2 rho |u_k| / h)^2 + (12 mu / h^2)^2]^(-1/2),     tau_C = h^2 / (12 tau_M).
 
 Newton linearizes R_M fully but freezes tau_M, tau_C and the advecting velocity of the
 test function at the last iterate; the terms left out are proportional to the residual,
-so the iteration converges to the stabilized solution (linearly, about x7 per step
-measured at Re 1000).
+so the iteration converges to the stabilized solution (linearly).
 """
 
 from __future__ import annotations
@@ -122,16 +126,6 @@ def _jacobian_up(dp, v, w):
     return w["tm"] * dot(w["rho"] * _advect(v.grad, w["uk"]), dp.grad)
 
 
-@BilinearForm
-def _jacobian_pu(du, q, w):
-    return -w["tm"] * dot(q.grad, _d_residual(du, w))
-
-
-@BilinearForm
-def _jacobian_pp(dp, q, w):
-    return -w["tm"] * dot(q.grad, dp.grad)
-
-
 def _strong_residual(w):
     uk, pk = w["uk"], w["pk"]
     return w["rho"] * _advect(uk.grad, uk) - w["mu"] * _laplacian(uk) + pk.grad
@@ -141,11 +135,6 @@ def _strong_residual(w):
 def _residual_u(v, w):
     return (w["tm"] * dot(w["rho"] * _advect(v.grad, w["uk"]), _strong_residual(w))
             + w["tc"] * div(w["uk"]) * div(v))
-
-
-@LinearForm
-def _residual_p(q, w):
-    return -w["tm"] * dot(q.grad, _strong_residual(w))
 
 
 class StabilizedFlow:
@@ -169,18 +158,20 @@ class StabilizedFlow:
         tau_m = 1.0 / np.hypot(2.0 * self.rho * speed / self.h, 12.0 * self.mu / self.h**2)
         return tau_m, self.h**2 / (12.0 * tau_m)
 
-    def jacobian(self, velocity: np.ndarray) -> list[list[sp.csr_matrix]]:
-        """The blocks [[uu, up], [pu, pp]] added to the Galerkin Jacobian at ``velocity``."""
+    def jacobian(self, velocity: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """The blocks (uu, up) added to the Galerkin Jacobian's momentum rows at ``velocity``.
+
+        The continuity rows get nothing (no PSPG: see the module notes).
+        """
         uk = self.u.interpolate(velocity)
         tm, tc = self._taus(uk)
         kw = {"uk": uk, "tm": tm, "rho": self.rho, "mu": self.mu}
-        return [[asm(_jacobian_uu, self.u, tc=tc, **kw), asm(_jacobian_up, self.p, self.u, **kw)],
-                [asm(_jacobian_pu, self.u, self.p, **kw), asm(_jacobian_pp, self.p, self.p, **kw)]]
+        return asm(_jacobian_uu, self.u, tc=tc, **kw), asm(_jacobian_up, self.p, self.u, **kw)
 
-    def residual(self, velocity: np.ndarray, pressure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The terms added to the momentum and the continuity residuals at (u, p)."""
+    def residual(self, velocity: np.ndarray, pressure: np.ndarray) -> np.ndarray:
+        """The terms added to the momentum residual at (u, p) (none to the continuity's)."""
         uk = self.u.interpolate(velocity)
         tm, tc = self._taus(uk)
         kw = {"uk": uk, "pk": self.p.interpolate(pressure), "tm": tm, "rho": self.rho,
               "mu": self.mu}
-        return asm(_residual_u, self.u, tc=tc, **kw), asm(_residual_p, self.p, **kw)
+        return asm(_residual_u, self.u, tc=tc, **kw)

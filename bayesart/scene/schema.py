@@ -111,9 +111,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "density": Field("float", 1060.0, **POS),
         "viscosity": Field("float", 0.005, **POS),
         "model": Field("str", "stokes", choices=("stokes", "navier-stokes")),
-        "stabilization": Field("str", "supg", choices=("supg", "none"),
-                               doc="Navier-Stokes only: SUPG/PSPG/LSIC (residual-based, keeps "
-                                   "Poiseuille flow exact) or plain Galerkin"),
+        "stabilization": Field("str", "auto", choices=("auto", "supg", "none"),
+                               doc="Navier-Stokes only: Galerkin, and SUPG/LSIC (residual-"
+                                   "based, keeps Poiseuille flow exact) only where Galerkin's "
+                                   "Newton and continuation fail (auto); SUPG/LSIC always "
+                                   "(supg); Galerkin alone (none)"),
     },
     "wall": {
         "poisson_ratio": Field("float", 0.5, **POISSON),
