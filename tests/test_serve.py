@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -211,7 +212,7 @@ def test_predict_outside_the_box_is_refused_unless_asked_for(rom):
 def _listening_addresses(port: int) -> set[str]:
     """The local addresses of the TCP sockets listening on ``port`` (Linux's /proc)."""
     out = set()
-    for line in open("/proc/net/tcp").read().splitlines()[1:]:
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
         local, state = line.split()[1], line.split()[3]
         address, p = local.split(":")
         if state == "0A" and int(p, 16) == port:  # 0A: LISTEN
