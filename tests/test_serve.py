@@ -183,6 +183,7 @@ def _server_in_a_thread(models):
         loop.close()
 
 
+@pytest.mark.slow  # the reduced operator's build
 def test_the_server_answers_bad_requests_with_400_and_still_serves(rom):
     obs = Observation.entries(rom.predict([8.0e6, 2.0]))
     good = [8.0e6, 2.0]
@@ -196,6 +197,7 @@ def test_the_server_answers_bad_requests_with_400_and_still_serves(rom):
         np.testing.assert_allclose(forward([good])[0], expected, rtol=1e-12, atol=0)
 
 
+@pytest.mark.slow  # the reduced operator's build
 def test_predict_outside_the_box_is_refused_unless_asked_for(rom):
     with pytest.raises(ValueError, match=r"`theta\['G_s'\]` = 1e\+12 lies outside \[3e\+06, "
                                          r"1\.5e\+07\]"):
