@@ -226,3 +226,18 @@ def test_bench_of_a_plan_reports_its_own_reduced_operator(models_dir, tmp_path, 
     assert set(bench["mle_bias_in_crlb_sd_per_parameter"]) == {"G_s", "G_0"}
     out = capsys.readouterr().out
     assert "box G_s [4e+06, 1.2e+07], G_0 [5e+06, 7e+06]" in out
+
+
+def test_a_truth_outside_the_box_is_refused_before_the_reduced_operator(models_dir, tmp_path,
+                                                                        capsys, monkeypatch):
+    # data from the reduced operator itself at a G_s above the prior's support: its
+    # prediction there would be an extrapolation; refused before anything is built
+    monkeypatch.setenv("BAYESART_CACHE", str(tmp_path / "empty-cache"))
+    assert main(["run", str(models_dir / "coronary.toml"),
+                 str(models_dir.parent / "inference" / "posterior.toml"), "--out",
+                 str(tmp_path / "out"), "--set", "wall.shear_modulus.G_s=2e7",
+                 "--set", "data.source=same"]) == 2
+    err = capsys.readouterr().err
+    assert "`data.source` = 'same'" in err and "G_s = 2e+07, outside [3e+06, 1.5e+07]" in err
+    cache = tmp_path / "empty-cache"  # nothing was built
+    assert not cache.exists() or not any(cache.rglob("*.npz"))
