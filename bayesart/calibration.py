@@ -32,6 +32,7 @@ Written in ``out``: ``calibration.json`` (what the run is; checked on resume),
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 import warnings
@@ -41,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from .cache import atomic_write_bytes
 from .estimation.reference import finer_operator, scene_model_error
 from .io import write_json
 from .measure.dataset import Dataset, add_noise, noise_variances
@@ -56,6 +58,8 @@ from .scene import Scene
 
 __all__ = ["CALIBRATION_VERSION", "run_calibration"]
 
+log = logging.getLogger(__name__)
+
 CALIBRATION_VERSION = "1"
 TOLERANCE = 0.05  # coverage within the interval's probability +- this is calibrated
 RANK_P = 0.01  # a rank p-value above this: uniform ranks
@@ -65,7 +69,7 @@ CHUNK = 20  # datasets per part file (the unit of --resume)
 def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
                     say: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run a calibration plan (see the module notes) and return its summary."""
-    say = say or (lambda s: None)
+    say = say or log.info
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -120,10 +124,10 @@ def run_calibration(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fa
                *(["steps", "converged", "r_hat_max"] if c.posterior == "sampler" else []),
                *[f"{p}_{k}" for p in names for k in ("truth", "rank")],
                *[f"{p}_covered_{q:g}" for p in names for q in c.probabilities]]
-    (out / "calibration.csv").write_text(csv_text(rows, columns))
+    atomic_write_bytes(out / "calibration.csv", csv_text(rows, columns).encode())
     write_json(out / "summary.json", summary)
     calibration_figure(summary, out / "coverage.png")
-    (out / "report.md").write_text(calibration_report(summary))
+    atomic_write_bytes(out / "report.md", calibration_report(summary).encode())
     say(f"calibration: {summary['verdict']} [{summary['wall_time_s']:.0f} s]")
     return summary
 

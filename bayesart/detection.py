@@ -16,6 +16,7 @@ Outputs: ``detection.csv`` (one row per dataset), ``parts/`` (20 datasets at a t
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 import warnings
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .cache import atomic_write_bytes
 from .estimation.reference import finer_operator
 from .evidence import check_healthy_in_prior, healthy_evidence, healthy_theta
 from .io import write_json
@@ -39,6 +41,8 @@ from .reports.markdown import markdown_table
 from .scene import Scene
 
 __all__ = ["DETECTION_VERSION", "roc_auc", "run_detection"]
+
+log = logging.getLogger(__name__)
 
 DETECTION_VERSION = "1"
 CHUNK = 20  # datasets per part file (the unit of --resume)
@@ -64,7 +68,7 @@ def roc_auc(spot: np.ndarray, healthy: np.ndarray) -> tuple[float, float]:
 def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = False,
                   say: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run a detection plan (see the module notes) and return its summary."""
-    say = say or (lambda s: None)
+    say = say or log.info
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,10 +106,10 @@ def run_detection(scene: Scene, plan: Plan, out: str | Path, resume: bool = Fals
     summary = _summary(plan, rows, rom, time.perf_counter() - start)
     columns = ["snr_db", "class", "dataset", *[f"{p}_truth" for p in names], "log_bayes_factor",
                "log_evidence_spot", "log_evidence_healthy", "likelihood", "seconds"]
-    (out / "detection.csv").write_text(csv_text(rows, columns))
+    atomic_write_bytes(out / "detection.csv", csv_text(rows, columns).encode())
     write_json(out / "summary.json", summary)
     _figure(summary, rows, out / "roc.png")
-    (out / "report.md").write_text(_report(summary))
+    atomic_write_bytes(out / "report.md", _report(summary).encode())
     say("detection: " + ", ".join(f"{r['snr_db']:g} dB AUC {r['auc']:.3f}"
                                   for r in summary["per_snr"]))
     return summary

@@ -99,6 +99,15 @@ def test_no_hasattr_probe_in_the_package():
     assert not probes, probes
 
 
+def test_every_file_the_package_writes_goes_through_an_atomic_write():
+    """No ``Path.write_text`` / ``write_bytes``: a killed run must not leave half a file."""
+    plain = [f"{p.relative_to(ROOT)}:{n.lineno}" for p in ROOT.rglob("*.py")
+             for n in ast.walk(ast.parse(p.read_text()))
+             if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+             and n.func.attr in ("write_text", "write_bytes")]
+    assert not plain, plain
+
+
 OPERATOR_NAMES = {"operator", "op", "rom", "forward", "source", "fom"}
 
 
