@@ -134,6 +134,21 @@ def _split_sets(sets: list[str]) -> tuple[list[str], dict[str, object]]:
     return scene_sets, plan_sets
 
 
+def _check_address(host: str, port: int) -> None:
+    """Refuse a port outside 1..65535 or a host this machine cannot listen on, by name."""
+    import socket
+
+    if not 1 <= port <= 65535:
+        raise ValueError(f"`--port` must be in [1, 65535], but got {port}")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.bind((host, 0))
+    except (OSError, UnicodeError) as exc:
+        raise ValueError(f"`--host` {host!r} is not an address of this machine to listen on "
+                         f"({exc}); 127.0.0.1 (the default) or 0.0.0.0 for every interface"
+                         ) from None
+
+
 def _serve(args) -> int:
     from .plan import load_plan
 
@@ -142,6 +157,7 @@ def _serve(args) -> int:
     except ModuleNotFoundError as exc:  # the optional dependency
         raise ValueError(f"`bayesart serve` needs the {exc.name} package: pip install "
                          "'bayesart[serve]'") from exc
+    _check_address(args.host, args.port)  # before the reduced operator is built
     scene_sets, plan_sets = _split_sets(args.set)
     plan = load_plan(args.plan, plan_sets)
     args.set = scene_sets

@@ -241,3 +241,19 @@ def test_a_truth_outside_the_box_is_refused_before_the_reduced_operator(models_d
     assert "`data.source` = 'same'" in err and "G_s = 2e+07, outside [3e+06, 1.5e+07]" in err
     cache = tmp_path / "empty-cache"  # nothing was built
     assert not cache.exists() or not any(cache.rglob("*.npz"))
+
+
+@pytest.mark.parametrize(("option", "message"), [
+    (["--host", "nonsense.invalid"], "`--host` 'nonsense.invalid' is not an address"),
+    (["--port", "0"], r"`--port` must be in \[1, 65535\], but got 0"),
+    (["--port", "70000"], r"`--port` must be in \[1, 65535\], but got 70000")])
+def test_a_server_address_it_cannot_listen_on_is_refused_before_the_build(
+        models_dir, tmp_path, capsys, monkeypatch, option, message):
+    import re
+
+    monkeypatch.setenv("BAYESART_CACHE", str(tmp_path / "empty-cache"))
+    assert main(["serve", str(models_dir / "coronary.toml"),
+                 str(models_dir.parent / "inference" / "posterior.toml"), *option]) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "empty-cache").exists() or not any(
+        (tmp_path / "empty-cache").rglob("*.npz"))
