@@ -46,7 +46,7 @@ from .io.fields import write_displacement_series
 from .io.stiffness import write_residuals_vtp, write_stiffness_vtu
 from .likelihood.noise import known_variances
 from .measure.files import load_for_plan
-from .operators.protocol import wrap_periodic
+from .operators.protocol import outside_box
 from .plan import Plan
 from .posterior import laplace, sample_posterior
 from .posterior.checks import predictive_check
@@ -170,16 +170,12 @@ def _dispatch(scene: Scene, plan: Plan, out: str | Path, resume: bool, say, sche
 
 def _check_truth_in_box(scene: Scene, parameters, box) -> None:
     """Refuse ``data.source = "same"`` at a scene value outside the prior's box."""
-    T = wrap_periodic(np.array([[scene.parameter_values[p] for p in parameters]]),
-                      parameters, box)[0]
-    for p, x in zip(parameters, T, strict=True):
-        lo, hi = box[p]
-        if not lo <= x <= hi:
-            raise ValueError(f"plan key `data.source` = 'same' predicts the data with the "
-                             f"reduced operator at the scene's {p} = {x:g}, outside "
-                             f"[{lo:g}, {hi:g}], the support of `parameters.{p}` and the box "
-                             "that operator is built on: widen the prior or move the scene's "
-                             "value inside it")
+    truth = np.array([scene.parameter_values[p] for p in parameters])
+    if (where := outside_box(truth, parameters, box)) is not None:
+        raise ValueError(f"plan key `data.source` = 'same' predicts the data with the "
+                         f"reduced operator at the scene's values, but {where}, the support "
+                         "of the prior (`parameters`) and the box that operator is built on: "
+                         "widen the prior or move the scene's value inside it")
 
 
 def _run_posterior(scene: Scene, plan: Plan, out: Path, resume: bool, say,

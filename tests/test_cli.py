@@ -238,7 +238,8 @@ def test_a_truth_outside_the_box_is_refused_before_the_reduced_operator(models_d
                  str(tmp_path / "out"), "--set", "wall.shear_modulus.G_s=2e7",
                  "--set", "data.source=same"]) == 2
     err = capsys.readouterr().err
-    assert "`data.source` = 'same'" in err and "G_s = 2e+07, outside [3e+06, 1.5e+07]" in err
+    assert "`data.source` = 'same'" in err
+    assert "`theta['G_s']` = 2e+07 lies outside [3e+06, 1.5e+07]" in err
     cache = tmp_path / "empty-cache"  # nothing was built
     assert not cache.exists() or not any(cache.rglob("*.npz"))
 

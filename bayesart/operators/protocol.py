@@ -44,7 +44,7 @@ from ..scene.parameters import (
 
 __all__ = ["DEFAULT_PARAMETERS", "PARAMETERS", "ForwardOperator", "HasBox", "HasJacobian",
            "Projecting", "Projection", "Theta", "Tiled", "check_box", "check_inside",
-           "parse_theta", "theta_array", "theta_rows", "wrap_periodic"]
+           "outside_box", "parse_theta", "theta_array", "theta_rows", "wrap_periodic"]
 
 type Theta = ArrayLike | Mapping[str, float]
 """The free parameters: values in the order of ``parameters``, or a mapping of them."""
@@ -236,14 +236,14 @@ def wrap_periodic(T: np.ndarray, parameters: Sequence[str],
     return T
 
 
-def check_inside(T: np.ndarray, parameters: Sequence[str],
-                 box: Mapping[str, Sequence[float]], what: str = "this operator") -> None:
-    """Refuse rows ``T`` (free values, shape (n, k) or (k,)) with a value outside ``box``.
+def outside_box(T: np.ndarray, parameters: Sequence[str], box: Mapping[str, Sequence[float]]
+                ) -> str | None:
+    """The first value of rows ``T`` (free values, (n, k) or (k,)) outside ``box``, or None.
 
-    The error names the parameter, its value and the box. An angle is read at the turn
-    nearest the box (:func:`wrap_periodic`); a bound holds to 1e-12 of the box's scale
-    (the round-off of a point computed on the edge), and a value that is not finite is
-    outside every box.
+    Said as "`theta['k']` = v lies outside [lo, hi]" for an error message. Only the
+    parameters ``box`` has are checked. An angle is read at the turn nearest the box
+    (:func:`wrap_periodic`); a bound holds to 1e-12 of the box's scale (the round-off of
+    a point computed on the edge), and a value that is not finite is outside every box.
     """
     T = np.atleast_2d(wrap_periodic(np.asarray(T, dtype=float), parameters, box))
     for j, k in enumerate(parameters):
@@ -254,11 +254,18 @@ def check_inside(T: np.ndarray, parameters: Sequence[str],
         col = T[:, j]
         bad = ~((col >= lo - slack) & (col <= hi + slack))
         if bad.any():
-            v = float(col[np.argmax(bad)])
-            raise ValueError(f"`theta[{k!r}]` = {v:.6g} lies outside [{lo:.6g}, {hi:.6g}], the "
-                             f"box {what} was built on: its prediction there is an "
-                             "extrapolation that no error bound covers (pass "
-                             "`extrapolate=True` to have it anyway)")
+            return f"`theta[{k!r}]` = {float(col[np.argmax(bad)]):.6g} lies outside " \
+                   f"[{lo:.6g}, {hi:.6g}]"
+    return None
+
+
+def check_inside(T: np.ndarray, parameters: Sequence[str],
+                 box: Mapping[str, Sequence[float]], what: str = "this operator") -> None:
+    """Refuse rows ``T`` with a value outside ``box`` (:func:`outside_box`), by name."""
+    if (where := outside_box(T, parameters, box)) is not None:
+        raise ValueError(f"{where}, the box {what} was built on: its prediction there is an "
+                         "extrapolation that no error bound covers (pass `extrapolate=True` "
+                         "to have it anyway)")
 
 
 def check_box(parameters: Sequence[str], box: Mapping[str, Sequence[float]]

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..operators.protocol import Theta
+from ..operators.protocol import Theta, outside_box
 from .coefficients import SPOT_PARAMETERS
 
 if TYPE_CHECKING:
@@ -82,14 +82,11 @@ def error_bound(op: ReducedOperator, theta: Theta) -> ErrorBound:
                          "(`truncated`): its error bound is not certified")
     values = np.atleast_1d(np.asarray(
         [theta[k] for k in op.parameters] if isinstance(theta, Mapping) else theta, dtype=float))
-    for k in SPOT_PARAMETERS:  # the EIM error is known over the trained box only
-        if k in op.parameters:
-            lo, hi = op.box[k]
-            a = float(values[op.parameters.index(k)])
-            if not lo - 1e-12 * abs(lo) <= a <= hi + 1e-12 * abs(hi):
-                raise ValueError(f"`theta[{k!r}]` = {a} lies outside [{lo}, {hi}], the range "
-                                 "the EIM of this operator was trained on: no error bound "
-                                 "there")
+    spot = {k: op.box[k] for k in SPOT_PARAMETERS if k in op.parameters}
+    if (where := outside_box(values, op.parameters, spot)) is not None:
+        # the EIM error is known over the trained box only
+        raise ValueError(f"{where}, the range the EIM of this operator was trained on: no "
+                         "error bound there")
     c, p = op.coefficients(theta)
     G_s, G_0 = p[0], p[5]
     Z = op.states(theta)

@@ -30,6 +30,7 @@ from ..operators.protocol import (
     Theta,
     check_box,
     check_inside,
+    outside_box,
     theta_array,
     theta_rows,
     wrap_periodic,
@@ -239,11 +240,9 @@ class TiledOperator:
     def error_bound(self, theta: Theta) -> ErrorBound:
         """The error bound of the tile that holds ``theta`` (refused outside the box)."""
         T = theta_array(theta, self.parameters)
-        for k, a in zip(self.parameters, T, strict=True):
-            lo, hi = self.box[k]
-            if not lo - 1e-12 * abs(lo) <= a <= hi + 1e-12 * abs(hi):
-                raise ValueError(f"`theta[{k!r}]` = {a} lies outside [{lo}, {hi}], the box "
-                                 "this tiled operator was built for: no error bound there")
+        if (where := outside_box(T, self.parameters, self.box)) is not None:
+            raise ValueError(f"{where}, the box this tiled operator was built for: no error "
+                             "bound there")
         return self.at(theta).error_bound(theta)
 
     def project(self, data: Observation | Measurements, error=None) -> TiledProjection:
