@@ -211,6 +211,10 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
     observed = dataset({m: obs.rows(m).value for m in active}, obs_dims, MODALITY_UNITS,
                        obs_coords)
     thin = {"chain": np.arange(walkers), "draw": sel}
+    # the error model's factor on the rows, F = S U diag(sqrt(lambda)): C_e = F F^T there
+    factor = {} if err is None else {
+        m: np.asarray(obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m])))
+        for m in active}
     loglik, predictive = {}, {}
     for m in active:
         w = obs.rows(m).weights
@@ -220,8 +224,8 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
         loglik[m] = -0.5 * (r2[m] / var + np.log(2 * math.pi * var))
         rep = pred[m] + np.sqrt(var) * rng.standard_normal(var.shape)
         if err is not None:  # y_rep = S (a + e) + noise, e ~ N(e_bar(theta), C_e)
-            B = np.asarray(obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m])))
-            rep += error_mean[m] + rng.standard_normal((*var.shape[:2], B.shape[1])) @ B.T
+            F = factor[m]
+            rep += error_mean[m] + rng.standard_normal((*var.shape[:2], F.shape[1])) @ F.T
         predictive[m] = rep.astype(np.float32)
     pred_dims = {m: (*chain_draw, f"{m}_obs") for m in active}
     log_likelihood = dataset(loglik, pred_dims, dict.fromkeys(active, "log density"), thin)
@@ -250,9 +254,8 @@ def inference_tree(post: Posterior, operator: ForwardOperator, data: Dataset, *,
             const[f"{m}_sigma"] = ((f"{m}_obs",), np.sqrt(ref / obs.rows(m).weights),
                                    MODALITY_UNITS[m])
             const[f"{m}_reference_variance"] = ((), ref, f"({MODALITY_UNITS[m]})^2")
-        if err is not None:  # the error's covariance on the rows: F F^T
-            F = obs.rows(m).matrix @ (err.basis[m] * np.sqrt(err.variances[m]))
-            const[f"{m}_error_factor"] = ((f"{m}_obs", f"{m}_error_mode"), np.asarray(F),
+        if m in factor:
+            const[f"{m}_error_factor"] = ((f"{m}_obs", f"{m}_error_mode"), factor[m],
                                           MODALITY_UNITS[m])
     groups["constant_data"] = xr.Dataset(
         {n: xr.DataArray(v, dims=d, attrs={"units": u}) for n, (d, v, u) in const.items()},
